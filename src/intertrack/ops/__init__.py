@@ -1,0 +1,57 @@
+"""Pure tensor functions: neighbours, Chamfer, alignment, rotations, finite differences, meshes."""
+
+from intertrack.ops.align import Similarity, apply_similarity, similarity_align
+from intertrack.ops.knn import (
+    KNNResult,
+    chamfer_distance,
+    chamfer_distance_naive,
+    knn,
+    knn_naive,
+    nearest,
+    safe_norm,
+)
+from intertrack.ops.mesh import (
+    SurfaceSamples,
+    face_areas,
+    face_normals,
+    interpolate_barycentric,
+    sample_surface,
+    vertex_normals,
+)
+from intertrack.ops.rotations import (
+    axis_angle_to_matrix,
+    chordal_mean,
+    geodesic_distance,
+    matrix_to_axis_angle,
+    matrix_to_rotation_6d,
+    random_rotations,
+    rotation_6d_to_matrix,
+)
+from intertrack.ops.temporal import acceleration, velocity
+
+__all__ = [
+    "KNNResult",
+    "Similarity",
+    "SurfaceSamples",
+    "acceleration",
+    "apply_similarity",
+    "axis_angle_to_matrix",
+    "chamfer_distance",
+    "chamfer_distance_naive",
+    "chordal_mean",
+    "face_areas",
+    "face_normals",
+    "geodesic_distance",
+    "interpolate_barycentric",
+    "knn",
+    "knn_naive",
+    "matrix_to_axis_angle",
+    "matrix_to_rotation_6d",
+    "nearest",
+    "random_rotations",
+    "rotation_6d_to_matrix",
+    "safe_norm",
+    "sample_surface",
+    "similarity_align",
+    "velocity",
+]

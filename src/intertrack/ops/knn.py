@@ -1,0 +1,142 @@
+"""Nearest neighbours and Chamfer distance.
+
+The search runs on the CPU with a KD-tree (scipy ``cKDTree``) under ``torch.no_grad``; distances
+are then recomputed from the found indices with a gather, so the result is differentiable in both
+point sets at the cost of one subtraction. On other devices a chunked brute-force search is used.
+``knn_naive`` / ``chamfer_distance_naive`` are the dense references used by the tests.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from jaxtyping import Float
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+__all__ = [
+    "KNNResult",
+    "chamfer_distance",
+    "chamfer_distance_naive",
+    "knn",
+    "knn_naive",
+    "nearest",
+    "safe_norm",
+]
+
+_TINY = 1e-24
+
+
+class KNNResult(NamedTuple):
+    """``dists[..., i, j]``: distance from ``x[..., i]`` to its j-th neighbour ``y[..., idx[..., i, j]]``."""
+
+    dists: Tensor
+    idx: Tensor
+
+
+def safe_norm(v: Float[Tensor, "... D"]) -> Float[Tensor, "..."]:
+    """Euclidean norm over the last dim with a zero (not NaN) gradient at the origin."""
+    sq = (v * v).sum(-1)
+    return torch.sqrt(sq.clamp_min(_TINY)) * (sq > 0)
+
+
+def _check_points(x: Tensor, y: Tensor) -> None:
+    if x.ndim < 2 or y.ndim < 2:
+        raise ValueError(f"points must be (..., N, D); got {tuple(x.shape)} and {tuple(y.shape)}")
+    if x.shape[-1] != y.shape[-1]:
+        raise ValueError(f"point dims differ: {x.shape[-1]} vs {y.shape[-1]}")
+    if x.shape[:-2] != y.shape[:-2]:
+        raise ValueError(f"batch dims differ: {tuple(x.shape[:-2])} vs {tuple(y.shape[:-2])}")
+    if x.shape[-2] == 0 or y.shape[-2] == 0:
+        raise ValueError("cannot search neighbours in an empty point set")
+
+
+def _knn_idx_kdtree(x: np.ndarray, y: np.ndarray, k: int) -> np.ndarray:
+    tree = cKDTree(y)
+    _, idx = tree.query(x, k=k, workers=-1)
+    return idx.reshape(x.shape[0], k)
+
+
+def _knn_idx_bruteforce(x: Tensor, y: Tensor, k: int, chunk: int = 4096) -> Tensor:
+    out = []
+    for s in range(0, x.shape[0], chunk):
+        d = torch.cdist(x[s : s + chunk], y)
+        out.append(d.topk(k, dim=-1, largest=False).indices)
+    return torch.cat(out)
+
+
+def _gather(y: Tensor, idx: Tensor) -> Tensor:
+    """y (B, M, D), idx (B, N, K) -> (B, N, K, D)."""
+    b, n, k = idx.shape
+    flat = idx.reshape(b, n * k, 1).expand(-1, -1, y.shape[-1])
+    return torch.gather(y, 1, flat).reshape(b, n, k, y.shape[-1])
+
+
+def knn(
+    x: Float[Tensor, "*batch N D"], y: Float[Tensor, "*batch M D"], k: int = 1
+) -> KNNResult:
+    """The ``k`` nearest neighbours in ``y`` of every point of ``x`` (sorted, nearest first).
+
+    Differentiable in ``x`` and ``y`` through the distances (the indices are constants).
+    """
+    _check_points(x, y)
+    if not 1 <= k <= y.shape[-2]:
+        raise ValueError(f"k must be in [1, {y.shape[-2]}], got {k}")
+    batch = x.shape[:-2]
+    xb = x.reshape(-1, *x.shape[-2:])
+    yb = y.reshape(-1, *y.shape[-2:])
+    with torch.no_grad():
+        if xb.device.type == "cpu":
+            xn = xb.detach().to(torch.float64).numpy()
+            yn = yb.detach().to(torch.float64).numpy()
+            idx = torch.from_numpy(
+                np.stack([_knn_idx_kdtree(xn[i], yn[i], k) for i in range(xb.shape[0])])
+            )
+        else:
+            idx = torch.stack([_knn_idx_bruteforce(xb[i], yb[i], k) for i in range(xb.shape[0])])
+    idx = idx.to(device=x.device, dtype=torch.long)
+    dists = safe_norm(xb.unsqueeze(-2) - _gather(yb, idx))
+    return KNNResult(dists.reshape(*batch, x.shape[-2], k), idx.reshape(*batch, x.shape[-2], k))
+
+
+def nearest(x: Float[Tensor, "*batch N D"], y: Float[Tensor, "*batch M D"]) -> KNNResult:
+    """Nearest neighbour: ``dists`` (*batch, N) and ``idx`` (*batch, N)."""
+    r = knn(x, y, 1)
+    return KNNResult(r.dists[..., 0], r.idx[..., 0])
+
+
+def knn_naive(
+    x: Float[Tensor, "*batch N D"], y: Float[Tensor, "*batch M D"], k: int = 1
+) -> KNNResult:
+    """Dense reference of :func:`knn` (O(N M) memory)."""
+    _check_points(x, y)
+    d = safe_norm(x.unsqueeze(-2) - y.unsqueeze(-3))
+    vals, idx = d.topk(k, dim=-1, largest=False)
+    return KNNResult(vals, idx)
+
+
+def _chamfer_from(d_xy: Tensor, d_yx: Tensor, squared: bool) -> Tensor:
+    if squared:
+        d_xy, d_yx = d_xy * d_xy, d_yx * d_yx
+    return d_xy.mean(-1) + d_yx.mean(-1)
+
+
+def chamfer_distance(
+    x: Float[Tensor, "*batch N D"],
+    y: Float[Tensor, "*batch M D"],
+    *,
+    squared: bool = False,
+) -> Float[Tensor, "*batch"]:
+    """Chamfer distance: mean nn distance x->y plus mean nn distance y->x (official HDM/InterTrack
+    definition; ``squared=True`` averages squared distances instead)."""
+    return _chamfer_from(nearest(x, y).dists, nearest(y, x).dists, squared)
+
+
+def chamfer_distance_naive(
+    x: Float[Tensor, "*batch N D"], y: Float[Tensor, "*batch M D"], *, squared: bool = False
+) -> Float[Tensor, "*batch"]:
+    """Dense reference of :func:`chamfer_distance`."""
+    return _chamfer_from(knn_naive(x, y).dists[..., 0], knn_naive(y, x).dists[..., 0], squared)
+

@@ -1,0 +1,71 @@
+import pytest
+import torch
+from conftest import assert_close, gradcheck
+
+from intertrack.ops import chamfer_distance, chamfer_distance_naive, knn, knn_naive, nearest
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("batch", [(), (2,), (2, 3)])
+def test_knn_matches_naive(dtype, batch, gen):
+    x = torch.randn(*batch, 50, 3, generator=gen, dtype=dtype)
+    y = torch.randn(*batch, 70, 3, generator=gen, dtype=dtype)
+    fast = knn(x, y, k=4)
+    ref = knn_naive(x, y, k=4)
+    assert fast.dists.shape == (*batch, 50, 4) and fast.idx.shape == (*batch, 50, 4)
+    assert_close(fast.dists, ref.dists)
+    assert torch.equal(fast.idx, ref.idx)  # random points: no ties
+    assert torch.all(fast.dists[..., 1:] >= fast.dists[..., :-1])
+
+
+def test_nearest_shapes_and_exact_hit(gen):
+    y = torch.randn(30, 3, generator=gen)
+    r = nearest(y[:7], y)
+    assert r.dists.shape == (7,) and torch.equal(r.idx, torch.arange(7))
+    assert torch.all(r.dists == 0)
+
+
+@pytest.mark.parametrize("squared", [False, True])
+def test_chamfer_matches_naive_forward_and_backward(squared, gen):
+    x = torch.randn(2, 40, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(2, 60, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    a = chamfer_distance(x, y, squared=squared)
+    b = chamfer_distance_naive(x, y, squared=squared)
+    assert a.shape == (2,)
+    assert_close(a, b)
+    ga = torch.autograd.grad(a.sum(), (x, y))
+    gb = torch.autograd.grad(b.sum(), (x, y))
+    for u, v in zip(ga, gb):
+        assert_close(u, v)
+
+
+def test_chamfer_gradcheck(gen):
+    x = torch.randn(6, 3, generator=gen)
+    y = torch.randn(9, 3, generator=gen)
+    gradcheck(lambda a, b: chamfer_distance(a, b), x, y)
+    gradcheck(lambda a, b: chamfer_distance(a, b, squared=True), x, y)
+
+
+def test_chamfer_known_value():
+    x = torch.tensor([[0.0, 0, 0], [1, 0, 0]])
+    y = torch.tensor([[0.0, 0, 0], [0, 2, 0], [1, 0, 0]])
+    # x->y: 0, 0 ; y->x: 0, sqrt(1+4)... nearest of (0,2,0) is (0,0,0) at 2
+    assert chamfer_distance(x, y).item() == pytest.approx(0 + (0 + 2 + 0) / 3)
+    assert chamfer_distance(x, x).item() == 0
+
+
+def test_zero_distance_gradient_is_finite():
+    x = torch.zeros(3, 3, requires_grad=True)
+    chamfer_distance(x, x.detach().clone()).backward()
+    assert torch.isfinite(x.grad).all()
+
+
+def test_knn_errors():
+    with pytest.raises(ValueError, match="empty"):
+        knn(torch.zeros(0, 3), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="point dims"):
+        knn(torch.zeros(2, 3), torch.zeros(4, 2))
+    with pytest.raises(ValueError, match="batch dims"):
+        knn(torch.zeros(2, 5, 3), torch.zeros(3, 4, 3))
+    with pytest.raises(ValueError, match="k must be"):
+        knn(torch.zeros(2, 3), torch.zeros(4, 3), k=5)
