@@ -1,0 +1,170 @@
+"""Anny (NAVER Labs, Apache-2.0; MakeHuman CC0 assets) as an intertrack ``BodyModel``.
+
+Topologies: ``full`` (13,718 vertices, for rendering) and ``tracking`` (Anny's 1,229-vertex
+``notoes_collapse10pc`` mesh, the CorrAE correspondence template). Anny works Z-up with -Y the
+body's front; this wrapper exposes it in the shared canonical frame (Y up, +Z front) and turns the
+shared axis-angle pose convention into Anny's ``local-ref`` bone deltas.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from intertrack.body.base import BodyModel
+from intertrack.body.cache import anny_cache_dir
+from intertrack.body.joints import JOINT_NAMES
+from intertrack.body.topology import TopologyMap
+
+__all__ = ["ANNY_TOPOLOGIES", "AnnyBody"]
+
+log = logging.getLogger(__name__)
+
+ANNY_TOPOLOGIES = {"full": "anny", "tracking": "notoes_collapse10pc"}
+
+# canonical (Y up, +Z front) from Anny (Z up, -Y front): (x, y, z) -> (x, z, -y)
+C_FROM_ANNY = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+
+_SIDE_BONES = ["pelvis", "upperleg01", "upperleg02", "lowerleg01", "lowerleg02", "foot"]
+_ARM_BONES = ["clavicle", "shoulder01", "upperarm01", "upperarm02", "lowerarm01", "lowerarm02", "wrist"]
+POSE_BONES: tuple[str, ...] = (
+    *[f"{b}.L" for b in _SIDE_BONES],
+    *[f"{b}.R" for b in _SIDE_BONES],
+    "spine05", "spine04", "spine03", "spine02", "spine01",
+    *[f"{b}.L" for b in _ARM_BONES],
+    *[f"{b}.R" for b in _ARM_BONES],
+    "neck01", "neck02", "neck03", "head",
+)  # fmt: skip
+"""Anny bones that ``body_pose`` drives (fingers, toes, eyes stay at rest)."""
+
+_JOINT_BONES = {
+    "pelvis": "root", "spine1": "spine03", "spine2": "spine02", "spine3": "spine01",
+    "neck": "neck01", "head": "head",
+    **{f"{s}_{j}": f"{b}.{s[0].upper()}" for s in ("left", "right") for j, b in [
+        ("collar", "clavicle"), ("shoulder", "upperarm01"), ("elbow", "lowerarm01"),
+        ("wrist", "wrist"), ("hand", "finger3-1"), ("hip", "upperleg01"),
+        ("knee", "lowerleg01"), ("ankle", "foot"), ("foot", "toe3-1")]},
+}  # fmt: skip
+
+_POSE_TARGETS = {
+    "spine": ["spine05", "spine04", "spine03", "spine02", "spine01"],
+    "neck": ["neck01", "neck02", "neck03", "head"],
+    **{f"{s}_{j}": [f"{b}.{s[0].upper()}"] for s in ("left", "right") for j, b in [
+        ("collar", "clavicle"), ("shoulder", "upperarm01"), ("elbow", "lowerarm01"), ("wrist", "wrist"),
+        ("hip", "upperleg01"), ("knee", "lowerleg01"), ("ankle", "foot")]},
+}  # fmt: skip
+
+
+def _build_anny(anny_topology: str):
+    import anny
+    import anny.paths
+
+    cache = anny_cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    anny.paths.set_anny_cache_path(cache)
+    if not any(cache.rglob("build_compact_model_data_*.safetensors")):
+        log.warning(
+            "Building Anny's model data in %s (first use only: about a minute and 800 MB; "
+            "set ANNY_CACHE_DIR to put it elsewhere)", cache,
+        )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return anny.Anny(topology=anny_topology, pose_parameterization="local-ref")
+
+
+class AnnyBody(BodyModel):
+    """Anny in the shared ``BodyModel`` interface. ``shape``: Anny's phenotypes in [0, 1]."""
+
+    name = "anny"
+
+    def __init__(self, topology: str = "full", *, dtype: torch.dtype = torch.float32):
+        super().__init__()
+        if topology not in ANNY_TOPOLOGIES:
+            raise ValueError(f"anny topology must be one of {sorted(ANNY_TOPOLOGIES)}, got {topology!r}")
+        self.topology = topology
+        self.anny = _build_anny(ANNY_TOPOLOGIES[topology]).to(dtype)
+        labels = list(self.anny.bone_labels)
+        self.pose_joint_names = POSE_BONES
+        self.shape_names = tuple(self.anny.phenotype_labels)
+        self.register_buffer("faces", self.anny.faces.long().clone(), persistent=False)
+        self.register_buffer("_pose_idx", torch.tensor([labels.index(b) for b in POSE_BONES]), persistent=False)
+        self.register_buffer("_C", C_FROM_ANNY.to(dtype), persistent=False)
+        self._num_vertices = int(self.anny.template_vertices.shape[-2])
+        self._num_bones = len(labels)
+        self.register_buffer(
+            "_joint_bones", torch.tensor([labels.index(_JOINT_BONES[n]) for n in JOINT_NAMES[:-1]]), persistent=False
+        )
+        self._shape_dist = None
+        self._targets = {k: [POSE_BONES.index(b) for b in v] for k, v in _POSE_TARGETS.items()}
+        self._anchor = self._anchor.to(dtype)
+        with torch.no_grad():
+            rest = self._anny_forward(torch.eye(3, dtype=dtype)[None], torch.eye(3, dtype=dtype).expand(1, len(POSE_BONES), 3, 3), self.mean_shape(1))
+            v = rest["vertices"][0] @ self._C.T
+            head_y = (rest["bone_poses"][0, labels.index("head"), :3, 3] @ self._C.T)[1]
+            # nose tip: the most forward vertex above the base of the head
+            fwd = torch.where(v[:, 1] > head_y, v[:, 2], torch.full_like(v[:, 2], -1e9))
+            self.nose_vertex = int(fwd.argmax())
+
+    def _anny_forward(self, root_R: Tensor, pose_R: Tensor, shape: Tensor) -> dict[str, Tensor]:
+        b = max(root_R.shape[0], pose_R.shape[0], shape.shape[0])
+        C = self._C
+        rots = torch.eye(3, dtype=C.dtype, device=C.device).repeat(b, self._num_bones, 1, 1)
+        rots[:, 0] = C.T @ root_R @ C
+        rots[:, self._pose_idx] = C.T @ pose_R @ C
+        delta = torch.zeros(b, self._num_bones, 4, 4, dtype=C.dtype, device=C.device)
+        delta = delta + torch.nn.functional.pad(rots, (0, 1, 0, 1))
+        delta[..., 3, 3] = 1.0
+        return self.anny(delta, shape.expand(b, -1))
+
+    def _canonical(self, root_R: Tensor, pose_R: Tensor, shape: Tensor) -> tuple[Tensor, Tensor]:
+        out = self._anny_forward(root_R, pose_R, shape)
+        v = out["vertices"] @ self._C.T
+        j = out["bone_poses"][:, self._joint_bones, :3, 3] @ self._C.T
+        j = torch.cat([j, v[:, self.nose_vertex : self.nose_vertex + 1]], dim=1)
+        return v, j
+
+    def mean_shape(self, batch_size: int) -> Tensor:
+        return torch.full((batch_size, len(self.shape_names)), 0.5, dtype=self.dtype, device=self.device)
+
+    def random_shape(self, batch_size: int, *, generator: torch.Generator | None) -> Tensor:
+        """Anny's calibrated phenotype distribution (WHO height/weight statistics) for adults of
+        18 to 65 years, seeded from ``generator``."""
+        from anny.shape_distribution import SimpleShapeDistribution
+
+        if self._shape_dist is None:
+            f64 = torch.float64
+            ages = torch.distributions.Uniform(torch.tensor(18.0, dtype=f64), torch.tensor(65.0, dtype=f64))
+            spec = SimpleNamespace(dtype=f64, device=torch.device("cpu"), phenotype_labels=list(self.shape_names))
+            self._shape_dist = SimpleShapeDistribution(spec, morphological_age_distribution=ages)
+        seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+        with torch.random.fork_rng(devices=[]):  # the distribution samples from the global RNG
+            torch.manual_seed(seed)
+            _, sample = self._shape_dist.sample(batch_size)
+        cols = [torch.as_tensor(sample[n], dtype=torch.float64).reshape(batch_size) for n in self.shape_names]
+        return torch.stack(cols, dim=-1).clamp(0, 1).to(self.dtype)
+
+    def _pose_targets(self) -> dict[str, list[int]]:
+        return self._targets
+
+    def topology_map(self, to: str) -> TopologyMap:
+        """Barycentric map from this topology's vertices to topology ``to``'s (cached on disk)."""
+        if to not in ANNY_TOPOLOGIES:
+            raise ValueError(f"anny topology must be one of {sorted(ANNY_TOPOLOGIES)}, got {to!r}")
+        path = Path(anny_cache_dir()) / f"intertrack_topology_map_{self.topology}_to_{to}.npz"
+        if path.exists():
+            return TopologyMap.from_numpy(np.load(path))
+        other = AnnyBody(to, dtype=torch.float64)
+        with torch.no_grad():
+            src = self(self.rest_params(1)).vertices[0].double()
+            dst = other(other.rest_params(1)).vertices[0]
+        tmap = TopologyMap.between(src, self.faces, dst)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **tmap.to_numpy())
+        tmp.replace(path)
+        return tmap

@@ -1,0 +1,140 @@
+"""The ``BodyModel`` interface every body model implements."""
+
+from __future__ import annotations
+
+import abc
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from intertrack.body.joints import JOINT_NAMES
+from intertrack.body.poses import PoseSampler
+from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle, random_rotations
+from intertrack.structures.body import BodyOutput, BodyParams
+
+__all__ = ["BodyModel"]
+
+
+class BodyModel(nn.Module, abc.ABC):
+    """A batched, differentiable body model in the canonical frame (Y up, +Z front, +X body-left).
+
+    ``model(params)`` returns ``BodyOutput(vertices (B, V, 3), joints (B, 25, 3))`` for
+    ``scale * M(pose, shape) + transl``; see :class:`~intertrack.structures.BodyParams`.
+    """
+
+    name: str
+    topology: str
+    joint_names: tuple[str, ...] = JOINT_NAMES
+    pose_joint_names: tuple[str, ...]
+    shape_names: tuple[str, ...]
+    faces: Tensor  # (F, 3) long buffer
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._sampler: PoseSampler | None = None
+        self._num_vertices = 0
+        # follows .to(dtype/device): the model's float dtype and device
+        self.register_buffer("_anchor", torch.zeros(0), persistent=False)
+
+    # --- what a model implements -------------------------------------------------------------
+    @abc.abstractmethod
+    def _canonical(self, root_R: Tensor, pose_R: Tensor, shape: Tensor) -> tuple[Tensor, Tensor]:
+        """Posed (vertices (B, V, 3), joints (B, 25, 3)) from root rotation (B, 3, 3), joint
+        rotations (B, P, 3, 3) and shape (B, S), before scale and translation."""
+
+    @abc.abstractmethod
+    def mean_shape(self, batch_size: int) -> Tensor:
+        """The model's average shape (B, S)."""
+
+    @abc.abstractmethod
+    def random_shape(self, batch_size: int, *, generator: torch.Generator | None) -> Tensor:
+        """Plausible adult body shapes (B, S)."""
+
+    @abc.abstractmethod
+    def _pose_targets(self) -> dict[str, list[int]]:
+        """For each range-of-motion entry in ``poses.RANGES``, the pose joints it drives."""
+
+    # --- shared -------------------------------------------------------------------------------
+    @property
+    def num_vertices(self) -> int:
+        return self._num_vertices
+
+    @property
+    def num_pose_joints(self) -> int:
+        return len(self.pose_joint_names)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._anchor.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self._anchor.device
+
+    def forward(self, params: BodyParams) -> BodyOutput:
+        if params.body_pose.shape[1:] != (self.num_pose_joints, 3):
+            raise ValueError(
+                f"{self.name}: body_pose must be (B, {self.num_pose_joints}, 3), got {tuple(params.body_pose.shape)}"
+            )
+        if params.shape.shape[1] != len(self.shape_names):
+            raise ValueError(f"{self.name}: shape must be (B, {len(self.shape_names)}), got {tuple(params.shape.shape)}")
+        p = params.to(dtype=self.dtype, device=self.device)
+        v, j = self._canonical(axis_angle_to_matrix(p.global_orient), axis_angle_to_matrix(p.body_pose), p.shape)
+        s = p.scale[:, None, None]
+        t = p.transl[:, None, :]
+        return BodyOutput(s * v + t, s * j + t)
+
+    def rest_params(self, batch_size: int = 1) -> BodyParams:
+        """Zero pose, mean shape, identity placement."""
+        z3 = torch.zeros(batch_size, 3, dtype=self.dtype, device=self.device)
+        return BodyParams(
+            global_orient=z3.clone(),
+            body_pose=torch.zeros(batch_size, self.num_pose_joints, 3, dtype=self.dtype, device=self.device),
+            shape=self.mean_shape(batch_size).to(self.dtype),
+            transl=z3.clone(),
+            scale=torch.ones(batch_size, dtype=self.dtype, device=self.device),
+        )
+
+    def rest_joints(self) -> Tensor:
+        with torch.no_grad():
+            return self(self.rest_params(1)).joints[0]
+
+    def random_params(
+        self,
+        batch_size: int,
+        *,
+        generator: torch.Generator | None = None,
+        orientation: Literal["upright", "any", "identity"] = "upright",
+        random_shape: bool = True,
+    ) -> BodyParams:
+        """Plausible random bodies: poses drawn within anatomical ranges of motion
+        (:mod:`intertrack.body.poses`), adult shapes from the model's shape distribution, and a
+        root orientation that is upright with a random heading (``upright``), uniform over SO(3)
+        (``any``) or the identity."""
+        if self._sampler is None:
+            self._sampler = PoseSampler(self.rest_joints().cpu(), self.joint_names, self._pose_targets())
+        pose = self._sampler.sample(batch_size, self.num_pose_joints, generator=generator)
+        if orientation == "any":
+            go = matrix_to_axis_angle(random_rotations(batch_size, generator=generator, dtype=torch.float64))
+        elif orientation == "upright":
+            yaw = (torch.rand(batch_size, generator=generator, dtype=torch.float64) * 2 - 1) * torch.pi
+            tilt = torch.randn(batch_size, 3, generator=generator, dtype=torch.float64) * 0.05
+            tilt[:, 1] = 0  # a few degrees off vertical, about a horizontal axis
+            heading = torch.zeros(batch_size, 3, dtype=torch.float64)
+            heading[:, 1] = yaw
+            go = matrix_to_axis_angle(axis_angle_to_matrix(tilt) @ axis_angle_to_matrix(heading))
+        elif orientation == "identity":
+            go = torch.zeros(batch_size, 3, dtype=torch.float64)
+        else:
+            raise ValueError(f"orientation must be 'upright', 'any' or 'identity', got {orientation!r}")
+        shape = self.random_shape(batch_size, generator=generator) if random_shape else self.mean_shape(batch_size)
+        kw = {"dtype": self.dtype, "device": self.device}
+        return BodyParams(
+            global_orient=go.to(**kw),
+            body_pose=pose.to(**kw),
+            shape=shape.to(**kw),
+            transl=torch.zeros(batch_size, 3, **kw),
+            scale=torch.ones(batch_size, **kw),
+        )
+
