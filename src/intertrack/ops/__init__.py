@@ -1,6 +1,6 @@
 """Pure tensor functions: neighbours, Chamfer, alignment, rotations, finite differences, meshes."""
 
-from intertrack.ops.align import Similarity, apply_similarity, similarity_align
+from intertrack.ops.align import Similarity, apply_similarity, icp_similarity, similarity_align
 from intertrack.ops.knn import (
     KNNResult,
     chamfer_distance,
@@ -42,6 +42,7 @@ __all__ = [
     "face_areas",
     "face_normals",
     "geodesic_distance",
+    "icp_similarity",
     "interpolate_barycentric",
     "knn",
     "knn_naive",

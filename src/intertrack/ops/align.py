@@ -8,7 +8,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-__all__ = ["Similarity", "apply_similarity", "similarity_align"]
+__all__ = ["Similarity", "apply_similarity", "icp_similarity", "similarity_align"]
 
 
 class Similarity(NamedTuple):
@@ -64,3 +64,34 @@ def similarity_align(
         s = torch.ones(src.shape[:-2], dtype=src.dtype, device=src.device)
     t = mu_d - s[..., None] * (mu_s[..., None, :] @ R.transpose(-1, -2))[..., 0, :]
     return Similarity(s, R, t)
+
+
+def icp_similarity(
+    src: Float[Tensor, "N 3"],
+    dst: Float[Tensor, "M 3"],
+    *,
+    iters: int = 30,
+    with_scale: bool = True,
+    init: Similarity | None = None,
+) -> Similarity:
+    """Similarity aligning point sets without known correspondence (symmetric nearest-neighbour
+    ICP with Umeyama steps). Starts from ``init``, else from matching centroids and RMS radii."""
+    from intertrack.ops.knn import nearest
+
+    if src.ndim != 2 or dst.ndim != 2:
+        raise ValueError("icp_similarity aligns one (N, 3) set onto one (M, 3) set")
+    if init is None:
+        mu_s, mu_d = src.mean(0), dst.mean(0)
+        s0 = ((dst - mu_d).square().sum(-1).mean() / (src - mu_s).square().sum(-1).mean().clamp_min(1e-12)).sqrt()
+        if not with_scale:
+            s0 = torch.ones_like(s0)
+        init = Similarity(s0, torch.eye(3, dtype=src.dtype, device=src.device), mu_d - s0 * mu_s)
+    sim = init
+    for _ in range(iters):
+        moved = apply_similarity(sim, src)
+        fwd = nearest(moved, dst).idx
+        bwd = nearest(dst, moved).idx
+        a = torch.cat([src, src[bwd]])
+        b = torch.cat([dst[fwd], dst])
+        sim = similarity_align(a, b, with_scale=with_scale)
+    return sim

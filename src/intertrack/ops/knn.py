@@ -47,8 +47,10 @@ def _check_points(x: Tensor, y: Tensor) -> None:
         raise ValueError(f"points must be (..., N, D); got {tuple(x.shape)} and {tuple(y.shape)}")
     if x.shape[-1] != y.shape[-1]:
         raise ValueError(f"point dims differ: {x.shape[-1]} vs {y.shape[-1]}")
-    if x.shape[:-2] != y.shape[:-2]:
-        raise ValueError(f"batch dims differ: {tuple(x.shape[:-2])} vs {tuple(y.shape[:-2])}")
+    try:
+        torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"batch dims differ: {tuple(x.shape[:-2])} vs {tuple(y.shape[:-2])}") from None
     if x.shape[-2] == 0 or y.shape[-2] == 0:
         raise ValueError("cannot search neighbours in an empty point set")
 
@@ -78,13 +80,16 @@ def knn(
     x: Float[Tensor, "*batch N D"], y: Float[Tensor, "*batch M D"], k: int = 1
 ) -> KNNResult:
     """The ``k`` nearest neighbours in ``y`` of every point of ``x`` (sorted, nearest first).
+    Batch dims broadcast.
 
     Differentiable in ``x`` and ``y`` through the distances (the indices are constants).
     """
     _check_points(x, y)
     if not 1 <= k <= y.shape[-2]:
         raise ValueError(f"k must be in [1, {y.shape[-2]}], got {k}")
-    batch = x.shape[:-2]
+    batch = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    x = x.expand(*batch, *x.shape[-2:])
+    y = y.expand(*batch, *y.shape[-2:])
     xb = x.reshape(-1, *x.shape[-2:])
     yb = y.reshape(-1, *y.shape[-2:])
     with torch.no_grad():
@@ -112,6 +117,8 @@ def knn_naive(
 ) -> KNNResult:
     """Dense reference of :func:`knn` (O(N M) memory)."""
     _check_points(x, y)
+    if not 1 <= k <= y.shape[-2]:
+        raise ValueError(f"k must be in [1, {y.shape[-2]}], got {k}")
     d = safe_norm(x.unsqueeze(-2) - y.unsqueeze(-3))
     vals, idx = d.topk(k, dim=-1, largest=False)
     return KNNResult(vals, idx)

@@ -1,0 +1,166 @@
+"""The four evaluation protocols of DESIGN.md, each scoring a whole sequence for the human, the
+object and both combined.
+
+- ``normalized`` (official HDM/InterTrack code): per frame, the GT human and object samples are
+  centred on their joint mean and divided by twice their max radius; the prediction is mapped with
+  the same GT centre and scale. F-scores at 0.005/0.01/0.02/0.05 of that size; Chamfer in those units.
+- ``procrustes-frame`` (CHORE): one similarity per frame aligning the combined prediction to the
+  combined GT; F-scores in metres; Chamfer in cm.
+- ``procrustes-window`` (VisTracker): one similarity per window of 300 frames over all of its frames'
+  combined points; 10,000 samples per part; Chamfer in cm.
+- ``metric``: no alignment; F-scores in metres, Chamfer in cm.
+
+Alignment uses known correspondence (Umeyama on vertices) when the prediction and the GT share a
+topology (``corresponding=True``), else similarity ICP on the sampled points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from intertrack.eval.metrics import fscore_from_distances
+from intertrack.ops.align import Similarity, apply_similarity, icp_similarity, similarity_align
+from intertrack.ops.knn import nearest
+from intertrack.ops.mesh import sample_surface
+
+__all__ = ["PROTOCOLS", "Part", "SequenceScores", "evaluate_sequence"]
+
+PROTOCOLS = ("normalized", "procrustes-frame", "procrustes-window", "metric")
+PARTS = ("human", "object", "combined")
+DEFAULT_THRESHOLDS = {
+    "normalized": (0.005, 0.01, 0.02, 0.05),
+    "procrustes-frame": (0.005, 0.01, 0.02, 0.05),
+    "procrustes-window": (0.005, 0.01, 0.02, 0.05),
+    "metric": (0.005, 0.01, 0.02, 0.05),
+}
+
+
+@dataclass
+class Part:
+    """One part of a sequence: per-frame ``vertices`` (T, V, 3) in camera space and, for a mesh,
+    its ``faces`` (F, 3); ``faces=None`` means the vertices are a point cloud."""
+
+    vertices: Tensor
+    faces: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        self.vertices = torch.as_tensor(self.vertices, dtype=torch.float64)
+        if self.vertices.ndim != 3 or self.vertices.shape[-1] != 3:
+            raise ValueError(f"Part.vertices must be (T, V, 3), got {tuple(self.vertices.shape)}")
+        if not torch.isfinite(self.vertices).all():
+            raise ValueError("Part.vertices contain NaN or inf")
+        if self.faces is not None:
+            self.faces = torch.as_tensor(self.faces, dtype=torch.long)
+
+    def samples(self, n: int, generator: torch.Generator) -> Tensor:
+        """(T, n, 3) surface samples for a mesh; for points, a random subset of n (all if fewer)."""
+        if self.faces is not None:
+            return sample_surface(self.vertices, self.faces, n, generator=generator).points
+        t, v, _ = self.vertices.shape
+        if v <= n:
+            return self.vertices
+        idx = torch.stack([torch.randperm(v, generator=generator)[:n] for _ in range(t)])
+        return torch.gather(self.vertices, 1, idx[..., None].expand(-1, -1, 3))
+
+
+@dataclass
+class SequenceScores:
+    """Per-frame scores (``per_frame[part][metric]``: (T,) arrays) and their means (``mean``)."""
+
+    protocol: str
+    thresholds: tuple[float, ...]
+    units: str
+    per_frame: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+
+    @property
+    def mean(self) -> dict[str, dict[str, float]]:
+        return {p: {k: float(np.mean(v)) for k, v in m.items()} for p, m in self.per_frame.items()}
+
+    def to_json(self) -> dict:
+        return {"protocol": self.protocol, "thresholds": list(self.thresholds), "units": self.units, "mean": self.mean,
+                "num_frames": int(len(next(iter(self.per_frame["human"].values()))))}
+
+
+def _normalize_frames(gt_h: Tensor, gt_o: Tensor) -> tuple[Tensor, Tensor]:
+    allp = torch.cat([gt_h, gt_o], dim=1)
+    c = allp.mean(1, keepdim=True)
+    r = (allp - c).norm(dim=-1).amax(1)
+    return c, 2 * r
+
+
+def _align(pred: Tensor, gt: Tensor, corr: tuple[Tensor, Tensor] | None) -> Similarity:
+    if corr is not None:
+        return similarity_align(*corr)
+    return icp_similarity(pred, gt)
+
+
+def evaluate_sequence(
+    pred_human: Part,
+    pred_object: Part,
+    gt_human: Part,
+    gt_object: Part,
+    *,
+    protocol: str = "normalized",
+    thresholds: Sequence[float] | None = None,
+    num_samples: int | None = None,
+    window: int = 300,
+    corresponding: bool = False,
+    seed: int = 0,
+) -> SequenceScores:
+    """Score a predicted sequence against its GT with one of :data:`PROTOCOLS`.
+
+    ``corresponding=True`` says the predicted vertices correspond one to one with the GT vertices
+    of each part (same topology), so Procrustes can use them directly.
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    t = gt_human.vertices.shape[0]
+    for name, part in [("pred_human", pred_human), ("pred_object", pred_object), ("gt_object", gt_object)]:
+        if part.vertices.shape[0] != t:
+            raise ValueError(f"{name} has {part.vertices.shape[0]} frames, gt_human has {t}")
+    if corresponding and (
+        pred_human.vertices.shape != gt_human.vertices.shape or pred_object.vertices.shape != gt_object.vertices.shape
+    ):
+        raise ValueError("corresponding=True needs predicted and GT vertices of the same shapes")
+    thr = tuple(thresholds) if thresholds is not None else DEFAULT_THRESHOLDS[protocol]
+    n = num_samples or (10_000 if protocol == "procrustes-window" else 8192)
+    g = torch.Generator().manual_seed(seed)
+    gh, go = gt_human.samples(n, g), gt_object.samples(n, g)
+    ph, po = pred_human.samples(n, g), pred_object.samples(n, g)
+
+    chamfer_scale = 100.0  # metres -> cm
+    units = "metres (F-score thresholds), cm (Chamfer)"
+    if protocol == "normalized":
+        c, s = _normalize_frames(gh, go)
+        gh, go, ph, po = ((x - c) / s[:, None, None] for x in (gh, go, ph, po))
+        chamfer_scale, units = 1.0, "normalised: per-frame GT centre, 2x GT max radius"
+    elif protocol in ("procrustes-frame", "procrustes-window"):
+        step = 1 if protocol == "procrustes-frame" else window
+        ph, po = ph.clone(), po.clone()
+        for s0 in range(0, t, step):
+            sl = slice(s0, min(s0 + step, t))
+            pred_c = torch.cat([ph[sl], po[sl]], dim=1).reshape(-1, 3)
+            gt_c = torch.cat([gh[sl], go[sl]], dim=1).reshape(-1, 3)
+            corr = None
+            if corresponding:
+                corr = (
+                    torch.cat([pred_human.vertices[sl], pred_object.vertices[sl]], 1).reshape(-1, 3),
+                    torch.cat([gt_human.vertices[sl], gt_object.vertices[sl]], 1).reshape(-1, 3),
+                )
+            sim = _align(pred_c, gt_c, corr)
+            ph[sl], po[sl] = apply_similarity(sim, ph[sl]), apply_similarity(sim, po[sl])
+
+    scores = SequenceScores(protocol, thr, units)
+    for part, pred, gt in [("human", ph, gh), ("object", po, go),
+                           ("combined", torch.cat([ph, po], 1), torch.cat([gh, go], 1))]:  # fmt: skip
+        d_pg, d_gp = nearest(pred, gt).dists, nearest(gt, pred).dists
+        f = fscore_from_distances(d_pg, d_gp, thr).fscore  # (T, K)
+        m = {f"fscore@{x:g}": f[:, k].numpy() for k, x in enumerate(thr)}
+        m["chamfer"] = (chamfer_scale * (d_pg.mean(-1) + d_gp.mean(-1))).numpy()
+        scores.per_frame[part] = m
+    return scores
