@@ -1,0 +1,88 @@
+"""Atomic file writes and image I/O helpers shared by the readers and writers."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+__all__ = [
+    "FormatError",
+    "atomic_path",
+    "read_mask",
+    "read_rgb",
+    "write_json_atomic",
+    "write_npz_atomic",
+    "write_png_atomic",
+]
+
+
+class FormatError(ValueError):
+    """A data file is missing or malformed; the message names the file and the fix."""
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds,
+    so an interrupted write never leaves a half file under the final name."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".tmp", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def write_json_atomic(path: str | os.PathLike, obj) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+
+
+def write_npz_atomic(path: str | os.PathLike, **arrays) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+
+def write_png_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        Image.fromarray(array).save(tmp, format="PNG")
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except FileNotFoundError:
+        raise FormatError(f"{path}: missing image") from None
+    except OSError as e:
+        raise FormatError(f"{path}: unreadable image ({e})") from None
+
+
+def read_mask(path: Path, *, strict: bool = True) -> np.ndarray:
+    """A binary mask as bool (H, W). ``strict``: values must be exactly 0 or 255 (lossless PNG);
+    otherwise (JPEG masks, as BEHAVE ships) values are thresholded at 127."""
+    try:
+        with Image.open(path) as im:
+            a = np.asarray(im.convert("L"))
+    except FileNotFoundError:
+        raise FormatError(f"{path}: missing mask") from None
+    except OSError as e:
+        raise FormatError(f"{path}: unreadable mask ({e})") from None
+    if strict:
+        bad = ~np.isin(a, (0, 255))
+        if bad.any():
+            vals = np.unique(a[bad])[:5].tolist()
+            raise FormatError(f"{path}: mask is not binary (values {vals} besides 0/255); save masks as uint8 0/255 PNG")
+    return a > 127

@@ -1,0 +1,41 @@
+"""Small synthetic sequences written by the tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from intertrack.data import SequenceMeta, SequenceWriter
+from intertrack.ops.rotations import random_rotations
+from intertrack.structures import ObjectGT
+
+W, H = 40, 30
+K = [[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]]
+
+
+def disc(cx, cy, r, w=W, h=H):
+    yy, xx = np.mgrid[:h, :w]
+    return (xx - cx) ** 2 + (yy - cy) ** 2 < r**2
+
+
+def write_seq(root: Path, t: int = 3, *, synthetic: bool = True, seed: int = 0) -> Path:
+    rng = np.random.default_rng(seed)
+    meta = SequenceMeta(fps=15, width=W, height=H, K=K, num_frames=t, category="box", object_id="proc-box-0",
+                        body_model="anny", source="test")  # fmt: skip
+    w = SequenceWriter(root, meta)
+    for i in range(t):
+        rgb = rng.integers(0, 255, size=(H, W, 3), dtype=np.uint8)
+        hm = disc(10 + i, 15, 6)
+        full = disc(28, 15, 6)
+        om = full & ~hm
+        depth = rng.uniform(1, 4, size=(H, W)).astype(np.float32) if synthetic else None
+        w.write_frame(i, rgb, hm, om, object_full_mask=full if synthetic else None, depth=depth)
+    import torch
+
+    R = random_rotations(t, generator=torch.Generator().manual_seed(seed)).numpy()
+    w.write_gt_human(rng.normal(size=(t, 10, 3)).astype(np.float32), np.array([[0, 1, 2]]), rng.normal(size=(t, 25, 3)),
+                     {"transl": rng.normal(size=(t, 3)), "body_pose": rng.normal(size=(t, 4, 3))})  # fmt: skip
+    w.write_gt_object(ObjectGT(rng.normal(size=(8, 3)).astype(np.float32), np.array([[0, 1, 2], [2, 3, 4]]), R,
+                               rng.normal(size=(t, 3)), np.full(t, 1.2)))  # fmt: skip
+    return w.finish()

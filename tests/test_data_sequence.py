@@ -1,0 +1,164 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from seq_fixture import H, W, disc, write_seq
+
+from intertrack.data import FormatError, SequenceMeta, SequenceWriter, read_sequence, validate_sequence
+from intertrack.data.files import atomic_path
+
+
+def test_round_trip(tmp_path):
+    root = write_seq(tmp_path / "s")
+    seq = read_sequence(root)
+    assert len(seq) == 3 and seq.meta.category == "box" and seq.meta.format == "intertrack-seq/1"
+    assert seq.camera.K[0, 0] == 50.0 and (seq.camera.width, seq.camera.height) == (W, H)
+    f = seq.frame(1)
+    assert f.rgb.shape == (H, W, 3) and f.rgb.dtype == np.uint8
+    assert np.array_equal(f.human_mask, disc(11, 15, 6))
+    assert np.array_equal(f.object_full_mask, disc(28, 15, 6))
+    assert not (f.object_mask & ~f.object_full_mask).any()
+    assert f.depth.dtype == np.float32 and 0.99 < f.depth.min() and f.depth.max() < 4.01
+    # depth is stored in mm: round-off below 0.5 mm
+    h, o = seq.gt_human(), seq.gt_object()
+    assert h.vertices.shape == (3, 10, 3) and h.params["transl"].shape == (3, 3)
+    v = o.vertices_cam()
+    ref = np.stack([o.scale[i] * o.canonical_vertices @ o.R[i].T + o.t[i] for i in range(3)])
+    np.testing.assert_allclose(v, ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(o.vertices_cam(2), ref[2], rtol=1e-5, atol=1e-6)
+    assert json.loads((root / "sequence.json").read_text())["num_frames"] == 3
+    with pytest.raises(IndexError):
+        seq.frame(3)
+
+
+def test_same_inputs_same_bytes(tmp_path):
+    a, b = write_seq(tmp_path / "a"), write_seq(tmp_path / "b")
+    for rel in ["frames/000002/rgb.png", "frames/000000/object_mask.png", "frames/000001/depth.png", "sequence.json"]:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes()
+
+
+def _expect(root, match):
+    with pytest.raises(FormatError, match=match):
+        read_sequence(root)
+
+
+def test_missing_and_unfinished(tmp_path):
+    _expect(tmp_path / "nope", "not a folder")
+    (tmp_path / "half").mkdir()
+    _expect(tmp_path / "half", "sequence.json: missing")
+    root = write_seq(tmp_path / "s")
+    (root / "sequence.json").write_text("{not json")
+    _expect(root, "invalid JSON")
+
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("format", "other/2", "format"),
+        ("K", [[1, 0, 0], [0, 1, 0]], "3x3"),
+        ("K", [[-5, 0, 1], [0, 5, 1], [0, 0, 1]], "focal"),
+        ("K", [[5, 0, 1], [0, 5, 1], [0, 1, 1]], "last row"),
+        ("num_frames", 0, "num_frames"),
+        ("fps", -1, "fps"),
+    ],
+)
+def test_bad_metadata(tmp_path, field, value, match):
+    root = write_seq(tmp_path / "s")
+    d = json.loads((root / "sequence.json").read_text())
+    d[field] = value
+    (root / "sequence.json").write_text(json.dumps(d))
+    _expect(root, match)
+
+
+def test_missing_field(tmp_path):
+    root = write_seq(tmp_path / "s")
+    d = json.loads((root / "sequence.json").read_text())
+    del d["K"]
+    (root / "sequence.json").write_text(json.dumps(d))
+    _expect(root, "missing field.*K")
+
+
+def test_frame_problems_are_all_reported(tmp_path):
+    root = write_seq(tmp_path / "s", t=4)
+    import shutil
+
+    shutil.rmtree(root / "frames/000003")
+    (root / "frames/000001/rgb.png").unlink()
+    Image.fromarray(np.zeros((H + 1, W), np.uint8)).save(root / "frames/000002/human_mask.png")
+    with pytest.raises(FormatError) as e:
+        read_sequence(root)
+    msg = str(e.value)
+    assert "missing frame folder(s) 000003" in msg
+    assert "000001/rgb.png: missing" in msg
+    assert "000002/human_mask.png: size 40x31" in msg
+
+
+def test_extra_frames(tmp_path):
+    root = write_seq(tmp_path / "s", t=2)
+    (root / "frames/000005").mkdir()
+    _expect(root, "beyond num_frames")
+
+
+def test_non_binary_and_empty_masks(tmp_path):
+    root = write_seq(tmp_path / "s", t=2)
+    m = np.where(disc(10, 10, 5), 255, 0).astype(np.uint8)
+    m[0, 0] = 128
+    Image.fromarray(m).save(root / "frames/000000/human_mask.png")
+    _expect(root, "not binary")
+    root = write_seq(tmp_path / "e", t=2)
+    Image.fromarray(np.zeros((H, W), np.uint8)).save(root / "frames/000001/human_mask.png")
+    _expect(root, "human_mask.png: mask is empty")
+    # a hidden object is fine in synthetic data (the full mask tells it is there) ...
+    root = write_seq(tmp_path / "o", t=2)
+    Image.fromarray(np.zeros((H, W), np.uint8)).save(root / "frames/000001/object_mask.png")
+    validate_sequence(root)
+    # ... but not in real data, where an empty mask is a broken mask
+    root = write_seq(tmp_path / "r", t=2, synthetic=False)
+    Image.fromarray(np.zeros((H, W), np.uint8)).save(root / "frames/000001/object_mask.png")
+    _expect(root, "object_mask.png: mask is empty")
+
+
+def test_bad_gt(tmp_path):
+    root = write_seq(tmp_path / "s")
+    d = dict(np.load(root / "gt/object.npz"))
+    d["t"][1, 0] = np.nan
+    np.savez(root / "gt/object.npz", **d)
+    _expect(root, "object.npz: t contains NaN")
+    d["t"][1, 0] = 0
+    d["R"][0] *= 2
+    np.savez(root / "gt/object.npz", **d)
+    _expect(root, "not a rotation")
+    d = dict(np.load(root / "gt/object.npz"))
+    d["R"] = d["R"][:2]
+    np.savez(root / "gt/object.npz", **d)
+    _expect(root, r"expected \(3,3,3\)")
+    root = write_seq(tmp_path / "h")
+    d = dict(np.load(root / "gt/human.npz"))
+    del d["joints"]
+    np.savez(root / "gt/human.npz", **d)
+    _expect(root, "missing array.*joints")
+
+
+def test_writer_rejects_bad_input(tmp_path):
+    meta = SequenceMeta(fps=15, width=W, height=H, K=[[50, 0, 20], [0, 50, 15], [0, 0, 1]], num_frames=2)
+    w = SequenceWriter(tmp_path / "w", meta)
+    ok = np.zeros((H, W, 3), np.uint8)
+    with pytest.raises(ValueError, match="rgb must be"):
+        w.write_frame(0, ok[:, :-1], disc(5, 5, 3), disc(5, 5, 3))
+    with pytest.raises(ValueError, match="human_mask must be"):
+        w.write_frame(0, ok, disc(5, 5, 3)[:-1], disc(5, 5, 3))
+    with pytest.raises(ValueError, match="outside"):
+        w.write_frame(2, ok, disc(5, 5, 3), disc(5, 5, 3))
+    with pytest.raises(ValueError, match="contains NaN"):
+        w.write_gt_human(np.full((2, 3, 3), np.nan), np.array([[0, 1, 2]]), np.zeros((2, 25, 3)), {})
+    assert not (tmp_path / "w/sequence.json").exists()
+
+
+def test_atomic_write_leaves_nothing_on_crash(tmp_path):
+    target = tmp_path / "x" / "file.npz"
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_bytes(b"half")
+        raise RuntimeError("killed")
+    assert not target.exists()
+    assert list((tmp_path / "x").iterdir()) == []
