@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 import torch
-from smpl_fixture import make_smpl_file
 
 from intertrack.body import BodyModelFileNotFound, load_body_model
 from intertrack.body.smpl_model import find_model_file, load_model_file
+
+from smpl_fixture import make_smpl_file
 
 
 @pytest.fixture
@@ -19,7 +20,7 @@ def test_missing_file_error_names_all_three_places_and_licence(no_env, tmp_path)
     msg = str(e.value)
     assert "model_path" in msg and "INTERTRACK_BODY_MODELS" in msg and str(tmp_path / "cache") in msg
     assert "smpl.is.tue.mpg.de" in msg
-    with pytest.raises(BodyModelFileNotFound, match="mano.is.tue.mpg.de"):
+    with pytest.raises(BodyModelFileNotFound, match=r"mano\.is\.tue\.mpg\.de"):
         load_body_model("smplh")
 
 

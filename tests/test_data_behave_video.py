@@ -6,8 +6,6 @@ import pytest
 import torch
 import trimesh
 from PIL import Image
-from seq_fixture import disc
-from smpl_fixture import make_smpl_file
 
 from intertrack.body import load_body_model
 from intertrack.data import (
@@ -21,6 +19,9 @@ from intertrack.data import (
 )
 from intertrack.data.behave import BEHAVE_K1_INTRINSICS
 from intertrack.ops import axis_angle_to_matrix
+
+from seq_fixture import disc
+from smpl_fixture import make_smpl_file
 
 W, H = 64, 48  # BEHAVE's 2048x1536 aspect, shrunk
 
@@ -118,7 +119,7 @@ def test_behave_other_camera_needs_calibration(tmp_path):
     o1, o2 = s1.gt_object(), s2.gt_object()
     # a point in camera 2's frame, taken to the world (k1) frame, is where camera 1 sees it
     np.testing.assert_allclose(o2.vertices_cam(0) @ Rw.T + tw, o1.vertices_cam(0), atol=1e-5)
-    with pytest.raises(FormatError, match="k3.color"):
+    with pytest.raises(FormatError, match=r"k3\.color"):
         BehaveSequence(seq, camera=3)
 
 
@@ -160,7 +161,7 @@ def test_video_from_image_folder(tmp_path):
 def test_video_file(tmp_path):
     import imageio.v3 as iio
 
-    rgb, hm, om, frames = _video_dirs(tmp_path)
+    _, hm, om, frames = _video_dirs(tmp_path)
     iio.imwrite(tmp_path / "clip.mp4", np.stack(frames), fps=12, codec="libx264", quality=10)
     v = VideoSequence(tmp_path / "clip.mp4", hm, om, fov_x_deg=60)
     assert len(v) == 4 and v.meta.fps == pytest.approx(12)

@@ -3,10 +3,17 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from seq_fixture import H, W, disc, write_seq
 
-from intertrack.data import FormatError, SequenceMeta, SequenceWriter, read_sequence, validate_sequence
+from intertrack.data import (
+    FormatError,
+    SequenceMeta,
+    SequenceWriter,
+    read_sequence,
+    validate_sequence,
+)
 from intertrack.data.files import atomic_path
+
+from seq_fixture import H, W, disc, write_seq
 
 
 def test_round_trip(tmp_path):

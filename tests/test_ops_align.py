@@ -1,8 +1,9 @@
 import pytest
 import torch
-from conftest import assert_close, gradcheck
 
 from intertrack.ops import apply_similarity, random_rotations, similarity_align
+
+from conftest import assert_close, gradcheck
 
 
 @pytest.mark.parametrize("batch", [(), (5,), (2, 3)])

@@ -1,8 +1,9 @@
 import pytest
 import torch
-from conftest import assert_close, gradcheck
 
 from intertrack.ops import chamfer_distance, chamfer_distance_naive, knn, knn_naive, nearest
+
+from conftest import assert_close, gradcheck
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -35,7 +36,7 @@ def test_chamfer_matches_naive_forward_and_backward(squared, gen):
     assert_close(a, b)
     ga = torch.autograd.grad(a.sum(), (x, y))
     gb = torch.autograd.grad(b.sum(), (x, y))
-    for u, v in zip(ga, gb):
+    for u, v in zip(ga, gb, strict=True):
         assert_close(u, v)
 
 

@@ -3,7 +3,6 @@ import math
 import pytest
 import roma
 import torch
-from conftest import assert_close, gradcheck
 
 from intertrack.ops import (
     axis_angle_to_matrix,
@@ -14,6 +13,8 @@ from intertrack.ops import (
     random_rotations,
     rotation_6d_to_matrix,
 )
+
+from conftest import assert_close, gradcheck
 
 
 def test_6d_round_trip_and_convention(gen):

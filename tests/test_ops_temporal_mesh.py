@@ -1,6 +1,5 @@
 import pytest
 import torch
-from conftest import assert_close, gradcheck
 
 from intertrack.ops import (
     acceleration,
@@ -10,6 +9,8 @@ from intertrack.ops import (
     velocity,
     vertex_normals,
 )
+
+from conftest import assert_close, gradcheck
 
 
 def test_acceleration_of_quadratic_is_constant():

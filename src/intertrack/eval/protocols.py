@@ -83,7 +83,7 @@ class SequenceScores:
 
     def to_json(self) -> dict:
         return {"protocol": self.protocol, "thresholds": list(self.thresholds), "units": self.units, "mean": self.mean,
-                "num_frames": int(len(next(iter(self.per_frame["human"].values()))))}
+                "num_frames": len(next(iter(self.per_frame["human"].values())))}
 
 
 def _normalize_frames(gt_h: Tensor, gt_o: Tensor) -> tuple[Tensor, Tensor]:
@@ -93,9 +93,16 @@ def _normalize_frames(gt_h: Tensor, gt_o: Tensor) -> tuple[Tensor, Tensor]:
     return c, 2 * r
 
 
-def _align(pred: Tensor, gt: Tensor, corr: tuple[Tensor, Tensor] | None) -> Similarity:
+ICP_POINTS = 20_000  # ICP runs on a random subset of at most this many points per side
+
+
+def _align(pred: Tensor, gt: Tensor, corr: tuple[Tensor, Tensor] | None, g: torch.Generator) -> Similarity:
     if corr is not None:
         return similarity_align(*corr)
+    if pred.shape[0] > ICP_POINTS:
+        pred = pred[torch.randperm(pred.shape[0], generator=g)[:ICP_POINTS]]
+    if gt.shape[0] > ICP_POINTS:
+        gt = gt[torch.randperm(gt.shape[0], generator=g)[:ICP_POINTS]]
     return icp_similarity(pred, gt)
 
 
@@ -152,7 +159,7 @@ def evaluate_sequence(
                     torch.cat([pred_human.vertices[sl], pred_object.vertices[sl]], 1).reshape(-1, 3),
                     torch.cat([gt_human.vertices[sl], gt_object.vertices[sl]], 1).reshape(-1, 3),
                 )
-            sim = _align(pred_c, gt_c, corr)
+            sim = _align(pred_c, gt_c, corr, g)
             ph[sl], po[sl] = apply_similarity(sim, ph[sl]), apply_similarity(sim, po[sl])
 
     scores = SequenceScores(protocol, thr, units)

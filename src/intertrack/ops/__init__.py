@@ -55,4 +55,5 @@ __all__ = [
     "sample_surface",
     "similarity_align",
     "velocity",
+    "vertex_normals",
 ]

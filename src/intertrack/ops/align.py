@@ -73,9 +73,11 @@ def icp_similarity(
     iters: int = 30,
     with_scale: bool = True,
     init: Similarity | None = None,
+    tol: float = 1e-7,
 ) -> Similarity:
     """Similarity aligning point sets without known correspondence (symmetric nearest-neighbour
-    ICP with Umeyama steps). Starts from ``init``, else from matching centroids and RMS radii."""
+    ICP with Umeyama steps). Starts from ``init``, else from matching centroids and RMS radii;
+    stops after ``iters`` steps or when the mean squared residual improves by less than ``tol``."""
     from intertrack.ops.knn import nearest
 
     if src.ndim != 2 or dst.ndim != 2:
@@ -86,12 +88,15 @@ def icp_similarity(
         if not with_scale:
             s0 = torch.ones_like(s0)
         init = Similarity(s0, torch.eye(3, dtype=src.dtype, device=src.device), mu_d - s0 * mu_s)
-    sim = init
+    sim, prev = init, float("inf")
     for _ in range(iters):
         moved = apply_similarity(sim, src)
-        fwd = nearest(moved, dst).idx
-        bwd = nearest(dst, moved).idx
-        a = torch.cat([src, src[bwd]])
-        b = torch.cat([dst[fwd], dst])
+        fwd, bwd = nearest(moved, dst), nearest(dst, moved)
+        err = float(fwd.dists.square().mean() + bwd.dists.square().mean())
+        if prev - err < tol:
+            break
+        prev = err
+        a = torch.cat([src, src[bwd.idx]])
+        b = torch.cat([dst[fwd.idx], dst])
         sim = similarity_align(a, b, with_scale=with_scale)
     return sim

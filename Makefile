@@ -1,0 +1,24 @@
+# make demo: set up everything, then run the main job on the bundled example.
+# make test: set up everything, then run the linter and the tests.
+VENV ?= .venv
+export VENV
+
+.PHONY: setup demo test lint bench clean
+
+setup:
+	bash scripts/setup.sh
+
+demo: setup
+	$(VENV)/bin/intertrack demo --out runs/demo
+
+test: setup lint
+	$(VENV)/bin/python -m pytest -q
+
+lint:
+	$(VENV)/bin/ruff check src tests benchmarks
+
+bench: setup
+	$(VENV)/bin/python benchmarks/bench_ops.py
+
+clean:
+	rm -rf runs .pytest_cache .ruff_cache

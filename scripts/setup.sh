@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# One-time set-up of a fresh machine: Debian packages, a virtual environment with the CPU build of
+# torch 2.13.0, intertrack (editable) with its dev tools, and Anny's caches. Safe to re-run.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3}
+# Debian packages the project needs (none yet beyond the base image; later stages add e.g. OSMesa).
+APT_PACKAGES=${APT_PACKAGES:-}
+
+missing=()
+for p in $APT_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing Debian packages: ${missing[*]}"
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+fi
+
+stamp="$VENV/.intertrack-installed"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
+  "$VENV/bin/python" -m pip install -q --upgrade pip
+  # exactly this torch: the CPU wheel on disk (anything else pulls multi-GB CUDA builds)
+  "$VENV/bin/python" -m pip install -q "torch==2.13.0"
+  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+  touch "$stamp"
+fi
+# Anny builds its model data on first use (about a minute, once per machine)
+"$VENV/bin/intertrack" setup-body

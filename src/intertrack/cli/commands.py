@@ -1,0 +1,228 @@
+"""The ``intertrack`` subcommands (thin wrappers over the library; each saves its config)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from intertrack.cli.common import save_config
+
+log = logging.getLogger("intertrack")
+
+Protocol = Literal["normalized", "procrustes-frame", "procrustes-window", "metric"]
+
+
+def demo(
+    out: Path = Path("runs/demo"),
+    num_frames: int = 16,
+    noise_levels: tuple[float, ...] = (0.0, 0.005, 0.01, 0.02),
+    seed: int = 0,
+    body_model: Literal["anny", "smpl", "smplh"] = "anny",
+) -> None:
+    """Run the most complete job available on a built-in example (until the tracker lands):
+    score noisy per-frame reconstructions of a synthetic human-box clip under every evaluation
+    protocol, and write metrics.json / metrics.md.
+
+    Args:
+        out: output folder.
+        num_frames: frames of the example clip.
+        noise_levels: Gaussian point noise levels to score, in metres.
+        seed: random seed (same seed, same numbers).
+        body_model: body model of the example clip.
+    """
+    from intertrack.eval.sensitivity import metric_sensitivity
+
+    save_config(out, "demo", out=out, num_frames=num_frames, noise_levels=noise_levels, seed=seed, body_model=body_model)
+    res = metric_sensitivity(out, num_frames=num_frames, noise_levels=noise_levels, seed=seed, body_model=body_model)
+    print(res["table"])
+    print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")
+
+
+def info() -> None:
+    """Print versions, caches and which body models are available."""
+    import torch
+
+    from intertrack import __version__
+    from intertrack.body.cache import anny_cache_dir, user_cache_dir
+    from intertrack.body.smpl_model import BodyModelFileNotFound, find_model_file
+
+    print(f"intertrack {__version__}, torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"user cache: {user_cache_dir()}")
+    cache = anny_cache_dir()
+    built = sorted(cache.glob("**/build_compact_model_data_*.safetensors")) if cache.is_dir() else []
+    print(f"anny: available; cache {cache} ({'built' if built else 'not built yet: run `intertrack setup-body`'})")
+    for kind in ("smpl", "smplh"):
+        try:
+            print(f"{kind}: {find_model_file(kind)}")
+        except BodyModelFileNotFound:
+            print(f"{kind}: no model file (optional; see `intertrack setup-body --help`)")
+
+
+def setup_body(prune: bool = False) -> None:
+    """Build Anny's caches for both topologies (first use: about a minute) and the map between
+    them. SMPL / SMPL-H need no set-up beyond their files: put SMPL_{NEUTRAL,MALE,FEMALE}.pkl and
+    SMPLH_*.pkl in $INTERTRACK_BODY_MODELS or <user cache>/body_models.
+
+    Args:
+        prune: afterwards delete Anny's large intermediate cache files (about 800 MB), keeping the
+            compact ones intertrack uses; a later build of another Anny configuration redoes them.
+    """
+    from intertrack.body import load_body_model
+    from intertrack.body.cache import anny_cache_dir
+
+    full = load_body_model("anny", topology="full")
+    load_body_model("anny", topology="tracking")
+    full.topology_map("tracking")
+    cache = anny_cache_dir()
+    if prune:
+        freed = 0
+        for p in list(cache.glob("**/load_data_*.safetensors")) + list(cache.glob("**/build_model_data_*.safetensors")):
+            freed += p.stat().st_size
+            p.unlink()
+        print(f"pruned {freed / 1e6:.0f} MB of intermediate files")
+    size = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file())
+    print(f"anny ready: {cache} ({size / 1e6:.0f} MB)")
+
+
+def validate(sequences: tyro.conf.Positional[tuple[Path, ...]]) -> None:
+    """Check intertrack sequence folders (frames, masks, sizes, intrinsics, GT) and report every
+    problem.
+
+    Args:
+        sequences: sequence folders to check.
+    """
+    from intertrack.data import FormatError, read_sequence
+
+    bad = 0
+    for s in sequences:
+        try:
+            seq = read_sequence(s)
+            print(f"ok  {s}: {len(seq)} frames, {seq.meta.width}x{seq.meta.height}, gt={'yes' if seq.has_gt else 'no'}")
+        except FormatError as e:
+            bad += 1
+            print(f"BAD {e}")
+    if bad:
+        raise SystemExit(1)
+
+
+def import_behave(
+    sequence: tyro.conf.Positional[Path],
+    out: Path,
+    camera: int = 1,
+    image_scale: float = 0.25,
+    object_template: Path | None = None,
+    body_model_path: Path | None = None,
+    with_gt: bool = True,
+) -> None:
+    """Convert one camera of a BEHAVE sequence into an intertrack sequence folder.
+
+    Args:
+        sequence: BEHAVE sequence folder (<root>/sequences/<Date>_<Sub>_<obj>...).
+        out: output sequence folder.
+        camera: Kinect index (1 needs no calibration files; others need BEHAVE's calibs/).
+        image_scale: resize factor (0.25 gives 512x384).
+        object_template: the object mesh (default <root>/objects/<obj>/<obj>.obj).
+        body_model_path: SMPL-H model file or folder (for GT meshes).
+        with_gt: also convert GT meshes (needs SMPL-H files and the template).
+    """
+    from intertrack.data import BehaveSequence, export_sequence
+
+    src = BehaveSequence(sequence, camera=camera, image_scale=image_scale, object_template=object_template,
+                         body_model_path=body_model_path)  # fmt: skip
+    save_config(out, "import-behave", sequence=sequence, out=out, camera=camera, image_scale=image_scale,
+                object_template=object_template, body_model_path=body_model_path, with_gt=with_gt)  # fmt: skip
+    export_sequence(src, out, with_gt=with_gt)
+    print(f"wrote {out} ({len(src)} frames)")
+
+
+def import_video(
+    video: tyro.conf.Positional[Path],
+    human_masks: Path,
+    object_masks: Path,
+    out: Path,
+    K: Annotated[str | None, tyro.conf.arg(name="K")] = None,
+    fov: float | None = None,
+    fps: float | None = None,
+    category: str = "unknown",
+) -> None:
+    """Convert a video (file or image folder) with per-frame human and object masks into an
+    intertrack sequence folder.
+
+    Args:
+        video: video file (.mp4, ...) or folder of frames.
+        human_masks: folder with one human mask per frame (sorted order matches frames).
+        object_masks: folder with one object mask per frame.
+        out: output sequence folder.
+        K: intrinsics: a .json/.txt/.npy file with the 3x3 matrix, or "fx,fy,cx,cy" in pixels.
+        fov: horizontal field of view in degrees, a guess used when K is unknown.
+        fps: frame rate (default: the video's, or 30 for image folders).
+        category: object category name.
+    """
+    from intertrack.data import VideoSequence, export_sequence
+
+    src = VideoSequence(video, human_masks, object_masks, K=K, fov_x_deg=fov, fps=fps, category=category)
+    save_config(out, "import-video", video=video, human_masks=human_masks, object_masks=object_masks, out=out, K=K,
+                fov=fov, fps=fps, category=category)  # fmt: skip
+    export_sequence(src, out, with_gt=False)
+    print(f"wrote {out} ({len(src)} frames)")
+
+
+def evaluate(
+    result: tyro.conf.Positional[Path],
+    sequence: tyro.conf.Positional[Path],
+    protocol: Protocol = "normalized",
+    out: Path | None = None,
+    seed: int = 0,
+) -> None:
+    """Score a tracking result against a sequence's GT.
+
+    Args:
+        result: a run folder or its result.npz (human_vertices (T,V,3); object_points_canonical
+            (N,3), R (T,3,3), t (T,3), scale (T,); optional human_faces).
+        sequence: the intertrack sequence folder with gt/.
+        protocol: normalized (official), procrustes-frame (CHORE), procrustes-window (VisTracker),
+            or metric.
+        out: where to write metrics.json (default: beside result.npz).
+        seed: seed of the surface sampling.
+    """
+    import numpy as np
+
+    from intertrack.data import FormatError, read_sequence
+    from intertrack.data.files import write_json_atomic
+    from intertrack.eval import Part, evaluate_sequence
+
+    path = result / "result.npz" if result.is_dir() else result
+    if not path.is_file():
+        raise FormatError(f"{path}: missing result file")
+    r = np.load(path)
+    need = ["human_vertices", "object_points_canonical", "R", "t", "scale"]
+    missing = [k for k in need if k not in r.files]
+    if missing:
+        raise FormatError(f"{path}: missing array(s) {', '.join(missing)}")
+    seq = read_sequence(sequence)
+    gh, go = seq.gt_human(), seq.gt_object()
+    if gh is None or go is None:
+        raise FormatError(f"{sequence}: has no gt/human.npz and gt/object.npz to evaluate against")
+    obj_pred = r["scale"][:, None, None] * np.einsum("tij,nj->tni", r["R"], r["object_points_canonical"]) + r["t"][:, None]
+    pred_h = Part(r["human_vertices"], r["human_faces"] if "human_faces" in r.files else None)
+    sc = evaluate_sequence(pred_h, Part(obj_pred), Part(gh.vertices, gh.faces), Part(go.vertices_cam(), go.faces),
+                           protocol=protocol, seed=seed)  # fmt: skip
+    dest = (out or path.parent) / "metrics.json"
+    write_json_atomic(dest, sc.to_json())
+    for part, m in sc.mean.items():
+        print(f"{part:9s} " + "  ".join(f"{k} {v:.4f}" for k, v in m.items()))
+    print(f"wrote {dest}")
+
+
+COMMANDS = {
+    "demo": demo,
+    "info": info,
+    "setup-body": setup_body,
+    "validate": validate,
+    "import-behave": import_behave,
+    "import-video": import_video,
+    "eval": evaluate,
+}

@@ -1,0 +1,42 @@
+"""Helpers shared by the CLI commands: logging, saved configs, one-line errors."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from pathlib import Path
+
+import yaml
+
+__all__ = ["USER_ERRORS", "save_config", "setup_logging"]
+
+
+def setup_logging(verbose: bool = False) -> None:
+    level = os.environ.get("INTERTRACK_LOG_LEVEL", "DEBUG" if verbose else "INFO").upper()
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for noisy in ("trimesh", "PIL", "matplotlib"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def save_config(out_dir: Path, command: str, /, **values) -> Path:
+    """Write the resolved arguments of a run to ``out/config.yaml`` (atomically)."""
+    from intertrack import __version__
+    from intertrack.data.files import atomic_path
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plain = {k: (str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v) for k, v in values.items()}
+    path = out_dir / "config.yaml"
+    with atomic_path(path) as tmp:
+        tmp.write_text(yaml.safe_dump({"command": command, "intertrack": __version__, "args": plain}, sort_keys=False))
+    return path
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from intertrack.body.smpl_model import BodyModelFileNotFound
+    from intertrack.data.files import FormatError
+
+    return (FormatError, BodyModelFileNotFound, FileNotFoundError, ValueError, KeyError)
+
+
+USER_ERRORS = _user_errors
