@@ -5,8 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
-# Debian packages the project needs (none yet beyond the base image; later stages add e.g. OSMesa).
-APT_PACKAGES=${APT_PACKAGES:-}
+# Debian packages: OSMesa for offscreen rendering; SweetHome3D's furniture (real object meshes)
+APT_PACKAGES=${APT_PACKAGES:-libosmesa6 sweethome3d-furniture}
 
 missing=()
 for p in $APT_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done

@@ -100,6 +100,17 @@ class BodyModel(nn.Module, abc.ABC):
         with torch.no_grad():
             return self(self.rest_params(1)).joints[0]
 
+    @property
+    def pose_sampler(self) -> PoseSampler:
+        """Anatomical pose helper on this model's rest skeleton (see :mod:`intertrack.body.poses`)."""
+        if self._sampler is None:
+            self._sampler = PoseSampler(self.rest_joints().cpu(), self.joint_names, self._pose_targets())
+        return self._sampler
+
+    def anatomical_pose(self, angles: dict[str, tuple[float, float, float]]) -> Tensor:
+        """``body_pose`` (P, 3) from (flexion, abduction, twist) degrees per joint of ``poses.RANGES``."""
+        return self.pose_sampler.pose(angles, self.num_pose_joints).to(self.dtype)
+
     def random_params(
         self,
         batch_size: int,
@@ -112,9 +123,7 @@ class BodyModel(nn.Module, abc.ABC):
         (:mod:`intertrack.body.poses`), adult shapes from the model's shape distribution, and a
         root orientation that is upright with a random heading (``upright``), uniform over SO(3)
         (``any``) or the identity."""
-        if self._sampler is None:
-            self._sampler = PoseSampler(self.rest_joints().cpu(), self.joint_names, self._pose_targets())
-        pose = self._sampler.sample(batch_size, self.num_pose_joints, generator=generator)
+        pose = self.pose_sampler.sample(batch_size, self.num_pose_joints, generator=generator)
         if orientation == "any":
             go = matrix_to_axis_angle(random_rotations(batch_size, generator=generator, dtype=torch.float64))
         elif orientation == "upright":

@@ -100,27 +100,43 @@ class PoseSampler:
             d = (rest_joints[idx[b]] - rest_joints[idx[a]]).double()
             self.dirs[name] = d / d.norm()
 
+    def rotations(self, name: str, flex: Tensor, abd: Tensor, twist: Tensor) -> Tensor:
+        """Axis-angle (n, 3) of joint ``name`` for anatomical angles in degrees (each (n,))."""
+        r = RANGES[name]
+        d = self.dirs[name]
+        fwd = torch.tensor(FORWARD, dtype=torch.float64)
+        flex, abd, twist = (torch.deg2rad(torch.as_tensor(x, dtype=torch.float64)) for x in (flex, abd, twist))
+        if r.absolute_elevation:  # abduction given as the elevation from hanging down (-Y)
+            abd = abd - torch.arccos((-d[1]).clamp(-1, 1))
+        side = _side(name)
+        abd_axis = fwd * (side if side != 0 else 1.0)
+        R_abd = axis_angle_to_matrix(abd[:, None] * abd_axis)
+        R_twist = axis_angle_to_matrix(twist[:, None] * d)
+        d1 = R_abd @ d  # the bone after abduction
+        flex_axis = torch.linalg.cross(d1, fwd.expand_as(d1), dim=-1)
+        norm = flex_axis.norm(dim=-1, keepdim=True)
+        lateral = torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64).expand_as(flex_axis)
+        flex_axis = torch.where(norm > 0.1, flex_axis / norm.clamp_min(1e-9), lateral)
+        R_flex = axis_angle_to_matrix(flex[:, None] * flex_axis)
+        return matrix_to_axis_angle(R_flex @ R_abd @ R_twist)
+
+    def pose(self, angles: dict[str, tuple[float, float, float]], num_pose_joints: int) -> Tensor:
+        """A body pose (num_pose_joints, 3) from anatomical angles in degrees per joint of
+        :data:`RANGES` (missing joints: their mean, i.e. a relaxed stance; chains split evenly)."""
+        out = torch.zeros(num_pose_joints, 3, dtype=torch.float64)
+        for name, joint_ids in self.targets.items():
+            r = RANGES[name]
+            f, a, t = angles.get(name, (r.flex.mean, r.abd.mean, r.twist.mean))
+            aa = self.rotations(name, torch.tensor([f]), torch.tensor([a]), torch.tensor([t]))[0]
+            out[joint_ids] = aa / len(joint_ids)
+        return out
+
     def sample(self, n: int, num_pose_joints: int, *, generator: torch.Generator | None = None) -> Tensor:
         """Axis-angle rotations (n, num_pose_joints, 3), float64."""
         out = torch.zeros(n, num_pose_joints, 3, dtype=torch.float64)
-        fwd = torch.tensor(FORWARD, dtype=torch.float64)
         for name, joint_ids in self.targets.items():
             r = RANGES[name]
-            d = self.dirs[name]
-            flex, abd, twist = (torch.deg2rad(_truncated_normal(x, n, generator)) for x in (r.flex, r.abd, r.twist))
-            if r.absolute_elevation:  # abduction given as the elevation from hanging down (-Y)
-                rest_elevation = torch.arccos((-d[1]).clamp(-1, 1))
-                abd = abd - rest_elevation
-            side = _side(name)
-            abd_axis = fwd * (side if side != 0 else 1.0)
-            R_abd = axis_angle_to_matrix(abd[:, None] * abd_axis)
-            R_twist = axis_angle_to_matrix(twist[:, None] * d)
-            d1 = R_abd @ d  # the bone after abduction
-            flex_axis = torch.linalg.cross(d1, fwd.expand_as(d1), dim=-1)
-            norm = flex_axis.norm(dim=-1, keepdim=True)
-            lateral = torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64).expand_as(flex_axis)
-            flex_axis = torch.where(norm > 0.1, flex_axis / norm.clamp_min(1e-9), lateral)
-            R_flex = axis_angle_to_matrix(flex[:, None] * flex_axis)
-            aa = matrix_to_axis_angle(R_flex @ R_abd @ R_twist) / len(joint_ids)
+            angles = [_truncated_normal(x, n, generator) for x in (r.flex, r.abd, r.twist)]
+            aa = self.rotations(name, *angles) / len(joint_ids)
             out[:, joint_ids] = aa[:, None]
         return out

@@ -1,0 +1,194 @@
+"""Interaction scripts (work in progress, see issue 3): for every frame, a reference body pose and placement, the object's pose,
+and which body parts touch the object.
+
+World frame: Y up, the ground at y = 0, the person starts at the origin facing +Z. Families:
+``carry`` (lift, carry, put down), ``sit`` (sit down on and get up), ``push`` (push the object
+along the ground while turning it) and ``hold`` (hold it at the chest and turn it). Objects move
+only while held or pushed; otherwise they rest on the ground.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from intertrack.synth.objects.canonical import ObjectInstance
+
+__all__ = ["FAMILIES", "InteractionScript", "make_script", "smoothstep"]
+
+FAMILIES: dict[str, tuple[str, ...]] = {
+    "box": ("carry", "hold"), "backpack": ("carry",), "suitcase": ("carry",), "toolbox": ("carry",),
+    "trashbin": ("carry",), "ball": ("carry", "hold"), "chair": ("sit", "push"), "stool": ("sit",),
+    "table": ("push",), "monitor": ("push", "hold"),
+}  # fmt: skip
+"""Which interaction families each category performs."""
+
+STAND = {"spine": (3, 0, 0), "left_shoulder": (5, 15, 0), "right_shoulder": (5, 15, 0),
+         "left_elbow": (15, 0, 0), "right_elbow": (15, 0, 0), "left_hip": (2, 3, 0), "right_hip": (2, 3, 0),
+         "left_knee": (-3, 0, 0), "right_knee": (-3, 0, 0)}  # fmt: skip
+REACH_LOW = {"spine": (40, 0, 0), "neck": (10, 0, 0), "left_shoulder": (70, 20, 0), "right_shoulder": (70, 20, 0),
+             "left_elbow": (20, 0, 0), "right_elbow": (20, 0, 0), "left_hip": (75, 8, 0), "right_hip": (75, 8, 0),
+             "left_knee": (-95, 0, 0), "right_knee": (-95, 0, 0), "left_ankle": (20, 0, 0), "right_ankle": (20, 0, 0)}  # fmt: skip
+HOLD_CHEST = {"spine": (5, 0, 0), "left_shoulder": (40, 20, 0), "right_shoulder": (40, 20, 0),
+              "left_elbow": (80, 0, 0), "right_elbow": (80, 0, 0), "left_hip": (2, 3, 0), "right_hip": (2, 3, 0),
+              "left_knee": (-5, 0, 0), "right_knee": (-5, 0, 0)}  # fmt: skip
+SIT = {"spine": (10, 0, 0), "left_shoulder": (20, 15, 0), "right_shoulder": (20, 15, 0),
+       "left_elbow": (50, 0, 0), "right_elbow": (50, 0, 0), "left_hip": (88, 6, 0), "right_hip": (88, 6, 0),
+       "left_knee": (-88, 0, 0), "right_knee": (-88, 0, 0)}  # fmt: skip
+PUSH = {"spine": (25, 0, 0), "left_shoulder": (75, 15, 0), "right_shoulder": (75, 15, 0),
+        "left_elbow": (25, 0, 0), "right_elbow": (25, 0, 0), "left_hip": (20, 3, 0), "right_hip": (20, 3, 0),
+        "left_knee": (-20, 0, 0), "right_knee": (-20, 0, 0)}  # fmt: skip
+
+
+def smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def _blend(a: dict, b: dict, w: float) -> dict:
+    keys = set(a) | set(b)
+    z = (0.0, 0.0, 0.0)
+    return {k: tuple((1 - w) * np.asarray(a.get(k, z)) + w * np.asarray(b.get(k, z))) for k in keys}
+
+
+def _yaw(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+@dataclass
+class Contact:
+    """Body part ``part`` ("left_hand", "right_hand", "buttocks") touches the object at frames ``frames``."""
+
+    part: str
+    frames: np.ndarray
+
+
+@dataclass
+class InteractionScript:
+    family: str
+    angles: list[dict]  # per frame: anatomical angles of the reference pose
+    root_xz: np.ndarray  # (T, 2) pelvis position on the ground plane
+    yaw: np.ndarray  # (T,) heading of the body about +Y
+    pelvis_height: np.ndarray | None  # (T,) target pelvis height where scripted (sitting), else NaN
+    R_obj: np.ndarray  # (T, 3, 3) object rotation, canonical -> world
+    t_obj: np.ndarray  # (T, 3) object centre in the world
+    contacts: list[Contact] = field(default_factory=list)
+    moving: np.ndarray | None = None  # (T,) bool: the object moves at this frame (must be held/pushed)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.angles)
+
+
+def _seat_height(obj: ObjectInstance) -> float:
+    """Height above the object's bottom of the surface one sits on (the top of the central column)."""
+    v = obj.mesh.sample(4000, return_index=False) if len(obj.mesh.faces) else obj.mesh.vertices
+    ext = obj.extents
+    central = (np.abs(v[:, 0]) < 0.2 * ext[0]) & (np.abs(v[:, 2]) < 0.2 * ext[2])
+    top = v[central, 1].max() if central.any() else v[:, 1].max()
+    return float(top - v[:, 1].min())
+
+
+def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.random.Generator) -> InteractionScript:
+    """The interaction script of ``family`` with object ``obj`` over ``num_frames`` frames."""
+    if family not in {f for fs in FAMILIES.values() for f in fs}:
+        raise ValueError(f"unknown interaction family {family!r}")
+    T = num_frames
+    u = np.linspace(0, 1, T)
+    ext = obj.extents
+    half_h = ext[1] / 2
+    yaw0 = rng.uniform(-0.3, 0.3)
+    R_obj = np.repeat(_yaw(yaw0)[None], T, 0)
+    angles: list[dict] = []
+    root = np.zeros((T, 2))
+    yaw = np.zeros(T)
+    pelvis_h = np.full(T, np.nan)
+    t_obj = np.zeros((T, 3))
+    hands = np.zeros(T, bool)
+    contacts: list[Contact] = []
+    if family == "carry":
+        d0 = 0.32 + ext[2] / 2
+        walk = rng.uniform(0.4, 0.8)
+        down1, up1, carry_end, down2 = 0.2, 0.45, 0.65, 0.9
+        for i, x in enumerate(u):
+            if x < down1:
+                w = smoothstep(x / down1)
+                angles.append(_blend(STAND, REACH_LOW, w))
+            elif x < up1:
+                w = smoothstep((x - down1) / (up1 - down1))
+                angles.append(_blend(REACH_LOW, HOLD_CHEST, w))
+            elif x < carry_end:
+                g = np.sin(2 * np.pi * 2 * (x - up1) / (carry_end - up1))
+                a = dict(HOLD_CHEST)
+                a["left_hip"], a["right_hip"] = (10 + 20 * g, 3, 0), (10 - 20 * g, 3, 0)
+                a["left_knee"], a["right_knee"] = (-10 - 15 * max(-g, 0), 0, 0), (-10 - 15 * max(g, 0), 0, 0)
+                angles.append(a)
+            elif x < down2:
+                w = smoothstep((x - carry_end) / (down2 - carry_end))
+                angles.append(_blend(HOLD_CHEST, REACH_LOW, w))
+            else:
+                angles.append(_blend(REACH_LOW, STAND, smoothstep((x - down2) / (1 - down2))))
+            root[i, 1] = walk * smoothstep((x - up1) / (carry_end - up1))
+        # the object: on the ground, lifted to the chest, carried, put down again
+        lift = smoothstep((u - (down1 + 0.02)) / (up1 - down1 - 0.02)) * (1 - smoothstep((u - carry_end - 0.02) / (down2 - carry_end - 0.02)))
+        height = half_h + lift * max(0.0, 1.05 - half_h - 0.1)
+        t_obj[:, 1] = height
+        t_obj[:, 2] = root[:, 1] + d0 - lift * (d0 - 0.28 - ext[2] / 2)
+        hands = (u > down1 - 0.04) & (u < down2 + 0.04)
+        sides = ["left_hand", "right_hand"]
+    elif family == "hold":
+        height = 1.05
+        d0 = 0.28 + ext[2] / 2
+        turn = rng.uniform(0.6, 1.1) * rng.choice([-1, 1])
+        angles = [dict(HOLD_CHEST) for _ in u]
+        t_obj[:] = [0.0, height, d0]
+        R_obj = np.stack([_yaw(yaw0 + turn * np.sin(np.pi * x)) for x in u])
+        hands[:] = True
+        sides = ["left_hand", "right_hand"]
+    elif family == "sit":
+        seat = _seat_height(obj)
+        stand_z = ext[2] / 2 + 0.12
+        down, up = 0.3, 0.7
+        for i, x in enumerate(u):
+            w = smoothstep(x / down) * (1 - smoothstep((x - up) / (1 - up - 0.05)))
+            angles.append(_blend(STAND, SIT, w))
+            root[i, 1] = stand_z * (1 - w) + 0.05 * w
+            pelvis_h[i] = np.nan if w < 0.999 else seat + 0.08
+        t_obj[:, 1] = half_h
+        R_obj = np.repeat(np.eye(3)[None], T, 0)  # the chair faces +Z, as the person does
+        yaw[:] = 0.0
+        sit_frames = ~np.isnan(pelvis_h)
+        contacts.append(Contact("buttocks", np.nonzero(sit_frames)[0]))
+        sides = []
+    elif family == "push":
+        d0 = 0.35 + ext[2] / 2
+        dist = rng.uniform(0.4, 0.9)
+        turn = rng.uniform(-0.5, 0.5)
+        start, end = 0.2, 0.85
+        for i, x in enumerate(u):
+            w = smoothstep(x / start)
+            a = _blend(STAND, PUSH, w)
+            if start <= x < end:
+                g = np.sin(2 * np.pi * 2 * (x - start) / (end - start))
+                a["left_hip"], a["right_hip"] = (20 + 15 * g, 3, 0), (20 - 15 * g, 3, 0)
+            angles.append(a)
+            m = smoothstep((x - start) / (end - start))
+            yaw[i] = turn * m
+            root[i] = [0.0, dist * m]
+        m = smoothstep((u - start) / (end - start))
+        R_obj = np.stack([_yaw(a) for a in yaw])  # the object turns with the person pushing it
+        fwd = np.stack([np.sin(yaw), np.cos(yaw)], 1)
+        t_obj[:, [0, 2]] = root + d0 * fwd
+        t_obj[:, 1] = half_h
+        hands = u > start - 0.08
+        sides = ["left_hand", "right_hand"]
+    for s in sides:
+        contacts.append(Contact(s, np.nonzero(hands)[0]))
+    # a frame moves the object if its pose differs from the previous or the next frame's
+    step = np.linalg.norm(np.diff(t_obj, axis=0), axis=1) + np.linalg.norm(np.diff(R_obj, axis=0), axis=(1, 2))
+    moving = np.zeros(T, bool)
+    moving[1:] |= step > 0
+    moving[:-1] |= step > 0
+    return InteractionScript(family, angles, root, yaw, pelvis_h, R_obj, t_obj, contacts, moving)

@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+import torch
+
+from intertrack.body import load_body_model
+from intertrack.synth.motion.script import FAMILIES, make_script
+from intertrack.synth.motion.solve import signed_distance, solve_interaction
+from intertrack.synth.objects.procedural import procedural_instance
+
+CASES = sorted({(fam, cat) for cat, fams in FAMILIES.items() for fam in fams})
+
+
+@pytest.mark.parametrize("family,category", CASES)
+def test_scripts_never_float_objects(family, category):
+    obj = procedural_instance(category, 0)
+    sc = make_script(family, obj, 64, np.random.default_rng(0))
+    assert sc.num_frames == 64 and sc.R_obj.shape == (64, 3, 3) and sc.t_obj.shape == (64, 3)
+    np.testing.assert_allclose(np.einsum("tij,tkj->tik", sc.R_obj, sc.R_obj), np.eye(3)[None].repeat(64, 0), atol=1e-9)
+    touching = np.zeros(64, bool)
+    for c in sc.contacts:
+        if c.part.endswith("hand"):
+            touching[c.frames] = True
+    # the object moves only while hands are on it ...
+    assert not (sc.moving & ~touching).any()
+    # ... and otherwise rests on the ground
+    bottom = sc.t_obj[:, 1] - obj.extents[1] / 2
+    np.testing.assert_allclose(bottom[~sc.moving], 0, atol=1e-9)
+    # no teleporting: bounded object speed (m per frame)
+    assert np.abs(np.diff(sc.t_obj, axis=0)).max() < 0.1
+
+
+def test_unknown_family():
+    with pytest.raises(ValueError, match="family"):
+        make_script("juggle", procedural_instance("ball", 0), 10, np.random.default_rng(0))
+
+
+def test_solver_brings_hands_to_the_object():
+    model = load_body_model("anny", topology="tracking")
+    obj = procedural_instance("box", 1)
+    sc = make_script("carry", obj, 16, np.random.default_rng(0))
+    shape = model.mean_shape(1)
+    import trimesh
+
+    pts, fi = trimesh.sample.sample_surface(obj.mesh, 4000, seed=0)
+    S, N = torch.tensor(pts, dtype=torch.float32), torch.tensor(obj.mesh.face_normals[fi], dtype=torch.float32)
+
+    def hand_gap(motion_params, R, t):
+        with torch.no_grad():
+            v = model(motion_params).vertices
+        from intertrack.synth.motion.solve import body_part_vertices
+
+        ids = body_part_vertices(model)["left_hand"]
+        frames = sc.contacts[0].frames
+        d, _, _ = signed_distance(v[frames][:, ids], torch.tensor(R[frames], dtype=torch.float32),
+                                  torch.tensor(t[frames], dtype=torch.float32), S, N)  # fmt: skip
+        return d.min(-1).values.max().item()
+
+    before = solve_interaction(model, sc, obj, shape, iters=1)
+    after = solve_interaction(model, sc, obj, shape, iters=150)
+    g0 = hand_gap(before.params, before.R_obj, before.t_obj)
+    g1 = hand_gap(after.params, after.R_obj, after.t_obj)
+    # work in progress (issue 3): the worst contact frame closes from ~23 cm to ~3 cm; the target is < 2 cm
+    assert g0 > 0.1 and g1 < g0 / 5

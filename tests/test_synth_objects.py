@@ -1,0 +1,107 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from intertrack.synth.objects.canonical import CATEGORIES, canonicalize
+from intertrack.synth.objects.library import (
+    ObjectLibrary,
+    assign_splits,
+    axis_frame,
+    load_user_mesh,
+)
+from intertrack.synth.objects.procedural import procedural_instance
+from intertrack.synth.objects.sweethome3d import (
+    SH3D_DIR,
+    _category_of,
+    _parse_properties,
+    load_entry,
+    read_catalogs,
+)
+
+needs_sh3d = pytest.mark.skipif(not SH3D_DIR.is_dir(), reason="apt package sweethome3d-furniture not installed")
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_procedural_shapes_are_canonical_and_seeded(category):
+    a, b = procedural_instance(category, 3), procedural_instance(category, 3)
+    assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
+    assert not np.array_equal(a.mesh.vertices, procedural_instance(category, 4).mesh.vertices)
+    lo, hi = a.mesh.bounds
+    np.testing.assert_allclose((lo + hi) / 2, 0, atol=1e-9)  # centred
+    assert 0.05 < a.extents.max() < 1.5  # metres, something a person handles
+    assert a.mesh.visual.vertex_colors.shape == (len(a.mesh.vertices), 4)
+    assert a.licence == "CC0-1.0" and a.instance_id == f"proc-{category}-3"
+
+
+def test_procedural_fronts_face_plus_z():
+    chair = procedural_instance("chair", 0).mesh
+    high = chair.vertices[chair.vertices[:, 1] > chair.bounds[1, 1] - 0.1]
+    assert high[:, 2].mean() < 0  # the back rest is at the rear (-Z)
+    monitor = procedural_instance("monitor", 0).mesh
+    dark = (monitor.visual.vertex_colors[:, :3] == [15, 15, 25]).all(1)
+    assert monitor.vertices[dark, 2].mean() > monitor.vertices[~dark, 2].mean()  # the screen faces +Z
+
+
+def test_canonicalize_scales_to_real_size():
+    m = trimesh.creation.box(extents=(2.0, 1.0, 4.0))
+    m.apply_translation([5, 5, 5])
+    c = canonicalize(m, size_m=(0.5, 0.4, 0.3))
+    np.testing.assert_allclose(c.bounding_box.extents, (0.5, 0.4, 0.3))
+    np.testing.assert_allclose(c.bounds.mean(0), 0, atol=1e-12)
+    with pytest.raises(ValueError, match="flat"):
+        canonicalize(trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]), size_m=(1, 1, 1))
+
+
+def test_catalog_parsing():
+    props = _parse_properties("# c\nname#1=Chair\\u00e9\nwidth#1 = 40\n!x\nbad line\n")
+    assert props == {"name#1": "Chairé", "width#1": "40"}
+    assert _category_of("Oak chair") == "chair" and _category_of("Armchair") is None
+    assert _category_of("Soccer ball") == "ball" and _category_of("Mailbox") is None
+
+
+@needs_sh3d
+def test_sweethome3d_entries_and_licences():
+    entries = read_catalogs()
+    cats = {e.category for e in entries}
+    assert {"chair", "table", "stool", "box", "monitor", "backpack", "suitcase", "trashbin", "ball"} <= cats
+    for e in entries:
+        assert e.licence in ("CC0-1.0", "CC-BY-3.0") and e.creator
+    backpack = load_entry(next(e for e in entries if e.category == "backpack"))
+    np.testing.assert_allclose(backpack.extents, (0.289, 0.4, 0.337), rtol=1e-6)  # the catalog's real size
+    assert "Jo.3D" in backpack.attribution and backpack.licence == "CC-BY-3.0"
+
+
+def test_splits_are_disjoint_and_cover():
+    ids = [f"x-{i}" for i in range(40)]
+    s = assign_splits(ids)
+    assert set(s) == set(ids)
+    counts = {k: sum(v == k for v in s.values()) for k in ("train", "val", "test")}
+    assert counts == {"train": 32, "val": 4, "test": 4}
+    assert assign_splits(ids) == s  # deterministic
+    lib = ObjectLibrary(use_sweethome3d=False, procedural_per_category=10)
+    tr, va, te = (set(lib.instance_ids("ball", k)) for k in ("train", "val", "test"))
+    assert not (tr & va) and not (tr & te) and not (va & te) and len(tr | va | te) == 10
+    with pytest.raises(ValueError, match="unknown category"):
+        lib.instance_ids("giraffe")
+    with pytest.raises(KeyError):
+        lib.get("nope-1")
+
+
+def test_user_mesh(tmp_path: Path):
+    m = trimesh.creation.box(extents=(1.0, 3.0, 2.0))  # z up, 3 units tall
+    p = tmp_path / "thing.ply"
+    m.export(p)
+    inst = load_user_mesh(p, "box", up="+y", front="+z", size_m=0.6)
+    assert inst.extents.max() == pytest.approx(0.6)
+    R = axis_frame("+z", "-y")
+    np.testing.assert_allclose(R @ [0, 0, 1], [0, 1, 0])  # the mesh's up becomes +Y
+    np.testing.assert_allclose(R @ [0, -1, 0], [0, 0, 1])  # its front becomes +Z
+    with pytest.raises(ValueError, match="perpendicular"):
+        axis_frame("+y", "-y")
+    with pytest.raises(FileNotFoundError):
+        load_user_mesh(tmp_path / "none.obj", "box")
+    lib = ObjectLibrary(use_sweethome3d=False, procedural_per_category=2)
+    lib.add_user_mesh(inst)
+    assert inst.instance_id in lib.instance_ids("box", "test") and lib.get(inst.instance_id) is inst
