@@ -39,10 +39,9 @@ def test_solver_brings_hands_to_the_object():
     obj = procedural_instance("box", 1)
     sc = make_script("carry", obj, 16, np.random.default_rng(0))
     shape = model.mean_shape(1)
-    import trimesh
+    from intertrack.synth.motion.sdf import ObjectSDF
 
-    pts, fi = trimesh.sample.sample_surface(obj.mesh, 4000, seed=0)
-    S, N = torch.tensor(pts, dtype=torch.float32), torch.tensor(obj.mesh.face_normals[fi], dtype=torch.float32)
+    sdf = ObjectSDF(obj.mesh, seed=3)
 
     def hand_gap(motion_params, R, t):
         with torch.no_grad():
@@ -52,12 +51,11 @@ def test_solver_brings_hands_to_the_object():
         ids = body_part_vertices(model)["left_hand"]
         frames = sc.contacts[0].frames
         d, _, _ = signed_distance(v[frames][:, ids], torch.tensor(R[frames], dtype=torch.float32),
-                                  torch.tensor(t[frames], dtype=torch.float32), S, N)  # fmt: skip
+                                  torch.tensor(t[frames], dtype=torch.float32), sdf)  # fmt: skip
         return d.min(-1).values.max().item()
 
     before = solve_interaction(model, sc, obj, shape, iters=1)
     after = solve_interaction(model, sc, obj, shape, iters=150)
     g0 = hand_gap(before.params, before.R_obj, before.t_obj)
     g1 = hand_gap(after.params, after.R_obj, after.t_obj)
-    # work in progress (issue 3): the worst contact frame closes from ~23 cm to ~3 cm; the target is < 2 cm
-    assert g0 > 0.1 and g1 < g0 / 5
+    assert g0 > 0.1 and g1 < 0.02  # from a gap to contact (under 2 cm) in every contact frame

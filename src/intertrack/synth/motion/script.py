@@ -59,10 +59,29 @@ def _yaw(a: float) -> np.ndarray:
 
 @dataclass
 class Contact:
-    """Body part ``part`` ("left_hand", "right_hand", "buttocks") touches the object at frames ``frames``."""
+    """Body part ``part`` ("left_hand", "right_hand", "buttocks") touches the object at frames
+    ``frames``; for hands, at the canonical surface point ``anchor`` with outward ``normal``."""
 
     part: str
     frames: np.ndarray
+    anchor: np.ndarray | None = None
+    normal: np.ndarray | None = None
+
+
+def _surface_anchor(obj: ObjectInstance, ideal: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The surface point of ``obj`` reached from ``ideal`` (canonical frame) moving against
+    ``direction`` (a ray from outside), with its outward normal; the closest point as a fallback."""
+    import trimesh
+
+    d = direction / np.linalg.norm(direction)
+    origin = ideal + d * 2.0
+    locs, _, tri = obj.mesh.ray.intersects_location([origin], [-d])
+    if len(locs):
+        k = int(np.argmin(np.linalg.norm(locs - origin, axis=1)))
+        n = obj.mesh.face_normals[tri[k]]
+        return locs[k], n if n @ d > 0 else -n
+    p, _, tri = trimesh.proximity.closest_point(obj.mesh, [ideal])
+    return p[0], obj.mesh.face_normals[tri[0]]
 
 
 @dataclass
@@ -184,8 +203,16 @@ def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.rando
         t_obj[:, 1] = half_h
         hands = u > start - 0.08
         sides = ["left_hand", "right_hand"]
-    for s in sides:
-        contacts.append(Contact(s, np.nonzero(hands)[0]))
+    for side in sides:
+        sign = 1.0 if side == "left_hand" else -1.0  # the body's left is +X, as the object's
+        if family == "push":  # both hands on the near (-Z) side, just below the top
+            ideal = np.array([sign * ext[0] / 4, ext[1] / 2 - 0.05, 0.0])
+            direction = np.array([0.0, 0.0, -1.0])
+        else:  # the object's left and right sides, at mid-height
+            ideal = np.array([sign * ext[0] / 2, 0.0, 0.0])
+            direction = np.array([sign, 0.0, 0.0])
+        anchor, normal = _surface_anchor(obj, ideal, direction)
+        contacts.append(Contact(side, np.nonzero(hands)[0], anchor, normal))
     # a frame moves the object if its pose differs from the previous or the next frame's
     step = np.linalg.norm(np.diff(t_obj, axis=0), axis=1) + np.linalg.norm(np.diff(R_obj, axis=0), axis=(1, 2))
     moving = np.zeros(T, bool)

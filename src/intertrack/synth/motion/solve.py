@@ -1,11 +1,11 @@
-"""(Work in progress, see issue 3: contacts converge, interpenetration does not yet stay under
-1 cm on the full mesh.) From an interaction script to a physically plausible motion: the paper's interaction
+"""(Work in progress, see issue 3: contacts converge to under 1 cm; interpenetration of the full
+mesh is still up to 2-3 cm, where the issue asks for under 1 cm.) From an interaction script to a physically plausible motion: the paper's interaction
 optimisation over body pose, body shape and per-frame object translation, with contact (400),
 normal (6.25), interpenetration (9), initialisation (100) and acceleration (10) terms, plus a
 ground term that keeps the feet on the floor.
 
-Penetration uses the signed distance to the nearest object surface sample along its normal
-(differentiable through a KD-tree search and a gather), so it needs no SDF grid.
+Distances come from :class:`~intertrack.synth.motion.sdf.ObjectSDF` (exact nearest-sample
+distance, sign from a filled voxel grid), which copes with non-watertight furniture meshes.
 """
 
 from __future__ import annotations
@@ -18,14 +18,14 @@ import torch
 from torch import Tensor
 
 from intertrack.body.base import BodyModel
-from intertrack.ops.knn import nearest
 from intertrack.ops.mesh import vertex_normals
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 from intertrack.synth.motion.script import InteractionScript
+from intertrack.synth.motion.sdf import ObjectSDF
 from intertrack.synth.objects.canonical import ObjectInstance
 
-__all__ = ["InteractionWeights", "SolvedMotion", "body_part_vertices", "signed_distance", "solve_interaction"]
+__all__ = ["InteractionWeights", "SolvedMotion", "body_part_vertices", "near_object", "signed_distance", "solve_interaction"]
 
 log = logging.getLogger(__name__)
 
@@ -72,28 +72,121 @@ def body_part_vertices(model: BodyModel) -> dict[str, Tensor]:
 
 
 def signed_distance(
-    points: Tensor, R: Tensor, t: Tensor, samples: Tensor, normals: Tensor
+    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Distance to an object and its signed version (negative inside) for world points (T, N, 3)
-    of an object posed by ``R`` (T, 3, 3), ``t`` (T, 3), given its canonical surface ``samples``
-    and outward ``normals`` (M, 3): the nearest sample and the offset along its normal. Works in
-    the object frame, so one KD-tree serves all frames. Returns (dist, signed, normal_world)."""
-    local = (points - t[:, None]) @ R  # R^T (p - t)
-    nn = nearest(local.reshape(1, -1, 3), samples.to(local)[None])
-    idx = nn.idx[0]
-    s, n = samples.to(local)[idx], normals.to(local)[idx]
-    sd = ((local.reshape(-1, 3) - s) * n).sum(-1)
+    """Distance and signed distance (negative inside) to an object posed by ``R`` (T, 3, 3),
+    ``t`` (T, 3) for world points (T, N, 3), and the outward normal (world) of the nearest surface
+    point. With ``radius``, only points within it of the object centre are searched; the others
+    get distance and signed distance ``FAR``."""
     shape = points.shape[:-1]
-    n_world = (n.reshape(*shape, 3) @ R.transpose(-1, -2))
-    return nn.dists[0].reshape(shape), sd.reshape(shape), n_world
+    mask = near_object(points, t, radius) if radius is not None else torch.ones(shape, dtype=torch.bool)
+    dist = points.new_full(shape, FAR)
+    sd = points.new_full(shape, FAR)
+    n_world = points.new_zeros((*shape, 3))
+    fi, vi = torch.nonzero(mask, as_tuple=True)
+    if len(fi):
+        local = ((points[fi, vi] - t[fi])[:, None] @ R[fi])[:, 0]  # R^T (p - t)
+        d, s, n = sdf(local)
+        dist = dist.index_put((fi, vi), d)
+        sd = sd.index_put((fi, vi), s)
+        n_world = n_world.index_put((fi, vi), (n[:, None] @ R[fi].transpose(-1, -2))[:, 0])
+    return dist, sd, n_world
 
 
-def _object_samples(obj: ObjectInstance, n: int, seed: int) -> tuple[Tensor, Tensor]:
-    import trimesh
+FAR = 1.0  # distance reported for points not searched
 
-    pts, fi = trimesh.sample.sample_surface(obj.mesh, n, seed=seed)
-    normals = obj.mesh.face_normals[fi]
-    return torch.tensor(pts, dtype=torch.float32), torch.tensor(normals, dtype=torch.float32)
+
+def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
+    """(T, N) mask of points within ``radius`` of the object centre ``t`` (T, 3)."""
+    return (points.detach() - t.detach()[:, None]).norm(dim=-1) < radius
+
+
+def _stage(
+    model: BodyModel,
+    script: InteractionScript,
+    shape0: Tensor,
+    init: tuple[Tensor, Tensor, Tensor, Tensor],
+    sdf: ObjectSDF,
+    radius: float,
+    w: InteractionWeights,
+    iters: int,
+    lr: float,
+    penetration_ramp: bool,
+    grasp_weight: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, float]]:
+    T = script.num_frames
+    dt = model.dtype
+    parts = body_part_vertices(model)
+    ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
+    yaw = torch.tensor(script.yaw, dtype=dt)
+    go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
+    R_obj = torch.tensor(script.R_obj, dtype=dt)
+    t_script = torch.tensor(script.t_obj, dtype=dt)
+    moving = torch.tensor(script.moving, dtype=torch.bool)
+    pose0, transl0, shp0, dto0 = init
+    pose = pose0.clone().requires_grad_(True)
+    transl = transl0.clone().requires_grad_(True)
+    shape_v = shp0.clone().requires_grad_(True)
+    dt_obj = dto0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [pose, transl, dt_obj], "lr": lr}, {"params": [shape_v], "lr": lr * 0.1}])
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - 0.9 * i / max(iters, 1))  # decay to 10%
+    contact_masks = {c.part: torch.zeros(T, dtype=torch.bool) for c in script.contacts}
+    for c in script.contacts:
+        contact_masks[c.part][torch.as_tensor(c.frames, dtype=torch.long)] = True
+    xz_ref = torch.tensor(script.root_xz, dtype=dt)
+    anchors = {c.part: (torch.tensor(c.anchor, dtype=dt), torch.tensor(c.normal, dtype=dt))
+               for c in script.contacts if c.anchor is not None}  # fmt: skip
+    hand_joint = {p: model.joint_names.index(p) for p in ("left_hand", "right_hand")}
+    losses: dict[str, float] = {}
+    for it in range(iters):
+        opt.zero_grad()
+        p = BodyParams(go, pose, shape_v.expand(T, -1), transl, torch.ones(T, dtype=dt))
+        out = model(p)
+        t_obj = t_script + dt_obj * moving[:, None]
+        v = out.vertices
+        d_all, sd_all, _ = signed_distance(v, R_obj, t_obj, sdf, radius=radius)
+        terms = {}
+        c_loss, n_loss = v.new_zeros(()), v.new_zeros(())
+        vn = vertex_normals(v, model.faces) if script.contacts else None
+        for part, mask in contact_masks.items():
+            if not mask.any():
+                continue
+            ids = parts[part]
+            # every vertex of a touching part is searched, however far: it must be pulled in
+            d, _, n_c = signed_distance(v[mask][:, ids], R_obj[mask], t_obj[mask], sdf)
+            k = min(12, len(ids))
+            dk, order = d.topk(k, dim=-1, largest=False)
+            c_loss = c_loss + dk.mean()
+            dots = (vn[mask][:, ids] * n_c).sum(-1)
+            n_loss = n_loss + (1 + torch.gather(dots, 1, order)).mean()
+            if part in anchors:  # the grasp: the hand joint 2 cm off the anchor, along its normal
+                a, n = anchors[part]
+                target = (a + 0.02 * n) @ R_obj[mask].transpose(-1, -2) + t_obj[mask]
+                c_loss = c_loss + grasp_weight * (out.joints[mask][:, hand_joint[part]] - target).norm(dim=-1).mean()
+        terms["contact"] = w.contact * c_loss
+        terms["normal"] = w.normal * n_loss
+        pen = torch.relu(-sd_all - 0.002) * (d_all < 0.15)  # 2 mm of tolerance for skin on a surface
+        # penetration ramps in (x0.1 -> x1 over the first half): the limbs must first move past the
+        # object to their contacts. (A final x5 phase was tried: it breaks contacts.)
+        ramp = min(1.0, 0.1 + 2.0 * it / iters) if penetration_ramp else 1.0
+        terms["penetration"] = ramp * w.penetration * 1e3 * (pen.square().sum(-1).mean() + pen.amax(-1).square().mean())
+        terms["init"] = w.init * ((pose - ref_pose).square().mean() + (transl[:, [0, 2]] - xz_ref).square().mean()
+                                  + 0.1 * (shape_v - shape0).square().mean())  # fmt: skip
+        terms["acceleration"] = w.acceleration * 100 * (acceleration(out.joints).square().sum(-1).mean()
+                                                        + acceleration(t_obj).square().sum(-1).mean())  # fmt: skip
+        low = v[:, parts["soles"], 1].min(dim=-1).values
+        terms["ground"] = w.ground * low.square().mean()
+        loss = sum(terms.values())
+        loss.backward()
+        opt.step()
+        sched.step()
+        if model.name == "anny":
+            with torch.no_grad():
+                shape_v.clamp_(0, 1)
+        if it == iters - 1 or it % 50 == 0:
+            losses = {k: float(x.detach()) for k, x in terms.items()}
+            log.debug("interaction %s it %d: %s", model.topology, it, {k: round(x, 5) for k, x in losses.items()})
+    return pose.detach(), transl.detach(), shape_v.detach(), dt_obj.detach(), losses
 
 
 def solve_interaction(
@@ -102,23 +195,23 @@ def solve_interaction(
     obj: ObjectInstance,
     shape: Tensor,
     *,
+    refine_model: BodyModel | None = None,
     weights: InteractionWeights | None = None,
     iters: int = 150,
+    refine_iters: int = 0,
     lr: float = 0.02,
     seed: int = 0,
 ) -> SolvedMotion:
     """Optimise the body (and the held object's translation) so that the script's contacts hold,
-    nothing interpenetrates, the feet stay on the ground and the motion is smooth."""
+    nothing interpenetrates, the feet stay on the ground and the motion is smooth: ``iters`` steps
+    on ``model`` (e.g. Anny's tracking mesh, fast), then ``refine_iters`` on ``refine_model``
+    (e.g. the full mesh that is rendered), with the penetration term at full weight."""
     w = weights or InteractionWeights()
     T = script.num_frames
     dt = model.dtype
     parts = body_part_vertices(model)
-    ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
-    yaw = torch.tensor(script.yaw, dtype=dt)
-    go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
-    rest = model(model.rest_params(1))
     with torch.no_grad():
-        sole_y = rest.vertices[0, parts["soles"], 1].min()
+        sole_y = model(model.rest_params(1)).vertices[0, parts["soles"], 1].min()
     transl0 = torch.zeros(T, 3, dtype=dt)
     transl0[:, 0] = torch.tensor(script.root_xz[:, 0], dtype=dt)
     transl0[:, 2] = torch.tensor(script.root_xz[:, 1], dtype=dt)
@@ -127,72 +220,26 @@ def solve_interaction(
     has_h = ~torch.isnan(pelvis_h)
     if has_h.any():
         transl0[has_h, 1] = pelvis_h[has_h]
-
-    samples, normals = _object_samples(obj, 3000, seed)
-    R_obj = torch.tensor(script.R_obj, dtype=dt)
-    t_script = torch.tensor(script.t_obj, dtype=dt)
+    sdf = ObjectSDF(obj.mesh, num_samples=20_000, seed=seed)
+    radius = float(np.linalg.norm(obj.extents) / 2 + 0.15)
+    ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
+    shape0 = shape.to(dt).reshape(1, -1)
+    state = (ref_pose, transl0, shape0, torch.zeros(T, 3, dtype=dt))
+    *state, losses = _stage(model, script, shape0, state, sdf, radius, w, iters, lr, True, 1.0)
+    final = model
+    if refine_model is not None and refine_iters > 0:
+        *state, losses = _stage(refine_model, script, shape0, tuple(state), sdf, radius, w, refine_iters,
+                                lr * 0.25, True, 1.0)  # fmt: skip
+        final = refine_model
+    pose, transl, shp, dto = state
+    yaw = torch.tensor(script.yaw, dtype=dt)
+    go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
     moving = torch.tensor(script.moving, dtype=torch.bool)
-
-    pose = ref_pose.clone().requires_grad_(True)
-    transl = transl0.clone().requires_grad_(True)
-    shape_v = shape.to(dt).clone().reshape(1, -1).requires_grad_(True)
-    dt_obj = torch.zeros(T, 3, dtype=dt, requires_grad=True)
-    opt = torch.optim.Adam([{"params": [pose, transl, dt_obj], "lr": lr}, {"params": [shape_v], "lr": lr * 0.1}])
-    contact_masks = {c.part: torch.zeros(T, dtype=torch.bool) for c in script.contacts}
-    for c in script.contacts:
-        contact_masks[c.part][torch.as_tensor(c.frames, dtype=torch.long)] = True
-
-    def forward():
-        p = BodyParams(go, pose, shape_v.expand(T, -1), transl, torch.ones(T, dtype=dt))
-        return p, model(p), t_script + dt_obj * moving[:, None]
-
-    losses = {}
-    for it in range(iters):
-        opt.zero_grad()
-        p, out, t_obj = forward()
-        v = out.vertices
-        terms = {}
-        d_all, sd_all, n_all = signed_distance(v, R_obj, t_obj, samples, normals)
-        # contacts: the k closest vertices of each touching part lie on the object surface, with
-        # their normals facing the surface's
-        c_loss, n_loss = v.new_zeros(()), v.new_zeros(())
-        vn = vertex_normals(v, model.faces) if script.contacts else None
-        for part, mask in contact_masks.items():
-            if not mask.any():
-                continue
-            ids = parts[part]
-            d = d_all[mask][:, ids]
-            k = min(12, len(ids))
-            dk, order = d.topk(k, dim=-1, largest=False)
-            c_loss = c_loss + dk.mean()
-            dots = (vn[mask][:, ids] * n_all[mask][:, ids]).sum(-1)
-            n_loss = n_loss + (1 + torch.gather(dots, 1, order)).mean()
-        terms["contact"] = w.contact * c_loss
-        terms["normal"] = w.normal * n_loss
-        pen = torch.relu(-sd_all - 0.002) * (d_all < 0.15)  # 2 mm of tolerance for skin on a surface
-        # ramped in: early on the limbs must be free to move past the object to reach their contacts
-        ramp = min(1.0, 0.1 + 2.0 * it / iters)
-        terms["penetration"] = ramp * w.penetration * 1e3 * pen.square().sum(-1).mean()
-        terms["init"] = w.init * ((pose - ref_pose).square().mean() + (transl - transl0)[:, [0, 2]].square().mean()
-                                  + 0.1 * (shape_v - shape.to(dt)).square().mean())  # fmt: skip
-        terms["acceleration"] = w.acceleration * 100 * (acceleration(out.joints).square().sum(-1).mean()
-                                                        + acceleration(t_obj).square().sum(-1).mean())  # fmt: skip
-        low = v[:, parts["soles"], 1].min(dim=-1).values
-        terms["ground"] = w.ground * low.square().mean()
-        loss = sum(terms.values())
-        loss.backward()
-        opt.step()
-        if model.name == "anny":
-            with torch.no_grad():
-                shape_v.clamp_(0, 1)
-        if it == iters - 1 or it % 50 == 0:
-            losses = {k: float(x.detach()) for k, x in terms.items()}
-            log.debug("interaction it %d: %s", it, {k: round(x, 5) for k, x in losses.items()})
+    t_obj = torch.tensor(script.t_obj, dtype=dt) + dto * moving[:, None]
     with torch.no_grad():
-        p, out, t_obj = forward()
+        fparts = body_part_vertices(final)
+        p = BodyParams(go, pose, shp.expand(T, -1), transl, torch.ones(T, dtype=dt))
+        low = final(p).vertices[:, fparts["soles"], 1].min(dim=-1).values
         # the floor: shift each frame so that the lowest sole vertex touches y = 0
-        low = out.vertices[:, parts["soles"], 1].min(dim=-1).values
-        p = BodyParams(p.global_orient.detach(), p.body_pose.detach(), p.shape.detach(),
-                       p.transl.detach() - torch.stack([torch.zeros_like(low), low, torch.zeros_like(low)], -1), p.scale.detach())  # fmt: skip
-    return SolvedMotion(p, R_obj.numpy().astype(np.float64), t_obj.detach().numpy().astype(np.float64), losses)
-
+        p.transl = p.transl - torch.stack([torch.zeros_like(low), low, torch.zeros_like(low)], -1)
+    return SolvedMotion(p, np.asarray(script.R_obj, dtype=np.float64), t_obj.numpy().astype(np.float64), losses)
