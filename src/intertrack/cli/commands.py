@@ -217,6 +217,72 @@ def evaluate(
     print(f"wrote {dest}")
 
 
+def synth(
+    out: Path,
+    sequences: int = 10,
+    frames: int = 64,
+    categories: str = "all",
+    split: Literal["train", "val", "test"] = "train",
+    seed: int = 0,
+    workers: int = 1,
+    width: int = 480,
+    height: int = 360,
+    fps: float = 15.0,
+    plain_background: bool = False,
+    optimisation_steps: int = 150,
+    object_mesh: Path | None = None,
+    object_category: str | None = None,
+) -> None:
+    """Generate ProciGen-Video sequences (rendered frames, masks, depth, full 3D GT). Resumable:
+    finished sequences are skipped; writes <out>/index.json with splits and licences.
+
+    Args:
+        out: dataset folder (sequences in out/<split>/<name>).
+        sequences: how many sequences.
+        frames: frames per sequence.
+        categories: comma-separated categories, or "all" (chair,table,monitor,stool,box,backpack,
+            suitcase,trashbin,ball,toolbox).
+        split: object-instance split to draw shapes from (no instance is in two splits).
+        seed: random seed (same seed, same bytes).
+        workers: parallel processes.
+        width: image width (BEHAVE's k1 intrinsics scaled to it).
+        height: image height.
+        fps: frame rate.
+        plain_background: plain colour backgrounds instead of random textures.
+        optimisation_steps: steps of the interaction optimisation per sequence.
+        object_mesh: your own mesh (OBJ/PLY/GLB, Y up, +Z front, metres) used for every sequence.
+        object_category: category of --object-mesh.
+    """
+    from intertrack.synth.generate import SynthConfig, generate_dataset
+    from intertrack.synth.objects.canonical import CATEGORIES
+
+    cats = CATEGORIES if categories == "all" else tuple(c.strip() for c in categories.split(",") if c.strip())
+    if object_mesh is not None:
+        cats = (object_category,) if object_category else cats
+    cfg = SynthConfig(out=out, sequences=sequences, frames=frames, categories=cats, split=split, width=width,
+                      height=height, fps=fps, seed=seed, plain_background=plain_background,
+                      optimisation_steps=optimisation_steps, object_mesh=object_mesh, object_category=object_category)  # fmt: skip
+    save_config(out, "synth", **{k: v for k, v in dataclasses.asdict(cfg).items()}, workers=workers)
+    index = generate_dataset(cfg, workers=workers)
+    n = len(json.loads(index.read_text())["sequences"])
+    print(f"{n} sequences in {out}; index {index}")
+
+
+def synth_preview(sequence: tyro.conf.Positional[Path], out: Path | None = None, frames: int = 8) -> None:
+    """Write a contact sheet (preview.png) and a GIF (preview.gif) of a sequence with its masks
+    overlaid (human red, object green, full object outline blue).
+
+    Args:
+        sequence: a sequence folder.
+        out: where to write (default: the sequence folder).
+        frames: frames on the contact sheet.
+    """
+    from intertrack.synth.preview import preview_sequence
+
+    png, gif = preview_sequence(sequence, out, num=frames)
+    print(f"wrote {png} and {gif}")
+
+
 COMMANDS = {
     "demo": demo,
     "info": info,
@@ -225,4 +291,6 @@ COMMANDS = {
     "import-behave": import_behave,
     "import-video": import_video,
     "eval": evaluate,
+    "synth": synth,
+    "synth-preview": synth_preview,
 }

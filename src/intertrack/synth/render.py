@@ -50,11 +50,12 @@ def random_background(rng: np.random.Generator, h: int, w: int, *, plain: bool =
     base = rng.integers(30, 220, 3)
     if plain:
         return np.broadcast_to(base.astype(np.uint8), (h, w, 3)).copy()
-    grid = rng.normal(0, 40, size=(6, 8, 3))
+    grid = rng.normal(0, 25, size=(6, 8, 3))
     from PIL import Image
 
     big = np.asarray(Image.fromarray(np.clip(grid + 128, 0, 255).astype(np.uint8)).resize((w, h), Image.BICUBIC)).astype(float)
-    img = base + (big - 128) + rng.normal(0, 6, size=(h, w, 3))
+    grey = np.full(3, base.mean())
+    img = 0.5 * (base + grey) + (big - 128) + rng.normal(0, 5, size=(h, w, 3))  # muted colours
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -68,7 +69,8 @@ class Renderer:
         K = camera.K
         self._pr = pyrender
         self._renderer = pyrender.OffscreenRenderer(camera.width, camera.height)
-        self._cam = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], znear=znear, zfar=zfar)
+        # OpenCV puts pixel i's centre at coordinate i, OpenGL at i + 0.5: shift the principal point
+        self._cam = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, znear=znear, zfar=zfar)
 
     def close(self) -> None:
         self._renderer.delete()

@@ -103,7 +103,9 @@ class InteractionScript:
 
 def _seat_height(obj: ObjectInstance) -> float:
     """Height above the object's bottom of the surface one sits on (the top of the central column)."""
-    v = obj.mesh.sample(4000, return_index=False) if len(obj.mesh.faces) else obj.mesh.vertices
+    import trimesh
+
+    v, _ = trimesh.sample.sample_surface(obj.mesh, 4000, seed=0)  # seeded: same seed, same bytes
     ext = obj.extents
     central = (np.abs(v[:, 0]) < 0.2 * ext[0]) & (np.abs(v[:, 2]) < 0.2 * ext[2])
     top = v[central, 1].max() if central.any() else v[:, 1].max()

@@ -1,0 +1,222 @@
+"""ProciGen-Video sequence generation: object + interaction script + optimisation + camera +
+rendering -> an ``intertrack-seq/1`` folder with full 3D ground truth.
+
+Every sequence is a pure function of (seed, index, configuration): the same seed gives the same
+bytes. Finished sequences (with ``sequence.json``) are skipped on a re-run; an unfinished folder is
+removed and redone. ``index.json`` lists every finished sequence with its split and licence.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from intertrack.data.files import write_json_atomic
+from intertrack.data.sequence import SequenceMeta, SequenceWriter
+from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from intertrack.structures.sequence import ObjectGT
+from intertrack.synth.objects.canonical import CATEGORIES
+
+__all__ = ["SynthConfig", "generate_dataset", "generate_sequence", "sequence_name"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SynthConfig:
+    """ProciGen-Video generation settings."""
+
+    out: Path
+    """output folder (sequences go to out/<split>/<name>)."""
+    sequences: int = 10
+    """number of sequences."""
+    frames: int = 64
+    """frames per sequence (the paper: 64)."""
+    fps: float = 15.0
+    """frame rate (the paper: 15)."""
+    categories: tuple[str, ...] = CATEGORIES
+    """object categories, cycled over the sequences."""
+    split: str = "train"
+    """object-instance split to draw shapes from: train, val or test."""
+    width: int = 480
+    """image width; the intrinsics are BEHAVE's k1 camera scaled to it."""
+    height: int = 360
+    """image height."""
+    seed: int = 0
+    """random seed: the same seed gives the same bytes."""
+    plain_background: bool = False
+    """plain colour backgrounds instead of random textures."""
+    optimisation_steps: int = 150
+    """steps of the interaction optimisation."""
+    procedural_per_category: int = 24
+    """procedural shapes per category, besides the real meshes."""
+    object_mesh: Path | None = None
+    """a user mesh (OBJ/PLY/GLB) to use for every sequence (needs object_category)."""
+    object_category: str | None = None
+    """category of object_mesh."""
+
+
+def sequence_name(index: int, category: str, family: str) -> str:
+    return f"{index:05d}_{category}_{family}"
+
+
+class _Context:
+    """What a worker loads once: body models, object library, renderer."""
+
+    def __init__(self, cfg: SynthConfig):
+        from intertrack.body import load_body_model
+        from intertrack.synth.camera import behave_like_camera
+        from intertrack.synth.objects.library import ObjectLibrary, load_user_mesh
+        from intertrack.synth.render import Renderer
+
+        self.tracking = load_body_model("anny", topology="tracking")
+        self.full = load_body_model("anny", topology="full")
+        self.library = ObjectLibrary(procedural_per_category=cfg.procedural_per_category)
+        if cfg.object_mesh is not None:
+            if not cfg.object_category:
+                raise ValueError("--object-mesh needs --object-category")
+            self.library.add_user_mesh(load_user_mesh(cfg.object_mesh, cfg.object_category))
+        self.camera = behave_like_camera(cfg.width, cfg.height)
+        self.renderer = Renderer(self.camera)
+
+
+def _to_camera(R_cw: np.ndarray, eye: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return (pts - eye) @ R_cw.T
+
+
+def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
+    """Generate sequence ``index`` of the dataset described by ``cfg``."""
+    from intertrack.synth.appearance import body_colors
+    from intertrack.synth.camera import random_extrinsics
+    from intertrack.synth.motion.script import FAMILIES, make_script
+    from intertrack.synth.motion.sdf import ObjectSDF
+    from intertrack.synth.motion.solve import body_part_vertices, signed_distance, solve_interaction
+    from intertrack.synth.render import Lighting, random_background
+
+    rng = np.random.default_rng([cfg.seed, index])
+    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    if cfg.object_mesh is not None:
+        category = cfg.object_category
+        ids = [i for i in ctx.library.instance_ids(category) if i.startswith("user-")]
+    else:
+        category = cfg.categories[index % len(cfg.categories)]
+        ids = ctx.library.instance_ids(category, cfg.split)
+    instance_id = ids[int(rng.integers(len(ids)))]
+    obj = ctx.library.get(instance_id)
+    family = str(rng.choice(FAMILIES.get(category, ("carry",))))
+    name = sequence_name(index, category, family)
+    root = cfg.out / cfg.split / name
+    if (root / "sequence.json").is_file():
+        return root
+    if root.exists():
+        shutil.rmtree(root)  # an unfinished sequence from an interrupted run
+    T = cfg.frames
+    script = make_script(family, obj, T, rng)
+    shape = ctx.tracking.random_shape(1, generator=gen)
+    sol = solve_interaction(ctx.tracking, script, obj, shape, iters=cfg.optimisation_steps, seed=index)
+    with torch.no_grad():
+        out = ctx.full(sol.params)
+    v_world, j_world = out.vertices.numpy().astype(np.float64), out.joints.numpy().astype(np.float64)
+    centre = np.array([v_world[:, :, 0].mean(), 0.0, v_world[:, :, 2].mean()])
+    R_cw, eye = random_extrinsics(rng, centre, float(np.mean(script.yaw)))
+    v_cam = _to_camera(R_cw, eye, v_world).astype(np.float32)
+    j_cam = _to_camera(R_cw, eye, j_world).astype(np.float32)
+    R_obj = np.einsum("ij,tjk->tik", R_cw, sol.R_obj)
+    t_obj = _to_camera(R_cw, eye, sol.t_obj)
+    canon = np.asarray(obj.mesh.vertices, dtype=np.float64)
+    o_cam = np.einsum("tij,vj->tvi", R_obj, canon) + t_obj[:, None]
+    colors_h = body_colors(ctx.full, rng)
+    colors_o = np.asarray(obj.mesh.visual.vertex_colors, dtype=np.uint8)
+    faces_h, faces_o = ctx.full.faces.numpy(), np.asarray(obj.mesh.faces)
+    light = Lighting.random(rng)
+    background = random_background(rng, cfg.height, cfg.width, plain=cfg.plain_background)
+    # body params in the camera frame (Anny's root is its model origin, so the rotation composes)
+    go = matrix_to_axis_angle(torch.tensor(R_cw, dtype=torch.float32) @ axis_angle_to_matrix(sol.params.global_orient))
+    transl = torch.tensor(_to_camera(R_cw, eye, sol.params.transl.numpy().astype(np.float64)), dtype=torch.float32)
+    params = dataclasses.replace(sol.params, global_orient=go, transl=transl)
+    meta = SequenceMeta(
+        fps=cfg.fps, width=cfg.width, height=cfg.height, K=ctx.camera.K.tolist(), num_frames=T, category=category,
+        object_id=instance_id, body_model="anny", source="procigen-video",
+        extra={"split": cfg.split, "family": family, "seed": cfg.seed, "index": index, "licence": obj.licence,
+               "attribution": obj.attribution, "R_cam_from_world": R_cw.tolist(), "camera_centre_world": eye.tolist(),
+               "optimisation_losses": sol.losses},
+    )  # fmt: skip
+    writer = SequenceWriter(root, meta)
+    for t in range(T):
+        f = ctx.renderer.render((v_cam[t], faces_h, colors_h), (o_cam[t], faces_o, colors_o), lighting=light, background=background)
+        writer.write_frame(t, f.rgb, f.human_mask, f.object_mask, object_full_mask=f.object_full_mask, depth=f.depth)
+    writer.write_gt_human(v_cam, faces_h, j_cam, params.to_numpy())
+    writer.write_gt_object(ObjectGT(canon.astype(np.float32), faces_o, R_obj, t_obj, np.ones(T)))
+    # contacts: body vertices within 2 cm of the object surface, and the object vertices near them
+    sdf = ObjectSDF(obj.mesh, seed=index)
+    d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),
+                              torch.tensor(sol.t_obj, dtype=torch.float32), sdf, radius=float(np.linalg.norm(obj.extents)))  # fmt: skip
+    human_contact = (d < 0.02).numpy()
+    parts = body_part_vertices(ctx.full)
+    writer.write_gt_contacts(human=np.packbits(human_contact, axis=1), num_vertices=np.array(v_world.shape[1]),
+                             **{f"{p}_frames": np.asarray(c.frames) for c in script.contacts for p in [c.part]},
+                             hand_vertices_left=parts["left_hand"].numpy(), hand_vertices_right=parts["right_hand"].numpy())  # fmt: skip
+    return writer.finish()
+
+
+_WORKER: _Context | None = None
+
+
+def _init_worker(cfg: SynthConfig) -> None:
+    global _WORKER
+    torch.set_num_threads(1)
+    _WORKER = _Context(cfg)
+
+
+def _run(args: tuple[int, SynthConfig]) -> str:
+    index, cfg = args
+    return str(generate_sequence(index, cfg, _WORKER))
+
+
+def write_index(out: Path) -> Path:
+    """Collect every finished sequence under ``out`` into ``out/index.json``."""
+    rows = []
+    for meta_path in sorted(out.glob("*/*/sequence.json")):
+        m = json.loads(meta_path.read_text())
+        rows.append({"path": str(meta_path.parent.relative_to(out)), "split": m.get("split"), "category": m["category"],
+                     "family": m.get("family"), "object_id": m["object_id"], "licence": m.get("licence"),
+                     "attribution": m.get("attribution"), "num_frames": m["num_frames"]})  # fmt: skip
+    licences = sorted({(r["object_id"], r["licence"], r["attribution"]) for r in rows})
+    index = {"dataset": "ProciGen-Video (intertrack)", "format": "intertrack-seq/1", "sequences": rows,
+             "object_licences": [{"object_id": i, "licence": lic, "attribution": a} for i, lic, a in licences],
+             "notes": "CC-BY-3.0 objects must be credited with their attribution when the data is used."}  # fmt: skip
+    write_json_atomic(out / "index.json", index)
+    return out / "index.json"
+
+
+def generate_dataset(cfg: SynthConfig, *, workers: int = 1, progress: bool = True) -> Path:
+    """Generate ``cfg.sequences`` sequences (resumable) with ``workers`` processes; returns the index."""
+    from tqdm import tqdm
+
+    for c in cfg.categories:
+        if c not in CATEGORIES and c != cfg.object_category:
+            raise ValueError(f"unknown category {c!r}; choose from {', '.join(CATEGORIES)}")
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    jobs = [(i, cfg) for i in range(cfg.sequences)]
+    bar = tqdm(total=len(jobs), desc="synth", unit="seq", disable=not progress)
+    if workers <= 1:
+        _init_worker(cfg)
+        for j in jobs:
+            _run(j)
+            bar.update()
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+            for _ in pool.imap_unordered(_run, jobs):
+                bar.update()
+    bar.close()
+    return write_index(cfg.out)
