@@ -19,7 +19,10 @@ def behave_like_camera(width: int = 320, height: int = 240) -> Camera:
     return Camera(K, width, height)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
+WORLD_UP = np.array([0.0, 1.0, 0.0])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = WORLD_UP) -> np.ndarray:
     """``R_cam_from_world`` (OpenCV: x right, y down, z forward) of a camera at ``eye`` looking at ``target``."""
     z = target - eye
     z = z / np.linalg.norm(z)
