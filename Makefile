@@ -19,6 +19,7 @@ lint:
 
 bench: setup
 	$(VENV)/bin/python benchmarks/bench_ops.py
+	$(VENV)/bin/python benchmarks/bench_synth.py
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

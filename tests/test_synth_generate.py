@@ -10,7 +10,7 @@ from scipy import ndimage
 from intertrack.data import read_sequence
 from intertrack.synth.generate import SynthConfig, generate_dataset
 
-CFG = dict(sequences=2, frames=32, categories=("box", "chair"), width=160, height=120, optimisation_steps=80,
+CFG = dict(sequences=2, frames=32, categories=("box", "chair"), width=160, height=120, optimisation_steps=150,
            seed=3, procedural_per_category=4)  # fmt: skip
 
 

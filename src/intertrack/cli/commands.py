@@ -285,6 +285,25 @@ def synth_preview(sequence: tyro.conf.Positional[Path], out: Path | None = None,
     print(f"wrote {png} and {gif}")
 
 
+def synth_summary(dataset: tyro.conf.Positional[Path]) -> None:
+    """Summarise a generated dataset: sequences and distinct instances per category, mean object
+    visibility, share of frames with contact, and GT checks (max penetration depth, max hand-object
+    gap in contact frames). Writes <dataset>/summary.json.
+
+    Args:
+        dataset: the folder given to `intertrack synth --out`.
+    """
+    from intertrack.synth.summary import summarize_dataset
+
+    s = summarize_dataset(dataset)
+    print("| category | sequences | instances | visibility | contact frames | max penetration (cm) | frames pen > 1 cm | max hand gap (cm) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for cat, c in s["categories"].items():
+        gap = f"{c['max_hand_gap_cm']:.1f}" if c["max_hand_gap_cm"] is not None else "-"
+        print(f"| {cat} | {c['sequences']} | {c['instances']} | {c['mean_visibility']:.2f} | {c['contact_frame_share']:.2f} | "
+              f"{c['max_penetration_cm']:.1f} | {c['frames_penetration_over_1cm_share']:.2f} | {gap} |")
+
+
 COMMANDS = {
     "demo": demo,
     "info": info,
@@ -295,4 +314,5 @@ COMMANDS = {
     "eval": evaluate,
     "synth": synth,
     "synth-preview": synth_preview,
+    "synth-summary": synth_summary,
 }

@@ -1,5 +1,5 @@
-"""(Work in progress, see issue 3: contacts converge to under 1 cm; interpenetration of the full
-mesh is still up to 2-3 cm, where the issue asks for under 1 cm.) From an interaction script to a physically plausible motion: the paper's interaction
+"""(Work in progress, see issue 3: contacts converge to under 2 cm; interpenetration of the full
+mesh is still up to ~1-2.5 cm, where the issue asks for under 1 cm.) From an interaction script to a physically plausible motion: the paper's interaction
 optimisation over body pose, body shape and per-frame object translation, with contact (400),
 normal (6.25), interpenetration (9), initialisation (100) and acceleration (10) terms, plus a
 ground term that keeps the feet on the floor.
@@ -96,6 +96,10 @@ def signed_distance(
 FAR = 1.0  # distance reported for points not searched
 
 
+def v_count(model: BodyModel) -> int:
+    return model.num_vertices
+
+
 def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
     """(T, N) mask of points within ``radius`` of the object centre ``t`` (T, 3)."""
     return (points.detach() - t.detach()[:, None]).norm(dim=-1) < radius
@@ -113,6 +117,7 @@ def _stage(
     lr: float,
     penetration_ramp: bool,
     grasp_weight: float,
+    skin_margin: float = 0.0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, float]]:
     T = script.num_frames
     dt = model.dtype
@@ -137,6 +142,12 @@ def _stage(
     anchors = {c.part: (torch.tensor(c.anchor, dtype=dt), torch.tensor(c.normal, dtype=dt))
                for c in script.contacts if c.anchor is not None}  # fmt: skip
     hand_joint = {p: model.joint_names.index(p) for p in ("left_hand", "right_hand")}
+    contact_offset = 0.0  # how far off the surface touching parts rest (0.4 * skin_margin was tried: gaps > 2 cm)
+    touching = {}
+    for part in contact_masks:
+        m = torch.zeros(v_count(model), dtype=torch.bool)
+        m[parts[part]] = True
+        touching[part] = m
     losses: dict[str, float] = {}
     for it in range(iters):
         opt.zero_grad()
@@ -156,7 +167,7 @@ def _stage(
             d, _, n_c = signed_distance(v[mask][:, ids], R_obj[mask], t_obj[mask], sdf)
             k = min(12, len(ids))
             dk, order = d.topk(k, dim=-1, largest=False)
-            c_loss = c_loss + dk.mean()
+            c_loss = c_loss + (dk - contact_offset).abs().mean()
             dots = (vn[mask][:, ids] * n_c).sum(-1)
             n_loss = n_loss + (1 + torch.gather(dots, 1, order)).mean()
             if part in anchors:  # the grasp: the hand joint 2 cm off the anchor, along its normal
@@ -165,7 +176,13 @@ def _stage(
                 c_loss = c_loss + grasp_weight * (out.joints[mask][:, hand_joint[part]] - target).norm(dim=-1).mean()
         terms["contact"] = w.contact * c_loss
         terms["normal"] = w.normal * n_loss
-        pen = torch.relu(-sd_all - 0.002) * (d_all < 0.15)  # 2 mm of tolerance for skin on a surface
+        # the optimised mesh is coarser than the rendered one (Anny's tracking mesh lies up to ~2 cm
+        # inside the full one), so non-contact vertices keep ``skin_margin`` away; touching parts
+        # get 2 mm of tolerance
+        margin = torch.full_like(sd_all, -skin_margin)
+        for part, mask in contact_masks.items():
+            margin[mask[:, None] & touching[part][None]] = 0.002 - contact_offset
+        pen = torch.relu(-sd_all - margin) * (d_all < 0.15)
         # penetration ramps in (x0.1 -> x1 over the first half): the limbs must first move past the
         # object to their contacts. (A final x5 phase was tried: it breaks contacts.)
         ramp = min(1.0, 0.1 + 2.0 * it / iters) if penetration_ramp else 1.0
@@ -200,6 +217,7 @@ def solve_interaction(
     iters: int = 150,
     refine_iters: int = 0,
     lr: float = 0.02,
+    skin_margin: float = 0.008,
     seed: int = 0,
 ) -> SolvedMotion:
     """Optimise the body (and the held object's translation) so that the script's contacts hold,
@@ -225,7 +243,7 @@ def solve_interaction(
     ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
     shape0 = shape.to(dt).reshape(1, -1)
     state = (ref_pose, transl0, shape0, torch.zeros(T, 3, dtype=dt))
-    *state, losses = _stage(model, script, shape0, state, sdf, radius, w, iters, lr, True, 1.0)
+    *state, losses = _stage(model, script, shape0, state, sdf, radius, w, iters, lr, True, 1.0, skin_margin)
     final = model
     if refine_model is not None and refine_iters > 0:
         *state, losses = _stage(refine_model, script, shape0, tuple(state), sdf, radius, w, refine_iters,

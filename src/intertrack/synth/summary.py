@@ -1,0 +1,73 @@
+"""Statistics of a generated dataset, including the physical checks of its ground truth."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from intertrack.data.sequence import read_sequence
+
+__all__ = ["summarize_dataset"]
+
+
+def _sequence_stats(path: Path) -> dict:
+    from intertrack.synth.motion.sdf import ObjectSDF
+    from intertrack.synth.motion.solve import signed_distance
+
+    s = read_sequence(path, validate=False)
+    vis, contact_frames = [], 0
+    c = s.gt_contacts() or {}
+    for t in range(len(s)):
+        f = s.frame(t)
+        full = f.object_full_mask.sum()
+        if full > 0:
+            vis.append(f.object_mask.sum() / full)
+    if "human" in c:
+        contact = np.unpackbits(c["human"], axis=1)[:, : int(c["num_vertices"])].astype(bool)
+        contact_frames = int(contact.any(1).sum())
+    h, o = s.gt_human(), s.gt_object()
+    sdf = ObjectSDF(trimesh.Trimesh(o.canonical_vertices, o.faces, process=False), num_samples=100_000, seed=1)
+    v = torch.tensor(h.vertices)
+    d, sd, _ = signed_distance(v, torch.tensor(o.R), torch.tensor(o.t), sdf, radius=float(np.linalg.norm(np.ptp(o.canonical_vertices, 0))))
+    pen = (-sd).clamp_min(0).amax(-1).numpy()
+    gaps = []
+    for side in ("left", "right"):
+        fr = c.get(f"{side}_hand_frames")
+        if fr is not None and len(fr):
+            gaps.append(d[fr][:, c[f"hand_vertices_{side}"]].min(-1).values.numpy())
+    gap = np.concatenate(gaps) if gaps else np.zeros(0)
+    return {"category": s.meta.category, "family": s.meta.extra.get("family"), "object_id": s.meta.object_id,
+            "frames": len(s), "visibility": float(np.mean(vis)) if vis else 0.0, "contact_frames": contact_frames,
+            "max_penetration_m": float(pen.max()), "frames_penetration_over_1cm": int((pen > 0.01).sum()),
+            "max_hand_gap_m": float(gap.max()) if len(gap) else None}  # fmt: skip
+
+
+def summarize_dataset(root: str | Path) -> dict:
+    """Per-category counts, distinct instances, mean object visibility (visible / full mask),
+    share of frames with contact, and GT checks (penetration depth, hand-object gap)."""
+    root = Path(root)
+    rows = [_sequence_stats(p.parent) for p in sorted(root.glob("*/*/sequence.json"))]
+    if not rows:
+        raise FileNotFoundError(f"{root}: no finished sequences (*/*/sequence.json)")
+    by_cat = defaultdict(list)
+    for r in rows:
+        by_cat[r["category"]].append(r)
+    cats = {}
+    for cat, rs in sorted(by_cat.items()):
+        frames = sum(r["frames"] for r in rs)
+        gaps = [r["max_hand_gap_m"] for r in rs if r["max_hand_gap_m"] is not None]
+        cats[cat] = {"sequences": len(rs), "instances": len({r["object_id"] for r in rs}),
+                     "families": dict(Counter(r["family"] for r in rs)),
+                     "mean_visibility": float(np.mean([r["visibility"] for r in rs])),
+                     "contact_frame_share": sum(r["contact_frames"] for r in rs) / frames,
+                     "max_penetration_cm": 100 * max(r["max_penetration_m"] for r in rs),
+                     "frames_penetration_over_1cm_share": sum(r["frames_penetration_over_1cm"] for r in rs) / frames,
+                     "max_hand_gap_cm": 100 * max(gaps) if gaps else None}  # fmt: skip
+    summary = {"sequences": len(rows), "categories": cats, "per_sequence": rows}
+    (root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
