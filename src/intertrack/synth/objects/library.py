@@ -11,7 +11,13 @@ import trimesh
 
 from intertrack.synth.objects.canonical import CATEGORIES, ObjectInstance, canonicalize
 from intertrack.synth.objects.procedural import procedural_instance
-from intertrack.synth.objects.sweethome3d import SH3D_DIR, CatalogEntry, load_entry, read_catalogs
+from intertrack.synth.objects.sweethome3d import (
+    SH3D_DIR,
+    CatalogEntry,
+    load_entry,
+    read_catalogs,
+    to_single_mesh,
+)
 
 __all__ = ["ObjectLibrary", "assign_splits", "axis_frame", "load_user_mesh"]
 
@@ -60,9 +66,7 @@ def load_user_mesh(path: str | Path, category: str, *, up: str = "+y", front: st
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such mesh file")
-    from intertrack.synth.objects.sweethome3d import _to_single_mesh
-
-    mesh = _to_single_mesh(trimesh.load(path, process=False))
+    mesh = to_single_mesh(trimesh.load(path, process=False))
     mesh = canonicalize(mesh, rotation=axis_frame(up, front))
     if size_m is not None:
         mesh.apply_scale(size_m / float(mesh.bounding_box.extents.max()))

@@ -24,7 +24,7 @@ import trimesh
 from intertrack.body.cache import user_cache_dir
 from intertrack.synth.objects.canonical import ObjectInstance, canonicalize
 
-__all__ = ["CATEGORY_RULES", "SH3D_DIR", "CatalogEntry", "load_entry", "read_catalogs"]
+__all__ = ["CATEGORY_RULES", "SH3D_DIR", "CatalogEntry", "load_entry", "read_catalogs", "to_single_mesh"]
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ def _extract(entry: CatalogEntry, folder: Path) -> Path:
     return model
 
 
-def _to_single_mesh(loaded) -> trimesh.Trimesh:
+def to_single_mesh(loaded) -> trimesh.Trimesh:
     if isinstance(loaded, trimesh.Scene):
         parts = []
         for geom in loaded.dump():
@@ -167,7 +167,7 @@ def _colored(m: trimesh.Trimesh) -> trimesh.Trimesh:
 def load_entry(entry: CatalogEntry, folder: Path = SH3D_DIR) -> ObjectInstance:
     """Extract, load, rotate, scale to real size and centre one catalog model."""
     path = _extract(entry, folder)
-    mesh = _to_single_mesh(trimesh.load(path, process=False))
+    mesh = to_single_mesh(trimesh.load(path, process=False))
     rot = np.asarray(entry.rotation, dtype=float).reshape(3, 3) if entry.rotation else None
     mesh = canonicalize(mesh, size_m=entry.size_m, rotation=rot)
     attribution = f'"{entry.name}" by {entry.creator} (SweetHome3D catalog {entry.catalog}), {entry.licence}'
