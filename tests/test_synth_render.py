@@ -30,7 +30,7 @@ def test_masks_and_depth_agree_with_geometry(renderer):
     uv = cam.project(torch.tensor(obj[0])).numpy()
     c = uv.mean(0)
     shrunk = c + 0.95 * (uv - c)  # a hair inside the silhouette's corners
-    inside = [f.object_full_mask[int(v), int(u)] for u, v in shrunk]
+    inside = [f.object_full_mask[round(v), round(u)] for u, v in shrunk]  # pixel i is centred at i
     assert all(inside)
     assert not (f.object_mask & ~f.object_full_mask).any()  # visible part inside the full one
     assert not (f.human_mask & f.object_mask).any()
