@@ -9,7 +9,10 @@ setup:
 	bash scripts/setup.sh
 
 demo: setup
-	$(VENV)/bin/intertrack demo --out runs/demo
+	$(VENV)/bin/intertrack synth --out runs/demo/procigen --sequences 2 --categories box,chair
+	for s in runs/demo/procigen/train/*/; do $(VENV)/bin/intertrack synth preview $$s; done
+	$(VENV)/bin/intertrack synth-summary runs/demo/procigen
+	$(VENV)/bin/intertrack demo --out runs/demo/metrics
 
 test: setup lint
 	$(VENV)/bin/python -m pytest -q
