@@ -96,10 +96,6 @@ def signed_distance(
 FAR = 1.0  # distance reported for points not searched
 
 
-def v_count(model: BodyModel) -> int:
-    return model.num_vertices
-
-
 def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
     """(T, N) mask of points within ``radius`` of the object centre ``t`` (T, 3)."""
     return (points.detach() - t.detach()[:, None]).norm(dim=-1) < radius
@@ -142,10 +138,9 @@ def _stage(
     anchors = {c.part: (torch.tensor(c.anchor, dtype=dt), torch.tensor(c.normal, dtype=dt))
                for c in script.contacts if c.anchor is not None}  # fmt: skip
     hand_joint = {p: model.joint_names.index(p) for p in ("left_hand", "right_hand")}
-    contact_offset = 0.0  # how far off the surface touching parts rest (0.4 * skin_margin was tried: gaps > 2 cm)
     touching = {}
     for part in contact_masks:
-        m = torch.zeros(v_count(model), dtype=torch.bool)
+        m = torch.zeros(model.num_vertices, dtype=torch.bool)
         m[parts[part]] = True
         touching[part] = m
     losses: dict[str, float] = {}
@@ -167,7 +162,7 @@ def _stage(
             d, _, n_c = signed_distance(v[mask][:, ids], R_obj[mask], t_obj[mask], sdf)
             k = min(12, len(ids))
             dk, order = d.topk(k, dim=-1, largest=False)
-            c_loss = c_loss + (dk - contact_offset).abs().mean()
+            c_loss = c_loss + dk.mean()
             dots = (vn[mask][:, ids] * n_c).sum(-1)
             n_loss = n_loss + (1 + torch.gather(dots, 1, order)).mean()
             if part in anchors:  # the grasp: the hand joint 2 cm off the anchor, along its normal
@@ -181,7 +176,7 @@ def _stage(
         # get 2 mm of tolerance
         margin = torch.full_like(sd_all, -skin_margin)
         for part, mask in contact_masks.items():
-            margin[mask[:, None] & touching[part][None]] = 0.002 - contact_offset
+            margin[mask[:, None] & touching[part][None]] = 0.002
         pen = torch.relu(-sd_all - margin) * (d_all < 0.15)
         # penetration ramps in (x0.1 -> x1 over the first half): the limbs must first move past the
         # object to their contacts. (A final x5 phase was tried: it breaks contacts.)
@@ -212,18 +207,17 @@ def solve_interaction(
     obj: ObjectInstance,
     shape: Tensor,
     *,
-    refine_model: BodyModel | None = None,
     weights: InteractionWeights | None = None,
     iters: int = 150,
-    refine_iters: int = 0,
     lr: float = 0.02,
     skin_margin: float = 0.008,
     seed: int = 0,
 ) -> SolvedMotion:
     """Optimise the body (and the held object's translation) so that the script's contacts hold,
-    nothing interpenetrates, the feet stay on the ground and the motion is smooth: ``iters`` steps
-    on ``model`` (e.g. Anny's tracking mesh, fast), then ``refine_iters`` on ``refine_model``
-    (e.g. the full mesh that is rendered), with the penetration term at full weight."""
+    nothing interpenetrates, the feet stay on the ground and the motion is smooth: ``iters`` Adam
+    steps on ``model`` (Anny's tracking mesh: fast; its vertices keep ``skin_margin`` off the
+    object because the rendered full mesh lies outside it). A second stage on the full mesh was
+    tried and dropped: its penetration gradients pushed the hands 10-30 cm off their contacts."""
     w = weights or InteractionWeights()
     T = script.num_frames
     dt = model.dtype
@@ -244,20 +238,14 @@ def solve_interaction(
     shape0 = shape.to(dt).reshape(1, -1)
     state = (ref_pose, transl0, shape0, torch.zeros(T, 3, dtype=dt))
     *state, losses = _stage(model, script, shape0, state, sdf, radius, w, iters, lr, True, 1.0, skin_margin)
-    final = model
-    if refine_model is not None and refine_iters > 0:
-        *state, losses = _stage(refine_model, script, shape0, tuple(state), sdf, radius, w, refine_iters,
-                                lr * 0.25, True, 1.0)  # fmt: skip
-        final = refine_model
     pose, transl, shp, dto = state
     yaw = torch.tensor(script.yaw, dtype=dt)
     go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
     moving = torch.tensor(script.moving, dtype=torch.bool)
     t_obj = torch.tensor(script.t_obj, dtype=dt) + dto * moving[:, None]
     with torch.no_grad():
-        fparts = body_part_vertices(final)
         p = BodyParams(go, pose, shp.expand(T, -1), transl, torch.ones(T, dtype=dt))
-        low = final(p).vertices[:, fparts["soles"], 1].min(dim=-1).values
+        low = model(p).vertices[:, parts["soles"], 1].min(dim=-1).values
         # the floor: shift each frame so that the lowest sole vertex touches y = 0
         p.transl = p.transl - torch.stack([torch.zeros_like(low), low, torch.zeros_like(low)], -1)
     return SolvedMotion(p, np.asarray(script.R_obj, dtype=np.float64), t_obj.numpy().astype(np.float64), losses)
