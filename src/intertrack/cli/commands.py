@@ -264,7 +264,7 @@ def synth(
     cfg = SynthConfig(out=out, sequences=sequences, frames=frames, categories=cats, split=split, width=width,
                       height=height, fps=fps, seed=seed, plain_background=plain_background,
                       optimisation_steps=optimisation_steps, object_mesh=object_mesh, object_category=object_category)  # fmt: skip
-    save_config(out, "synth", **{k: v for k, v in dataclasses.asdict(cfg).items()}, workers=workers)
+    save_config(out, "synth", **dataclasses.asdict(cfg), workers=workers)
     index = generate_dataset(cfg, workers=workers)
     n = len(json.loads(index.read_text())["sequences"])
     print(f"{n} sequences in {out}; index {index}")

@@ -131,10 +131,11 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
     R_obj = np.einsum("ij,tjk->tik", R_cw, sol.R_obj)
     t_obj = _to_camera(R_cw, eye, sol.t_obj)
     canon = np.asarray(obj.mesh.vertices, dtype=np.float64)
-    o_cam = np.einsum("tij,vj->tvi", R_obj, canon) + t_obj[:, None]
+    obj_gt = ObjectGT(canon.astype(np.float32), np.asarray(obj.mesh.faces), R_obj, t_obj, np.ones(T))
+    o_cam = obj_gt.vertices_cam()
     colors_h = body_colors(ctx.full, rng)
     colors_o = np.asarray(obj.mesh.visual.vertex_colors, dtype=np.uint8)
-    faces_h, faces_o = ctx.full.faces.numpy(), np.asarray(obj.mesh.faces)
+    faces_h, faces_o = ctx.full.faces.numpy(), obj_gt.faces
     light = Lighting.random(rng)
     background = random_background(rng, cfg.height, cfg.width, plain=cfg.plain_background)
     # body params in the camera frame (Anny's root is its model origin, so the rotation composes)
@@ -153,7 +154,7 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
         f = ctx.renderer.render((v_cam[t], faces_h, colors_h), (o_cam[t], faces_o, colors_o), lighting=light, background=background)
         writer.write_frame(t, f.rgb, f.human_mask, f.object_mask, object_full_mask=f.object_full_mask, depth=f.depth)
     writer.write_gt_human(v_cam, faces_h, j_cam, params.to_numpy())
-    writer.write_gt_object(ObjectGT(canon.astype(np.float32), faces_o, R_obj, t_obj, np.ones(T)))
+    writer.write_gt_object(obj_gt)
     # contacts: body vertices within 2 cm of the object surface, and the object vertices near them
     sdf = ObjectSDF(obj.mesh, seed=index)
     d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),

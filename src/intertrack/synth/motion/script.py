@@ -9,7 +9,7 @@ only while held or pushed; otherwise they rest on the ground.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -90,11 +90,11 @@ class InteractionScript:
     angles: list[dict]  # per frame: anatomical angles of the reference pose
     root_xz: np.ndarray  # (T, 2) pelvis position on the ground plane
     yaw: np.ndarray  # (T,) heading of the body about +Y
-    pelvis_height: np.ndarray | None  # (T,) target pelvis height where scripted (sitting), else NaN
+    pelvis_height: np.ndarray  # (T,) target pelvis height where scripted (sitting), else NaN
     R_obj: np.ndarray  # (T, 3, 3) object rotation, canonical -> world
     t_obj: np.ndarray  # (T, 3) object centre in the world
-    contacts: list[Contact] = field(default_factory=list)
-    moving: np.ndarray | None = None  # (T,) bool: the object moves at this frame (must be held/pushed)
+    contacts: list[Contact]
+    moving: np.ndarray  # (T,) bool: the object moves at this frame (must be held/pushed)
 
     @property
     def num_frames(self) -> int:

@@ -1,5 +1,7 @@
 """(Work in progress, see issue 3: contacts converge to under 2 cm; interpenetration of the full
-mesh is still up to ~1-2.5 cm, where the issue asks for under 1 cm.) From an interaction script to a physically plausible motion: the paper's interaction
+mesh is still up to ~1-2.5 cm, where the issue asks for under 1 cm.)
+
+From an interaction script to a physically plausible motion: the paper's interaction
 optimisation over body pose, body shape and per-frame object translation, with contact (400),
 normal (6.25), interpenetration (9), initialisation (100) and acceleration (10) terms, plus a
 ground term that keeps the feet on the floor.
@@ -101,34 +103,50 @@ def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
     return (points.detach() - t.detach()[:, None]).norm(dim=-1) < radius
 
 
-def _stage(
+def solve_interaction(
     model: BodyModel,
     script: InteractionScript,
-    shape0: Tensor,
-    init: tuple[Tensor, Tensor, Tensor, Tensor],
-    sdf: ObjectSDF,
-    radius: float,
-    w: InteractionWeights,
-    iters: int,
-    lr: float,
-    penetration_ramp: bool,
-    grasp_weight: float,
-    skin_margin: float = 0.0,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, float]]:
+    obj: ObjectInstance,
+    shape: Tensor,
+    *,
+    weights: InteractionWeights | None = None,
+    iters: int = 150,
+    lr: float = 0.02,
+    skin_margin: float = 0.008,
+    seed: int = 0,
+) -> SolvedMotion:
+    """Optimise the body (and the held object's translation) so that the script's contacts hold,
+    nothing interpenetrates, the feet stay on the ground and the motion is smooth: ``iters`` Adam
+    steps on ``model`` (Anny's tracking mesh: fast; its vertices keep ``skin_margin`` off the
+    object because the rendered full mesh lies outside it). A second stage on the full mesh was
+    tried and dropped: its penetration gradients pushed the hands 10-30 cm off their contacts."""
+    w = weights or InteractionWeights()
     T = script.num_frames
     dt = model.dtype
     parts = body_part_vertices(model)
+    with torch.no_grad():
+        sole_y = model(model.rest_params(1)).vertices[0, parts["soles"], 1].min()
+    transl0 = torch.zeros(T, 3, dtype=dt)
+    transl0[:, 0] = torch.tensor(script.root_xz[:, 0], dtype=dt)
+    transl0[:, 2] = torch.tensor(script.root_xz[:, 1], dtype=dt)
+    transl0[:, 1] = -sole_y
+    pelvis_h = torch.tensor(script.pelvis_height, dtype=dt)
+    has_h = ~torch.isnan(pelvis_h)
+    if has_h.any():
+        transl0[has_h, 1] = pelvis_h[has_h]
+    sdf = ObjectSDF(obj.mesh, num_samples=20_000, seed=seed)
+    radius = float(np.linalg.norm(obj.extents) / 2 + 0.15)
     ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
+    shape0 = shape.to(dt).reshape(1, -1)
     yaw = torch.tensor(script.yaw, dtype=dt)
     go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
     R_obj = torch.tensor(script.R_obj, dtype=dt)
     t_script = torch.tensor(script.t_obj, dtype=dt)
     moving = torch.tensor(script.moving, dtype=torch.bool)
-    pose0, transl0, shp0, dto0 = init
-    pose = pose0.clone().requires_grad_(True)
+    pose = ref_pose.clone().requires_grad_(True)
     transl = transl0.clone().requires_grad_(True)
-    shape_v = shp0.clone().requires_grad_(True)
-    dt_obj = dto0.clone().requires_grad_(True)
+    shape_v = shape0.clone().requires_grad_(True)
+    dt_obj = torch.zeros(T, 3, dtype=dt, requires_grad=True)
     opt = torch.optim.Adam([{"params": [pose, transl, dt_obj], "lr": lr}, {"params": [shape_v], "lr": lr * 0.1}])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - 0.9 * i / max(iters, 1))  # decay to 10%
     contact_masks = {c.part: torch.zeros(T, dtype=torch.bool) for c in script.contacts}
@@ -168,7 +186,7 @@ def _stage(
             if part in anchors:  # the grasp: the hand joint 2 cm off the anchor, along its normal
                 a, n = anchors[part]
                 target = (a + 0.02 * n) @ R_obj[mask].transpose(-1, -2) + t_obj[mask]
-                c_loss = c_loss + grasp_weight * (out.joints[mask][:, hand_joint[part]] - target).norm(dim=-1).mean()
+                c_loss = c_loss + (out.joints[mask][:, hand_joint[part]] - target).norm(dim=-1).mean()
         terms["contact"] = w.contact * c_loss
         terms["normal"] = w.normal * n_loss
         # the optimised mesh is coarser than the rendered one (Anny's tracking mesh lies up to ~2 cm
@@ -180,7 +198,7 @@ def _stage(
         pen = torch.relu(-sd_all - margin) * (d_all < 0.15)
         # penetration ramps in (x0.1 -> x1 over the first half): the limbs must first move past the
         # object to their contacts. (A final x5 phase was tried: it breaks contacts.)
-        ramp = min(1.0, 0.1 + 2.0 * it / iters) if penetration_ramp else 1.0
+        ramp = min(1.0, 0.1 + 2.0 * it / iters)
         terms["penetration"] = ramp * w.penetration * 1e3 * (pen.square().sum(-1).mean() + pen.amax(-1).square().mean())
         terms["init"] = w.init * ((pose - ref_pose).square().mean() + (transl[:, [0, 2]] - xz_ref).square().mean()
                                   + 0.1 * (shape_v - shape0).square().mean())  # fmt: skip
@@ -198,53 +216,9 @@ def _stage(
         if it == iters - 1 or it % 50 == 0:
             losses = {k: float(x.detach()) for k, x in terms.items()}
             log.debug("interaction %s it %d: %s", model.topology, it, {k: round(x, 5) for k, x in losses.items()})
-    return pose.detach(), transl.detach(), shape_v.detach(), dt_obj.detach(), losses
-
-
-def solve_interaction(
-    model: BodyModel,
-    script: InteractionScript,
-    obj: ObjectInstance,
-    shape: Tensor,
-    *,
-    weights: InteractionWeights | None = None,
-    iters: int = 150,
-    lr: float = 0.02,
-    skin_margin: float = 0.008,
-    seed: int = 0,
-) -> SolvedMotion:
-    """Optimise the body (and the held object's translation) so that the script's contacts hold,
-    nothing interpenetrates, the feet stay on the ground and the motion is smooth: ``iters`` Adam
-    steps on ``model`` (Anny's tracking mesh: fast; its vertices keep ``skin_margin`` off the
-    object because the rendered full mesh lies outside it). A second stage on the full mesh was
-    tried and dropped: its penetration gradients pushed the hands 10-30 cm off their contacts."""
-    w = weights or InteractionWeights()
-    T = script.num_frames
-    dt = model.dtype
-    parts = body_part_vertices(model)
     with torch.no_grad():
-        sole_y = model(model.rest_params(1)).vertices[0, parts["soles"], 1].min()
-    transl0 = torch.zeros(T, 3, dtype=dt)
-    transl0[:, 0] = torch.tensor(script.root_xz[:, 0], dtype=dt)
-    transl0[:, 2] = torch.tensor(script.root_xz[:, 1], dtype=dt)
-    transl0[:, 1] = -sole_y
-    pelvis_h = torch.tensor(script.pelvis_height, dtype=dt)
-    has_h = ~torch.isnan(pelvis_h)
-    if has_h.any():
-        transl0[has_h, 1] = pelvis_h[has_h]
-    sdf = ObjectSDF(obj.mesh, num_samples=20_000, seed=seed)
-    radius = float(np.linalg.norm(obj.extents) / 2 + 0.15)
-    ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
-    shape0 = shape.to(dt).reshape(1, -1)
-    state = (ref_pose, transl0, shape0, torch.zeros(T, 3, dtype=dt))
-    *state, losses = _stage(model, script, shape0, state, sdf, radius, w, iters, lr, True, 1.0, skin_margin)
-    pose, transl, shp, dto = state
-    yaw = torch.tensor(script.yaw, dtype=dt)
-    go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
-    moving = torch.tensor(script.moving, dtype=torch.bool)
-    t_obj = torch.tensor(script.t_obj, dtype=dt) + dto * moving[:, None]
-    with torch.no_grad():
-        p = BodyParams(go, pose, shp.expand(T, -1), transl, torch.ones(T, dtype=dt))
+        t_obj = t_script + dt_obj.detach() * moving[:, None]
+        p = BodyParams(go, pose.detach(), shape_v.detach().expand(T, -1), transl.detach(), torch.ones(T, dtype=dt))
         low = model(p).vertices[:, parts["soles"], 1].min(dim=-1).values
         # the floor: shift each frame so that the lowest sole vertex touches y = 0
         p.transl = p.transl - torch.stack([torch.zeros_like(low), low, torch.zeros_like(low)], -1)
