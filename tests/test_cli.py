@@ -93,3 +93,17 @@ def test_demo_small(tmp_path, capsys):
     assert rows[("metric", True)]["combined_fscore@0.01"] < rows[("metric", False)]["combined_fscore@0.01"] - 0.05
     assert (out / "metrics.md").read_text().startswith("| noise")
     assert (out / "config.yaml").is_file()
+
+
+def test_track_and_train_commands(tmp_path, capsys):
+    # `intertrack train corrae` and `intertrack track` are wired, and a bad sequence is one line
+    with pytest.raises(SystemExit) as e:
+        main(["train", "corrae", "--help"])
+    assert e.value.code == 0
+    assert "--v2v-weight" in capsys.readouterr().out
+    assert main(["track", str(tmp_path / "missing"), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a folder" in err[0]
+    seq = write_seq(tmp_path / "s")
+    assert main(["track", str(seq), "--out", str(tmp_path / "run"), "--stages", "recon,objekt"]) == 2
+    assert "unknown stage" in capsys.readouterr().err

@@ -70,3 +70,21 @@ def test_knn_errors():
         knn(torch.zeros(2, 5, 3), torch.zeros(3, 4, 3))
     with pytest.raises(ValueError, match="k must be"):
         knn(torch.zeros(2, 3), torch.zeros(4, 3), k=5)
+
+
+def test_cached_chamfer_matches_and_reuses_indices():
+    from intertrack.ops.knn import CachedChamfer, chamfer_distance
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 40, 3, generator=g, dtype=torch.float64)
+    y = torch.rand(2, 60, 3, generator=g, dtype=torch.float64)
+    cc = CachedChamfer(y, every=3)
+    torch.testing.assert_close(cc(x, 0), chamfer_distance(x, y))
+    moved = x + 0.3
+    # step 1: stale neighbours (from x), so not the true Chamfer of the moved points
+    stale = cc(moved, 1)
+    assert (stale >= chamfer_distance(moved, y) - 1e-12).all()
+    torch.testing.assert_close(cc(moved, 3), chamfer_distance(moved, y))  # re-searched
+    xg = x.clone().requires_grad_(True)
+    CachedChamfer(y)(xg).sum().backward()
+    assert torch.isfinite(xg.grad).all() and xg.grad.abs().sum() > 0

@@ -87,6 +87,23 @@ def test_hands_touch_the_object_in_contact_frames(dataset):
             assert d.min(-1).values.max() < 0.02  # metres
 
 
+def test_object_contact_vertices_are_near_the_body(dataset):
+    from scipy.spatial import cKDTree
+
+    for s in _seqs(dataset):
+        c, h, o = s.gt_contacts(), s.gt_human(), s.gt_object()
+        human = np.unpackbits(c["human"], axis=1)[:, : int(c["num_vertices"])].astype(bool)
+        obj = np.unpackbits(c["object"], axis=1)[:, : int(c["num_object_vertices"])].astype(bool)
+        assert obj.shape == (len(s), len(o.canonical_vertices))
+        frames = np.flatnonzero(obj.any(1))
+        assert len(frames) > 0
+        for t in frames[:: max(1, len(frames) // 4)]:
+            d, _ = cKDTree(h.vertices[t][human[t]]).query(o.vertices_cam(t)[obj[t]])
+            assert d.max() <= 0.02 + 1e-6
+        # object contacts only in frames where the body has contacts
+        np.testing.assert_array_equal(obj.any(1), human.any(1) & obj.any(1))
+
+
 def test_objects_do_not_teleport(dataset):
     for s in _seqs(dataset):
         t, fps = s.gt_object().t.astype(np.float64), s.meta.fps

@@ -82,6 +82,7 @@ class AnnyBody(BodyModel):
     """Anny in the shared ``BodyModel`` interface. ``shape``: Anny's phenotypes in [0, 1]."""
 
     name = "anny"
+    shape_bounds = (0.0, 1.0)
 
     def __init__(self, topology: str = "full", *, dtype: torch.dtype = torch.float32):
         super().__init__()
@@ -151,6 +152,30 @@ class AnnyBody(BodyModel):
 
     def _pose_targets(self) -> dict[str, list[int]]:
         return self._targets
+
+    def skinning_groups(self) -> tuple[Tensor, list[int]]:
+        """Bones that ``body_pose`` does not drive (toes, fingers) move with their nearest posed
+        ancestor; the root, which skins no vertex, takes its direct children's vertices."""
+        a = self.anny
+        labels = list(a.bone_labels)
+        parents = list(a.bone_parents)
+        col = {labels.index(b): i + 1 for i, b in enumerate(POSE_BONES)}
+        col[0] = 0
+
+        def group(bone: int) -> int:
+            while bone not in col:
+                bone = parents[bone]
+            return col[bone]
+
+        per_bone = torch.zeros(self.num_vertices, len(labels), dtype=torch.float64)
+        per_bone.scatter_add_(1, a.vertex_bone_indices.cpu(), a.vertex_bone_weights.cpu().double())
+        w = torch.zeros(self.num_vertices, 1 + len(POSE_BONES), dtype=torch.float64)
+        for bone in range(len(labels)):
+            w[:, group(bone)] += per_bone[:, bone]
+        root_children = [col[b] for b, p in enumerate(parents) if p == 0]
+        w[:, 0] = w[:, root_children].sum(-1)
+        parent_cols = [group(parents[labels.index(b)]) for b in POSE_BONES]
+        return w.to(self.dtype), parent_cols
 
     def topology_map(self, to: str) -> TopologyMap:
         """Barycentric map from this topology's vertices to topology ``to``'s (cached on disk)."""

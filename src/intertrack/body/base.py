@@ -28,6 +28,7 @@ class BodyModel(nn.Module, abc.ABC):
     joint_names: tuple[str, ...] = JOINT_NAMES
     pose_joint_names: tuple[str, ...]
     shape_names: tuple[str, ...]
+    shape_bounds: tuple[float, float] | None = None  # valid range of every shape value, if bounded
     faces: Tensor  # (F, 3) long buffer
 
     def __init__(self) -> None:
@@ -54,6 +55,12 @@ class BodyModel(nn.Module, abc.ABC):
     @abc.abstractmethod
     def _pose_targets(self) -> dict[str, list[int]]:
         """For each range-of-motion entry in ``poses.RANGES``, the pose joints it drives."""
+
+    @abc.abstractmethod
+    def skinning_groups(self) -> tuple[Tensor, list[int]]:
+        """Rigid parts for fitting: ``weights`` (V, 1 + P), how much each vertex counts in the rigid
+        fit of the root (column 0) and of each pose joint (columns 1..P, ``pose_joint_names``
+        order), and for each pose joint the column of its parent part (0 = the root)."""
 
     # --- shared -------------------------------------------------------------------------------
     @property

@@ -179,6 +179,11 @@ class SmplBody(BodyModel):
         j = torch.cat([out.joints[:, self._joint_idx], v[:, NOSE_VERTEX : NOSE_VERTEX + 1]], dim=1)
         return v, j
 
+    def skinning_groups(self) -> tuple[Tensor, list[int]]:
+        """SMPL's skinning weights: joint 0 is the root, joints 1.. are the pose joints."""
+        parents = [int(p) for p in self.smpl.parents[1:]]
+        return self.smpl.lbs_weights.detach().to(self.dtype), parents
+
     def mean_shape(self, batch_size: int) -> Tensor:
         return torch.zeros(batch_size, len(self.shape_names), dtype=self.dtype, device=self.device)
 

@@ -11,6 +11,9 @@ from typing import Annotated, Literal
 import tyro
 
 from intertrack.cli.common import save_config
+from intertrack.human.corrae_train import CorrAETrainConfig
+from intertrack.human.optimize import HumanOptConfig
+from intertrack.recon.noisy_gt import NoisyGTConfig
 
 log = logging.getLogger("intertrack")
 
@@ -304,6 +307,62 @@ def synth_summary(dataset: tyro.conf.Positional[Path]) -> None:
               f"{c['max_penetration_cm']:.1f} | {c['frames_penetration_over_1cm_share']:.2f} | {gap} |")
 
 
+def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) -> None:
+    """Train CorrAE (points -> Anny tracking-mesh vertices) on random bodies in random orientations
+    with HDM-like corruption (optionally mixed with ProciGen-Video GT bodies). Resumable: rerun the
+    same command to continue from <out>/checkpoint.pt. Writes <out>/corrae.safetensors (fp16)."""
+    from intertrack.human.corrae_train import train_corrae as run
+
+    path = run(cfg)
+    print(f"wrote {path}")
+
+
+_NOISY_DEFAULT = NoisyGTConfig()
+_HUMAN_DEFAULT = HumanOptConfig()
+
+
+def track(
+    sequence: tyro.conf.Positional[Path],
+    out: Path,
+    stages: str = "recon,human",
+    recon: Literal["noisy-gt"] = "noisy-gt",
+    human_method: Literal["corrae", "nicp", "latent"] = "corrae",
+    noisy: NoisyGTConfig = _NOISY_DEFAULT,
+    human: HumanOptConfig = _HUMAN_DEFAULT,
+    corrae_weights: Path | None = None,
+    redo: bool = False,
+) -> None:
+    """Track the human (and, in later stages, the object) of a sequence into a run folder.
+    Stages are cached in <out>/<stage>/ and skipped when their settings and input are unchanged.
+
+    Args:
+        sequence: an intertrack-seq/1 folder (`intertrack synth`, `import-behave`, `import-video`).
+        out: run folder (config.yaml, recon/, human/, result.npz, metrics.json when GT exists).
+        stages: comma-separated stages to run: recon, human.
+        recon: per-frame reconstruction source; noisy-gt is a benchmark source made from the GT.
+        human_method: corrae (ours), nicp (no learned correspondence) or latent (optimise CorrAE's
+            latent codes), the paper's ablation.
+        noisy: noisy-gt corruption (defaults documented in intertrack.recon.noisy_gt).
+        human: temporal human optimisation (paper weights by default).
+        corrae_weights: CorrAE weights file (default: the packaged corrae_anny).
+        redo: recompute the listed stages even when cached.
+    """
+    from intertrack.pipeline import TrackConfig, run_track
+
+    cfg = TrackConfig(stages=tuple(x.strip() for x in stages.split(",") if x.strip()), recon=recon, noisy=noisy,
+                      human_method=human_method, human=human, corrae_weights=corrae_weights, redo=redo)  # fmt: skip
+    save_config(out, "track", sequence=sequence, **{k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v)
+                                                    for k, v in dataclasses.asdict(cfg).items()})  # fmt: skip
+    metrics = run_track(sequence, out, cfg)
+    print(f"wrote {out / 'result.npz'}")
+    if metrics:
+        for name in ("input_points", "tracked"):
+            m = metrics[name]["normalized"]
+            print(f"{name:>12}: human F@1cm {m['fscore@0.01']:.3f}  Chamfer {m['chamfer'] * 100:.2f} (x100 normalised)  "
+                  f"metric Chamfer {metrics[name]['metric']['chamfer']:.2f} cm")
+        print(f"metrics: {out / 'metrics.json'}")
+
+
 COMMANDS = {
     "demo": demo,
     "info": info,
@@ -315,4 +374,6 @@ COMMANDS = {
     "synth": synth,
     "synth-preview": synth_preview,
     "synth-summary": synth_summary,
+    "train-corrae": train_corrae,
+    "track": track,
 }

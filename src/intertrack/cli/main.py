@@ -17,8 +17,8 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in args
     verbose = "--verbose" in args
     args = [a for a in args if a not in ("--debug", "--verbose")]
-    if args[:2] == ["synth", "preview"]:  # `intertrack synth preview SEQ`
-        args = ["synth-preview", *args[2:]]
+    if len(args) >= 2 and f"{args[0]}-{args[1]}" in COMMANDS:  # `intertrack synth preview SEQ`, `train corrae`
+        args = [f"{args[0]}-{args[1]}", *args[2:]]
     setup_logging(verbose or debug)
     try:
         tyro.extras.subcommand_cli_from_dict(

@@ -17,12 +17,15 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 __all__ = [
+    "CachedChamfer",
     "KNNResult",
     "chamfer_distance",
     "chamfer_distance_naive",
+    "chamfer_from_indices",
     "knn",
     "knn_naive",
     "nearest",
+    "nearest_indices",
     "safe_norm",
 ]
 
@@ -139,6 +142,42 @@ def chamfer_distance(
     """Chamfer distance: mean nn distance x->y plus mean nn distance y->x (official HDM/InterTrack
     definition; ``squared=True`` averages squared distances instead)."""
     return _chamfer_from(nearest(x, y).dists, nearest(y, x).dists, squared)
+
+
+@torch.no_grad()
+def nearest_indices(x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"]) -> Tensor:
+    """Index (B, N) of the nearest ``y`` of every ``x`` (KD-tree per batch item, no gradient)."""
+    _check_points(x, y)
+    xn, yn = x.detach().cpu().double().numpy(), y.detach().cpu().double().numpy()
+    idx = np.stack([cKDTree(yn[i]).query(xn[i], k=1, workers=1)[1] for i in range(x.shape[0])])
+    return torch.from_numpy(idx).to(device=x.device, dtype=torch.long)
+
+
+def chamfer_from_indices(
+    x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], idx_xy: Tensor, idx_yx: Tensor, *, squared: bool = False
+) -> Float[Tensor, " B"]:
+    """Chamfer distance with given correspondences (``idx_xy`` (B, N) into ``y``, ``idx_yx``
+    (B, M) into ``x``), e.g. from :func:`nearest_indices` computed a few steps earlier: iterative
+    fits re-search neighbours only every few steps (as ICP does) and pay just a gather in between."""
+    b = torch.arange(x.shape[0], device=x.device)[:, None]
+    d_xy = safe_norm(x - y[b, idx_xy])
+    d_yx = safe_norm(y - x[b, idx_yx])
+    return _chamfer_from(d_xy, d_yx, squared)
+
+
+class CachedChamfer:
+    """Chamfer distance to a fixed ``target`` (B, M, D) for iterative fits: ``cc(x, step)``
+    re-searches the nearest neighbours only when ``step % every == 0`` (or on the first call)
+    and otherwise reuses them, paying just a gather."""
+
+    def __init__(self, target: Tensor, *, every: int = 5, squared: bool = False):
+        self.target, self.every, self.squared = target, max(int(every), 1), squared
+        self._idx: tuple[Tensor, Tensor] | None = None
+
+    def __call__(self, x: Tensor, step: int | None = None) -> Tensor:
+        if self._idx is None or step is None or step % self.every == 0:
+            self._idx = (nearest_indices(x, self.target), nearest_indices(self.target, x))
+        return chamfer_from_indices(x, self.target, *self._idx, squared=self.squared)
 
 
 def chamfer_distance_naive(

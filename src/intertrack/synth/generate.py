@@ -160,11 +160,26 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
     d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),
                               torch.tensor(sol.t_obj, dtype=torch.float32), sdf, radius=float(np.linalg.norm(obj.extents)))  # fmt: skip
     human_contact = (d < 0.02).numpy()
+    object_contact = _object_contacts(v_cam, human_contact, o_cam)
     parts = body_part_vertices(ctx.full)
     writer.write_gt_contacts(human=np.packbits(human_contact, axis=1), num_vertices=np.array(v_world.shape[1]),
+                             object=np.packbits(object_contact, axis=1), num_object_vertices=np.array(o_cam.shape[1]),
                              **{f"{p}_frames": np.asarray(c.frames) for c in script.contacts for p in [c.part]},
                              hand_vertices_left=parts["left_hand"].numpy(), hand_vertices_right=parts["right_hand"].numpy())  # fmt: skip
     return writer.finish()
+
+
+def _object_contacts(body_v: np.ndarray, body_contact: np.ndarray, obj_v: np.ndarray, radius: float = 0.02) -> np.ndarray:
+    """(T, N_obj) bool: object vertices within ``radius`` of a body vertex in contact."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(obj_v.shape[:2], dtype=bool)
+    for t in range(len(body_v)):
+        pts = body_v[t][body_contact[t]]
+        if len(pts):
+            d, _ = cKDTree(pts).query(obj_v[t], k=1, distance_upper_bound=radius)
+            out[t] = np.isfinite(d)
+    return out
 
 
 _WORKER: _Context | None = None

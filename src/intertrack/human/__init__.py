@@ -1,0 +1,1 @@
+"""The human stage: CorrAE correspondences, body fitting, temporal optimisation, baselines."""

@@ -1,0 +1,121 @@
+"""Temporal optimisation of the human (InterTrack Eq. 2).
+
+The sequence's body shape is fixed to the mean of the per-frame fits; per frame the pose, the
+translation and the scale are optimised:
+
+    L = w_cd * mean_t Chamfer(P_t, H_t)  +  w_pr * mean_t prior(pose_t)  +  w_acc * mean_{t,v} |H_t - 2 H_{t-1} + H_{t-2}|^2
+
+with ``H_t = s_t * M(pose_t, mean shape) + t_t`` the tracking-mesh vertices (metres) and ``P_t``
+the per-frame human points. Defaults: the paper's Chamfer and prior weights (100, 1e-5); the
+acceleration weight is 1000 because our term is a mean over vertices (see ``acc_weight``). Adam
+with linear learning-rate decay; Chamfer on a fixed random subset of each frame's points.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from intertrack.body.base import BodyModel
+from intertrack.human.prior import GaussianPosePrior
+from intertrack.ops.knn import CachedChamfer
+from intertrack.ops.temporal import acceleration
+from intertrack.structures.body import BodyParams
+
+__all__ = ["HumanOptConfig", "optimize_human"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HumanOptConfig:
+    """Temporal human optimisation."""
+
+    steps: int = 200
+    """Adam steps (all frames at once)."""
+    lr: float = 0.01
+    """initial learning rate (decays linearly to 10%)."""
+    chamfer_weight: float = 100.0
+    """weight of the Chamfer term (paper: 100)."""
+    prior_weight: float = 1e-5
+    """weight of the pose prior (paper: 1e-5)."""
+    acc_weight: float = 1000.0
+    """weight of the vertex acceleration term (paper: 100 on its own scale; ours is a mean over
+    vertices in metres, and 1000 was best of 100/300/1000/3000 on two training sequences)."""
+    num_points: int = 2048
+    """points per frame used in the Chamfer term (a fixed random subset)."""
+    search_every: int = 5
+    """steps between nearest-neighbour searches of the Chamfer term (ICP-style; 1 = every step)."""
+    seed: int = 0
+    """seed of the point subset."""
+
+
+def _subset(points: Tensor, n: int, g: torch.Generator) -> Tensor:
+    if points.shape[1] <= n:
+        return points
+    idx = torch.stack([torch.randperm(points.shape[1], generator=g)[:n] for _ in range(points.shape[0])])
+    return torch.gather(points, 1, idx[..., None].expand(-1, -1, 3))
+
+
+def optimize_human(
+    body: BodyModel,
+    points: Tensor,
+    init: BodyParams,
+    cfg: HumanOptConfig | None = None,
+    *,
+    prior: GaussianPosePrior | None = None,
+    progress: bool = False,
+) -> tuple[BodyParams, dict]:
+    """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape).
+
+    ``points`` (T, N, 3) are the per-frame human points; ``init`` (T) the per-frame fits. Returns the
+    optimised params and a log (loss terms at the start and the end, seconds).
+    """
+    from tqdm import tqdm
+
+    cfg = cfg or HumanOptConfig()
+    t_frames = points.shape[0]
+    if init.batch_size != t_frames:
+        raise ValueError(f"init has {init.batch_size} frames, points have {t_frames}")
+    t0 = time.time()
+    dt = body.dtype
+    target = _subset(points.to(dt), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
+    prior = prior or GaussianPosePrior.fit(body)
+    p = init.to(dtype=dt, device=body.device)
+    shape = p.shape.mean(0, keepdim=True).expand(t_frames, -1).detach()
+    go = p.global_orient.clone().requires_grad_(True)
+    pose = p.body_pose.clone().requires_grad_(True)
+    transl = p.transl.clone().requires_grad_(True)
+    log_s = p.scale.clamp_min(1e-6).log().clone().requires_grad_(True)
+    opt = torch.optim.Adam([go, pose, transl, log_s], lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(cfg.steps, 1))
+
+    chamfer = CachedChamfer(target, every=cfg.search_every)
+
+    def terms(step: int | None) -> dict[str, Tensor]:
+        v = body(BodyParams(go, pose, shape, transl, log_s.exp())).vertices
+        out = {"chamfer": chamfer(v, step).mean(), "prior": prior(pose).mean()}
+        out["acc"] = acceleration(v).pow(2).sum(-1).mean() if t_frames >= 3 else v.new_zeros(())
+        return out
+
+    def total(t: dict[str, Tensor]) -> Tensor:
+        return cfg.chamfer_weight * t["chamfer"] + cfg.prior_weight * t["prior"] + cfg.acc_weight * t["acc"]
+
+    history = {}
+    for step in tqdm(range(cfg.steps), desc="human optimisation", disable=not progress, unit="step"):
+        t = terms(step)
+        if step == 0:
+            history["start"] = {k: float(v.detach()) for k, v in t.items()}
+        opt.zero_grad()
+        total(t).backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        history["end"] = {k: float(v) for k, v in terms(None).items()}
+    history["seconds"] = time.time() - t0
+    out = BodyParams(go.detach(), pose.detach(), shape.clone(), transl.detach(), log_s.detach().exp())
+    return out, history

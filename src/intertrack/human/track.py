@@ -1,0 +1,209 @@
+"""The human stage: per-frame points -> CorrAE vertices -> body fit -> temporal optimisation.
+
+Also the two baselines of the paper's ablation (Table 6): registration without learned
+correspondence (``nicp``: the body model fitted to the points directly) and optimisation of CorrAE's
+latent codes instead of body parameters (``latent``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from intertrack.body.base import BodyModel
+from intertrack.body.fitting import fit_to_vertices
+from intertrack.human.optimize import HumanOptConfig, _subset, optimize_human
+from intertrack.human.prior import GaussianPosePrior
+from intertrack.models.corrae import CorrAE
+from intertrack.ops.knn import CachedChamfer
+from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from intertrack.ops.temporal import acceleration
+from intertrack.structures.body import BodyParams
+
+__all__ = ["HumanResult", "corrae_vertices", "nicp_fit", "optimize_latent", "track_human"]
+
+
+@dataclass
+class HumanResult:
+    """Tracked body: ``params`` (T), tracking-mesh ``vertices`` (T, V, 3), and timings (s)."""
+
+    params: BodyParams | None
+    vertices: Tensor
+    timings: dict[str, float] = field(default_factory=dict)
+    log: dict = field(default_factory=dict)
+
+
+@torch.no_grad()
+def corrae_vertices(model: CorrAE, points: Tensor, *, num_points: int = 1024, repeats: int = 4, seed: int = 0,
+                    batch: int = 64) -> Tensor:  # fmt: skip
+    """CorrAE on every frame (T, N, 3) -> (T, V, 3): the mean over ``repeats`` random subsets of
+    ``num_points`` points (the network's input size)."""
+    g = torch.Generator().manual_seed(seed)
+    model.eval()
+    outs = []
+    for i in range(0, points.shape[0], batch):
+        chunk = points[i : i + batch].float()
+        acc = 0
+        for _ in range(repeats):
+            acc = acc + model(_subset(chunk, num_points, g))
+        outs.append(acc / repeats)
+    return torch.cat(outs)
+
+
+def track_human(
+    body: BodyModel,
+    model: CorrAE,
+    points: Tensor,
+    *,
+    opt: HumanOptConfig | None = None,
+    prior: GaussianPosePrior | None = None,
+    shape_frames: int = 8,
+    fit_iterations: int = 30,
+    progress: bool = False,
+) -> HumanResult:
+    """Ours: CorrAE -> body shape fitted on ``shape_frames`` evenly spaced frames and averaged ->
+    every frame fitted with that shape (``fit_iterations`` L-BFGS iterations) -> temporal
+    optimisation."""
+    timings = {}
+    t0 = time.time()
+    corr = corrae_vertices(model, points)
+    timings["corrae"] = time.time() - t0
+    t0 = time.time()
+    # the sequence's shape from a few frames (unknown shape: the slow fit), then every frame with it
+    pick = torch.linspace(0, corr.shape[0] - 1, min(shape_frames, corr.shape[0])).round().long().unique()
+    mean_shape = fit_to_vertices(body, corr[pick]).params.shape.mean(0)
+    fit2 = fit_to_vertices(body, corr, shape=mean_shape, fit_scale=True, iterations=fit_iterations)
+    timings["fit"] = time.time() - t0
+    params, hist = optimize_human(body, points, fit2.params, opt, prior=prior, progress=progress)
+    timings["optimise"] = hist["seconds"]
+    with torch.no_grad():
+        verts = body(params).vertices
+    log = {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100), "optimisation": hist}
+    return HumanResult(params, verts, timings, log)
+
+
+def _yaw_rotations(n: int, dtype: torch.dtype) -> Tensor:
+    """n upright headings and n upside-down ones (2n, 3, 3)."""
+    out = []
+    for flip in (0.0, math.pi):
+        for k in range(n):
+            a = torch.tensor([0.0, 2 * math.pi * k / n, 0.0], dtype=torch.float64)
+            R = axis_angle_to_matrix(torch.tensor([0.0, 0.0, flip], dtype=torch.float64)) @ axis_angle_to_matrix(a)
+            out.append(R)
+    return torch.stack(out).to(dtype)
+
+
+def _chamfer_fit(
+    body: BodyModel,
+    target: Tensor,
+    p0: BodyParams,
+    *,
+    steps: int,
+    lr: float,
+    prior: GaussianPosePrior,
+    prior_weight: float,
+    search_every: int = 5,
+) -> tuple[BodyParams, Tensor]:
+    """Adam on Chamfer(body, points) + prior per batch item (shape fixed); returns the params and
+    each item's final loss."""
+    go, pose, transl = (x.detach().clone().requires_grad_(True) for x in (p0.global_orient, p0.body_pose, p0.transl))
+    log_s = p0.scale.log().detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([go, pose, transl, log_s], lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps, 1))
+    chamfer = CachedChamfer(target, every=search_every)
+
+    def losses(step: int | None) -> Tensor:
+        v = body(BodyParams(go, pose, p0.shape, transl, log_s.exp())).vertices
+        return chamfer(v, step) + prior_weight * prior(pose)
+
+    for step in range(steps):
+        loss = losses(step)
+        opt.zero_grad()
+        loss.sum().backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        final = losses(None)
+    return BodyParams(go.detach(), pose.detach(), p0.shape, transl.detach(), log_s.detach().exp()), final
+
+
+def nicp_fit(
+    body: BodyModel,
+    points: Tensor,
+    *,
+    coarse_steps: int = 100,
+    fine_steps: int = 200,
+    headings: int = 4,
+    num_points: int = 2048,
+    lr: float = 0.02,
+    prior_weight: float = 1e-3,
+    prior: GaussianPosePrior | None = None,
+    seed: int = 0,
+) -> BodyParams:
+    """Baseline without learned correspondence (NICP-style registration): every frame fitted to its
+    points by Chamfer alone (plus a pose prior). ``coarse_steps`` from each of ``2 x headings``
+    initial orientations (upright and upside down), then ``fine_steps`` from the best one. The mean
+    shape is used; scale and translation are fitted."""
+    t = points.shape[0]
+    dt = body.dtype
+    target = _subset(points.to(dt), num_points, torch.Generator().manual_seed(seed))
+    prior = prior or GaussianPosePrior.fit(body)
+    R0 = _yaw_rotations(headings, dt)  # (H, 3, 3)
+    h = R0.shape[0]
+    tgt = target.repeat_interleave(h, 0)  # (T*H, N, 3)
+    p0 = body.rest_params(t * h)
+    p0.global_orient = matrix_to_axis_angle(R0.repeat(t, 1, 1))
+    with torch.no_grad():
+        p0.transl = tgt.mean(1) - body(p0).vertices.mean(1)
+    coarse, loss = _chamfer_fit(body, tgt, p0, steps=coarse_steps, lr=lr, prior=prior, prior_weight=prior_weight)
+    sel = torch.arange(t) * h + loss.reshape(t, h).argmin(1)
+    fine, _ = _chamfer_fit(body, target, coarse[sel], steps=fine_steps, lr=lr / 2, prior=prior, prior_weight=prior_weight)
+    return fine
+
+
+def optimize_latent(
+    model: CorrAE,
+    points: Tensor,
+    *,
+    steps: int = 200,
+    lr: float = 1e-3,
+    chamfer_weight: float = 100.0,
+    acc_weight: float = 1000.0,
+    num_points: int = 2048,
+    search_every: int = 5,
+    seed: int = 0,
+) -> tuple[Tensor, float]:
+    """Ablation baseline: optimise CorrAE's per-frame latent codes (init: the encoder's) with the
+    same Chamfer and acceleration terms as ours; returns the decoded vertices (T, V, 3) and the
+    seconds the encoder took (its correspondence time)."""
+    from intertrack.models.corrae import normalize_points
+
+    g = torch.Generator().manual_seed(seed)
+    target = _subset(points.float(), num_points, g)
+    inp, c, s = normalize_points(_subset(points.float(), 1024, g))
+    model.eval()
+    for p_ in model.parameters():
+        p_.requires_grad_(False)
+    t0 = time.time()
+    with torch.no_grad():
+        z = model.encode(inp)
+    encode_s = time.time() - t0
+    z = z.clone().requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=lr)
+    chamfer = CachedChamfer(target, every=search_every)
+    for step in range(steps):
+        v = model.decode(z) * s + c
+        loss = chamfer_weight * chamfer(v, step).mean()
+        if v.shape[0] >= 3:
+            loss = loss + acc_weight * acceleration(v).pow(2).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    for p_ in model.parameters():
+        p_.requires_grad_(True)
+    with torch.no_grad():
+        return model.decode(z) * s + c, encode_s

@@ -1,0 +1,53 @@
+"""Trained weights: fp16 safetensors with a JSON header (architecture config + provenance),
+committed under ``intertrack/weights/`` with a model card next to each file."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from intertrack.data.files import atomic_path
+
+__all__ = ["WEIGHTS_DIR", "load_state", "packaged_weights", "save_state"]
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+def packaged_weights(name: str) -> Path:
+    path = WEIGHTS_DIR / f"{name}.safetensors"
+    if not path.exists():
+        raise FileNotFoundError(
+            f"packaged weights {path.name} not found in {WEIGHTS_DIR}; train them (see the model cards there) "
+            "or pass a path to your own checkpoint"
+        )
+    return path
+
+
+def save_state(path: str | os.PathLike, model: nn.Module, metadata: dict) -> Path:
+    """Weights as fp16 safetensors; ``metadata`` (JSON-serialisable) goes into the header."""
+    from safetensors.torch import save_file
+
+    tensors = {k: v.detach().to(torch.float16 if v.is_floating_point() else v.dtype).contiguous().cpu()
+               for k, v in model.state_dict().items()}  # fmt: skip
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"intertrack": json.dumps(metadata)})
+    return path
+
+
+def load_state(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict]:
+    """(float32 state dict, metadata) from a file written by :func:`save_state`."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"weights file {path} not found")
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads((f.metadata() or {}).get("intertrack", "{}"))
+        state = {k: f.get_tensor(k) for k in f.keys()}
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}, meta

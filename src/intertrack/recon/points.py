@@ -1,0 +1,58 @@
+"""``PointsSeq``: per-frame unordered human and object points, the output of a reconstruction source."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from intertrack.data.files import FormatError, write_npz_atomic
+
+__all__ = ["PointsSeq"]
+
+
+@dataclass
+class PointsSeq:
+    """``human_points`` (T, N, 3) and ``object_points`` (T, M, 3), camera space, metres
+    (or HDM's normalised-then-mapped-back units); ``source`` names what produced them."""
+
+    human_points: np.ndarray
+    object_points: np.ndarray
+    source: str
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("human_points", "object_points"):
+            a = np.asarray(getattr(self, name), dtype=np.float32)
+            if a.ndim != 3 or a.shape[-1] != 3:
+                raise ValueError(f"PointsSeq.{name} must be (T, N, 3), got {a.shape}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"PointsSeq.{name} contains NaN or inf")
+            setattr(self, name, a)
+        if self.human_points.shape[0] != self.object_points.shape[0]:
+            raise ValueError(f"{self.human_points.shape[0]} human frames but {self.object_points.shape[0]} object frames")
+
+    def __len__(self) -> int:
+        return self.human_points.shape[0]
+
+    def save(self, path: str | os.PathLike) -> Path:
+        path = Path(path)
+        write_npz_atomic(path, human_points=self.human_points, object_points=self.object_points,
+                         source=np.array(self.source), info=np.array(json.dumps(self.info)))  # fmt: skip
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> PointsSeq:
+        path = Path(path)
+        if not path.is_file():
+            raise FormatError(f"{path}: missing")
+        with np.load(path) as d:
+            missing = [k for k in ("human_points", "object_points") if k not in d]
+            if missing:
+                raise FormatError(f"{path}: missing arrays {', '.join(missing)}")
+            source = str(d["source"]) if "source" in d else "unknown"
+            info = json.loads(str(d["info"])) if "info" in d else {}
+            return cls(d["human_points"], d["object_points"], source, info)

@@ -1,0 +1,141 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from intertrack.body import BodyParams, load_body_model
+from intertrack.human.optimize import HumanOptConfig, optimize_human
+from intertrack.human.prior import GaussianPosePrior
+from intertrack.human.track import nicp_fit, optimize_latent
+from intertrack.models import CorrAE
+from intertrack.models.weights import save_state
+from intertrack.ops.knn import chamfer_distance
+from intertrack.ops.mesh import sample_surface
+from intertrack.pipeline import TrackConfig, run_track
+from intertrack.recon.noisy_gt import NoisyGTConfig
+
+from seq_fixture import write_seq
+
+
+@pytest.fixture(scope="module")
+def tracking():
+    return load_body_model("anny", topology="tracking")
+
+
+@pytest.fixture(scope="module")
+def prior(tracking):
+    return GaussianPosePrior.fit(tracking, samples=2000)
+
+
+def _smooth_motion(body, t=12, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    ab = body.random_params(2, generator=g)
+    a, b = ab[0], ab[1]
+    w = torch.linspace(0, 1, t)[:, None]
+    p = BodyParams(
+        global_orient=(1 - w) * a.global_orient + w * b.global_orient,
+        body_pose=((1 - w) * a.body_pose.reshape(1, -1) + w * b.body_pose.reshape(1, -1)).reshape(t, -1, 3),
+        shape=a.shape.expand(t, -1).clone(),
+        transl=torch.cat([w * 0.3, torch.zeros(t, 1), torch.full((t, 1), 3.0)], 1),
+        scale=torch.ones(t),
+    )
+    with torch.no_grad():
+        v = body(p).vertices
+    return p, v
+
+
+def test_prior_prefers_plausible_poses(tracking, prior):
+    g = torch.Generator().manual_seed(1)
+    plausible = tracking.random_params(64, generator=g).body_pose
+    wild = (torch.rand(64, tracking.num_pose_joints, 3, generator=g) * 2 - 1) * 2.0
+    assert prior(plausible).mean() < 0.1 * prior(wild).mean()
+    assert prior(plausible).shape == (64,)
+
+
+def test_temporal_optimisation_recovers_perturbed_bodies(tracking, prior):
+    p, v = _smooth_motion(tracking)
+    pts = sample_surface(v, tracking.faces, 2048, generator=torch.Generator().manual_seed(0)).points
+    g = torch.Generator().manual_seed(2)
+    init = BodyParams(p.global_orient + 0.1 * torch.randn(12, 3, generator=g),
+                      p.body_pose + 0.1 * torch.randn(12, tracking.num_pose_joints, 3, generator=g),
+                      p.shape, p.transl + 0.05 * torch.randn(12, 3, generator=g), p.scale)  # fmt: skip
+    with torch.no_grad():
+        e0 = (tracking(init).vertices - v).norm(dim=-1).mean()
+    out, hist = optimize_human(tracking, pts, init, HumanOptConfig(steps=60), prior=prior)
+    with torch.no_grad():
+        e1 = (tracking(out).vertices - v).norm(dim=-1).mean()
+    assert e1 < 0.35 * e0, (e0, e1)
+    assert hist["end"]["chamfer"] < hist["start"]["chamfer"]
+    assert hist["end"]["acc"] < hist["start"]["acc"]
+    torch.testing.assert_close(out.shape, p.shape)  # the shape stays the mean of the init
+    with pytest.raises(ValueError, match="frames"):
+        optimize_human(tracking, pts[:3], init, HumanOptConfig(steps=1), prior=prior)
+
+
+def test_nicp_baseline_fits_without_correspondence(tracking, prior):
+    _, v = _smooth_motion(tracking, t=2)
+    pts = sample_surface(v, tracking.faces, 2048, generator=torch.Generator().manual_seed(0)).points
+    fit = nicp_fit(tracking, pts, coarse_steps=50, fine_steps=100, headings=2, prior=prior)
+    with torch.no_grad():
+        cd = chamfer_distance(tracking(fit).vertices, pts)
+    rest = tracking.rest_params(2)
+    rest.transl = pts.mean(1) - tracking(rest).vertices.mean(1)
+    with torch.no_grad():
+        cd_rest = chamfer_distance(tracking(rest).vertices, pts)
+    assert (cd < 0.5 * cd_rest).all(), (cd, cd_rest)
+
+
+def test_latent_baseline_shapes():
+    torch.manual_seed(0)
+    model = CorrAE()
+    pts = torch.randn(3, 1500, 3)
+    out, secs = optimize_latent(model, pts, steps=3)
+    assert secs > 0
+    assert out.shape == (3, 1229, 3) and torch.isfinite(out).all()
+    assert all(p.requires_grad for p in model.parameters())
+
+
+@pytest.fixture
+def random_weights(tmp_path):
+    torch.manual_seed(0)
+    m = CorrAE()
+    return save_state(tmp_path / "corrae.safetensors", m, {"model": "corrae", "config": m.config.to_json()})
+
+
+def test_track_pipeline_writes_caches_and_resumes(tmp_path, random_weights, monkeypatch):
+    seq = write_seq(tmp_path / "seq", t=3)
+    run = tmp_path / "run"
+    cfg = TrackConfig(noisy=NoisyGTConfig(num_points=400), human=HumanOptConfig(steps=3), corrae_weights=random_weights)
+    metrics = run_track(seq, run, cfg)
+    for f in ("recon/points.npz", "recon/stage.json", "human/track.npz", "human/stage.json", "result.npz", "metrics.json"):
+        assert (run / f).is_file(), f
+    assert set(metrics) >= {"tracked", "input_points", "timings_s"}
+    assert 0 <= metrics["tracked"]["normalized"]["fscore@0.01"] <= 1
+    with np.load(run / "result.npz") as d:
+        assert d["human_vertices"].shape == (3, 13718, 3) and d["param_body_pose"].shape == (3, 35, 3)
+    assert json.loads((run / "metrics.json").read_text())["human_method"] == "corrae"
+
+    # unchanged settings: both stages come from the cache
+    import intertrack.pipeline as pl
+
+    def boom(*a, **k):
+        raise AssertionError("stage recomputed")
+
+    monkeypatch.setattr(pl, "noisy_gt_points", boom)
+    monkeypatch.setattr(pl, "_run_human", boom)
+    run_track(seq, run, cfg)
+    # new recon settings: recon and human are recomputed
+    monkeypatch.undo()
+    before = (run / "human" / "track.npz").stat().st_mtime_ns
+    run_track(seq, run, TrackConfig(noisy=NoisyGTConfig(num_points=400, seed=1), human=HumanOptConfig(steps=3),
+                                    corrae_weights=random_weights))  # fmt: skip
+    assert (run / "human" / "track.npz").stat().st_mtime_ns != before
+
+
+def test_track_errors(tmp_path, random_weights):
+    seq = write_seq(tmp_path / "seq", t=3)
+    with pytest.raises(ValueError, match="unknown stage"):
+        run_track(seq, tmp_path / "run", TrackConfig(stages=("recon", "objekt")))
+    with pytest.raises(FileNotFoundError, match="recon stage first"):
+        run_track(seq, tmp_path / "run2", TrackConfig(stages=("human",), corrae_weights=random_weights))

@@ -1,0 +1,94 @@
+import pytest
+import torch
+import torch.nn.functional as F
+
+from intertrack.models import CorrAE, CorrAEConfig, PVCNNEncoder, devoxelize, voxelize
+from intertrack.models.corrae import load_corrae, normalize_points
+from intertrack.models.weights import load_state, save_state
+
+from conftest import gradcheck
+
+
+def test_voxelize_averages_points_per_voxel_naive():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(2, 200, 3, generator=g) * 2 - 1
+    feat = torch.randn(2, 4, 200, generator=g)
+    r = 5
+    grid = voxelize(feat, pts, r)
+    idx = ((pts + 1) * 0.5 * (r - 1)).round().long()
+    for b in range(2):
+        for i, j, k in [tuple(idx[b, n].tolist()) for n in range(0, 200, 37)]:
+            sel = (idx[b] == torch.tensor([i, j, k])).all(-1)
+            torch.testing.assert_close(grid[b, :, i, j, k], feat[b, :, sel].mean(-1))
+    # empty voxels are zero
+    occupied = torch.zeros(r, r, r, dtype=torch.bool)
+    occupied[idx[0, :, 0], idx[0, :, 1], idx[0, :, 2]] = True
+    assert (grid[0][:, ~occupied] == 0).all()
+
+
+def test_devoxelize_matches_grid_sample_and_is_differentiable():
+    g = torch.Generator().manual_seed(1)
+    grid = torch.randn(2, 3, 6, 6, 6, generator=g)
+    pts = torch.rand(2, 50, 3, generator=g) * 2 - 1
+    ref = F.grid_sample(grid, pts.flip(-1)[:, :, None, None, :], mode="bilinear", align_corners=True)[..., 0, 0]
+    torch.testing.assert_close(devoxelize(grid, pts), ref, atol=1e-5, rtol=1e-5)
+    gradcheck(lambda gr, p: devoxelize(gr, p), grid[:1, :1, :3, :3, :3], pts[:1, :4] * 0.9)
+
+
+def test_encoder_is_permutation_invariant():
+    torch.manual_seed(0)
+    enc = PVCNNEncoder(latent_dim=32).eval()
+    pts = torch.rand(2, 128, 3) * 2 - 1
+    perm = torch.randperm(128)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(pts), enc(pts[:, perm]), atol=1e-5, rtol=1e-4)
+
+
+def test_corrae_shapes_frame_and_errors():
+    torch.manual_seed(0)
+    m = CorrAE(CorrAEConfig(num_vertices=50, latent_dim=64)).eval()
+    pts = torch.randn(3, 256, 3)
+    with torch.no_grad():
+        out = m(pts)
+        assert out.shape == (3, 50, 3)
+        # the output follows the input's placement and size (normalised internally)
+        moved = m(pts * 2 + torch.tensor([1.0, 2.0, 3.0]))
+    torch.testing.assert_close(moved, out * 2 + torch.tensor([1.0, 2.0, 3.0]), atol=1e-4, rtol=1e-4)
+    x, _, _ = normalize_points(pts)
+    assert torch.allclose(x.norm(dim=-1).amax(1), torch.ones(3))
+    with pytest.raises(ValueError, match="points must be"):
+        m(torch.zeros(3, 256))
+
+
+def test_weights_round_trip_fp16(tmp_path):
+    torch.manual_seed(0)
+    m = CorrAE(CorrAEConfig(num_vertices=20, latent_dim=32))
+    path = save_state(tmp_path / "w.safetensors", m, {"model": "corrae", "config": m.config.to_json()})
+    _, meta = load_state(path)
+    assert meta["config"]["num_vertices"] == 20
+    m2 = load_corrae(str(path))
+    for k, v in m.state_dict().items():
+        torch.testing.assert_close(m2.state_dict()[k], v.half().float())
+    with pytest.raises(FileNotFoundError):
+        load_corrae(str(tmp_path / "missing.safetensors"))
+    save_state(tmp_path / "other.safetensors", m, {"model": "topnet"})
+    with pytest.raises(ValueError, match="not CorrAE"):
+        load_corrae(str(tmp_path / "other.safetensors"))
+
+
+def test_packaged_corrae_predicts_bodies():
+    """The committed weights: camera-view bodies it never saw, within the model card's accuracy."""
+    from intertrack.human.corrae_data import BodyPointSampler, view_rotations
+    from intertrack.human.corrae_train import evaluate_corrae
+
+    m = load_corrae()
+    assert m.config.num_vertices == 1229
+    s = BodyPointSampler()
+    bank = s.bank(48, torch.Generator().manual_seed(123))
+    pts, tgt = s.from_bank(*bank, 48, torch.Generator().manual_seed(124))
+    ev = evaluate_corrae(m, pts, tgt)
+    assert ev["v2v_cm"] < 12 and ev["chamfer_cm"] < 12, ev
+    # and far better than an untrained network
+    torch.manual_seed(0)
+    assert ev["v2v_cm"] < 0.5 * evaluate_corrae(CorrAE().eval(), pts, tgt)["v2v_cm"]
+    assert view_rotations(4, torch.Generator().manual_seed(0)).shape == (4, 3, 3)
