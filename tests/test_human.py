@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -131,6 +132,14 @@ def test_track_pipeline_writes_caches_and_resumes(tmp_path, random_weights, monk
     run_track(seq, run, TrackConfig(noisy=NoisyGTConfig(num_points=400, seed=1), human=HumanOptConfig(steps=3),
                                     corrae_weights=random_weights))  # fmt: skip
     assert (run / "human" / "track.npz").stat().st_mtime_ns != before
+    # retrained weights at the same path: the human stage is recomputed, recon is not
+    recon_before = (run / "recon" / "points.npz").stat().st_mtime_ns
+    before = (run / "human" / "track.npz").stat().st_mtime_ns
+    os.utime(random_weights, ns=(before + 10**9, before + 10**9))
+    run_track(seq, run, TrackConfig(noisy=NoisyGTConfig(num_points=400, seed=1), human=HumanOptConfig(steps=3),
+                                    corrae_weights=random_weights))  # fmt: skip
+    assert (run / "human" / "track.npz").stat().st_mtime_ns != before
+    assert (run / "recon" / "points.npz").stat().st_mtime_ns == recon_before
 
 
 def test_track_errors(tmp_path, random_weights):

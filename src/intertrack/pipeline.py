@@ -64,6 +64,17 @@ def _fingerprint(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def _weights_id(path: Path | None) -> str:
+    """Path, size and mtime of the CorrAE weights: retrained weights invalidate the human stage."""
+    from intertrack.models.weights import packaged_weights
+
+    p = Path(path) if path else packaged_weights("corrae_anny")
+    if not p.is_file():
+        raise FileNotFoundError(f"CorrAE weights {p} not found")
+    st = p.stat()
+    return f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}"
+
+
 def _cached(stage_dir: Path, fp: str, redo: bool) -> bool:
     meta = stage_dir / "stage.json"
     if redo or not meta.is_file():
@@ -168,7 +179,7 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     points = PointsSeq.load(recon_dir / "points.npz")
     if len(points) != len(seq):
         raise ValueError(f"{recon_dir / 'points.npz'} has {len(points)} frames, the sequence {len(seq)}")
-    weights = str(cfg.corrae_weights) if cfg.corrae_weights else "packaged:corrae_anny"
+    weights = _weights_id(cfg.corrae_weights) if cfg.human_method != "nicp" else None
     fp_human = _fingerprint(fp_recon, cfg.human_method, dataclasses.asdict(cfg.human), weights)
     if "human" in cfg.stages:
         if _cached(human_dir, fp_human, cfg.redo or redo_rest):
