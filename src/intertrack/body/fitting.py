@@ -65,11 +65,13 @@ def _part_rotations(rest: Tensor, target: Tensor, weights: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def _init_with_shape(body: BodyModel, target: Tensor, shape: Tensor) -> tuple[BodyParams, Tensor]:
+def _init_with_shape(
+    body: BodyModel, target: Tensor, shape: Tensor, groups: tuple[Tensor, list[int]]
+) -> tuple[BodyParams, Tensor]:
     b = target.shape[0]
     rest = body.rest_params(b)
     rest.shape = shape.to(body.dtype).expand(b, -1).clone()
-    weights, parents = body.skinning_groups()
+    weights, parents = groups
     G = _part_rotations(body(rest).vertices, target, weights)
     local = G[:, parents].transpose(-1, -2) @ G[:, 1:]
     params = BodyParams(
@@ -104,15 +106,16 @@ def init_from_vertices(
     """
     _check(body, vertices)
     target = vertices.to(body.dtype)
+    groups = body.skinning_groups()
     if shape is not None:
-        return _init_with_shape(body, target, shape.reshape(-1, len(body.shape_names)))[0]
+        return _init_with_shape(body, target, shape.reshape(-1, len(body.shape_names)), groups)[0]
     g = torch.Generator().manual_seed(seed)
     cands = body.mean_shape(1)
     if shape_candidates > 0:
         cands = torch.cat([cands, body.random_shape(shape_candidates, generator=g).to(body.device)])
     best, best_err = None, None
     for c in cands:
-        params, err = _init_with_shape(body, target, c[None])
+        params, err = _init_with_shape(body, target, c[None], groups)
         if best is None:
             best, best_err = params, err
             continue

@@ -80,6 +80,10 @@ def evaluate_corrae(model: CorrAE, points: torch.Tensor, target: torch.Tensor, b
     return {"v2v_cm": float(e.mean()), "v2v_cm_p95": float(e.quantile(0.95)), "chamfer_cm": float(torch.cat(cds).mean() * 100)}
 
 
+def _plain(cfg: CorrAETrainConfig) -> dict:
+    return {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()}
+
+
 def _lr(cfg: CorrAETrainConfig, step: int) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(step / max(cfg.steps, 1), 1.0))))
 
@@ -92,7 +96,7 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "config.json", {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()})
+    write_json_atomic(out / "config.json", _plain(cfg))
     procigen = load_procigen_bodies(cfg.procigen) if cfg.procigen else None
     sampler = BodyPointSampler(num_points=cfg.num_points, procigen=procigen, procigen_fraction=cfg.procigen_fraction)
     val_pts = val_tgt = None
@@ -143,6 +147,6 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
     logf.close()
     final_val = evaluate_corrae(model, val_pts, val_tgt) if val_pts is not None else {}
     meta = {"model": "corrae", "config": model.config.to_json(), "body_model": "anny", "topology": "tracking",
-            "train": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()},
+            "train": _plain(cfg),
             "val_random_bodies": final_val}  # fmt: skip
     return save_state(out / "corrae.safetensors", model, meta)

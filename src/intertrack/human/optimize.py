@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -26,7 +27,7 @@ from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
-__all__ = ["HumanOptConfig", "optimize_human"]
+__all__ = ["HumanOptConfig", "adam_body_fit", "optimize_human"]
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +62,36 @@ def _subset(points: Tensor, n: int, g: torch.Generator) -> Tensor:
     return torch.gather(points, 1, idx[..., None].expand(-1, -1, 3))
 
 
+def adam_body_fit(
+    body: BodyModel,
+    p0: BodyParams,
+    shape: Tensor,
+    objective: Callable[[BodyParams, int], Tensor],
+    *,
+    steps: int,
+    lr: float,
+    progress: bool = False,
+    desc: str = "body fit",
+) -> BodyParams:
+    """Adam over per-frame pose, translation and log-scale (``shape`` fixed) from ``p0``, with the
+    learning rate decayed linearly to 10%; ``objective(params, step)`` returns the scalar loss."""
+    from tqdm import tqdm
+
+    go = p0.global_orient.detach().clone().requires_grad_(True)
+    pose = p0.body_pose.detach().clone().requires_grad_(True)
+    transl = p0.transl.detach().clone().requires_grad_(True)
+    log_s = p0.scale.detach().clamp_min(1e-6).log().requires_grad_(True)
+    opt = torch.optim.Adam([go, pose, transl, log_s], lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps, 1))
+    for step in tqdm(range(steps), desc=desc, disable=not progress, unit="step"):
+        loss = objective(BodyParams(go, pose, shape, transl, log_s.exp()), step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return BodyParams(go.detach(), pose.detach(), shape.detach().clone(), transl.detach(), log_s.detach().exp())
+
+
 def optimize_human(
     body: BodyModel,
     points: Tensor,
@@ -75,8 +106,6 @@ def optimize_human(
     ``points`` (T, N, 3) are the per-frame human points; ``init`` (T) the per-frame fits. Returns the
     optimised params and a log (loss terms at the start and the end, seconds).
     """
-    from tqdm import tqdm
-
     cfg = cfg or HumanOptConfig()
     t_frames = points.shape[0]
     if init.batch_size != t_frames:
@@ -87,35 +116,24 @@ def optimize_human(
     prior = prior or GaussianPosePrior.fit(body)
     p = init.to(dtype=dt, device=body.device)
     shape = p.shape.mean(0, keepdim=True).expand(t_frames, -1).detach()
-    go = p.global_orient.clone().requires_grad_(True)
-    pose = p.body_pose.clone().requires_grad_(True)
-    transl = p.transl.clone().requires_grad_(True)
-    log_s = p.scale.clamp_min(1e-6).log().clone().requires_grad_(True)
-    opt = torch.optim.Adam([go, pose, transl, log_s], lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(cfg.steps, 1))
-
     chamfer = CachedChamfer(target, every=cfg.search_every)
 
-    def terms(step: int | None) -> dict[str, Tensor]:
-        v = body(BodyParams(go, pose, shape, transl, log_s.exp())).vertices
-        out = {"chamfer": chamfer(v, step).mean(), "prior": prior(pose).mean()}
+    def terms(params: BodyParams, step: int | None) -> dict[str, Tensor]:
+        v = body(params).vertices
+        out = {"chamfer": chamfer(v, step).mean(), "prior": prior(params.body_pose).mean()}
         out["acc"] = acceleration(v).pow(2).sum(-1).mean() if t_frames >= 3 else v.new_zeros(())
         return out
 
-    def total(t: dict[str, Tensor]) -> Tensor:
-        return cfg.chamfer_weight * t["chamfer"] + cfg.prior_weight * t["prior"] + cfg.acc_weight * t["acc"]
-
     history = {}
-    for step in tqdm(range(cfg.steps), desc="human optimisation", disable=not progress, unit="step"):
-        t = terms(step)
+
+    def objective(params: BodyParams, step: int) -> Tensor:
+        t = terms(params, step)
         if step == 0:
             history["start"] = {k: float(v.detach()) for k, v in t.items()}
-        opt.zero_grad()
-        total(t).backward()
-        opt.step()
-        sched.step()
+        return cfg.chamfer_weight * t["chamfer"] + cfg.prior_weight * t["prior"] + cfg.acc_weight * t["acc"]
+
+    out = adam_body_fit(body, p, shape, objective, steps=cfg.steps, lr=cfg.lr, progress=progress, desc="human optimisation")
     with torch.no_grad():
-        history["end"] = {k: float(v) for k, v in terms(None).items()}
+        history["end"] = {k: float(v) for k, v in terms(out, None).items()}
     history["seconds"] = time.time() - t0
-    out = BodyParams(go.detach(), pose.detach(), shape.clone(), transl.detach(), log_s.detach().exp())
     return out, history

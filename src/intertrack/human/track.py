@@ -16,7 +16,7 @@ from torch import Tensor
 
 from intertrack.body.base import BodyModel
 from intertrack.body.fitting import fit_to_vertices
-from intertrack.human.optimize import HumanOptConfig, _subset, optimize_human
+from intertrack.human.optimize import HumanOptConfig, _subset, adam_body_fit, optimize_human
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.models.corrae import CorrAE
 from intertrack.ops.knn import CachedChamfer
@@ -110,25 +110,15 @@ def _chamfer_fit(
 ) -> tuple[BodyParams, Tensor]:
     """Adam on Chamfer(body, points) + prior per batch item (shape fixed); returns the params and
     each item's final loss."""
-    go, pose, transl = (x.detach().clone().requires_grad_(True) for x in (p0.global_orient, p0.body_pose, p0.transl))
-    log_s = p0.scale.log().detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([go, pose, transl, log_s], lr=lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps, 1))
     chamfer = CachedChamfer(target, every=search_every)
 
-    def losses(step: int | None) -> Tensor:
-        v = body(BodyParams(go, pose, p0.shape, transl, log_s.exp())).vertices
-        return chamfer(v, step) + prior_weight * prior(pose)
+    def losses(params: BodyParams, step: int | None) -> Tensor:
+        return chamfer(body(params).vertices, step) + prior_weight * prior(params.body_pose)
 
-    for step in range(steps):
-        loss = losses(step)
-        opt.zero_grad()
-        loss.sum().backward()
-        opt.step()
-        sched.step()
+    fitted = adam_body_fit(body, p0, p0.shape, lambda p, step: losses(p, step).sum(), steps=steps, lr=lr)
     with torch.no_grad():
-        final = losses(None)
-    return BodyParams(go.detach(), pose.detach(), p0.shape, transl.detach(), log_s.detach().exp()), final
+        final = losses(fitted, None)
+    return fitted, final
 
 
 def nicp_fit(
@@ -186,7 +176,8 @@ def optimize_latent(
     target = _subset(points.float(), num_points, g)
     inp, c, s = normalize_points(_subset(points.float(), 1024, g))
     model.eval()
-    for p_ in model.parameters():
+    flags = [p_.requires_grad for p_ in model.parameters()]
+    for p_ in model.parameters():  # gradients only for the codes
         p_.requires_grad_(False)
     t0 = time.time()
     with torch.no_grad():
@@ -203,7 +194,7 @@ def optimize_latent(
         opt.zero_grad()
         loss.backward()
         opt.step()
-    for p_ in model.parameters():
-        p_.requires_grad_(True)
+    for p_, flag in zip(model.parameters(), flags, strict=True):
+        p_.requires_grad_(flag)
     with torch.no_grad():
         return model.decode(z) * s + c, encode_s
