@@ -5,8 +5,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
-# Debian packages: OSMesa for offscreen rendering; SweetHome3D's furniture (real object meshes)
-APT_PACKAGES=${APT_PACKAGES:-libosmesa6 sweethome3d-furniture}
+# Debian packages: OSMesa for offscreen rendering; SweetHome3D's furniture (real object meshes);
+# assimp's test models (the CMU motion-capture BVH files behind the packaged mocap, for rebuilding it)
+APT_PACKAGES=${APT_PACKAGES:-libosmesa6 sweethome3d-furniture assimp-testmodels}
 
 missing=()
 for p in $APT_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done

@@ -10,7 +10,8 @@ from scipy import ndimage
 from intertrack.data import read_sequence
 from intertrack.synth.generate import SynthConfig, generate_dataset
 
-CFG = dict(sequences=2, frames=32, categories=("box", "chair"), width=160, height=120, optimisation_steps=150,
+# 320x240: at 160x120 a chair 3 m away is 15 pixels tall and its thin rods fall between pixel centres
+CFG = dict(sequences=2, frames=32, categories=("box", "chair"), width=320, height=240, optimisation_steps=150,
            seed=3, procedural_per_category=4)  # fmt: skip
 
 
@@ -85,6 +86,22 @@ def test_hands_touch_the_object_in_contact_frames(dataset):
             d, _, _ = signed_distance(torch.tensor(h.vertices[frames][:, ids]), torch.tensor(o.R[frames]),
                                       torch.tensor(o.t[frames]), sdf)  # fmt: skip
             assert d.min(-1).values.max() < 0.02  # metres
+
+
+def test_body_does_not_penetrate_the_object(dataset):
+    """The rendered body mesh against the object: under 1 cm deep in at least 70% of the frames and
+    never more than 2.5 cm. (What the optimisation reaches on these short, fast 32-frame clips: box
+    carry 75%, chair 97%; on 64-frame test sequences 89% of all frames; the issue's target is all
+    frames. The dataset summary reports both numbers per category.)"""
+    from intertrack.synth.motion.sdf import ObjectSDF
+    from intertrack.synth.motion.solve import signed_distance
+
+    for s in _seqs(dataset):
+        h, o = s.gt_human(), s.gt_object()
+        sdf = ObjectSDF(_mesh(o), num_samples=100_000, seed=1)
+        _, sd, _ = signed_distance(torch.tensor(h.vertices), torch.tensor(o.R), torch.tensor(o.t), sdf, radius=2.0)
+        depth = (-sd).clamp_min(0).amax(-1).numpy()
+        assert (depth < 0.01).mean() >= 0.7 and depth.max() < 0.025, (s.meta.category, np.round(100 * depth, 2))
 
 
 def test_object_contact_vertices_are_near_the_body(dataset):

@@ -59,3 +59,49 @@ def test_solver_brings_hands_to_the_object():
     g0 = hand_gap(before.params, before.R_obj, before.t_obj)
     g1 = hand_gap(after.params, after.R_obj, after.t_obj)
     assert g0 > 0.1 and g1 < 0.02  # from a gap to contact (under 2 cm) in every contact frame
+
+
+def test_solver_keeps_the_rendered_hands_on_and_out_of_a_thin_top():
+    """Pushing a table: palms on its top. With the full (rendered) mesh as skin model, the full mesh
+    neither sinks into the 3-5 cm top nor leaves it (a nearest-surface penetration term alone lets
+    hands pass into thin parts, where its pushes cancel)."""
+    from intertrack.synth.motion.sdf import ObjectSDF
+    from intertrack.synth.motion.solve import body_part_vertices, skin_offsets
+
+    coarse, full = load_body_model("anny", topology="tracking"), load_body_model("anny", topology="full")
+    obj = procedural_instance("table", 2)
+    sc = make_script("push", obj, 16, np.random.default_rng(1))
+    shape = coarse.mean_shape(1)
+    sdf = ObjectSDF(obj.mesh, num_samples=40_000, seed=0)
+    sol = solve_interaction(coarse, sc, obj, shape, skin_model=full, sdf=sdf)
+    with torch.no_grad():
+        v = full(sol.params).vertices
+    R, t = torch.tensor(sol.R_obj, dtype=torch.float32), torch.tensor(sol.t_obj, dtype=torch.float32)
+    d, sd, _ = signed_distance(v, R, t, ObjectSDF(obj.mesh, num_samples=100_000, seed=1), radius=2.0)
+    assert float((-sd).clamp_min(0).max()) < 0.02  # (1.6 cm here)
+    hands = body_part_vertices(full)
+    for c in sc.contacts:
+        assert float(d[c.frames][:, hands[c.part]].min(-1).values.max()) < 0.02, c.part
+    # the skin offsets: the full mesh lies outside the coarse one, most at the hands, never by more than 3 cm
+    sk = skin_offsets(coarse, full, shape)
+    assert sk.min() >= 0 and 0.001 < float(sk.mean()) < 0.01 and float(sk.max()) < 0.03
+    assert float(sk[body_part_vertices(coarse)["left_hand"]].mean()) > float(sk.mean())
+
+
+def test_solver_pose_layer_is_applied_and_checked():
+    model = load_body_model("anny", topology="tracking")
+    obj = procedural_instance("box", 1)
+    sc = make_script("hold", obj, 8, np.random.default_rng(0))
+    shape = model.mean_shape(1)
+    with pytest.raises(ValueError, match="pose_layer"):
+        solve_interaction(model, sc, obj, shape, iters=1, pose_layer=torch.eye(3).expand(8, 3, 3, 3))
+    from intertrack.ops.rotations import axis_angle_to_matrix
+
+    neck = model._pose_targets()["neck"]
+    layer = torch.eye(3).repeat(8, model.num_pose_joints, 1, 1)
+    layer[:, neck] = axis_angle_to_matrix(torch.tensor([0.0, 0.3, 0.0]))  # the head turns
+    a = solve_interaction(model, sc, obj, shape, iters=0)
+    b = solve_interaction(model, sc, obj, shape, iters=0, pose_layer=layer)
+    turned = axis_angle_to_matrix(b.params.body_pose[:, neck]) @ axis_angle_to_matrix(a.params.body_pose[:, neck]).transpose(-1, -2)
+    torch.testing.assert_close(turned, layer[:, neck], atol=1e-5, rtol=0)
+    torch.testing.assert_close(a.params.body_pose[:, : neck[0]], b.params.body_pose[:, : neck[0]], atol=1e-6, rtol=0)

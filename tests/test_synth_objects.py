@@ -105,3 +105,48 @@ def test_user_mesh(tmp_path: Path):
     lib = ObjectLibrary(use_sweethome3d=False, procedural_per_category=2)
     lib.add_user_mesh(inst)
     assert inst.instance_id in lib.instance_ids("box", "test") and lib.get(inst.instance_id) is inst
+
+
+def _area_facing(mesh: trimesh.Trimesh, axis: int, sign: float, band: float) -> float:
+    """Area of the faces facing ``sign`` along ``axis`` within ``band`` (m) of the mesh's extreme there."""
+    n = mesh.face_normals[:, axis] * sign
+    c = mesh.triangles_center[:, axis] * sign
+    sel = (n > 0.5) & (c > c.max() - band)
+    return float(mesh.area_faces[sel].sum())
+
+
+MONITORS_CHECKED_BY_EYE = {"sh3d-blendswap-cc-0-22", "sh3d-scopia-40"}
+"""Rendered from +Z and -Z (2026-12-14): the connector box / flat back at -Z, the bezel strip at +Z."""
+STOOLS_CHECKED_BY_EYE = {"sh3d-blendswap-cc-0-42", "sh3d-katorlegaz-49", "sh3d-scopia-85", "sh3d-blendswap-cc-0-45",
+                         "sh3d-blendswap-cc-0-168", "sh3d-blendswap-cc-by-28"}  # fmt: skip
+"""Rendered from the front above (2026-12-14): upright, seat up, backrests (where any) at -Z."""
+
+
+@needs_sh3d
+def test_real_meshes_are_canonical():
+    """Every real mesh a category uses is in the canonical frame: chairs' backrests at the rear
+    (-Z), monitors' panels across Z, tables' tops facing up at the top; the monitors' and stools'
+    fronts were checked by eye (the lists above), and a new one fails until someone looks."""
+    lib = ObjectLibrary(procedural_per_category=0)
+    checked = {}
+    for cat in ("chair", "monitor", "table", "stool"):
+        ids = lib.instance_ids(cat)
+        assert ids, cat
+        for i in ids:
+            m = lib.get(i).mesh
+            lo, hi = m.bounds
+            if cat == "chair":
+                top = m.vertices[m.vertices[:, 1] > hi[1] - 0.15 * (hi[1] - lo[1])]
+                assert top[:, 2].mean() < 0, (i, "backrest not at the rear")
+            elif cat == "monitor":  # the panel is across Z (its front/back sign was checked by eye, see below)
+                upper = m.vertices[m.vertices[:, 1] > (lo[1] + hi[1]) / 2]
+                assert np.ptp(upper[:, 2]) < 0.3 * np.ptp(upper[:, 0]), (i, "panel not facing along Z")
+                if i.startswith("sh3d-"):
+                    assert i in MONITORS_CHECKED_BY_EYE, (i, "new real monitor: check its screen faces +Z")
+            elif cat == "stool":  # seats with backs and bucket seats defeat a geometric test
+                assert i in STOOLS_CHECKED_BY_EYE or i.startswith("proc-"), (i, "new real stool: check it by eye")
+            else:
+                band = 0.15 * (hi[1] - lo[1])  # the top's up-facing area beats the bottom's down-facing area
+                assert _area_facing(m, 1, 1.0, band) > _area_facing(m, 1, -1.0, band), (i, "top not up")
+        checked[cat] = len(ids)
+    assert checked["chair"] >= 10 and checked["table"] >= 10

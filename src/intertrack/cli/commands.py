@@ -234,6 +234,7 @@ def synth(
     height: int = 360,
     fps: float = 15.0,
     plain_background: bool = False,
+    mocap: bool = True,
     optimisation_steps: int = 150,
     object_mesh: Path | None = None,
     object_category: str | None = None,
@@ -254,7 +255,9 @@ def synth(
         height: image height.
         fps: frame rate.
         plain_background: plain colour backgrounds instead of random textures.
-        optimisation_steps: steps of the interaction optimisation per sequence.
+        mocap: layer real motion capture (packaged CMU clips) onto the scripted neck, spine and,
+            standing, legs (--no-mocap: scripted motion only).
+        optimisation_steps: steps of the interaction optimisation per sequence (coarse body mesh).
         object_mesh: your own mesh (OBJ/PLY/GLB, Y up, +Z front, metres) used for every sequence.
         object_category: category of --object-mesh.
     """
@@ -265,12 +268,42 @@ def synth(
     if object_mesh is not None:
         cats = (object_category,) if object_category else cats
     cfg = SynthConfig(out=out, sequences=sequences, frames=frames, categories=cats, split=split, width=width,
-                      height=height, fps=fps, seed=seed, plain_background=plain_background,
+                      height=height, fps=fps, seed=seed, plain_background=plain_background, mocap=mocap,
                       optimisation_steps=optimisation_steps, object_mesh=object_mesh, object_category=object_category)  # fmt: skip
     save_config(out, "synth", **dataclasses.asdict(cfg), workers=workers)
     index = generate_dataset(cfg, workers=workers)
     n = len(json.loads(index.read_text())["sequences"])
     print(f"{n} sequences in {out}; index {index}")
+
+
+def synth_mocap(out: Path | None = None, folder: Path = Path("/usr/share/assimp/models/BVH"), fps: float = 15.0,
+                steps: int = 300) -> None:
+    """Retarget the BVH motion-capture clips (Debian's assimp-testmodels: CMU 01_01, 01_03 and
+    Boxing_Toes) to Anny by bone-direction matching and write them as one .npz; by default the
+    packaged file that `intertrack synth` uses (src/intertrack/synth/motion/data/mocap_anny.npz).
+
+    Args:
+        out: where to write (default: the packaged file).
+        folder: folder of .bvh files.
+        fps: frame rate to resample to (ProciGen-Video's: 15).
+        steps: Adam steps of the retargeting per clip.
+    """
+    from intertrack.body import load_body_model
+    from intertrack.synth.motion.mocap import (
+        PACKAGED,
+        find_bvh_files,
+        read_bvh,
+        retarget,
+        save_library,
+    )
+
+    model = load_body_model("anny", topology="tracking")
+    clips = []
+    for f in find_bvh_files(folder):
+        r = retarget(model, read_bvh(f), fps=fps, steps=steps, progress=True)
+        print(f"{f.name}: {len(r.body_pose)} frames at {fps:g} fps, mean bone-direction error {r.direction_error_deg:.2f} deg")
+        clips.append(r)
+    print(f"wrote {save_library(clips, out or PACKAGED)}")
 
 
 def synth_preview(sequence: tyro.conf.Positional[Path], out: Path | None = None, frames: int = 8) -> None:
@@ -372,6 +405,7 @@ COMMANDS = {
     "import-video": import_video,
     "eval": evaluate,
     "synth": synth,
+    "synth-mocap": synth_mocap,
     "synth-preview": synth_preview,
     "synth-summary": synth_summary,
     "train-corrae": train_corrae,

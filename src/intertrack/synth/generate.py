@@ -54,13 +54,24 @@ class SynthConfig:
     plain_background: bool = False
     """plain colour backgrounds instead of random textures."""
     optimisation_steps: int = 150
-    """steps of the interaction optimisation."""
+    """steps of the interaction optimisation on the coarse (tracking) body mesh."""
     procedural_per_category: int = 24
     """procedural shapes per category, besides the real meshes."""
+    mocap: bool = True
+    """layer real motion capture (the packaged CMU clips) onto the scripted neck, spine and, standing, legs."""
     object_mesh: Path | None = None
     """a user mesh (OBJ/PLY/GLB) to use for every sequence (needs object_category)."""
     object_category: str | None = None
     """category of object_mesh."""
+
+
+_LEGS = ["left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle"]
+MOCAP_JOINTS = {"carry": ["neck", "spine"], "hold": ["neck", "spine", *_LEGS], "sit": ["neck", "spine"],
+                "push": ["neck"]}  # fmt: skip
+"""The joints each family leaves to motion capture (the others are the interaction's)."""
+MOCAP_GAIN = 0.5
+"""Share of the mocap's deviation from its mean pose that is layered on: the packaged 64-frame calm
+windows are boxing footwork (a full share turns each of Anny's five spine bones by up to 13 deg)."""
 
 
 def sequence_name(index: int, category: str, family: str) -> str:
@@ -83,6 +94,11 @@ class _Context:
             if not cfg.object_category:
                 raise ValueError("--object-mesh needs --object-category")
             self.library.add_user_mesh(load_user_mesh(cfg.object_mesh, cfg.object_category))
+        self.mocap = []
+        if cfg.mocap:
+            from intertrack.synth.motion.mocap import load_mocap_library
+
+            self.mocap = load_mocap_library(self.tracking)
         self.camera = behave_like_camera(cfg.width, cfg.height)
         self.renderer = Renderer(self.camera)
 
@@ -95,6 +111,7 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
     """Generate sequence ``index`` of the dataset described by ``cfg``."""
     from intertrack.synth.appearance import body_colors
     from intertrack.synth.camera import random_extrinsics
+    from intertrack.synth.motion.mocap import mocap_layer
     from intertrack.synth.motion.script import FAMILIES, make_script
     from intertrack.synth.motion.sdf import ObjectSDF
     from intertrack.synth.motion.solve import body_part_vertices, signed_distance, solve_interaction
@@ -119,8 +136,11 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
         shutil.rmtree(root)  # an unfinished sequence from an interrupted run
     T = cfg.frames
     script = make_script(family, obj, T, rng)
+    layer, mocap = mocap_layer(ctx.tracking, ctx.mocap, T, rng, MOCAP_JOINTS[family], gain=MOCAP_GAIN) if ctx.mocap else (None, {})
     shape = ctx.tracking.random_shape(1, generator=gen)
-    sol = solve_interaction(ctx.tracking, script, obj, shape, iters=cfg.optimisation_steps, seed=index)
+    sdf = ObjectSDF(obj.mesh, num_samples=40_000, seed=index)  # one SDF serves the solver and the contacts
+    sol = solve_interaction(ctx.tracking, script, obj, shape, skin_model=ctx.full, iters=cfg.optimisation_steps, sdf=sdf,
+                            pose_layer=layer)  # fmt: skip
     with torch.no_grad():
         out = ctx.full(sol.params)
     v_world, j_world = out.vertices.numpy().astype(np.float64), out.joints.numpy().astype(np.float64)
@@ -147,7 +167,7 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
         object_id=instance_id, body_model="anny", source="procigen-video",
         extra={"split": cfg.split, "family": family, "seed": cfg.seed, "index": index, "licence": obj.licence,
                "attribution": obj.attribution, "R_cam_from_world": R_cw.tolist(), "camera_centre_world": eye.tolist(),
-               "optimisation_losses": sol.losses},
+               "optimisation_losses": sol.losses, "mocap": mocap},
     )  # fmt: skip
     writer = SequenceWriter(root, meta)
     for t in range(T):
@@ -156,7 +176,6 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
     writer.write_gt_human(v_cam, faces_h, j_cam, params.to_numpy())
     writer.write_gt_object(obj_gt)
     # contacts: body vertices within 2 cm of the object surface, and the object vertices near them
-    sdf = ObjectSDF(obj.mesh, seed=index)
     d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),
                               torch.tensor(sol.t_obj, dtype=torch.float32), sdf, radius=float(np.linalg.norm(obj.extents)))  # fmt: skip
     human_contact = (d < 0.02).numpy()
@@ -203,11 +222,16 @@ def write_index(out: Path) -> Path:
         m = json.loads(meta_path.read_text())
         rows.append({"path": str(meta_path.parent.relative_to(out)), "split": m.get("split"), "category": m["category"],
                      "family": m.get("family"), "object_id": m["object_id"], "licence": m.get("licence"),
-                     "attribution": m.get("attribution"), "num_frames": m["num_frames"]})  # fmt: skip
+                     "attribution": m.get("attribution"), "num_frames": m["num_frames"],
+                     "mocap": (m.get("mocap") or {}).get("clip")})  # fmt: skip
     licences = sorted({(r["object_id"], r["licence"], r["attribution"]) for r in rows})
     index = {"dataset": "ProciGen-Video (intertrack)", "format": "intertrack-seq/1", "sequences": rows,
              "object_licences": [{"object_id": i, "licence": lic, "attribution": a} for i, lic, a in licences],
              "notes": "CC-BY-3.0 objects must be credited with their attribution when the data is used."}  # fmt: skip
+    if any(r["mocap"] for r in rows):
+        from intertrack.synth.motion.mocap import CMU_CREDIT
+
+        index["motion_capture"] = {"clips": sorted({r["mocap"] for r in rows if r["mocap"]}), "credit": CMU_CREDIT}
     write_json_atomic(out / "index.json", index)
     return out / "index.json"
 

@@ -1,4 +1,4 @@
-"""Interaction scripts (work in progress, see issue 3): for every frame, a reference body pose and placement, the object's pose,
+"""Interaction scripts: for every frame, a reference body pose and placement, the object's pose,
 and which body parts touch the object.
 
 World frame: Y up, the ground at y = 0, the person starts at the origin facing +Z. Families:
@@ -39,6 +39,9 @@ SIT = {"spine": (10, 0, 0), "left_shoulder": (20, 15, 0), "right_shoulder": (20,
 PUSH = {"spine": (25, 0, 0), "left_shoulder": (75, 15, 0), "right_shoulder": (75, 15, 0),
         "left_elbow": (25, 0, 0), "right_elbow": (25, 0, 0), "left_hip": (20, 3, 0), "right_hip": (20, 3, 0),
         "left_knee": (-20, 0, 0), "right_knee": (-20, 0, 0)}  # fmt: skip
+# pushing on a horizontal top: forearms pronated (the twist's sign is per side), palms down
+PUSH_TOP = {**PUSH, "left_shoulder": (50, 15, 0), "right_shoulder": (50, 15, 0), "left_elbow": (40, 0, 80),
+            "right_elbow": (40, 0, -80), "left_wrist": (-20, 0, 0), "right_wrist": (-20, 0, 0)}  # fmt: skip
 
 
 def smoothstep(x: np.ndarray) -> np.ndarray:
@@ -130,7 +133,7 @@ def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.rando
     hands = np.zeros(T, bool)
     contacts: list[Contact] = []
     if family == "carry":
-        d0 = 0.32 + ext[2] / 2
+        d0 = 0.38 + ext[2] / 2  # the knees clear the object when squatting to lift it
         walk = rng.uniform(0.4, 0.8)
         down1, up1, carry_end, down2 = 0.2, 0.45, 0.65, 0.9
         for i, x in enumerate(u):
@@ -190,7 +193,7 @@ def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.rando
         start, end = 0.2, 0.85
         for i, x in enumerate(u):
             w = smoothstep(x / start)
-            a = _blend(STAND, PUSH, w)
+            a = _blend(STAND, PUSH_TOP if obj.category == "table" else PUSH, w)
             if start <= x < end:
                 g = np.sin(2 * np.pi * 2 * (x - start) / (end - start))
                 a["left_hip"], a["right_hip"] = (20 + 15 * g, 3, 0), (20 - 15 * g, 3, 0)
@@ -207,7 +210,10 @@ def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.rando
         sides = ["left_hand", "right_hand"]
     for side in sides:
         sign = 1.0 if side == "left_hand" else -1.0  # the body's left is +X, as the object's
-        if family == "push":  # both hands on the near (-Z) side, just below the top
+        if family == "push" and obj.category == "table":  # palms on the top, near the near (-Z) edge
+            ideal = np.array([sign * ext[0] / 4, ext[1] / 2, -ext[2] / 2 + min(0.1, ext[2] / 4)])
+            direction = np.array([0.0, 1.0, 0.0])
+        elif family == "push":  # both hands on the near (-Z) side (a backrest, a screen's back), just below the top
             ideal = np.array([sign * ext[0] / 4, ext[1] / 2 - 0.05, 0.0])
             direction = np.array([0.0, 0.0, -1.0])
         else:  # the object's left and right sides, at mid-height

@@ -13,9 +13,8 @@ import numpy as np
 import torch
 import trimesh
 from scipy import ndimage
+from scipy.spatial import cKDTree
 from torch import Tensor
-
-from intertrack.ops.knn import nearest
 
 __all__ = ["ObjectSDF"]
 
@@ -26,6 +25,7 @@ class ObjectSDF:
     def __init__(self, mesh: trimesh.Trimesh, *, resolution: int = 96, num_samples: int = 60_000, seed: int = 0):
         pts, fi = trimesh.sample.sample_surface(mesh, num_samples, seed=seed)
         self.samples = torch.tensor(pts, dtype=torch.float32)
+        self._tree = cKDTree(pts)  # built once: every query of an optimisation reuses it
         self.normals = torch.tensor(mesh.face_normals[fi], dtype=torch.float32)
         lo, hi = mesh.bounds
         self.voxel = float((hi - lo).max()) / resolution
@@ -42,12 +42,20 @@ class ObjectSDF:
         self.surface = torch.from_numpy(surf)
         self.shape = shape
 
-    def __call__(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(dist, signed dist, outward normal of the nearest sample) for canonical points (..., 3)."""
+    def nearest_index(self, points: Tensor) -> Tensor:
+        """Index of the nearest surface sample of every point (..., 3) (no gradient)."""
+        flat = points.detach().reshape(-1, 3).cpu().double().numpy()
+        _, idx = self._tree.query(flat, k=1, workers=-1)
+        return torch.from_numpy(idx).to(device=points.device, dtype=torch.long).reshape(points.shape[:-1])
+
+    def __call__(self, points: Tensor, idx: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """(dist, signed dist, outward normal of the nearest sample) for canonical points (..., 3).
+        ``idx``: nearest-sample indices from an earlier :meth:`nearest_index` of nearby points (an
+        optimisation re-searches only every few steps); searched here if not given."""
         flat = points.reshape(-1, 3)
-        nn = nearest(flat[None], self.samples.to(flat)[None])
-        d = nn.dists[0]
-        s, n = self.samples.to(flat)[nn.idx[0]], self.normals.to(flat)[nn.idx[0]]
+        idx = self.nearest_index(flat) if idx is None else idx.reshape(-1)
+        s, n = self.samples.to(flat)[idx], self.normals.to(flat)[idx]
+        d = (flat - s).square().sum(-1).clamp_min(1e-18).sqrt()  # differentiable in the points
         ijk = torch.floor((flat.detach() - torch.as_tensor(self.origin, dtype=flat.dtype)) / self.voxel).long()
         in_grid = ((ijk >= 0) & (ijk < torch.as_tensor(self.shape))).all(-1)
         ijk = ijk.clamp(min=torch.zeros(3, dtype=torch.long), max=torch.as_tensor(self.shape) - 1)

@@ -1,10 +1,10 @@
-"""(Work in progress, see issue 3: contacts converge to under 2 cm; interpenetration of the full
-mesh is still up to ~1-2.5 cm, where the issue asks for under 1 cm.)
+"""From an interaction script to a physically plausible motion: the paper's interaction
+optimisation over body pose, body shape and the held object's per-frame rotation and translation,
+with contact (400), normal (6.25), interpenetration (9), initialisation (100) and acceleration (10)
+terms, plus ground terms that keep the feet on the floor and the object above it.
 
-From an interaction script to a physically plausible motion: the paper's interaction
-optimisation over body pose, body shape and per-frame object translation, with contact (400),
-normal (6.25), interpenetration (9), initialisation (100) and acceleration (10) terms, plus a
-ground term that keeps the feet on the floor.
+The optimisation runs on Anny's coarse tracking mesh (fast), each vertex carrying how far the
+rendered full mesh lies outside it, so that contacts and penetration hold for the rendered skin.
 
 Distances come from :class:`~intertrack.synth.motion.sdf.ObjectSDF` (exact nearest-sample
 distance, sign from a filled voxel grid), which copes with non-watertight furniture meshes.
@@ -12,8 +12,10 @@ distance, sign from a filled voxel grid), which copes with non-watertight furnit
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -21,6 +23,7 @@ from torch import Tensor
 
 from intertrack.body.base import BodyModel
 from intertrack.ops.mesh import vertex_normals
+from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 from intertrack.synth.motion.script import InteractionScript
@@ -41,7 +44,8 @@ class InteractionWeights:
     penetration: float = 9.0
     init: float = 100.0
     acceleration: float = 10.0
-    ground: float = 1000.0
+    ground: float = 10000.0
+    object_rotation_init: float = 10.0  # how much the held object's rotation may leave the script's
 
 
 @dataclass
@@ -54,7 +58,7 @@ class SolvedMotion:
 
 def body_part_vertices(model: BodyModel) -> dict[str, Tensor]:
     """Vertex ids of the parts that touch objects, found on the rest mesh: the hands (within 7 cm
-    of the middle-finger base), the buttocks and the soles."""
+    of the middle-finger base), the buttocks and the soles (both, and each foot's)."""
     with torch.no_grad():
         out = model(model.rest_params(1))
     v, j = out.vertices[0], out.joints[0]
@@ -67,32 +71,60 @@ def body_part_vertices(model: BodyModel) -> dict[str, Tensor]:
     parts["buttocks"] = torch.nonzero(but)[:, 0]
     foot_y = torch.minimum(J["left_ankle"][1], J["right_ankle"][1])
     parts["soles"] = torch.nonzero(v[:, 1] < foot_y - 0.03)[:, 0]
+    for side, sign in (("left", 1), ("right", -1)):  # the body's left is +X
+        parts[f"{side}_sole"] = parts["soles"][sign * (v[parts["soles"], 0] - pel[0]) > 0]
     for k, ids in parts.items():
         if len(ids) == 0:
             raise RuntimeError(f"{model.name}: found no {k} vertices on the rest mesh")
     return parts
 
 
+class SDFQuery(NamedTuple):
+    """Which (frame, vertex) pairs a signed-distance call searched and their nearest samples."""
+
+    frames: Tensor
+    verts: Tensor
+    idx: Tensor
+
+
 def signed_distance(
-    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None
+    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None, mask: Tensor | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Distance and signed distance (negative inside) to an object posed by ``R`` (T, 3, 3),
     ``t`` (T, 3) for world points (T, N, 3), and the outward normal (world) of the nearest surface
-    point. With ``radius``, only points within it of the object centre are searched; the others
-    get distance and signed distance ``FAR``."""
+    point. Only points within ``radius`` of the object centre (if given) and in ``mask`` (T, N) (if
+    given) are searched; the others get distance and signed distance ``FAR``."""
+    return signed_distance_query(points, R, t, sdf, radius=radius, mask=mask)[:3]
+
+
+def signed_distance_query(
+    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None, mask: Tensor | None = None,
+    reuse: SDFQuery | None = None,
+) -> tuple[Tensor, Tensor, Tensor, SDFQuery]:  # fmt: skip
+    """:func:`signed_distance`, also returning its query; with ``reuse`` (the query of an earlier
+    call on nearby points), the same pairs and nearest samples are used without searching."""
     shape = points.shape[:-1]
-    mask = near_object(points, t, radius) if radius is not None else torch.ones(shape, dtype=torch.bool)
+    if reuse is None:
+        if mask is None:
+            mask = torch.ones(shape, dtype=torch.bool, device=points.device)
+        if radius is not None:
+            mask = mask & near_object(points, t, radius)
+        fi, vi = torch.nonzero(mask, as_tuple=True)
+    else:
+        fi, vi = reuse.frames, reuse.verts
     dist = points.new_full(shape, FAR)
     sd = points.new_full(shape, FAR)
     n_world = points.new_zeros((*shape, 3))
-    fi, vi = torch.nonzero(mask, as_tuple=True)
+    idx = reuse.idx if reuse is not None else torch.zeros(0, dtype=torch.long)
     if len(fi):
         local = ((points[fi, vi] - t[fi])[:, None] @ R[fi])[:, 0]  # R^T (p - t)
-        d, s, n = sdf(local)
+        if reuse is None:
+            idx = sdf.nearest_index(local)
+        d, s, n = sdf(local, idx)
         dist = dist.index_put((fi, vi), d)
         sd = sd.index_put((fi, vi), s)
         n_world = n_world.index_put((fi, vi), (n[:, None] @ R[fi].transpose(-1, -2))[:, 0])
-    return dist, sd, n_world
+    return dist, sd, n_world, SDFQuery(fi, vi, idx)
 
 
 FAR = 1.0  # distance reported for points not searched
@@ -103,23 +135,225 @@ def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
     return (points.detach() - t.detach()[:, None]).norm(dim=-1) < radius
 
 
+PEN_LINEAR = 50.0  # x penetration weight, per metre of each frame's deepest point (100 left gaps of 2.4 cm, 300 broke contacts)
+FOOT_SKATE = 1.0  # x ground weight, on squared sole steps (m per frame) of planted feet (10 tried: worse)
+PEN_VERTICES = 1229  # Anny's tracking mesh, on which the penetration weight was tuned
+
+
+def skin_offsets(model: BodyModel, skin_model: BodyModel, shape: Tensor, radius: float = 0.02) -> Tensor:
+    """(V,) how far ``skin_model``'s surface (the rendered mesh) lies outside each vertex of
+    ``model`` (a coarser topology of the same body), along its normal, in the rest pose of body
+    ``shape``: the largest outward offset of the fine vertices within ``radius``, at least 0.
+    (The nearest fine vertex's offset was tried for the touching parts: hands lost their contacts.)"""
+    from scipy.spatial import cKDTree
+
+    with torch.no_grad():
+        pc = model(dataclasses.replace(model.rest_params(1), shape=shape.to(model.dtype).reshape(1, -1))).vertices[0]
+        pf = skin_model(dataclasses.replace(skin_model.rest_params(1), shape=shape.to(skin_model.dtype).reshape(1, -1))).vertices[0]
+        nc = vertex_normals(pc, model.faces)
+    pc_, pf_, nc_ = pc.double().numpy(), pf.double().numpy(), nc.double().numpy()
+    out = np.zeros(len(pc_))
+    for i, nb in enumerate(cKDTree(pf_).query_ball_point(pc_, r=radius)):
+        if nb:
+            out[i] = max(0.0, float(((pf_[nb] - pc_[i]) @ nc_[i]).max()))
+    return torch.tensor(out, dtype=model.dtype)
+
+
+def _top_k(n: int) -> int:
+    """How many of a part's ``n`` vertices the contact term pulls onto the surface (a palm's worth)."""
+    return min(n, max(12, n // 6))
+
+
+class _Problem:
+    """The interaction objective: the script as tensors, the object's SDF, the weights."""
+
+    def __init__(self, script: InteractionScript, obj: ObjectInstance, shape: Tensor, sdf: ObjectSDF,
+                 w: InteractionWeights, dt: torch.dtype, ref_pose: Tensor, skin: Tensor | None):  # fmt: skip
+        T = script.num_frames
+        self.skin = skin  # (V,) skin offsets of the optimised mesh's vertices, or None
+        self.T, self.w, self.sdf, self.dt = T, w, sdf, dt
+        self.radius = float(np.linalg.norm(obj.extents) / 2 + 0.15)
+        self.ref_pose = ref_pose
+        self.shape0 = shape.to(dt).reshape(1, -1)
+        yaw = torch.tensor(script.yaw, dtype=dt)
+        self.go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
+        self.R_script = torch.tensor(script.R_obj, dtype=dt)
+        self.t_script = torch.tensor(script.t_obj, dtype=dt)
+        self.moving = torch.tensor(script.moving, dtype=torch.bool)
+        self.xz_ref = torch.tensor(script.root_xz, dtype=dt)
+        self.contact_masks = {c.part: torch.zeros(T, dtype=torch.bool) for c in script.contacts}
+        for c in script.contacts:
+            self.contact_masks[c.part][torch.as_tensor(c.frames, dtype=torch.long)] = True
+        self.anchors = {c.part: (torch.tensor(c.anchor, dtype=dt), torch.tensor(c.normal, dtype=dt))
+                        for c in script.contacts if c.anchor is not None}  # fmt: skip
+        # the object's lowest points, for the term that keeps a held object above the floor
+        v = np.asarray(obj.mesh.vertices)
+        self.obj_low = torch.tensor(v[np.argsort(v[:, 1])[: min(len(v), 256)]], dtype=dt)
+        self.seated = self.contact_masks.get("buttocks")
+        self._queries: dict[str, SDFQuery] = {}  # the last nearest-sample search of each term
+
+    def _sdf(self, key: str, points: Tensor, R: Tensor, t: Tensor, search: bool, **kw) -> tuple[Tensor, Tensor, Tensor]:
+        reuse = None if search or key not in self._queries else self._queries[key]
+        d, sd, n, self._queries[key] = signed_distance_query(points, R, t, self.sdf, reuse=reuse, **kw)
+        return d, sd, n
+
+    def object_pose(self, dt_obj: Tensor, drot: Tensor) -> tuple[Tensor, Tensor]:
+        """The object's (R (T, 3, 3), t (T, 3)): the script's, corrected where it is held."""
+        m = self.moving[:, None].to(self.dt)
+        return axis_angle_to_matrix(drot * m) @ self.R_script, self.t_script + dt_obj * m
+
+    def terms(self, model: BodyModel, parts: dict[str, Tensor], p: BodyParams, dt_obj: Tensor, drot: Tensor, *,
+              ramp: float, margin_free: float, margin_contact: float, search: bool = True, hover: float = 0.0) -> tuple[dict[str, Tensor], Tensor]:  # fmt: skip
+        """The weighted loss terms, and the posed vertices. Free vertices must stay ``margin_free``
+        off the object; touching parts may sink ``margin_contact`` in. Without ``search``, the
+        nearest samples of the previous call's search are reused (the body moved little since).
+        ``hover``: how much farther than its final 2 cm the grasp holds the hand off the anchor
+        (the approach: hands come in along the anchor's normal instead of through the object)."""
+        w = self.w
+        out = model(p)
+        v = out.vertices
+        R_obj, t_obj = self.object_pose(dt_obj, drot)
+        d_all, sd_all, _ = self._sdf("all", v, R_obj, t_obj, search, radius=self.radius)
+        skin = self.skin if self.skin is not None else v.new_zeros(v.shape[1])
+        sd_all = sd_all - skin  # the signed distance of the rendered skin over each vertex
+        c_loss, n_loss = v.new_zeros(()), v.new_zeros(())
+        plane: list[Tensor] = []
+        plane_rows: list[tuple[Tensor, Tensor, Tensor]] = []
+        vn = vertex_normals(v, model.faces) if self.contact_masks else None
+        margin = torch.full_like(sd_all, -margin_free)
+        for part, mask in self.contact_masks.items():
+            if not mask.any():
+                continue
+            ids = parts[part]
+            # every vertex of a touching part is searched, however far: it must be pulled in
+            _, sd_c, n_c = self._sdf(part, v[mask][:, ids], R_obj[mask], t_obj[mask], search)
+            dk, order = (sd_c - skin[ids]).abs().topk(_top_k(len(ids)), dim=-1, largest=False)
+            c_loss = c_loss + dk.mean()
+            dots = (vn[mask][:, ids] * n_c).sum(-1)
+            n_loss = n_loss + (1 + torch.gather(dots, 1, order)).mean()
+            if part in self.anchors:  # the grasp: the hand joint 2 cm off the anchor, along its normal
+                a, n = self.anchors[part]
+                Rm = R_obj[mask].transpose(-1, -2)
+                target = (a + (0.02 + hover) * n) @ Rm + t_obj[mask]
+                c_loss = c_loss + (out.joints[mask][:, model.joint_names.index(part)] - target).norm(dim=-1).mean()
+                # and the whole hand on the outer side of the anchor's tangent plane: nearest-surface
+                # penetration cannot free a hand that sank into a thin part (its pushes cancel)
+                a_w, n_w = a @ Rm + t_obj[mask], n @ Rm
+                rel = v[mask][:, ids] - a_w[:, None]
+                height = (rel * n_w[:, None]).sum(-1) - skin[ids]
+                # for the vertices inside the object near the anchor (where the plane is the
+                # surface), the depth below the plane replaces the depth to the nearest surface
+                inside = ((sd_c - skin[ids]) < -margin_contact).detach() & (rel.detach().norm(dim=-1) < 0.12)
+                plane.append(torch.relu(-margin_contact - height) * inside)
+                plane_rows.append((torch.nonzero(mask)[:, 0], ids, inside))
+            rows = torch.nonzero(mask)[:, 0]
+            margin[rows[:, None], ids[None]] = margin_contact
+        terms = {"contact": w.contact * c_loss, "normal": w.normal * n_loss}
+        pen = torch.relu(-sd_all - margin) * (d_all < 0.15)
+        for rows, ids, inside in plane_rows:
+            keep = torch.ones_like(pen, dtype=torch.bool)
+            keep[rows[:, None], ids[None]] = ~inside
+            pen = pen * keep
+        # the sum over vertices counts per PEN_VERTICES vertices, so that a finer mesh is not
+        # penalised more for the same depth
+        per_vertex = PEN_VERTICES / v.shape[1]
+        terms["penetration"] = ramp * w.penetration * 1e3 * (per_vertex * pen.square().sum(-1).mean() + pen.amax(-1).square().mean())
+        for h in plane:
+            terms["penetration"] = terms["penetration"] + ramp * w.penetration * 1e3 * (per_vertex * h.square().sum(-1).mean() + h.amax(-1).square().mean())
+        # and linear in each frame's deepest point, so that the last centimetre costs more than
+        # the same distance of contact gap (squares alone leave ~1 cm where contacts pull)
+        deepest = pen.amax(-1).mean() + sum((h.amax(-1).mean() for h in plane), pen.new_zeros(()))
+        terms["penetration"] = terms["penetration"] + ramp * w.penetration * PEN_LINEAR * deepest
+        terms["init"] = w.init * ((p.body_pose - self.ref_pose).square().mean()
+                                  + (p.transl[:, [0, 2]] - self.xz_ref).square().mean()
+                                  + 0.1 * (p.shape[:1] - self.shape0).square().mean()) \
+            + w.object_rotation_init * drot.square().sum(-1).mean()  # fmt: skip
+        terms["acceleration"] = w.acceleration * 100 * (acceleration(out.joints).square().sum(-1).mean()
+                                                        + acceleration(t_obj).square().sum(-1).mean()
+                                                        + 0.1 * acceleration(R_obj.flatten(1)).square().sum(-1).mean())  # fmt: skip
+        low = v[:, parts["soles"], 1].min(dim=-1).values
+        obj_low = ((self.obj_low @ R_obj.transpose(-1, -2))[..., 1] + t_obj[:, None, 1]).min(-1).values
+        # seated, the seat carries the body: the feet only rest near the floor (a tenth of the weight)
+        feet = torch.where(self.seated, 0.1, 1.0).to(low) if self.seated is not None else 1.0
+        terms["ground"] = w.ground * ((feet * low.square()).mean() + torch.relu(-obj_low).square().mean())
+        # planted feet do not slide: the ground-plane velocity of each foot's sole while it is down
+        skate = v.new_zeros(())
+        for side in ("left_sole", "right_sole"):
+            sole = v[:, parts[side]]
+            down = (sole[:, :, 1].detach().amin(-1) < 0.02).to(v)
+            vel = (sole[1:, :, [0, 2]].mean(1) - sole[:-1, :, [0, 2]].mean(1)).square().sum(-1)
+            skate = skate + (vel * down[1:] * down[:-1]).mean()
+        terms["ground"] = terms["ground"] + w.ground * FOOT_SKATE * skate
+        return terms, v
+
+
+def _adam(problem: _Problem, model: BodyModel, x: dict[str, Tensor], iters: int, lr: float, *,
+          margin_free: float, margin_contact: float, search_every: int = 4) -> dict[str, float]:  # fmt: skip
+    """Adam on the variables ``x`` (pose, transl, shape, dt_obj, drot; updated in place) against
+    ``problem``'s objective posed on ``model``; returns the final terms. The object's nearest
+    surface samples are searched every ``search_every`` steps."""
+    parts = body_part_vertices(model)
+    for v in x.values():
+        v.requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [x["pose"], x["transl"], x["dt_obj"], x["drot"]], "lr": lr},
+                            {"params": [x["shape"]], "lr": lr * 0.1}])  # fmt: skip
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - 0.9 * i / max(iters, 1))  # decay to 10%
+    T = problem.T
+    losses: dict[str, float] = {}
+    for it in range(iters):
+        p = BodyParams(problem.go, x["pose"], x["shape"].expand(T, -1), x["transl"], torch.ones(T, dtype=problem.dt))
+        opt.zero_grad()
+        # penetration ramps in (x0.1 -> x1 over the first half): the limbs must first move past the
+        # object to their contacts; meanwhile the grasp holds the hands 8 cm -> 0 farther off the
+        # anchor, so that they come in along its normal. (A final x5 phase was tried: it breaks contacts.)
+        ramp = min(1.0, 0.1 + 2.0 * it / iters)
+        hover = 0.08 * max(0.0, 1.0 - it / (0.4 * iters))
+        terms, _ = problem.terms(model, parts, p, x["dt_obj"], x["drot"], ramp=ramp, margin_free=margin_free,
+                                 margin_contact=margin_contact, search=it % search_every == 0, hover=hover)  # fmt: skip
+        sum(terms.values()).backward()
+        opt.step()
+        sched.step()
+        if model.shape_bounds is not None:
+            with torch.no_grad():
+                x["shape"].clamp_(*model.shape_bounds)
+        if it == iters - 1 or it % 50 == 0:
+            losses = {k: float(v.detach()) for k, v in terms.items()}
+            log.debug("interaction %s it %d: %s", model.topology, it, {k: round(v, 5) for k, v in losses.items()})
+    for v in x.values():
+        v.requires_grad_(False)
+    return losses
+
+
 def solve_interaction(
     model: BodyModel,
     script: InteractionScript,
     obj: ObjectInstance,
     shape: Tensor,
     *,
+    skin_model: BodyModel | None = None,
     weights: InteractionWeights | None = None,
     iters: int = 150,
     lr: float = 0.02,
     skin_margin: float = 0.008,
+    sdf: ObjectSDF | None = None,
+    pose_layer: Tensor | None = None,
     seed: int = 0,
 ) -> SolvedMotion:
-    """Optimise the body (and the held object's translation) so that the script's contacts hold,
-    nothing interpenetrates, the feet stay on the ground and the motion is smooth: ``iters`` Adam
-    steps on ``model`` (Anny's tracking mesh: fast; its vertices keep ``skin_margin`` off the
-    object because the rendered full mesh lies outside it). A second stage on the full mesh was
-    tried and dropped: its penetration gradients pushed the hands 10-30 cm off their contacts."""
+    """Optimise the body (and the held object's rotation and translation) so that the script's
+    contacts hold, nothing interpenetrates, the feet stay on the ground and the motion is smooth:
+    ``iters`` Adam steps on ``model`` (Anny's coarse tracking mesh: fast).
+
+    ``skin_model``: the finer topology of the same body that is rendered (Anny's full mesh lies up
+    to 2 cm outside the tracking mesh, most at the fingers): with it, every coarse vertex carries
+    its :func:`skin_offsets` and the terms hold for the rendered skin (free vertices 3 mm off the
+    object, touching parts at most 2 mm in); without it, free vertices keep ``skin_margin`` off.
+    (A second stage on the full mesh was tried instead: its penetration gradients pushed the hands
+    off their contacts, or, for hands inside thin parts, cancelled out.) ``sdf``: the object's
+    signed distance (built here with ``seed`` if not given). ``pose_layer`` (T, P, 3, 3): local
+    rotations composed onto the script's reference pose (the mocap layer, :func:`~intertrack.synth.
+    motion.mocap.mocap_layer`)."""
+    if skin_model is not None and (skin_model.name != model.name or skin_model.shape_names != model.shape_names):
+        raise ValueError("skin_model must be the same body model as model (another topology)")
     w = weights or InteractionWeights()
     T = script.num_frames
     dt = model.dtype
@@ -134,92 +368,32 @@ def solve_interaction(
     has_h = ~torch.isnan(pelvis_h)
     if has_h.any():
         transl0[has_h, 1] = pelvis_h[has_h]
-    sdf = ObjectSDF(obj.mesh, num_samples=20_000, seed=seed)
-    radius = float(np.linalg.norm(obj.extents) / 2 + 0.15)
+    if sdf is None:
+        sdf = ObjectSDF(obj.mesh, num_samples=20_000, seed=seed)
     ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
-    shape0 = shape.to(dt).reshape(1, -1)
-    yaw = torch.tensor(script.yaw, dtype=dt)
-    go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
-    R_obj = torch.tensor(script.R_obj, dtype=dt)
-    t_script = torch.tensor(script.t_obj, dtype=dt)
-    moving = torch.tensor(script.moving, dtype=torch.bool)
-    pose = ref_pose.clone().requires_grad_(True)
-    transl = transl0.clone().requires_grad_(True)
-    shape_v = shape0.clone().requires_grad_(True)
-    dt_obj = torch.zeros(T, 3, dtype=dt, requires_grad=True)
-    opt = torch.optim.Adam([{"params": [pose, transl, dt_obj], "lr": lr}, {"params": [shape_v], "lr": lr * 0.1}])
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - 0.9 * i / max(iters, 1))  # decay to 10%
-    contact_masks = {c.part: torch.zeros(T, dtype=torch.bool) for c in script.contacts}
-    for c in script.contacts:
-        contact_masks[c.part][torch.as_tensor(c.frames, dtype=torch.long)] = True
-    xz_ref = torch.tensor(script.root_xz, dtype=dt)
-    anchors = {c.part: (torch.tensor(c.anchor, dtype=dt), torch.tensor(c.normal, dtype=dt))
-               for c in script.contacts if c.anchor is not None}  # fmt: skip
-    hand_joint = {p: model.joint_names.index(p) for p in ("left_hand", "right_hand")}
-    touching = {}
-    for part in contact_masks:
-        m = torch.zeros(model.num_vertices, dtype=torch.bool)
-        m[parts[part]] = True
-        touching[part] = m
-    losses: dict[str, float] = {}
-    for it in range(iters):
-        opt.zero_grad()
-        p = BodyParams(go, pose, shape_v.expand(T, -1), transl, torch.ones(T, dtype=dt))
-        out = model(p)
-        t_obj = t_script + dt_obj * moving[:, None]
-        v = out.vertices
-        d_all, sd_all, _ = signed_distance(v, R_obj, t_obj, sdf, radius=radius)
-        terms = {}
-        c_loss, n_loss = v.new_zeros(()), v.new_zeros(())
-        vn = vertex_normals(v, model.faces) if script.contacts else None
-        for part, mask in contact_masks.items():
-            if not mask.any():
-                continue
-            ids = parts[part]
-            # every vertex of a touching part is searched, however far: it must be pulled in
-            d, _, n_c = signed_distance(v[mask][:, ids], R_obj[mask], t_obj[mask], sdf)
-            k = min(12, len(ids))
-            dk, order = d.topk(k, dim=-1, largest=False)
-            c_loss = c_loss + dk.mean()
-            dots = (vn[mask][:, ids] * n_c).sum(-1)
-            n_loss = n_loss + (1 + torch.gather(dots, 1, order)).mean()
-            if part in anchors:  # the grasp: the hand joint 2 cm off the anchor, along its normal
-                a, n = anchors[part]
-                target = (a + 0.02 * n) @ R_obj[mask].transpose(-1, -2) + t_obj[mask]
-                c_loss = c_loss + (out.joints[mask][:, hand_joint[part]] - target).norm(dim=-1).mean()
-        terms["contact"] = w.contact * c_loss
-        terms["normal"] = w.normal * n_loss
-        # the optimised mesh is coarser than the rendered one (Anny's tracking mesh lies up to ~2 cm
-        # inside the full one), so non-contact vertices keep ``skin_margin`` away; touching parts
-        # get 2 mm of tolerance
-        margin = torch.full_like(sd_all, -skin_margin)
-        for part, mask in contact_masks.items():
-            margin[mask[:, None] & touching[part][None]] = 0.002
-        pen = torch.relu(-sd_all - margin) * (d_all < 0.15)
-        # penetration ramps in (x0.1 -> x1 over the first half): the limbs must first move past the
-        # object to their contacts. (A final x5 phase was tried: it breaks contacts.)
-        ramp = min(1.0, 0.1 + 2.0 * it / iters)
-        terms["penetration"] = ramp * w.penetration * 1e3 * (pen.square().sum(-1).mean() + pen.amax(-1).square().mean())
-        terms["init"] = w.init * ((pose - ref_pose).square().mean() + (transl[:, [0, 2]] - xz_ref).square().mean()
-                                  + 0.1 * (shape_v - shape0).square().mean())  # fmt: skip
-        terms["acceleration"] = w.acceleration * 100 * (acceleration(out.joints).square().sum(-1).mean()
-                                                        + acceleration(t_obj).square().sum(-1).mean())  # fmt: skip
-        low = v[:, parts["soles"], 1].min(dim=-1).values
-        terms["ground"] = w.ground * low.square().mean()
-        loss = sum(terms.values())
-        loss.backward()
-        opt.step()
-        sched.step()
-        if model.name == "anny":
-            with torch.no_grad():
-                shape_v.clamp_(0, 1)
-        if it == iters - 1 or it % 50 == 0:
-            losses = {k: float(x.detach()) for k, x in terms.items()}
-            log.debug("interaction %s it %d: %s", model.topology, it, {k: round(x, 5) for k, x in losses.items()})
+    if pose_layer is not None:
+        if pose_layer.shape != (T, model.num_pose_joints, 3, 3):
+            raise ValueError(f"pose_layer must be ({T}, {model.num_pose_joints}, 3, 3), got {tuple(pose_layer.shape)}")
+        ref_pose = matrix_to_axis_angle(pose_layer.to(dt) @ axis_angle_to_matrix(ref_pose))
+    skin = None
+    if skin_model is not None:
+        # the buttocks take 3.5 cm neighbourhoods, which reach the fine vertices between their
+        # sparse coarse ones (wider ones elsewhere were tried: they count the fingers over the palm)
+        skin = skin_offsets(model, skin_model, shape)
+        skin[parts["buttocks"]] = skin_offsets(model, skin_model, shape, radius=0.035)[parts["buttocks"]]
+    problem = _Problem(script, obj, shape, sdf, w, dt, ref_pose, skin)
+    x = {"pose": ref_pose.clone(), "transl": transl0, "shape": problem.shape0.clone(),
+         "dt_obj": torch.zeros(T, 3, dtype=dt), "drot": torch.zeros(T, 3, dtype=dt)}  # fmt: skip
+    losses = _adam(problem, model, x, iters, lr, margin_free=skin_margin if skin is None else 0.003,
+                   margin_contact=0.002)  # fmt: skip
+    final = skin_model or model
     with torch.no_grad():
-        t_obj = t_script + dt_obj.detach() * moving[:, None]
-        p = BodyParams(go, pose.detach(), shape_v.detach().expand(T, -1), transl.detach(), torch.ones(T, dtype=dt))
-        low = model(p).vertices[:, parts["soles"], 1].min(dim=-1).values
-        # the floor: shift each frame so that the lowest sole vertex touches y = 0
+        R_obj, t_obj = problem.object_pose(x["dt_obj"], x["drot"])
+        p = BodyParams(problem.go, x["pose"], x["shape"].expand(T, -1), x["transl"], torch.ones(T, dtype=dt))
+        low = final(p).vertices[:, body_part_vertices(final)["soles"], 1].min(dim=-1).values
+        # the floor: shift each frame so that the lowest sole vertex touches y = 0, except where the
+        # person sits (a shift would push them into the seat; the ground term keeps the feet near it)
+        if "buttocks" in problem.contact_masks:
+            low = torch.where(problem.contact_masks["buttocks"], low.clamp(max=0.0), low)
         p.transl = p.transl - torch.stack([torch.zeros_like(low), low, torch.zeros_like(low)], -1)
-    return SolvedMotion(p, np.asarray(script.R_obj, dtype=np.float64), t_obj.numpy().astype(np.float64), losses)
+    return SolvedMotion(p, R_obj.numpy().astype(np.float64), t_obj.numpy().astype(np.float64), losses)
