@@ -35,6 +35,10 @@ def test_index_lists_sequences_splits_and_licences(dataset):
     assert len(idx["sequences"]) == 2 and {r["split"] for r in idx["sequences"]} == {"train"}
     assert {r["category"] for r in idx["sequences"]} == {"box", "chair"}
     assert all(r["licence"] for r in idx["object_licences"])
+    # the motion capture each sequence layered on, credited
+    clips = {r["mocap"] for r in idx["sequences"]}
+    assert clips and None not in clips
+    assert {m["clip"] for m in idx["motion_capture"]} == clips and all(m["credit"] for m in idx["motion_capture"])
 
 
 def test_object_vertices_project_into_the_full_mask(dataset):

@@ -278,7 +278,7 @@ def synth(
 
 def synth_mocap(out: Path | None = None, folder: Path = Path("/usr/share/assimp/models/BVH"), fps: float = 15.0,
                 steps: int = 300) -> None:
-    """Retarget the BVH motion-capture clips (Debian's assimp-testmodels: CMU 01_01, 01_03 and
+    """Retarget the BVH motion-capture clips (Debian's assimp-testmodels: CMU 01_01 and 01_03, and
     Boxing_Toes) to Anny by bone-direction matching and write them as one .npz; by default the
     packaged file that `intertrack synth` uses (src/intertrack/synth/motion/data/mocap_anny.npz).
 

@@ -229,9 +229,10 @@ def write_index(out: Path) -> Path:
              "object_licences": [{"object_id": i, "licence": lic, "attribution": a} for i, lic, a in licences],
              "notes": "CC-BY-3.0 objects must be credited with their attribution when the data is used."}  # fmt: skip
     if any(r["mocap"] for r in rows):
-        from intertrack.synth.motion.mocap import CMU_CREDIT
+        from intertrack.synth.motion.mocap import clip_credit
 
-        index["motion_capture"] = {"clips": sorted({r["mocap"] for r in rows if r["mocap"]}), "credit": CMU_CREDIT}
+        clips = sorted({r["mocap"] for r in rows if r["mocap"]})
+        index["motion_capture"] = [{"clip": c, "credit": clip_credit(c)} for c in clips]
     write_json_atomic(out / "index.json", index)
     return out / "index.json"
 

@@ -1,5 +1,5 @@
-"""Real motion capture for ProciGen-Video: BVH files (the CMU clips of Debian's ``assimp-testmodels``)
-read, resampled and retargeted to any :class:`~intertrack.body.base.BodyModel`.
+"""Real motion capture for ProciGen-Video: BVH files (Debian's ``assimp-testmodels``: CMU clips 01_01
+and 01_03, and Boxing_Toes under BSD-3-Clause) read, resampled and retargeted to any :class:`~intertrack.body.base.BodyModel`.
 
 Retargeting matches bone *directions* (scale-free, so any skeleton proportions work): per frame, the
 body's root orientation and the pose joints that the anatomical table drives are optimised (batched
@@ -29,12 +29,14 @@ from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from intertrack.structures.body import BodyParams
 
 __all__ = [
+    "ASSIMP_CREDIT",
     "BVH_DIR",
     "CMU_CREDIT",
     "BVHClip",
     "RetargetedClip",
     "bvh_joint_positions",
     "calm_windows",
+    "clip_credit",
     "find_bvh_files",
     "load_library",
     "load_mocap_library",
@@ -52,6 +54,14 @@ BVH_DIR = Path("/usr/share/assimp/models/BVH")
 CMU_CREDIT = ("The data used in this project was obtained from mocap.cs.cmu.edu. The database was created with "
               "funding from NSF EIA-0196217. (BVH conversion by B. Hahne, cgspeed.com.)")  # fmt: skip
 """The acknowledgement CMU asks for; no restriction on use."""
+
+ASSIMP_CREDIT = "Boxing_Toes.bvh from the Open Asset Import Library's test models, BSD-3-Clause, (c) ASSIMP Development Team."
+"""Debian's copyright file puts the package's models (non-BSD ones excluded) under BSD-3-Clause."""
+
+
+def clip_credit(name: str) -> str:
+    """The credit a sequence made from clip ``name`` carries."""
+    return CMU_CREDIT if re.fullmatch(r"\d\d_\d\d", name) else ASSIMP_CREDIT
 
 # shared joint name -> BVH joint name, for the two naming schemes of the packaged files
 _CMU = {"pelvis": "Hips", "spine3": "Spine1", "neck": "Neck1", "head": "Head",
@@ -361,4 +371,4 @@ def mocap_layer(model: BodyModel, library: list[RetargetedClip], num_frames: int
     rel = matrix_to_axis_angle(R @ M.transpose(-1, -2)[None]) * gain
     layer[:, ids] = axis_angle_to_matrix(rel).to(model.dtype)
     return layer, {"clip": clip.name, "start_frame": int(start), "fps": clip.fps, "joints": list(joints),
-                   "credit": CMU_CREDIT if clip.name[:2].isdigit() else "assimp-testmodels BVH"}  # fmt: skip
+                   "credit": clip_credit(clip.name)}  # fmt: skip
