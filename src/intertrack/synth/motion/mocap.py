@@ -21,11 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import roma
 import torch
 from torch import Tensor
 
 from intertrack.body.base import BodyModel
-from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from intertrack.ops.rotations import axis_angle_to_matrix, chordal_mean, matrix_to_axis_angle
 from intertrack.structures.body import BodyParams
 
 __all__ = [
@@ -243,11 +244,7 @@ def retarget(model: BodyModel, clip: BVHClip, *, fps: float = 15.0, steps: int =
         rest = model(model.rest_params(1)).joints[0]
     # start: the root orientation that best aligns the rest skeleton's bones with the frame's
     rest_dirs = torch.nn.functional.normalize(rest[ib] - rest[ia], dim=-1)
-    H = torch.einsum("bi,fbj->fij", rest_dirs.double(), target.double())
-    U, _, Vt = torch.linalg.svd(H)
-    d = torch.sign(torch.linalg.det(Vt.transpose(-1, -2) @ U.transpose(-1, -2)))
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
-    R0 = Vt.transpose(-1, -2) @ D @ U.transpose(-1, -2)
+    R0 = roma.special_procrustes(torch.einsum("fbi,bj->fij", target.double(), rest_dirs.double()))  # R rest ~ target
     go = matrix_to_axis_angle(R0).to(model.dtype).requires_grad_(True)
     pose = torch.zeros(F, model.num_pose_joints, 3, dtype=model.dtype, requires_grad=True)
     shape = model.mean_shape(F).to(model.dtype)
@@ -366,8 +363,7 @@ def mocap_layer(model: BodyModel, library: list[RetargetedClip], num_frames: int
     aa = clip.body_pose[start : start + T, ids].double()
     R = axis_angle_to_matrix(aa)
     # the window's mean rotation per joint (chordal: project the mean matrix to SO(3))
-    U, _, Vt = torch.linalg.svd(R.mean(0))
-    M = U @ torch.diag_embed(torch.stack([torch.ones(len(ids)), torch.ones(len(ids)), torch.linalg.det(U @ Vt)], -1)) @ Vt
+    M = chordal_mean(R, dim=0)
     rel = matrix_to_axis_angle(R @ M.transpose(-1, -2)[None]) * gain
     layer[:, ids] = axis_angle_to_matrix(rel).to(model.dtype)
     return layer, {"clip": clip.name, "start_frame": int(start), "fps": clip.fps, "joints": list(joints),

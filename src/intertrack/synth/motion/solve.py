@@ -88,27 +88,24 @@ class SDFQuery(NamedTuple):
 
 
 def signed_distance(
-    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None, mask: Tensor | None = None
+    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Distance and signed distance (negative inside) to an object posed by ``R`` (T, 3, 3),
     ``t`` (T, 3) for world points (T, N, 3), and the outward normal (world) of the nearest surface
-    point. Only points within ``radius`` of the object centre (if given) and in ``mask`` (T, N) (if
-    given) are searched; the others get distance and signed distance ``FAR``."""
-    return signed_distance_query(points, R, t, sdf, radius=radius, mask=mask)[:3]
+    point. With ``radius``, only points within it of the object centre are searched; the others
+    get distance and signed distance ``FAR``."""
+    return signed_distance_query(points, R, t, sdf, radius=radius)[:3]
 
 
 def signed_distance_query(
-    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None, mask: Tensor | None = None,
+    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None,
     reuse: SDFQuery | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, SDFQuery]:  # fmt: skip
     """:func:`signed_distance`, also returning its query; with ``reuse`` (the query of an earlier
     call on nearby points), the same pairs and nearest samples are used without searching."""
     shape = points.shape[:-1]
     if reuse is None:
-        if mask is None:
-            mask = torch.ones(shape, dtype=torch.bool, device=points.device)
-        if radius is not None:
-            mask = mask & near_object(points, t, radius)
+        mask = near_object(points, t, radius) if radius is not None else torch.ones(shape, dtype=torch.bool)
         fi, vi = torch.nonzero(mask, as_tuple=True)
     else:
         fi, vi = reuse.frames, reuse.verts
@@ -140,10 +137,11 @@ FOOT_SKATE = 1.0  # x ground weight, on squared sole steps (m per frame) of plan
 PEN_VERTICES = 1229  # Anny's tracking mesh, on which the penetration weight was tuned
 
 
-def skin_offsets(model: BodyModel, skin_model: BodyModel, shape: Tensor, radius: float = 0.02) -> Tensor:
+def skin_offsets(model: BodyModel, skin_model: BodyModel, shape: Tensor, radius: float | np.ndarray = 0.02) -> Tensor:
     """(V,) how far ``skin_model``'s surface (the rendered mesh) lies outside each vertex of
     ``model`` (a coarser topology of the same body), along its normal, in the rest pose of body
-    ``shape``: the largest outward offset of the fine vertices within ``radius``, at least 0.
+    ``shape``: the largest outward offset of the fine vertices within ``radius`` (metres; one for
+    all vertices or one per vertex), at least 0.
     (The nearest fine vertex's offset was tried for the touching parts: hands lost their contacts.)"""
     from scipy.spatial import cKDTree
 
@@ -189,7 +187,6 @@ class _Problem:
         # the object's lowest points, for the term that keeps a held object above the floor
         v = np.asarray(obj.mesh.vertices)
         self.obj_low = torch.tensor(v[np.argsort(v[:, 1])[: min(len(v), 256)]], dtype=dt)
-        self.seated = self.contact_masks.get("buttocks")
         self._queries: dict[str, SDFQuery] = {}  # the last nearest-sample search of each term
 
     def _sdf(self, key: str, points: Tensor, R: Tensor, t: Tensor, search: bool, **kw) -> tuple[Tensor, Tensor, Tensor]:
@@ -225,6 +222,7 @@ class _Problem:
             if not mask.any():
                 continue
             ids = parts[part]
+            rows = torch.nonzero(mask)[:, 0]
             # every vertex of a touching part is searched, however far: it must be pulled in
             _, sd_c, n_c = self._sdf(part, v[mask][:, ids], R_obj[mask], t_obj[mask], search)
             dk, order = (sd_c - skin[ids]).abs().topk(_top_k(len(ids)), dim=-1, largest=False)
@@ -245,8 +243,7 @@ class _Problem:
                 # surface), the depth below the plane replaces the depth to the nearest surface
                 inside = ((sd_c - skin[ids]) < -margin_contact).detach() & (rel.detach().norm(dim=-1) < 0.12)
                 plane.append(torch.relu(-margin_contact - height) * inside)
-                plane_rows.append((torch.nonzero(mask)[:, 0], ids, inside))
-            rows = torch.nonzero(mask)[:, 0]
+                plane_rows.append((rows, ids, inside))
             margin[rows[:, None], ids[None]] = margin_contact
         terms = {"contact": w.contact * c_loss, "normal": w.normal * n_loss}
         pen = torch.relu(-sd_all - margin) * (d_all < 0.15)
@@ -274,7 +271,8 @@ class _Problem:
         low = v[:, parts["soles"], 1].min(dim=-1).values
         obj_low = ((self.obj_low @ R_obj.transpose(-1, -2))[..., 1] + t_obj[:, None, 1]).min(-1).values
         # seated, the seat carries the body: the feet only rest near the floor (a tenth of the weight)
-        feet = torch.where(self.seated, 0.1, 1.0).to(low) if self.seated is not None else 1.0
+        seated = self.contact_masks.get("buttocks")
+        feet = torch.where(seated, 0.1, 1.0).to(low) if seated is not None else 1.0
         terms["ground"] = w.ground * ((feet * low.square()).mean() + torch.relu(-obj_low).square().mean())
         # planted feet do not slide: the ground-plane velocity of each foot's sole while it is down
         skate = v.new_zeros(())
@@ -379,8 +377,9 @@ def solve_interaction(
     if skin_model is not None:
         # the buttocks take 3.5 cm neighbourhoods, which reach the fine vertices between their
         # sparse coarse ones (wider ones elsewhere were tried: they count the fingers over the palm)
-        skin = skin_offsets(model, skin_model, shape)
-        skin[parts["buttocks"]] = skin_offsets(model, skin_model, shape, radius=0.035)[parts["buttocks"]]
+        radius = np.full(model.num_vertices, 0.02)
+        radius[parts["buttocks"].numpy()] = 0.035
+        skin = skin_offsets(model, skin_model, shape, radius=radius)
     problem = _Problem(script, obj, shape, sdf, w, dt, ref_pose, skin)
     x = {"pose": ref_pose.clone(), "transl": transl0, "shape": problem.shape0.clone(),
          "dt_obj": torch.zeros(T, 3, dtype=dt), "drot": torch.zeros(T, 3, dtype=dt)}  # fmt: skip
