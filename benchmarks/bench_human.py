@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from intertrack.human.optimize import HumanOptConfig
+from intertrack.human.stage import HumanStageConfig
 from intertrack.pipeline import TrackConfig, run_track
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
@@ -48,16 +48,22 @@ def main() -> None:
     t_start = time.time()
     for seq in seqs:
         for m in methods:
-            cfg = TrackConfig(noisy=NoisyGTConfig(severity=args.severity), human_method=m, human=HumanOptConfig())
-            met = run_track(seq, args.out / seq.name / m, cfg)
+            cfg = TrackConfig(stages=("recon", "human"), noisy=NoisyGTConfig(severity=args.severity),
+                              human=HumanStageConfig(method=m), overlay=False, recording=False,
+                              protocols=("normalized", "metric"))  # fmt: skip
+            run = args.out / seq.name / m
+            met = run_track(seq, run, cfg)
             n = met["num_frames"]
-            rows[m].append({"seq": seq.name, **met["tracked"]["normalized"], "metric_chamfer_cm": met["tracked"]["metric"]["chamfer"],
-                            "corr_s_per_frame": met["timings_s"]["correspondence"] / n,
-                            "total_s_per_frame": met["timings_s"]["total"] / n})  # fmt: skip
-            print(f"{seq.name} {m}: F@1cm {met['tracked']['normalized']['fscore@0.01']:.3f} "
-                  f"input {met['input_points']['normalized']['fscore@0.01']:.3f}  ({time.time() - t_start:.0f} s)", flush=True)
-        rows["input"].append({"seq": seq.name, **met["input_points"]["normalized"],
-                              "metric_chamfer_cm": met["input_points"]["metric"]["chamfer"]})  # fmt: skip
+            with np.load(run / "human" / "track.npz") as d:
+                timings = json.loads(str(d["timings"]))
+            rows[m].append({"seq": seq.name, **met["tracked"]["normalized"]["human"],
+                            "metric_chamfer_cm": met["tracked"]["metric"]["human"]["chamfer"],
+                            "corr_s_per_frame": timings["correspondence"] / n,
+                            "total_s_per_frame": timings["total"] / n})  # fmt: skip
+            print(f"{seq.name} {m}: F@1cm {met['tracked']['normalized']['human']['fscore@0.01']:.3f} "
+                  f"input {met['input_points']['normalized']['human']['fscore@0.01']:.3f}  ({time.time() - t_start:.0f} s)", flush=True)
+        rows["input"].append({"seq": seq.name, **met["input_points"]["normalized"]["human"],
+                              "metric_chamfer_cm": met["input_points"]["metric"]["human"]["chamfer"]})  # fmt: skip
 
     def mean(m: str, k: str) -> float:
         return float(np.mean([r[k] for r in rows[m]]))

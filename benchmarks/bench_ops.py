@@ -1,14 +1,18 @@
-"""Chamfer distance (KD-tree + gather) against dense torch.cdist, and Anny's forward pass.
+"""Chamfer distance (KD-tree + gather) against dense torch.cdist, Anny's forward pass, and the
+soft point silhouette against its dense reference.
 
-Run: ``python benchmarks/bench_ops.py`` (appends rows to BENCHMARKS.md).
+Run: ``python benchmarks/bench_ops.py [--only chamfer anny silhouette] [--threads N]`` (appends
+rows to BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
+import argparse
+
 import torch
 
 from intertrack.body import load_body_model
-from intertrack.ops import chamfer_distance
+from intertrack.ops import chamfer_distance, soft_silhouette, soft_silhouette_naive
 
 from common import record, timeit
 
@@ -29,12 +33,14 @@ def fwd_bwd(fn, n: int, seed: int = 0):
     return run
 
 
-def main() -> None:
-    rows = []
+def bench_chamfer(rows: list) -> None:
     for n in (5_000, 20_000):
         ours = timeit(fwd_bwd(chamfer_distance, n))
         base = timeit(fwd_bwd(cdist_chamfer, n), repeat=3)
         rows.append(("chamfer fwd+bwd vs torch.cdist", f"{n} x {n} points", ours, base))
+
+
+def bench_anny(rows: list) -> None:
     for topo in ("full", "tracking"):
         m = load_body_model("anny", topology=topo)
         p = m.random_params(64, generator=torch.Generator().manual_seed(0))
@@ -52,6 +58,46 @@ def main() -> None:
             m(q).vertices.square().sum().backward()
 
         rows.append(("anny forward+backward", f"batch 64, {topo} ({m.num_vertices} v), grad pose+shape", timeit(fb, repeat=3), None))
+
+
+def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0):
+    """A cloud of ``n`` points per frame filling about half of a ``size`` image, radius 1.7 px."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.randn(frames, n, 3, generator=g) * torch.tensor([0.25, 0.35, 0.1]) + torch.tensor([0.0, 0.0, 2.5])
+    p.requires_grad_(True)
+    K = torch.tensor([[1.4 * size, 0.0, size / 2], [0.0, 1.4 * size, size / 2], [0.0, 0.0, 1.0]])
+    target = torch.rand(frames, size, size, generator=g) > 0.5
+
+    def run():
+        s = fn(p, K, (size, size), radius_px=1.7)
+        ((s - target.float()) ** 2).sum().backward()
+
+    return run
+
+
+def bench_silhouette(rows: list) -> None:
+    frames, n = 64, 2048
+    for size in (128, 256):
+        ours = timeit(silhouette_fwd_bwd(soft_silhouette, frames, n, size)) / frames
+        # the dense reference costs N x H x W per frame (1 frame at 128 px peaks at ~1 GB)
+        base = timeit(silhouette_fwd_bwd(soft_silhouette_naive, 1, n, size), repeat=3) if size <= 128 else None
+        note = "; baseline soft_silhouette_naive, 1 frame" if base else ""
+        rows.append(("soft silhouette fwd+bwd (ms per frame)", f"{frames} frames x {n} points, {size}x{size}, r 1.7 px{note}", ours, base))
+
+
+CASES = {"chamfer": bench_chamfer, "anny": bench_anny, "silhouette": bench_silhouette}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description="Ops benchmarks; appends rows to BENCHMARKS.md.")
+    ap.add_argument("--only", nargs="+", choices=sorted(CASES), help="run only these cases (default: all)")
+    ap.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice; recorded in the row)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows: list = []
+    for name in args.only or CASES:
+        CASES[name](rows)
     record(rows)
 
 

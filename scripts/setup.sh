@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-time set-up of a fresh machine: Debian packages, a virtual environment with the CPU build of
-# torch 2.13.0, intertrack (editable) with its dev tools, and Anny's caches. Safe to re-run.
+# torch 2.13.0, intertrack (editable) with its dev tools, Anny's caches and the mediapipe tool
+# environment of `intertrack prepare`. Safe to re-run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -22,8 +23,11 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip
   # exactly this torch: the CPU wheel on disk (anything else pulls multi-GB CUDA builds)
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+  "$VENV/bin/python" -m pip install -q -e ".[dev,video]"
   touch "$stamp"
 fi
 # Anny builds its model data on first use (about a minute, once per machine)
 "$VENV/bin/intertrack" setup-body
+# `intertrack prepare`'s person masks: mediapipe 0.10.21 (numpy<2) in its own environment under the
+# user cache (about 420 MB, 25-40 s from PyPI, once per machine; a no-op when present)
+"$VENV/bin/intertrack" prepare --setup

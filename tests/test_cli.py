@@ -47,8 +47,10 @@ def test_eval_perfect_result(tmp_path, capsys):
              R=o.R, t=o.t, scale=o.scale)  # fmt: skip
     assert main(["eval", str(run), str(seq), "--protocol", "metric"]) == 0
     m = json.loads((run / "metrics.json").read_text())
-    assert m["protocol"] == "metric" and m["num_frames"] == 3
-    assert m["mean"]["object"]["fscore@0.05"] > 0.99 and m["mean"]["human"]["fscore@0.05"] > 0.99
+    t = m["tracked"]["metric"]
+    assert t["object"]["fscore@0.05"] > 0.99 and t["human"]["fscore@0.05"] > 0.99
+    assert m["rotation"]["tracked"]["degrees"] < 1e-3
+    assert "object rotation: 0.00 cm" in capsys.readouterr().out
 
 
 def test_user_errors_are_one_line(tmp_path, capsys):

@@ -1,7 +1,3 @@
-import json
-import os
-
-import numpy as np
 import pytest
 import torch
 
@@ -10,13 +6,8 @@ from intertrack.human.optimize import HumanOptConfig, optimize_human
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.human.track import nicp_fit, optimize_latent
 from intertrack.models import CorrAE
-from intertrack.models.weights import save_state
 from intertrack.ops.knn import chamfer_distance
 from intertrack.ops.mesh import sample_surface
-from intertrack.pipeline import TrackConfig, run_track
-from intertrack.recon.noisy_gt import NoisyGTConfig
-
-from seq_fixture import write_seq
 
 
 @pytest.fixture(scope="module")
@@ -95,56 +86,3 @@ def test_latent_baseline_shapes():
     assert secs > 0
     assert out.shape == (3, 1229, 3) and torch.isfinite(out).all()
     assert all(p.requires_grad for p in model.parameters())
-
-
-@pytest.fixture
-def random_weights(tmp_path):
-    torch.manual_seed(0)
-    m = CorrAE()
-    return save_state(tmp_path / "corrae.safetensors", m, {"model": "corrae", "config": m.config.to_json()})
-
-
-def test_track_pipeline_writes_caches_and_resumes(tmp_path, random_weights, monkeypatch):
-    seq = write_seq(tmp_path / "seq", t=3)
-    run = tmp_path / "run"
-    cfg = TrackConfig(noisy=NoisyGTConfig(num_points=400), human=HumanOptConfig(steps=3), corrae_weights=random_weights)
-    metrics = run_track(seq, run, cfg)
-    for f in ("recon/points.npz", "recon/stage.json", "human/track.npz", "human/stage.json", "result.npz", "metrics.json"):
-        assert (run / f).is_file(), f
-    assert set(metrics) >= {"tracked", "input_points", "timings_s"}
-    assert 0 <= metrics["tracked"]["normalized"]["fscore@0.01"] <= 1
-    with np.load(run / "result.npz") as d:
-        assert d["human_vertices"].shape == (3, 13718, 3) and d["param_body_pose"].shape == (3, 35, 3)
-    assert json.loads((run / "metrics.json").read_text())["human_method"] == "corrae"
-
-    # unchanged settings: both stages come from the cache
-    import intertrack.pipeline as pl
-
-    def boom(*a, **k):
-        raise AssertionError("stage recomputed")
-
-    monkeypatch.setattr(pl, "noisy_gt_points", boom)
-    monkeypatch.setattr(pl, "_run_human", boom)
-    run_track(seq, run, cfg)
-    # new recon settings: recon and human are recomputed
-    monkeypatch.undo()
-    before = (run / "human" / "track.npz").stat().st_mtime_ns
-    run_track(seq, run, TrackConfig(noisy=NoisyGTConfig(num_points=400, seed=1), human=HumanOptConfig(steps=3),
-                                    corrae_weights=random_weights))  # fmt: skip
-    assert (run / "human" / "track.npz").stat().st_mtime_ns != before
-    # retrained weights at the same path: the human stage is recomputed, recon is not
-    recon_before = (run / "recon" / "points.npz").stat().st_mtime_ns
-    before = (run / "human" / "track.npz").stat().st_mtime_ns
-    os.utime(random_weights, ns=(before + 10**9, before + 10**9))
-    run_track(seq, run, TrackConfig(noisy=NoisyGTConfig(num_points=400, seed=1), human=HumanOptConfig(steps=3),
-                                    corrae_weights=random_weights))  # fmt: skip
-    assert (run / "human" / "track.npz").stat().st_mtime_ns != before
-    assert (run / "recon" / "points.npz").stat().st_mtime_ns == recon_before
-
-
-def test_track_errors(tmp_path, random_weights):
-    seq = write_seq(tmp_path / "seq", t=3)
-    with pytest.raises(ValueError, match="unknown stage"):
-        run_track(seq, tmp_path / "run", TrackConfig(stages=("recon", "objekt")))
-    with pytest.raises(FileNotFoundError, match="recon stage first"):
-        run_track(seq, tmp_path / "run2", TrackConfig(stages=("human",), corrae_weights=random_weights))

@@ -11,8 +11,12 @@ from typing import Annotated, Literal
 import tyro
 
 from intertrack.cli.common import save_config
+from intertrack.cli.prepare import prepare
+from intertrack.cli.topnet import train_topnet
 from intertrack.human.corrae_train import CorrAETrainConfig
 from intertrack.human.optimize import HumanOptConfig
+from intertrack.joint.optimize import JointOptConfig
+from intertrack.object.optimize import ObjectOptConfig
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
 log = logging.getLogger("intertrack")
@@ -27,7 +31,7 @@ def demo(
     seed: int = 0,
     body_model: Literal["anny", "smpl", "smplh"] = "anny",
 ) -> None:
-    """Run the most complete job available on a built-in example (until the tracker lands):
+    """What an F-score means under each protocol, on a built-in example:
     score noisy per-frame reconstructions of a synthetic human-box clip under every evaluation
     protocol, and write metrics.json / metrics.md.
 
@@ -178,47 +182,49 @@ def import_video(
 def evaluate(
     result: tyro.conf.Positional[Path],
     sequence: tyro.conf.Positional[Path],
-    protocol: Protocol = "normalized",
+    protocol: Protocol | Literal["all"] = "normalized",
     out: Path | None = None,
     seed: int = 0,
 ) -> None:
-    """Score a tracking result against a sequence's GT.
+    """Score a tracking result against a sequence's GT (human / object / combined F-scores and
+    Chamfer; object rotation error).
 
     Args:
-        result: a run folder or its result.npz (human_vertices (T,V,3); object_points_canonical
-            (N,3), R (T,3,3), t (T,3), scale (T,); optional human_faces).
+        result: a run folder or its result.npz (DESIGN.md: human_vertices (T,V,3), human_faces;
+            object_points_canonical (N,3) or object_template_vertices + object_faces; R (T,3,3),
+            t (T,3), scale (T,)).
         sequence: the intertrack sequence folder with gt/.
         protocol: normalized (official), procrustes-frame (CHORE), procrustes-window (VisTracker),
-            or metric.
+            metric, or all.
         out: where to write metrics.json (default: beside result.npz).
         seed: seed of the surface sampling.
     """
-    import numpy as np
-
     from intertrack.data import FormatError, read_sequence
     from intertrack.data.files import write_json_atomic
-    from intertrack.eval import Part, evaluate_sequence
+    from intertrack.eval import PROTOCOLS, Part
+    from intertrack.eval.track import evaluate_track
+    from intertrack.viz.result import TrackResult
 
     path = result / "result.npz" if result.is_dir() else result
     if not path.is_file():
         raise FormatError(f"{path}: missing result file")
-    r = np.load(path)
-    need = ["human_vertices", "object_points_canonical", "R", "t", "scale"]
-    missing = [k for k in need if k not in r.files]
-    if missing:
-        raise FormatError(f"{path}: missing array(s) {', '.join(missing)}")
+    r = TrackResult.load(path)
     seq = read_sequence(sequence)
-    gh, go = seq.gt_human(), seq.gt_object()
-    if gh is None or go is None:
+    if not seq.has_gt:
         raise FormatError(f"{sequence}: has no gt/human.npz and gt/object.npz to evaluate against")
-    obj_pred = r["scale"][:, None, None] * np.einsum("tij,nj->tni", r["R"], r["object_points_canonical"]) + r["t"][:, None]
-    pred_h = Part(r["human_vertices"], r["human_faces"] if "human_faces" in r.files else None)
-    sc = evaluate_sequence(pred_h, Part(obj_pred), Part(gh.vertices, gh.faces), Part(go.vertices_cam(), go.faces),
-                           protocol=protocol, seed=seed)  # fmt: skip
+    if not r.has_object:
+        raise FormatError(f"{path}: a human-only result (no object arrays); track with the object stage to score it")
+    r.check_frames(len(seq), str(path))
+    protocols = PROTOCOLS if protocol == "all" else (protocol,)
+    m = evaluate_track(seq, Part(r.human_vertices, r.human_faces), Part(r.object_points_cam(), r.object_faces),
+                       rotations={"tracked": r.R}, protocols=protocols, seed=seed)  # fmt: skip
     dest = (out or path.parent) / "metrics.json"
-    write_json_atomic(dest, sc.to_json())
-    for part, m in sc.mean.items():
-        print(f"{part:9s} " + "  ".join(f"{k} {v:.4f}" for k, v in m.items()))
+    write_json_atomic(dest, m)
+    for p in protocols:
+        for part, v in m["tracked"][p].items():
+            print(f"{p:17s} {part:9s} " + "  ".join(f"{k} {x:.4f}" for k, x in v.items()))
+    rot = m["rotation"]["tracked"]
+    print(f"object rotation: {rot['chamfer_cm']:.2f} cm (Chamfer), {rot['v2v_cm']:.2f} cm (v2v), {rot['degrees']:.1f} deg")
     print(f"wrote {dest}")
 
 
@@ -352,48 +358,107 @@ def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) ->
 
 _NOISY_DEFAULT = NoisyGTConfig()
 _HUMAN_DEFAULT = HumanOptConfig()
+_OBJECT_DEFAULT = ObjectOptConfig()
+_JOINT_DEFAULT = JointOptConfig()
 
 
 def track(
     sequence: tyro.conf.Positional[Path],
     out: Path,
-    stages: str = "recon,human",
+    stages: str = "recon,human,object,joint",
+    preset: Literal["fast", "paper"] = "fast",
     recon: Literal["noisy-gt"] = "noisy-gt",
+    object_template: Path | None = None,
     human_method: Literal["corrae", "nicp", "latent"] = "corrae",
+    rotations: Literal["topnet", "gt"] = "topnet",
+    visibility: Literal["points", "masks"] = "points",
+    topnet_window: int = 64,
     noisy: NoisyGTConfig = _NOISY_DEFAULT,
     human: HumanOptConfig = _HUMAN_DEFAULT,
+    object: ObjectOptConfig = _OBJECT_DEFAULT,
+    joint: JointOptConfig = _JOINT_DEFAULT,
     corrae_weights: Path | None = None,
+    topnet_weights: Path | None = None,
+    overlay: bool = True,
+    recording: bool = True,
     redo: bool = False,
 ) -> None:
-    """Track the human (and, in later stages, the object) of a sequence into a run folder.
+    """Track the human and the object of a sequence into a run folder: per-frame points (recon),
+    the body (human), the object's shape and poses (object), contact-aware refinement (joint).
     Stages are cached in <out>/<stage>/ and skipped when their settings and input are unchanged.
 
     Args:
         sequence: an intertrack-seq/1 folder (`intertrack synth`, `import-behave`, `import-video`).
-        out: run folder (config.yaml, recon/, human/, result.npz, metrics.json when GT exists).
-        stages: comma-separated stages to run: recon, human.
+        out: run folder: config.yaml, recon/ human/ object/ joint/, result.npz, metrics.json (with
+            GT), overlay.mp4 + overlay.png, result.rrd (open with `rerun result.rrd`).
+        stages: comma-separated stages to run: recon, human, object, joint.
+        preset: fast (default: ~1.5 min for 64 frames on 2 cores) or paper (the paper's step counts,
+            point counts and learning rates: hours); options you set explicitly win over the preset.
         recon: per-frame reconstruction source; noisy-gt is a benchmark source made from the GT.
+        object_template: template mode: a known object mesh (metres, the category's canonical frame:
+            Y up, +Z front); only the object's per-frame transforms are optimised.
         human_method: corrae (ours), nicp (no learned correspondence) or latent (optimise CorrAE's
             latent codes), the paper's ablation.
+        rotations: initial object rotations: topnet, or gt (an upper bound; needs GT).
+        visibility: object visibility ratio: rendered from the per-frame points (test time, the
+            paper) or from GT masks (synthetic data).
+        topnet_window: TOPNet's test-time window (stride 1, overlapping predictions averaged).
         noisy: noisy-gt corruption (defaults documented in intertrack.recon.noisy_gt).
         human: temporal human optimisation (paper weights by default).
+        object: object shape + pose optimisation (paper weights by default).
+        joint: contact-aware joint refinement.
         corrae_weights: CorrAE weights file (default: the packaged corrae_anny).
+        topnet_weights: TOPNet weights file (default: the packaged topnet).
+        overlay: write overlay.mp4 and overlay.png.
+        recording: write result.rrd.
         redo: recompute the listed stages even when cached.
     """
+    from intertrack.configs import apply_preset
+    from intertrack.human.stage import HumanStageConfig
+    from intertrack.object.stage import ObjectStageConfig
     from intertrack.pipeline import TrackConfig, run_track
 
     cfg = TrackConfig(stages=tuple(x.strip() for x in stages.split(",") if x.strip()), recon=recon, noisy=noisy,
-                      human_method=human_method, human=human, corrae_weights=corrae_weights, redo=redo)  # fmt: skip
-    save_config(out, "track", sequence=sequence, **{k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v)
-                                                    for k, v in dataclasses.asdict(cfg).items()})  # fmt: skip
+                      human=HumanStageConfig(method=human_method, opt=human, corrae_weights=corrae_weights),
+                      object=ObjectStageConfig(opt=object, rotations=rotations, topnet_weights=topnet_weights,
+                                               topnet_window=topnet_window, visibility=visibility,
+                                               template=object_template),
+                      joint=joint, overlay=overlay, recording=recording, redo=redo)  # fmt: skip
+    cfg = apply_preset(cfg, preset)
+    save_config(out, "track", sequence=sequence, preset=preset, **_plain(dataclasses.asdict(cfg)))
     metrics = run_track(sequence, out, cfg)
     print(f"wrote {out / 'result.npz'}")
-    if metrics:
-        for name in ("input_points", "tracked"):
-            m = metrics[name]["normalized"]
-            print(f"{name:>12}: human F@1cm {m['fscore@0.01']:.3f}  Chamfer {m['chamfer'] * 100:.2f} (x100 normalised)  "
-                  f"metric Chamfer {metrics[name]['metric']['chamfer']:.2f} cm")
-        print(f"metrics: {out / 'metrics.json'}")
+    print_track_metrics(metrics)
+
+
+def _plain(d):
+    if isinstance(d, dict):
+        return {k: _plain(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_plain(v) for v in d]
+    return str(d) if isinstance(d, Path) else d
+
+
+def print_track_metrics(metrics: dict) -> None:
+    """The metric table of a run (normalized protocol, F@1cm and Chamfer; rotation errors; seconds)."""
+    if "stage_seconds" in metrics:
+        print("seconds per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in metrics["stage_seconds"].items()))
+    if "tracked" not in metrics and "input_points" not in metrics:
+        return
+    print("| normalized | human F@1cm | object F@1cm | combined F@1cm | human CD | object CD |")
+    print("|---|---|---|---|---|---|")
+    for name in ("input_points", "tracked"):
+        if name not in metrics:
+            continue
+        m = metrics[name]["normalized"]
+        print(f"| {name} | {m['human']['fscore@0.01']:.3f} | {m['object']['fscore@0.01']:.3f} | "
+              f"{m['combined']['fscore@0.01']:.3f} | {m['human']['chamfer'] * 100:.2f} | {m['object']['chamfer'] * 100:.2f} |")
+    for name, r in metrics.get("rotation", {}).items():
+        print(f"object rotation ({name}): {r['chamfer_cm']:.2f} cm (Chamfer), {r['v2v_cm']:.2f} cm (v2v), {r['degrees']:.1f} deg")
+    if "contacts" in metrics and metrics["contacts"].get("pairs"):
+        c = metrics["contacts"]
+        print(f"contacts: {c['pairs']} pairs in {c['frames_with_contact']} frames, mean distance "
+              f"{c['contact_distance_cm_before']:.2f} -> {c['contact_distance_cm_after']:.2f} cm")
 
 
 COMMANDS = {
@@ -410,4 +475,6 @@ COMMANDS = {
     "synth-summary": synth_summary,
     "train-corrae": train_corrae,
     "track": track,
+    "train-topnet": train_topnet,
+    "prepare": prepare,
 }

@@ -58,13 +58,18 @@ class Part:
             self.faces = torch.as_tensor(self.faces, dtype=torch.long)
 
     def samples(self, n: int, generator: torch.Generator) -> Tensor:
-        """(T, n, 3) surface samples for a mesh; for points, a random subset of n (all if fewer)."""
+        """(T, n, 3) surface samples for a mesh; for points, a random subset of n (drawn with
+        replacement when there are fewer, so that every part weighs n points in the combined
+        scores and in the Procrustes alignments)."""
         if self.faces is not None:
             return sample_surface(self.vertices, self.faces, n, generator=generator).points
         t, v, _ = self.vertices.shape
-        if v <= n:
+        if v == n:
             return self.vertices
-        idx = torch.stack([torch.randperm(v, generator=generator)[:n] for _ in range(t)])
+        if v < n:
+            idx = torch.randint(0, v, (t, n), generator=generator)
+        else:
+            idx = torch.stack([torch.randperm(v, generator=generator)[:n] for _ in range(t)])
         return torch.gather(self.vertices, 1, idx[..., None].expand(-1, -1, 3))
 
 
@@ -93,7 +98,7 @@ def _normalize_frames(gt_h: Tensor, gt_o: Tensor) -> tuple[Tensor, Tensor]:
     return c, 2 * r
 
 
-ICP_POINTS = 20_000  # ICP runs on a random subset of at most this many points per side
+ICP_POINTS = 2048  # ICP estimates the similarity on a random subset of at most this many points per side (the scores use all samples)
 
 
 def _align(pred: Tensor, gt: Tensor, corr: tuple[Tensor, Tensor] | None, g: torch.Generator) -> Similarity:

@@ -27,7 +27,7 @@ from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
-__all__ = ["HumanOptConfig", "adam_body_fit", "optimize_human"]
+__all__ = ["HumanLosses", "HumanOptConfig", "adam_body_fit", "optimize_human"]
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +92,30 @@ def adam_body_fit(
     return BodyParams(go.detach(), pose.detach(), shape.detach().clone(), transl.detach(), log_s.detach().exp())
 
 
+class HumanLosses:
+    """The terms of Eq. 2 for body params of every frame: Chamfer to the per-frame ``points``
+    (a fixed random subset of ``cfg.num_points``), pose prior and vertex acceleration; the joint
+    stage reuses them with its contact term."""
+
+    def __init__(self, body: BodyModel, points: Tensor, cfg: HumanOptConfig, *, prior: GaussianPosePrior | None = None):
+        self.body, self.cfg = body, cfg
+        target = _subset(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
+        self.prior = prior or GaussianPosePrior.fit(body)
+        self.chamfer = CachedChamfer(target, every=cfg.search_every)
+        self.last_vertices: Tensor | None = None
+
+    def __call__(self, params: BodyParams, step: int | None) -> dict[str, Tensor]:
+        v = self.body(params).vertices
+        self.last_vertices = v
+        out = {"chamfer": self.chamfer(v, step).mean(), "prior": self.prior(params.body_pose).mean()}
+        out["acc"] = acceleration(v).pow(2).sum(-1).mean() if v.shape[0] >= 3 else v.new_zeros(())
+        return out
+
+    def total(self, terms: dict[str, Tensor]) -> Tensor:
+        c = self.cfg
+        return c.chamfer_weight * terms["chamfer"] + c.prior_weight * terms["prior"] + c.acc_weight * terms["acc"]
+
+
 def optimize_human(
     body: BodyModel,
     points: Tensor,
@@ -111,29 +135,19 @@ def optimize_human(
     if init.batch_size != t_frames:
         raise ValueError(f"init has {init.batch_size} frames, points have {t_frames}")
     t0 = time.time()
-    dt = body.dtype
-    target = _subset(points.to(dt), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
-    prior = prior or GaussianPosePrior.fit(body)
-    p = init.to(dtype=dt, device=body.device)
+    p = init.to(dtype=body.dtype, device=body.device)
     shape = p.shape.mean(0, keepdim=True).expand(t_frames, -1).detach()
-    chamfer = CachedChamfer(target, every=cfg.search_every)
-
-    def terms(params: BodyParams, step: int | None) -> dict[str, Tensor]:
-        v = body(params).vertices
-        out = {"chamfer": chamfer(v, step).mean(), "prior": prior(params.body_pose).mean()}
-        out["acc"] = acceleration(v).pow(2).sum(-1).mean() if t_frames >= 3 else v.new_zeros(())
-        return out
-
+    losses = HumanLosses(body, points, cfg, prior=prior)
     history = {}
 
     def objective(params: BodyParams, step: int) -> Tensor:
-        t = terms(params, step)
+        t = losses(params, step)
         if step == 0:
             history["start"] = {k: float(v.detach()) for k, v in t.items()}
-        return cfg.chamfer_weight * t["chamfer"] + cfg.prior_weight * t["prior"] + cfg.acc_weight * t["acc"]
+        return losses.total(t)
 
     out = adam_body_fit(body, p, shape, objective, steps=cfg.steps, lr=cfg.lr, progress=progress, desc="human optimisation")
     with torch.no_grad():
-        history["end"] = {k: float(v) for k, v in terms(out, None).items()}
+        history["end"] = {k: float(v) for k, v in losses(out, None).items()}
     history["seconds"] = time.time() - t0
     return out, history

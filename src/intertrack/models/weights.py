@@ -12,7 +12,7 @@ from torch import nn
 
 from intertrack.data.files import atomic_path
 
-__all__ = ["WEIGHTS_DIR", "load_state", "packaged_weights", "save_state"]
+__all__ = ["WEIGHTS_DIR", "file_id", "load_state", "packaged_weights", "save_state", "weights_id"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
@@ -51,3 +51,20 @@ def load_state(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict]:
         meta = json.loads((f.metadata() or {}).get("intertrack", "{}"))
         state = {k: f.get_tensor(k) for k in f.keys()}
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}, meta
+
+
+def file_id(path: str | os.PathLike) -> str:
+    """Resolved path, size and mtime of a file: a stage that reads it is recomputed when it changes."""
+    p = Path(path)
+    st = p.stat()
+    return f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}"
+
+
+def weights_id(path: str | os.PathLike | None, packaged: str, what: str) -> str:
+    """:func:`file_id` of a weights file (default: the packaged ``packaged``); a clear error naming
+    ``what`` when it is missing."""
+    p = Path(path) if path else packaged_weights(packaged)
+    if not p.is_file():
+        raise FileNotFoundError(f"{what} weights {p} not found")
+    return file_id(p)
+

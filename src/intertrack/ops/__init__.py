@@ -27,6 +27,15 @@ from intertrack.ops.rotations import (
     random_rotations,
     rotation_6d_to_matrix,
 )
+from intertrack.ops.splat import (
+    edge_distance_map,
+    edge_loss,
+    owned_points,
+    silhouette_loss,
+    soft_silhouette,
+    soft_silhouette_naive,
+    zbuffer_owners,
+)
 from intertrack.ops.temporal import acceleration, velocity
 
 __all__ = [
@@ -39,6 +48,8 @@ __all__ = [
     "chamfer_distance",
     "chamfer_distance_naive",
     "chordal_mean",
+    "edge_distance_map",
+    "edge_loss",
     "face_areas",
     "face_normals",
     "geodesic_distance",
@@ -49,11 +60,16 @@ __all__ = [
     "matrix_to_axis_angle",
     "matrix_to_rotation_6d",
     "nearest",
+    "owned_points",
     "random_rotations",
     "rotation_6d_to_matrix",
     "safe_norm",
     "sample_surface",
+    "silhouette_loss",
     "similarity_align",
+    "soft_silhouette",
+    "soft_silhouette_naive",
     "velocity",
     "vertex_normals",
+    "zbuffer_owners",
 ]

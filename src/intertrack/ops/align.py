@@ -78,7 +78,7 @@ def icp_similarity(
     """Similarity aligning point sets without known correspondence (symmetric nearest-neighbour
     ICP with Umeyama steps). Starts from ``init``, else from matching centroids and RMS radii;
     stops after ``iters`` steps or when the mean squared residual improves by less than ``tol``."""
-    from intertrack.ops.knn import nearest
+    from scipy.spatial import cKDTree
 
     if src.ndim != 2 or dst.ndim != 2:
         raise ValueError("icp_similarity aligns one (N, 3) set onto one (M, 3) set")
@@ -89,14 +89,18 @@ def icp_similarity(
             s0 = torch.ones_like(s0)
         init = Similarity(s0, torch.eye(3, dtype=src.dtype, device=src.device), mu_d - s0 * mu_s)
     sim, prev = init, float("inf")
+    dst_np = dst.detach().cpu().numpy()
+    dst_tree = cKDTree(dst_np)  # the target never moves: one tree for every iteration
     for _ in range(iters):
-        moved = apply_similarity(sim, src)
-        fwd, bwd = nearest(moved, dst), nearest(dst, moved)
-        err = float(fwd.dists.square().mean() + bwd.dists.square().mean())
+        moved = apply_similarity(sim, src).detach().cpu().numpy()
+        d_f, i_f = dst_tree.query(moved, k=1)
+        d_b, i_b = cKDTree(moved).query(dst_np, k=1)
+        err = float((d_f**2).mean() + (d_b**2).mean())
         if prev - err < tol:
             break
         prev = err
-        a = torch.cat([src, src[bwd.idx]])
-        b = torch.cat([dst[fwd.idx], dst])
+        fwd_idx, bwd_idx = torch.as_tensor(i_f, device=src.device), torch.as_tensor(i_b, device=src.device)
+        a = torch.cat([src, src[bwd_idx]])
+        b = torch.cat([dst[fwd_idx], dst])
         sim = similarity_align(a, b, with_scale=with_scale)
     return sim

@@ -1,0 +1,175 @@
+"""The whole tracker on ProciGen-Video test sequences (noisy-gt per-frame points):
+
+- object / combined / human F@1cm (normalized protocol) of the track vs its input points, per
+  category and mean, and the same under the other protocols (means);
+- object rotation error (cm, the paper's Chamfer form; degrees): TOPNet per frame (window 1, no
+  attention), TOPNet without human features, TOPNet (each fed the tracked body), and the rotations
+  after the object and joint stages;
+- template mode (the GT mesh as the template) vs template-free;
+- seconds per stage.
+
+Run: ``python benchmarks/bench_track.py --dataset DS [--sequences N]`` with DS from
+``intertrack synth --out DS --split test --sequences 10 --seed 1``. Writes
+``runs/bench_track/results.{json,md}`` and appends the per-stage timings to BENCHMARKS.md.
+``--preset-sequence NAME`` also runs ``--preset paper`` on that sequence and reports the time ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from intertrack.configs import apply_preset
+from intertrack.data.sequence import read_sequence
+from intertrack.eval.track import rotation_errors
+from intertrack.models.weights import WEIGHTS_DIR
+from intertrack.object.stage import ObjectStageConfig
+from intertrack.pipeline import TrackConfig, run_track
+
+from common import record
+
+ABLATION = {"per-frame (window 1, no attention)": ("topnet_frame", 1), "w/o human features": ("topnet_nohuman", 64),
+            "TOPNet": ("topnet", 64)}  # fmt: skip
+
+
+def _template(seq_dir: Path, dest: Path) -> Path:
+    import trimesh
+
+    gt = read_sequence(seq_dir).gt_object()
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    trimesh.Trimesh(gt.canonical_vertices, gt.faces, process=False).export(dest)
+    return dest
+
+
+def _rotation_ablation(seq_dir: Path, run: Path) -> dict:
+    from intertrack.object.rotation import estimate_rotations
+    from intertrack.structures.body import BodyParams
+
+    seq = read_sequence(seq_dir)
+    gt = seq.gt_object()
+    with np.load(run / "human/track.npz") as h, np.load(run / "object/track.npz") as o:
+        body = BodyParams.from_numpy(h, "param_")
+        vis = o["visibility"]
+    out = {}
+    for name, (w, window) in ABLATION.items():
+        path = WEIGHTS_DIR / f"{w}.safetensors"
+        if path.is_file():
+            R = estimate_rotations(seq, body, vis, weights=path, window=window)
+            out[name] = rotation_errors(R, gt.R, gt.canonical_vertices)
+    return out
+
+
+def _f(m: dict, run: str, part: str, protocol: str = "normalized") -> float:
+    return m[run][protocol][part]["fscore@0.01"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--sequences", type=int, default=None)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_track"))
+    ap.add_argument("--no-template", action="store_true", help="skip the template-mode runs")
+    ap.add_argument("--preset-sequence", default=None, help="also run --preset paper on this sequence")
+    args = ap.parse_args()
+    index = json.loads((args.dataset / "index.json").read_text())
+    seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split][: args.sequences]
+    if not seqs:
+        raise SystemExit(f"no {args.split} sequences in {args.dataset}")
+    rows = []
+    t_start = time.time()
+    base = TrackConfig(overlay=False, recording=False)
+    for seq in seqs:
+        run = args.out / seq.name / "default"
+        m = run_track(seq, run, base)
+        row = {"seq": seq.name, "category": read_sequence(seq).meta.category, "metrics": m,
+               "rotation_ablation": _rotation_ablation(seq, run)}  # fmt: skip
+        if not args.no_template:
+            trun = args.out / seq.name / "template"
+            for stage in ("recon", "human"):  # same settings: reuse the cached stages
+                if not (trun / stage).exists():
+                    shutil.copytree(run / stage, trun / stage)
+            tcfg = dataclasses.replace(base, object=ObjectStageConfig(template=_template(seq, trun / "template.ply")))
+            row["template"] = run_track(seq, trun, tcfg)
+        rows.append(row)
+        print(f"{seq.name}: object F@1cm {_f(m, 'input_points', 'object'):.3f} -> {_f(m, 'tracked', 'object'):.3f}, "
+              f"combined {_f(m, 'input_points', 'combined'):.3f} -> {_f(m, 'tracked', 'combined'):.3f}  "
+              f"({time.time() - t_start:.0f} s)", flush=True)
+
+    def mean(key) -> float:
+        return float(np.mean([key(r) for r in rows]))
+
+    lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from noisy-gt points (F@1cm, normalized protocol)", "",
+             "| sequence | object input | object track | combined input | combined track | human input | human track |"
+             + (" object template | combined template |" if not args.no_template else ""),
+             "|---|---|---|---|---|---|---|" + ("---|---|" if not args.no_template else "")]  # fmt: skip
+    for r in rows:
+        m = r["metrics"]
+        line = (f"| {r['seq']} | {_f(m, 'input_points', 'object'):.3f} | {_f(m, 'tracked', 'object'):.3f} | "
+                f"{_f(m, 'input_points', 'combined'):.3f} | {_f(m, 'tracked', 'combined'):.3f} | "
+                f"{_f(m, 'input_points', 'human'):.3f} | {_f(m, 'tracked', 'human'):.3f} |")  # fmt: skip
+        if "template" in r:
+            line += f" {_f(r['template'], 'tracked', 'object'):.3f} | {_f(r['template'], 'tracked', 'combined'):.3f} |"
+        lines.append(line)
+    cols = [("input_points", "object"), ("tracked", "object"), ("input_points", "combined"), ("tracked", "combined"),
+            ("input_points", "human"), ("tracked", "human")]  # fmt: skip
+    line = "| **mean** | " + " | ".join(f"{mean(lambda r, a=a, b=b: _f(r['metrics'], a, b)):.3f}" for a, b in cols) + " |"
+    if not args.no_template:
+        line += " " + " | ".join(f"{mean(lambda r, b=b: _f(r['template'], 'tracked', b)):.3f}" for b in ("object", "combined")) + " |"
+    lines.append(line)
+    lines += ["", "Means under every protocol (F@1cm; Procrustes and metric thresholds in metres):", "",
+              "| protocol | object input | object track | combined input | combined track | human input | human track |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for p in ("normalized", "procrustes-frame", "procrustes-window", "metric"):
+        lines.append(f"| {p} | " + " | ".join(f"{mean(lambda r, a=a, b=b, p=p: _f(r['metrics'], a, b, p)):.3f}" for a, b in cols) + " |")
+    lines += ["", "Object rotation error (Chamfer cm / degrees, mean over frames and sequences; TOPNet rows fed the tracked body):", "",
+              "| estimator | Chamfer (cm) | degrees |", "|---|---|---|"]  # fmt: skip
+    for name in ABLATION:
+        if all(name in r["rotation_ablation"] for r in rows):
+            lines.append(f"| {name} | {mean(lambda r, n=name: r['rotation_ablation'][n]['chamfer_cm']):.2f} | "
+                         f"{mean(lambda r, n=name: r['rotation_ablation'][n]['degrees']):.1f} |")
+    for key, label in (("object_stage", "after the object stage"), ("tracked", "after the joint stage (final)")):
+        if all(key in r["metrics"].get("rotation", {}) for r in rows):
+            lines.append(f"| {label} | {mean(lambda r, k=key: r['metrics']['rotation'][k]['chamfer_cm']):.2f} | "
+                         f"{mean(lambda r, k=key: r['metrics']['rotation'][k]['degrees']):.1f} |")
+    stages = ("recon", "human", "object", "joint")
+    secs = {s: mean(lambda r, s=s: r["metrics"]["stage_seconds"].get(s, 0.0)) for s in stages}
+    lines += ["", "Seconds per stage (mean per sequence): " + ", ".join(f"{s} {secs[s]:.1f}" for s in stages)
+              + f", total {sum(secs.values()):.1f}"]  # fmt: skip
+    nf = rows[0]["metrics"]["num_frames"]
+    rec = [(f"track stage {s}", f"{nf} frames, noisy-gt, default preset, mean of {len(rows)} test seqs", secs[s] * 1000, None)
+           for s in stages]  # fmt: skip
+    if args.preset_sequence:
+        seq = next(s for s in seqs if s.name == args.preset_sequence)
+        prun = args.out / seq.name / "paper"
+        for stage in ("recon",):
+            if not (prun / stage).exists():
+                shutil.copytree(args.out / seq.name / "default" / stage, prun / stage)
+        t0 = time.time()
+        pm = run_track(seq, prun, apply_preset(base, "paper"))
+        paper_s = time.time() - t0
+        dm = next(r for r in rows if r["seq"] == seq.name)["metrics"]
+        fast_s = sum(dm["stage_seconds"].get(s, 0.0) for s in ("human", "object", "joint"))
+        paper_s = sum(pm["stage_seconds"].get(s, 0.0) for s in ("human", "object", "joint"))
+        lines += ["", f"`--preset paper` vs default on {seq.name} (human + object + joint stages):", "",
+                  "| preset | seconds | object F@1cm | combined F@1cm | human F@1cm |", "|---|---|---|---|---|",
+                  f"| default | {fast_s:.0f} | {_f(dm, 'tracked', 'object'):.3f} | {_f(dm, 'tracked', 'combined'):.3f} | {_f(dm, 'tracked', 'human'):.3f} |",
+                  f"| paper | {paper_s:.0f} | {_f(pm, 'tracked', 'object'):.3f} | {_f(pm, 'tracked', 'combined'):.3f} | {_f(pm, 'tracked', 'human'):.3f} |",
+                  "", f"time ratio paper / default: {paper_s / fast_s:.1f}x"]  # fmt: skip
+        rec.append(("track human+object+joint: default vs --preset paper", f"{seq.name}", fast_s * 1000, paper_s * 1000))
+    table = "\n".join(lines)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.md").write_text(table + "\n")
+    (args.out / "results.json").write_text(json.dumps(rows, indent=1))
+    print(table)
+    record(rec)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""``intertrack prepare``: an own video into a sequence that ``intertrack track`` reads."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from intertrack.cli.common import save_config
+
+__all__ = ["prepare"]
+
+
+def prepare(
+    video: tyro.conf.Positional[Path | None] = None,
+    out: Path | None = None,
+    box: str | None = None,
+    box_at: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
+    mask: Path | None = None,
+    K: Annotated[str | None, tyro.conf.arg(name="K")] = None,
+    calib: Path | None = None,
+    checkerboard: Path | None = None,
+    board: str = "9x6",
+    exif_photo: Path | None = None,
+    fov: float | None = None,
+    fps: float | None = None,
+    category: str = "unknown",
+    max_side: int = 640,
+    qc: Literal["stop", "warn"] = "stop",
+    preview_frames: int = 8,
+    person_confidence: float = 0.1,
+    setup: bool = False,
+    python: Path | None = None,
+) -> None:
+    """Turn a video into an intertrack sequence: per-frame person and object masks from one box on
+    the first frame, intrinsics with their provenance, body landmarks; then a contact sheet
+    (OUT/preview.png). Nothing is downloaded; the person masks need the one-time `--setup`.
+
+    Args:
+        video: video file (.mp4, .mov, ...), folder of frames, or a quoted image pattern ("f/*.jpg").
+        out: output sequence folder (rerunning into it resumes: frames before a changed keyframe are kept).
+        box: x,y,w,h of a box around the object in frame 0, in pixels of the full-size video.
+        box_at: FRAME:x,y,w,h, a new box on a later frame (repeatable), e.g. where a check stopped.
+        mask: an object mask image for frame 0 (white object on black) instead of --box.
+        K: intrinsics "fx,fy,cx,cy" in pixels (or a .json/.txt/.npy file with the 3x3 matrix).
+        calib: calibration file (our K.json, OpenCV .yml/.xml with camera_matrix, .npy, .txt).
+        checkerboard: clip or frame folder of a checkerboard filmed with the same camera and zoom.
+        board: the checkerboard's inner corners, columns x rows.
+        exif_photo: a photo taken with the same lens; its EXIF focal length gives K.
+        fov: field of view in degrees across the long side, used when nothing better is given
+            (default 60; an assumption: metric depth scales with its error).
+        fps: frame rate (default: the video's, or 30 for frame folders).
+        category: object category name recorded in sequence.json.
+        max_side: processing size (long side in pixels); masks are written at full size.
+        qc: on a failed object-mask check: stop with a message naming the frame and the --box-at
+            that fixes it, or warn and go on.
+        preview_frames: frames on the contact sheet.
+        person_confidence: minimum person-detection confidence of the pose model (raise it if it
+            finds a person where there is none).
+        setup: create the mediapipe tool environment (one time; about 420 MB, under a minute from
+            PyPI) and exit.
+        python: with --setup: the interpreter to base the tool environment on (CPython 3.9-3.12).
+    """
+    import logging
+
+    from intertrack.prepare.toolenv import setup_tool_env
+
+    if setup:
+        py = setup_tool_env(python)
+        print(f"mediapipe tool environment ready: {py}")
+        if video is None:
+            return
+    if video is None or out is None:
+        raise ValueError("give VIDEO and --out SEQ (or --setup to create the mediapipe tool environment)")
+    try:
+        cols, rows = (int(v) for v in board.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--board {board!r}: expected COLUMNSxROWS of inner corners, e.g. 9x6") from None
+    from intertrack.prepare.run import PrepareConfig, prepare_video
+
+    save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, K=K, calib=calib,
+                checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
+                max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence)  # fmt: skip
+    cfg = PrepareConfig(max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence)
+    r = prepare_video(video, out, box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard,
+                      board=(cols, rows), exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg,
+                      progress=logging.getLogger().isEnabledFor(logging.INFO))  # fmt: skip
+    flagged = f", {len(r.qc_failed)} frames failed a check" if r.qc_failed else ""
+    missing = f", no person in {len(r.person_missing)}" if r.person_missing else ""
+    print(f"wrote {out} ({r.num_frames} frames, {r.fps:.1f} frames/s, K from {r.intrinsics.source}{flagged}{missing}); "
+          f"check {out / 'preview.png'}, then `intertrack track {out} --out RUN`")  # fmt: skip

@@ -1,0 +1,49 @@
+"""Presets of ``intertrack track``: ``fast`` (the defaults: a 64-frame sequence in about a
+minute and a half on a 2-core CPU) and ``paper`` (the paper's and the release's step counts,
+point counts, batch sizes and learning rates: hours on a CPU, as the paper's take hours on an A40).
+
+| setting | fast | paper |
+|---|---|---|
+| human optimisation steps | 200 | 5,000 (release: main_humopt) |
+| object steps / window / canonical points / lr | 300 / 64 / 2,048 / 3e-3 | 16,000 / 64 / 8,192 / 6e-4 |
+| object silhouette size | 112 px | 224 px (release: 224) |
+| joint steps / lr human / lr object | 100 / 3e-3 / 2e-3 | 2,500 / 1e-3 / 6e-4 |
+
+A preset replaces only the settings a user left at their defaults: ``--preset paper --object.opt.steps 500``
+keeps the 500.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+__all__ = ["PRESETS", "apply_preset"]
+
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "fast": {},
+    "paper": {
+        "human.opt": {"steps": 5000},
+        "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,
+                       "render_size": 224},
+        "joint": {"steps": 2500, "lr_human": 1e-3, "lr_object": 6e-4},
+    },
+}
+
+
+def _replace_path(obj, path: list[str], values: dict[str, Any]):
+    if not path:
+        default = type(obj)()
+        keep = {k: v for k, v in values.items() if getattr(obj, k) == getattr(default, k)}
+        return dataclasses.replace(obj, **keep)
+    head, *rest = path
+    return dataclasses.replace(obj, **{head: _replace_path(getattr(obj, head), rest, values)})
+
+
+def apply_preset(cfg, name: str):
+    """``cfg`` (a TrackConfig) with preset ``name`` applied to every setting left at its default."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    for path, values in PRESETS[name].items():
+        cfg = _replace_path(cfg, path.split("."), values)
+    return cfg

@@ -1,0 +1,90 @@
+"""The human stage of ``intertrack track``: per-frame human points -> tracked body (arrays out)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from intertrack.human.optimize import HumanOptConfig
+from intertrack.recon.points import PointsSeq
+from intertrack.structures.body import BodyParams
+
+__all__ = ["HumanMethod", "HumanStageConfig", "corrae_weights_id", "full_mesh", "run_human_stage"]
+
+HumanMethod = Literal["corrae", "nicp", "latent"]
+
+
+@dataclass(frozen=True)
+class HumanStageConfig:
+    """Settings of the human stage."""
+
+    method: HumanMethod = "corrae"
+    """corrae (ours), nicp (fit to points without correspondence, then our optimisation) or latent
+    (optimise CorrAE's latent codes): the paper's ablation."""
+    opt: HumanOptConfig = field(default_factory=HumanOptConfig)
+    """temporal human optimisation."""
+    corrae_weights: Path | None = None
+    """CorrAE weights (default: the packaged corrae_anny)."""
+
+
+def corrae_weights_id(path: Path | None) -> str:
+    """Path, size and mtime of the CorrAE weights: retrained weights invalidate the human stage."""
+    from intertrack.models.weights import weights_id
+
+    return weights_id(path, "corrae_anny", "CorrAE")
+
+
+def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, progress: bool = True) -> dict[str, np.ndarray]:
+    """Tracked body: ``vertices_tracking`` (T, V, 3), ``faces_tracking``, ``param_*`` (tracking
+    topology, camera space) and ``timings`` (JSON)."""
+    from intertrack.body import load_body_model
+    from intertrack.human.optimize import optimize_human
+    from intertrack.human.prior import GaussianPosePrior
+    from intertrack.human.track import nicp_fit, optimize_latent, track_human
+    from intertrack.models.corrae import load_corrae
+
+    body = load_body_model("anny", topology="tracking")
+    hp = torch.as_tensor(points.human_points)
+    prior = GaussianPosePrior.fit(body)
+    t0 = time.time()
+    out: dict[str, np.ndarray] = {}
+    if cfg.method == "corrae":
+        res = track_human(body, load_corrae(cfg.corrae_weights), hp, opt=cfg.opt, prior=prior, progress=progress)
+        params, verts, timings = res.params, res.vertices, res.timings
+        timings["correspondence"] = timings["corrae"] + timings["fit"]
+    elif cfg.method == "nicp":
+        init = nicp_fit(body, hp, prior=prior)
+        timings = {"correspondence": time.time() - t0}
+        params, hist = optimize_human(body, hp, init, cfg.opt, prior=prior, progress=progress)
+        timings["optimise"] = hist["seconds"]
+        with torch.no_grad():
+            verts = body(params).vertices
+    else:
+        verts, encode_s = optimize_latent(load_corrae(cfg.corrae_weights), hp)
+        params, timings = None, {"correspondence": encode_s, "optimise": time.time() - t0 - encode_s}
+    timings["total"] = time.time() - t0
+    out["vertices_tracking"] = verts.detach().float().numpy()
+    out["faces_tracking"] = body.faces.numpy()
+    if params is not None:
+        out.update(params.to_numpy("param_"))
+    out["timings"] = np.array(json.dumps(timings))
+    return out
+
+
+def full_mesh(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Full-topology vertices from tracked params ``param_*`` (or the tracking mesh when there are none)."""
+    if "param_body_pose" not in arrays:
+        return arrays["vertices_tracking"], arrays["faces_tracking"]
+    from intertrack.body import load_body_model
+
+    full = load_body_model("anny")
+    params = BodyParams.from_numpy(arrays, "param_")
+    with torch.no_grad():
+        v = torch.cat([full(params[i : i + 64]).vertices for i in range(0, params.batch_size, 64)])
+    return v.float().numpy(), full.faces.numpy()

@@ -1,0 +1,1 @@
+"""Joint stage: contacts from the per-frame reconstruction and contact-aware refinement."""

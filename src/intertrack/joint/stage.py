@@ -1,0 +1,59 @@
+"""The joint stage of ``intertrack track``: contacts from the per-frame reconstruction ->
+contact-aware refinement of the body pose and the object rotation (arrays out)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import torch
+
+from intertrack.data.sequence import IntertrackSequence
+from intertrack.human.optimize import HumanOptConfig
+from intertrack.joint.contacts import find_contacts
+from intertrack.joint.optimize import JointOptConfig, optimize_joint
+from intertrack.object.optimize import ObjectOptConfig, crop_masks
+from intertrack.object.stage import object_track_from_arrays, read_masks
+from intertrack.recon.points import PointsSeq
+from intertrack.structures.body import BodyParams
+
+__all__ = ["run_joint_stage"]
+
+
+def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: PointsSeq, human: dict[str, np.ndarray],
+                    obj: dict[str, np.ndarray], *, human_cfg: HumanOptConfig, object_cfg: ObjectOptConfig,
+                    progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
+    """Refined ``param_*`` and ``vertices_tracking`` of the body, refined object ``R``, the
+    contact pairs (``contact_frame``, ``contact_human_vertex``, ``contact_object_point``), ``log``."""
+    from intertrack.body import load_body_model
+    from intertrack.human.prior import GaussianPosePrior
+
+    if "param_body_pose" not in human:
+        raise ValueError("the joint stage needs body parameters from the human stage (--human-method corrae or nicp)")
+    t0 = time.time()
+    body = load_body_model("anny", topology="tracking")
+    track = object_track_from_arrays(obj)
+    live = track.points_cam()
+    contacts = find_contacts(points.human_points, points.object_points, human["vertices_tracking"], live,
+                             threshold=cfg.contact_threshold, min_pairs=cfg.min_pairs)  # fmt: skip
+    m_obj, m_hum, _ = read_masks(seq)
+    masks = crop_masks(m_obj, m_hum, seq.camera.K, object_cfg.render_size)
+    contact_s = time.time() - t0
+    res = optimize_joint(body, BodyParams.from_numpy(human, "param_", dtype=body.dtype), points.human_points,
+                         points.object_points, track, obj["visibility"], masks, contacts, cfg, human_cfg=human_cfg,
+                         object_cfg=object_cfg, prior=GaussianPosePrior.fit(body), progress=progress)  # fmt: skip
+    with torch.no_grad():
+        before = np.linalg.norm(live[contacts.frame, contacts.object_point]
+                                - human["vertices_tracking"][contacts.frame, contacts.human_vertex], axis=-1)  # fmt: skip
+        after_live = res.object.points_cam()
+        after = np.linalg.norm(after_live[contacts.frame, contacts.object_point]
+                               - res.vertices[contacts.frame, contacts.human_vertex], axis=-1)  # fmt: skip
+    log = {**res.log, "contact_search_s": contact_s,
+           "contact_distance_cm_before": float(before.mean() * 100) if len(before) else None,
+           "contact_distance_cm_after": float(after.mean() * 100) if len(after) else None}  # fmt: skip
+    out = {**res.params.to_numpy("param_"), "vertices_tracking": res.vertices, "faces_tracking": human["faces_tracking"],
+           "R": res.object.R, "contact_frame": contacts.frame, "contact_human_vertex": contacts.human_vertex,
+           "contact_object_point": contacts.object_point, "log": np.array(json.dumps(log)),
+           "timings": np.array(json.dumps({"total": time.time() - t0}))}  # fmt: skip
+    return out

@@ -1,0 +1,1 @@
+"""Object stage: visibility, TOPNet rotations, canonical shape + per-frame pose optimisation."""

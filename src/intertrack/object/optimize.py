@@ -1,0 +1,341 @@
+"""Object optimisation (InterTrack Eq. 3): one canonical shape + per-frame rotation, translation
+and scale, fitted to the per-frame object points and the object masks.
+
+    x_i = s_i * O @ R_i^T + t_i,     R_i = exp(w_i) R^pred_i
+
+``R^pred`` are TOPNet's rotations (canonical frame -> camera); ``O`` (N, 3) is initialised from the
+per-frame points of the most visible frame brought into the canonical frame by ``R^pred``. Loss:
+
+    10 * Chamfer(x_i, P_i)  +  1e-3 * occlusion-aware silhouette(x_i, M_i)  +  1e-4 * edge term
+    + 200 * |acc(x)|^2  +  50 * |acc(R)|^2  +  1000 * |acc(t)|^2  +  1000 * |acc(s)|^2
+
+Distances are measured in one normalised space per sequence (centre ``c`` and size ``D`` = twice
+the mean radius of the per-frame human+object points; HDM's space, in which the official weights
+were set), so the weights mean what they mean in the paper and the official code. The data terms
+(Chamfer, silhouette, edge) use only frames whose visibility exceeds ``visibility_gate`` (the
+official hard gate); the other frames follow from the smoothness terms and their interpolated
+initial translation, so a fully hidden object keeps a smooth, plausible pose.
+
+Deviations from the release, each for the CPU: all frames of a short sequence per step (random
+windows of ``window`` frames only for longer ones; window starts cover every frame, fixing the
+release's off-by-one), 2,048 canonical points and 2,048 target points per frame, silhouettes at
+112 px through the object crop, a few hundred steps with a higher learning rate, and the
+point-velocity term dropped (it resists real motion; acceleration alone smooths). Template mode
+(``template`` given): ``O`` is fixed to samples of the known mesh, only the transforms move.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from intertrack.ops.crop import crop_image, crop_intrinsics, mask_box, square_box
+from intertrack.ops.knn import CachedChamfer, nearest
+from intertrack.ops.rotations import axis_angle_to_matrix
+from intertrack.ops.splat import edge_distance_map, edge_loss, silhouette_loss, soft_silhouette
+from intertrack.ops.temporal import acceleration
+
+__all__ = ["MaskCrops", "ObjectLosses", "ObjectOptConfig", "ObjectPose", "ObjectTrack", "canonical_correspondence",
+           "crop_masks", "normalising_frame", "optimize_object", "remove_outliers"]  # fmt: skip
+
+log = logging.getLogger(__name__)
+
+DTYPE = torch.float32  # float64 doubles the cost of every term for no measurable gain
+
+
+@dataclass(frozen=True)
+class ObjectOptConfig:
+    """Object shape + pose optimisation (weights: the paper's / the official code's)."""
+
+    steps: int = 300
+    """Adam steps (paper: 16,000 for synthetic-only models; `--preset paper`)."""
+    window: int = 64
+    """frames per step (paper: batch 64); shorter sequences use all frames."""
+    num_points: int = 2048
+    """canonical points (release: 8,192)."""
+    target_points: int = 2048
+    """per-frame object points used by the Chamfer term (a fixed random subset)."""
+    lr: float = 3e-3
+    """peak learning rate of points, rotations, translations and log-scales (release: 6e-4 over
+    8,000 steps); 10% warm-up, cosine to 1.5x steps as the release."""
+    chamfer_weight: float = 10.0
+    silhouette_weight: float = 1e-3
+    """occlusion-aware silhouette (sum over pixels at 224 px; rescaled to ``render_size``)."""
+    edge_weight: float = 0.0
+    """edge distance-transform term (official code: 1e-4, `--preset paper`; off by default: its
+    7x7 max-pool costs as much as the silhouette itself for little gain over the silhouette)."""
+    silhouette_frames: int = 16
+    """frames of each step's window whose silhouettes are rendered (a random subset; the release
+    renders all 64): the 2D terms cost most on a CPU."""
+    acc_points_weight: float = 200.0
+    acc_rotation_weight: float = 50.0
+    """official code: 50 (the paper's supplementary lists 1000 for one of the terms)."""
+    acc_translation_weight: float = 1000.0
+    acc_scale_weight: float = 1000.0
+    visibility_gate: float = 0.5
+    """data terms only on frames with visibility above this (official: 0.5)."""
+    render_size: int = 112
+    """silhouette resolution (object crop, square, box x 1.5)."""
+    splat_radius: float = 1.7
+    """splat radius in pixels of the rendered points."""
+    init_noise: float = 0.01
+    """std of the noise added to the initial canonical points (normalised units; release: 0.01)."""
+    search_every: int = 10
+    """steps between nearest-neighbour searches of the Chamfer term (ICP-style)."""
+    seed: int = 0
+
+
+@dataclass
+class ObjectTrack:
+    """Result: ``canonical`` (N, 3) metres, ``R`` (T, 3, 3), ``t`` (T, 3), ``scale`` (T,), with
+    ``x_i = scale_i * canonical @ R_i^T + t_i`` in camera space; ``log`` of the run."""
+
+    canonical: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    scale: np.ndarray
+    canonical_frame: int
+    log: dict
+
+    def points_cam(self) -> np.ndarray:
+        return self.scale[:, None, None] * np.einsum("tij,nj->tni", self.R, self.canonical) + self.t[:, None]
+
+
+@dataclass
+class MaskCrops:
+    """Per-frame object-crop masks at ``size`` px and the crop intrinsics: ``object`` / ``human``
+    (T, S, S) bool, ``K`` (T, 3, 3), ``edge`` (T, S, S) float32 edge distance maps."""
+
+    object: np.ndarray
+    human: np.ndarray
+    K: np.ndarray
+    edge: np.ndarray
+
+
+def crop_masks(object_masks: np.ndarray, human_masks: np.ndarray, K: np.ndarray, size: int) -> MaskCrops:
+    """Object crops (object-mask box x 1.5; the union box when the object has < 30 pixels; the
+    whole frame when both are empty) of every frame's masks."""
+    t, h, w = object_masks.shape
+    obj, hum, Ks, edge = [], [], [], []
+    for i in range(t):
+        box = mask_box(object_masks[i], min_pixels=30)
+        box = square_box(box, scale=1.5) if box is not None else None
+        if box is None:
+            union = mask_box(object_masks[i] | human_masks[i])
+            box = square_box(union, scale=1.0) if union is not None else square_box((0, 0, w, h), scale=1.0)
+        om = crop_image(object_masks[i].astype(np.uint8), box, size, nearest=True) > 0
+        obj.append(om)
+        hum.append(crop_image(human_masks[i].astype(np.uint8), box, size, nearest=True) > 0)
+        Ks.append(crop_intrinsics(K, box, size))
+        edge.append(edge_distance_map(om))
+    return MaskCrops(np.stack(obj), np.stack(hum), np.stack(Ks), np.stack(edge).astype(np.float32))
+
+
+def normalising_frame(human_points: np.ndarray, object_points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre (3,) and size ``D`` (twice the mean over frames of the max radius of the per-frame
+    human+object points about their mean) of the sequence's normalised space."""
+    allp = np.concatenate([human_points, object_points], axis=1)
+    c = allp.mean(1)
+    r = np.linalg.norm(allp - c[:, None], axis=-1).max(1)
+    return c.mean(0), float(2 * r.mean())
+
+
+def remove_outliers(points: np.ndarray, *, k: int = 50, std: float = 3.0) -> np.ndarray:
+    """Statistical outlier removal (release: mean distance to 50 neighbours > mean + 3 std)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(points) - 1)
+    if k < 2:
+        return points
+    d, _ = cKDTree(points).query(points, k + 1)
+    m = d[:, 1:].mean(1)
+    keep = m <= m.mean() + std * m.std()
+    return points[keep]
+
+
+def _subset(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    if points.shape[1] <= n:
+        return points
+    idx = np.stack([rng.choice(points.shape[1], n, replace=False) for _ in range(points.shape[0])])
+    return np.take_along_axis(points, idx[..., None], axis=1)
+
+
+def _lr_factor(step: int, steps: int) -> float:
+    warm = max(steps // 10, 1)
+    if step < warm:
+        return (step + 1) / warm
+    return 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1.5 * steps - warm, 1)))
+
+
+def _interp_translations(c: np.ndarray, good: np.ndarray) -> np.ndarray:
+    """Per-frame centroids ``c`` (T, 3), linearly interpolated (held at the ends) over frames not in ``good``."""
+    t = np.arange(len(c))
+    return np.stack([np.interp(t, t[good], c[good, k]) for k in range(3)], axis=1)
+
+
+class ObjectPose:
+    """The object's free variables in the normalised space: ``shape`` (N, 3), per-frame axis-angle
+    residual ``w`` (T, 3) on ``R_pred``, translation ``t`` (T, 3) and ``log_s`` (T,)."""
+
+    def __init__(self, shape: Tensor, w: Tensor, t: Tensor, log_s: Tensor, R_pred: Tensor, *, recentre: bool = True):
+        self.shape, self.w, self.t, self.log_s, self.R_pred, self.recentre = shape, w, t, log_s, R_pred, recentre
+
+    def canonical(self) -> Tensor:
+        return self.shape - self.shape.mean(0) if self.recentre else self.shape
+
+    def rotations(self, sl: slice = slice(None)) -> Tensor:
+        return axis_angle_to_matrix(self.w[sl]) @ self.R_pred[sl]
+
+    def live(self, sl: slice = slice(None)) -> tuple[Tensor, Tensor]:
+        """Points (T', N, 3) and rotations (T', 3, 3) of frames ``sl``."""
+        R = self.rotations(sl)
+        return self.log_s[sl].exp()[:, None, None] * (self.canonical() @ R.transpose(1, 2)) + self.t[sl][:, None], R
+
+    @torch.no_grad()
+    def metric(self, D: float, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(canonical (N, 3) metres, R (T, 3, 3), t (T, 3) metres, scale (T,))."""
+        return (self.canonical().numpy() * D, self.rotations().numpy(), self.t.numpy() * D + centre,
+                self.log_s.exp().numpy())  # fmt: skip
+
+
+class ObjectLosses:
+    """The object terms of Eq. 3 for frames ``sl`` of an :class:`ObjectPose` (normalised space);
+    the data terms are weighted per frame by ``frame_weight`` (T,) (the object stage's hard
+    visibility gate; the joint stage's visibility), Chamfer by ``chamfer_weight`` when given."""
+
+    def __init__(self, target_n: np.ndarray, masks: MaskCrops | None, cfg: ObjectOptConfig, centre: np.ndarray, D: float,
+                 *, frame_weight: np.ndarray, chamfer_frame_weight: np.ndarray | None = None):  # fmt: skip
+        dt = DTYPE
+        self.cfg, self.D = cfg, D
+        self.centre = torch.as_tensor(centre, dtype=dt)
+        self.target = torch.as_tensor(target_n, dtype=dt)
+        self.fw = torch.as_tensor(frame_weight, dtype=dt)
+        self.cw = self.fw if chamfer_frame_weight is None else torch.as_tensor(chamfer_frame_weight, dtype=dt)
+        self.masks = masks
+        if masks is not None:
+            self.m_obj, self.m_hum = (torch.as_tensor(m, dtype=dt) for m in (masks.object, masks.human))
+            self.K = torch.as_tensor(masks.K, dtype=dt)
+            self.edge = torch.as_tensor(masks.edge, dtype=dt)
+        self.sil_scale = (224 / cfg.render_size) ** 2
+        self._chamfers: dict[tuple, CachedChamfer] = {}
+        self.weights = {"chamfer": cfg.chamfer_weight, "silhouette": cfg.silhouette_weight, "edge": cfg.edge_weight,
+                        "acc_points": cfg.acc_points_weight, "acc_rotation": cfg.acc_rotation_weight,
+                        "acc_translation": cfg.acc_translation_weight, "acc_scale": cfg.acc_scale_weight}  # fmt: skip
+
+    def __call__(self, pose: ObjectPose, sl: slice, step: int | None) -> dict[str, Tensor]:
+        x, R = pose.live(sl)
+        out = {}
+        key = (sl.start, sl.stop)
+        if key not in self._chamfers:
+            self._chamfers[key] = CachedChamfer(self.target[sl], every=self.cfg.search_every)
+        cw = self.cw[sl]
+        out["chamfer"] = (self._chamfers[key](x, step) * cw).sum() / cw.sum().clamp_min(1e-9)
+        if self.masks is not None and (self.cfg.silhouette_weight > 0 or self.cfg.edge_weight > 0):
+            idx = torch.arange(sl.start or 0, (sl.start or 0) + x.shape[0])
+            if step is not None and self.cfg.silhouette_frames < len(idx):
+                g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + step)
+                idx = idx[torch.randperm(len(idx), generator=g)[: self.cfg.silhouette_frames]].sort().values
+            xs, fw_s = x[idx - (sl.start or 0)], self.fw[idx]
+            size = (self.cfg.render_size, self.cfg.render_size)
+            S = soft_silhouette(xs * self.D + self.centre, self.K[idx], size, radius_px=self.cfg.splat_radius)
+            n = fw_s.sum().clamp_min(1e-9)
+            out["silhouette"] = (silhouette_loss(S, self.m_obj[idx], self.m_hum[idx]) * fw_s).sum() / n * self.sil_scale
+            if self.cfg.edge_weight > 0:
+                out["edge"] = (edge_loss(S, self.edge[idx]) * fw_s).sum() / n * self.sil_scale
+        if x.shape[0] >= 3:
+            out["acc_points"] = acceleration(x).pow(2).sum(-1).mean()
+            out["acc_rotation"] = acceleration(R).pow(2).mean()
+            out["acc_translation"] = acceleration(pose.t[sl]).pow(2).sum(-1).mean()
+            out["acc_scale"] = acceleration(pose.log_s[sl].exp()).pow(2).mean()
+        return out
+
+    def total(self, terms: dict[str, Tensor], weights: dict[str, float] | None = None) -> Tensor:
+        w = weights or self.weights
+        return sum(w.get(k, 0.0) * v for k, v in terms.items())
+
+
+def optimize_object(
+    object_points: np.ndarray,
+    human_points: np.ndarray,
+    R_pred: np.ndarray,
+    visibility: np.ndarray,
+    masks: MaskCrops | None,
+    cfg: ObjectOptConfig | None = None,
+    *,
+    template: np.ndarray | None = None,
+    progress: bool = False,
+) -> ObjectTrack:
+    """Fit the canonical shape (or the fixed ``template`` samples (N, 3), metres, canonical frame)
+    and per-frame poses. ``object_points`` / ``human_points`` (T, M, 3) camera space; ``R_pred``
+    (T, 3, 3); ``visibility`` (T,); ``masks`` from :func:`crop_masks` (None: no 2D terms)."""
+    from tqdm import tqdm
+
+    cfg = cfg or ObjectOptConfig()
+    t_frames = object_points.shape[0]
+    for name, a, shape in [("human_points", human_points, (t_frames,)), ("R_pred", R_pred, (t_frames, 3, 3)),
+                           ("visibility", visibility, (t_frames,))]:  # fmt: skip
+        if a.shape[: len(shape)] != shape:
+            raise ValueError(f"{name} must start with shape {shape}, got {a.shape}")
+    t0 = time.time()
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    centre, D = normalising_frame(human_points, object_points)
+    target_n = (_subset(object_points, cfg.target_points, rng) - centre) / D
+    vis = np.asarray(visibility, dtype=np.float64)
+    gate = cfg.visibility_gate if (vis > cfg.visibility_gate).any() else vis.max() - 1e-9
+    good = vis > gate
+    k = int(np.argmax(vis))
+    cents = target_n.mean(1)
+    t_init = _interp_translations(cents, good)
+
+    dt = DTYPE
+    Rp = torch.as_tensor(R_pred, dtype=dt)
+    if template is None:
+        p = target_n[k] - cents[k]
+        p = p[rng.choice(len(p), cfg.num_points, replace=len(p) < cfg.num_points)]
+        can0 = torch.as_tensor(p, dtype=dt) @ Rp[k]  # camera -> canonical: R^T x, as rows x R
+        can0 = can0 + cfg.init_noise * torch.randn(can0.shape, dtype=dt)
+        shape = can0.clone().requires_grad_(True)
+    else:
+        shape = torch.as_tensor(template / D, dtype=dt)
+    w = torch.zeros(t_frames, 3, dtype=dt, requires_grad=True)
+    tr = torch.as_tensor(t_init, dtype=dt).clone().requires_grad_(True)
+    log_s = torch.zeros(t_frames, dtype=dt, requires_grad=True)
+    params = [w, tr, log_s] + ([shape] if template is None else [])
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    losses = ObjectLosses(target_n, masks, cfg, centre, D, frame_weight=good.astype(np.float64))
+    pose = ObjectPose(shape, w, tr, log_s, Rp, recentre=template is None)
+    win = min(cfg.window, t_frames)
+    starts = list(range(0, t_frames - win + 1))
+    history: dict = {}
+    for step in tqdm(range(cfg.steps), desc="object optimisation", disable=not progress, unit="step"):
+        s0 = 0 if win == t_frames else int(starts[rng.integers(len(starts))])
+        sl = slice(s0, s0 + win)
+        tm = losses(pose, sl, step)
+        if step == 0:
+            history["start"] = {k: float(v.detach()) for k, v in tm.items()}
+        for gr in opt.param_groups:
+            gr["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
+        opt.zero_grad()
+        losses.total(tm).backward()
+        opt.step()
+    with torch.no_grad():
+        history["end"] = {k: float(v) for k, v in losses(pose, slice(0, t_frames), None).items()}
+        o, R, t_m, s = pose.metric(D, centre)
+    if template is None:
+        o = remove_outliers(o)
+    history.update(seconds=time.time() - t0, canonical_frame=k, gate=float(gate), frames_gated=int(good.sum()),
+                   normalising_size_m=D)  # fmt: skip
+    return ObjectTrack(o.astype(np.float32), R.astype(np.float32), t_m.astype(np.float32), s.astype(np.float32), k, history)
+
+
+def canonical_correspondence(track: ObjectTrack, points: np.ndarray, frame: int) -> np.ndarray:
+    """Index into ``track.canonical`` of the live point nearest to each of ``points`` (M, 3) in ``frame``."""
+    live = track.scale[frame] * track.canonical @ track.R[frame].T + track.t[frame]
+    return nearest(torch.as_tensor(points)[None], torch.as_tensor(live)[None]).idx[0].numpy()

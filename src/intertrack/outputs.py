@@ -1,0 +1,91 @@
+"""The run folder's final outputs, from the stage caches: ``result.npz`` (DESIGN.md), and with GT
+``metrics.json``; ``overlay.mp4`` / ``overlay.png`` and ``result.rrd`` when asked for."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+from intertrack.data.files import write_json_atomic
+from intertrack.data.sequence import IntertrackSequence
+from intertrack.eval.protocols import PROTOCOLS
+from intertrack.human.stage import full_mesh
+from intertrack.recon.points import PointsSeq
+
+__all__ = ["build_result", "write_outputs"]
+
+log = logging.getLogger(__name__)
+
+
+def build_result(human: dict, obj: dict | None, joint: dict | None):
+    """The :class:`~intertrack.viz.result.TrackResult` of a run from its stage arrays (the joint
+    stage's body and rotations when it ran)."""
+    from intertrack.viz.result import TrackResult
+
+    body = joint if joint is not None else human
+    verts, faces = full_mesh(body)
+    params = {k[len("param_"):]: v for k, v in body.items() if k.startswith("param_")}
+    kw = {}
+    if obj is not None:
+        kw = {"R": (joint if joint is not None else obj)["R"], "t": obj["t"], "scale": obj["scale"],
+              "visibility": obj["visibility"]}  # fmt: skip
+        if "template_faces" in obj:
+            kw.update(object_template_vertices=obj["canonical"], object_faces=obj["template_faces"])
+        else:
+            kw["object_points_canonical"] = obj["canonical"]
+    return TrackResult(human_vertices=verts, human_faces=faces, params=params, **kw)
+
+
+def _stage_seconds(out: Path) -> dict[str, float]:
+    res = {}
+    for s in ("recon", "human", "object", "joint"):
+        meta = out / s / "stage.json"
+        if meta.is_file():
+            sec = json.loads(meta.read_text()).get("seconds")
+            if sec is not None:
+                res[s] = round(float(sec), 2)
+    return res
+
+
+def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: dict, obj: dict | None,
+                  joint: dict | None, *, overlay: bool = True, recording: bool = True,
+                  eval_samples: int | None = None, protocols: tuple[str, ...] = PROTOCOLS) -> dict:  # fmt: skip
+    """Write result.npz (+ metrics.json with GT, overlay, recording); returns the metrics."""
+    from intertrack.eval.protocols import Part
+    from intertrack.eval.track import evaluate_track
+
+    result = build_result(human, obj, joint)
+    result.save(out / "result.npz")
+    metrics: dict = {"sequence": str(seq.root), "num_frames": len(seq), "recon": points.source,
+                     "stage_seconds": _stage_seconds(out)}  # fmt: skip
+    if joint is not None:
+        jl = json.loads(str(joint["log"]))
+        metrics["contacts"] = {k: jl.get(k) for k in ("pairs", "frames_with_contact", "contact_distance_cm_before",
+                                                      "contact_distance_cm_after")}  # fmt: skip
+    if seq.has_gt:
+        t0 = time.time()
+        obj_part = None
+        rotations = None
+        if result.has_object:
+            faces = result.object_faces
+            obj_part = Part(result.object_points_cam(), faces)
+            rotations = {"tracked": result.R, "topnet": obj["R_init"]}
+            if joint is not None:
+                rotations["object_stage"] = obj["R"]
+        metrics.update(evaluate_track(seq, Part(result.human_vertices, result.human_faces), obj_part,
+                                      input_human=points.human_points, input_object=points.object_points,
+                                      rotations=rotations, num_samples=eval_samples, protocols=protocols))  # fmt: skip
+        metrics["evaluation_seconds"] = round(time.time() - t0, 2)
+    write_json_atomic(out / "metrics.json", metrics)
+    if overlay:
+        from intertrack.viz.overlay import write_overlay, write_overlay_sheet
+
+        write_overlay(seq, result, out / "overlay.mp4", progress=True)
+        write_overlay_sheet(seq, result, out / "overlay.png")
+    if recording:
+        from intertrack.viz.recording import write_recording
+
+        write_recording(seq, result, out / "result.rrd", progress=True)
+    return metrics

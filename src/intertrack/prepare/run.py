@@ -1,0 +1,387 @@
+"""``intertrack prepare``: a video (file, frame folder or image pattern) and one object hint into
+an ``intertrack-seq/1`` sequence with per-frame person and object masks, K with its provenance,
+and MediaPipe's body landmarks.
+
+Per frame, at the processing size (long side at most ``max_side``): the pose worker segments the
+person (it runs in its own process, one frame ahead, beside the object work); the object mask
+comes from GrabCut on a keyframe (a hint) or from propagation with checks
+(:mod:`intertrack.prepare.masks_object`); masks are resized to full size, the person mask minus
+the object mask, and written with the full-size frame (on a writer thread).
+
+A failed check stops the run (``qc="stop"``) with a message naming the frame and the
+``--box-at`` that fixes it; everything before that frame is kept in the output folder
+(``<out>/.prepare/``), so the rerun with the new keyframe restarts there. ``qc="warn"`` goes on
+and records the frames instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from intertrack.data.files import read_mask, write_json_atomic, write_npz_atomic, write_png_atomic
+from intertrack.data.sequence import SequenceMeta, SequenceWriter
+from intertrack.prepare.frames import (
+    FrameSource,
+    processing_size,
+    resize_mask,
+    resize_prob,
+    resize_rgb,
+)
+from intertrack.prepare.hints import Hint, load_mask_hint, parse_hints
+from intertrack.prepare.intrinsics import Intrinsics, assumed_warning, resolve_intrinsics
+from intertrack.prepare.masks_human import (
+    LANDMARK_NAMES,
+    HumanSegmenter,
+    landmarks_to_pixels,
+    pnp_hips,
+)
+from intertrack.prepare.masks_object import ObjectPropagator, PropagationConfig, segment_from_box
+from intertrack.prepare.preview import contact_sheet, grid_picture, qc_picture
+
+__all__ = ["PrepareConfig", "PrepareQCError", "PrepareResult", "prepare_video"]
+
+log = logging.getLogger(__name__)
+STATE_VERSION = 1
+
+
+@dataclass
+class PrepareConfig:
+    """Settings of ``intertrack prepare`` besides the inputs."""
+
+    max_side: int = 640
+    """processing size: the long side in pixels (masks are written at full size)."""
+    qc: Literal["stop", "warn"] = "stop"
+    """on a failed object-mask check: stop with a message naming the frame, or warn and go on."""
+    propagation: PropagationConfig = field(default_factory=PropagationConfig)
+    """object-mask propagation and its checks."""
+    preview_frames: int = 8
+    """frames on the contact sheet (preview.png)."""
+    person_confidence: float = 0.1
+    """MediaPipe's minimum person-detection confidence (its default 0.5 misses 10-70% of the frames
+    of ProciGen-Video clips with a carried object in front of the body; 0.1 misses under 10%)."""
+
+
+class PrepareQCError(ValueError):
+    """A per-frame check failed; the message names the frame and the ``--box-at`` that fixes it."""
+
+    def __init__(self, message: str, frame: int, reason: str, picture: Path):
+        super().__init__(message)
+        self.frame, self.reason, self.picture = frame, reason, picture
+
+
+@dataclass
+class PrepareResult:
+    path: Path
+    num_frames: int
+    intrinsics: Intrinsics
+    fps: float
+    """frames processed per second (the whole loop: decoding, pose, object, writing)."""
+    timings_ms: dict[str, float]
+    qc_failed: dict[int, str]
+    person_missing: list[int]
+    resumed_from: int
+
+
+def _box_json(mask: np.ndarray) -> str:
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return "?"
+    return f"{xs.min()},{ys.min()},{xs.max() - xs.min() + 1},{ys.max() - ys.min() + 1}"
+
+
+def _model_name(segmenter: object) -> str:
+    v = (getattr(segmenter, "info", None) or {}).get("mediapipe")
+    return f"mediapipe {v} pose (full) with segmentation" if v else type(segmenter).__name__
+
+
+def _hint_key(h: Hint) -> dict:
+    d = h.to_json()
+    if h.mask is not None:
+        st = os.stat(h.mask)
+        d["stamp"] = [st.st_size, st.st_mtime_ns]
+    return d
+
+
+class _State:
+    """``<out>/.prepare/``: settings, hints, frames done, per-frame checks and landmarks so far."""
+
+    def __init__(self, out: Path, settings: dict):
+        self.dir = out / ".prepare"
+        self.path = self.dir / "state.json"
+        self.settings = settings
+        self.old: dict | None = None
+        if self.path.is_file():
+            try:
+                d = json.loads(self.path.read_text())
+            except json.JSONDecodeError:
+                d = None
+            if isinstance(d, dict) and d.get("settings") == settings:
+                self.old = d
+
+    def start_frame(self, hints: dict[int, Hint]) -> int:
+        if self.old is None:
+            return 0
+        old, new = self.old.get("hints", {}), {str(k): _hint_key(h) for k, h in hints.items()}
+        changed = [int(k) for k in set(old) | set(new) if old.get(k) != new.get(k)]
+        return min([*changed, int(self.old.get("done", 0))])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        p = self.dir / "partial.npz"
+        if self.old is None or not p.is_file():
+            return {}
+        with np.load(p) as z:
+            return {k: z[k] for k in z.files}
+
+    def save(self, hints: dict[int, Hint], done: int, qc: dict, missing: list[int], arrays: dict[str, np.ndarray],
+             complete: bool) -> None:  # fmt: skip
+        write_npz_atomic(self.dir / "partial.npz", **{k: v[:done] for k, v in arrays.items()})
+        write_json_atomic(self.path, {"version": STATE_VERSION, "settings": self.settings, "done": done,
+                                      "complete": complete, "hints": {str(k): _hint_key(h) for k, h in hints.items()},
+                                      "qc": {str(k): v for k, v in qc.items() if k < done},
+                                      "person_missing": [m for m in missing if m < done]})  # fmt: skip
+
+
+def prepare_video(
+    video: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    box: str | None = None,
+    box_at: tuple[str, ...] = (),
+    mask: str | os.PathLike | None = None,
+    K: object | None = None,
+    calib: str | os.PathLike | None = None,
+    checkerboard: str | os.PathLike | None = None,
+    board: tuple[int, int] = (9, 6),
+    exif_photo: str | os.PathLike | None = None,
+    fov: float | None = None,
+    fps: float | None = None,
+    category: str = "unknown",
+    config: PrepareConfig | None = None,
+    segmenter: HumanSegmenter | None = None,
+    progress: bool = True,
+) -> PrepareResult:
+    """Prepare ``video`` into the sequence folder ``out`` (see the module docstring). ``box`` /
+    ``box_at`` / ``mask`` are the object hints (:mod:`intertrack.prepare.hints`); ``K`` ...
+    ``fov`` the intrinsics sources (:mod:`intertrack.prepare.intrinsics`); ``segmenter``
+    defaults to MediaPipe in the tool environment."""
+    from tqdm import tqdm
+
+    try:
+        import cv2  # noqa: F401
+    except ImportError:
+        raise ValueError("intertrack prepare needs OpenCV: pip install 'intertrack[video]' "
+                         "(opencv-python-headless)") from None  # fmt: skip
+    cfg = config or PrepareConfig()
+    out = Path(out)
+    src = FrameSource(video, fps=fps)
+    W, H = src.width, src.height
+    if box is None and mask is None:
+        pic = grid_picture(next(iter(src)), out / ".prepare" / "frame_000000_grid.png")
+        raise ValueError(f"no object hint for frame 0: give --box x,y,w,h, a box around the object in the first frame "
+                         f"in pixels of the {W}x{H} video (read it off {pic}, frame 0 with a pixel grid), "
+                         "or --mask PATH, a mask image of it")  # fmt: skip
+    hints = parse_hints(W, H, box=box, box_at=box_at, mask=mask)
+    if src.exact_count and max(hints) >= len(src):
+        raise ValueError(f"--box-at {max(hints)}: the clip has {len(src)} frames (0-{len(src) - 1})")
+    if segmenter is None:
+        from intertrack.prepare.toolenv import PoseWorker
+
+        segmenter = PoseWorker(min_detection_confidence=cfg.person_confidence)  # finds the tool environment now, or says how to make it
+    intr = resolve_intrinsics(W, H, K=K, calib=calib, checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov)
+    if intr.assumed:
+        log.warning(assumed_warning(intr, W, H))
+    pw, ph = processing_size(W, H, cfg.max_side)
+    s = pw / W
+    state = _State(out, {"video": str(Path(video).resolve()), "size": [W, H], "processing": [pw, ph],
+                         "propagation": dataclasses.asdict(cfg.propagation),
+                         "person_confidence": cfg.person_confidence})  # fmt: skip
+    start = state.start_frame(hints)
+    prev_obj_full = None
+    if start > 0 and start not in hints:
+        p = out / "frames" / f"{start - 1:06d}" / "object_mask.png"
+        prev_obj_full = read_mask(p) if p.is_file() else None
+        if prev_obj_full is None or not prev_obj_full.any():
+            start = 0
+    qc_failed: dict[int, str] = {}
+    missing: list[int] = []
+    cap = max(len(src), max(hints) + 1, 1)
+    arrays = {"image": np.full((cap, 33, 4), np.nan, np.float32), "world": np.full((cap, 33, 4), np.nan, np.float32),
+              "found": np.zeros(cap, bool)}
+    arrays_pnp = {"R_world_to_cam": (3, 3), "t_hips_cam": (3,)}
+    qc_all: dict[int, dict] = {}
+    if start > 0:
+        old = state.old or {}
+        qc_all = {int(k): v for k, v in old.get("qc", {}).items() if int(k) < start}
+        qc_failed = {k: v["reason"] for k, v in qc_all.items() if not v.get("ok", True)}
+        missing = [m for m in old.get("person_missing", []) if m < start]
+        for k, v in state.arrays().items():
+            if k in arrays:
+                n = min(start, len(v))
+                arrays[k][:n] = v[:n]
+        log.info("resuming at frame %d (frames before it are kept from the last run)", start)
+    (out / "sequence.json").unlink(missing_ok=True)
+    meta = SequenceMeta(fps=float(src.fps), width=W, height=H, K=intr.K.tolist(), num_frames=10**9, category=category,
+                        object_id="unknown", body_model="none", source=f"video:{Path(video).name}")  # fmt: skip
+    writer = SequenceWriter(out, meta)
+    prop = ObjectPropagator(cfg.propagation)
+    pool = ThreadPoolExecutor(max_workers=1)
+    pending: deque[Future] = deque()
+    times = {"pose_wait": 0.0, "object": 0.0, "masks": 0.0, "write_wait": 0.0}
+    done = start
+    prev_rgb = None
+    bar = tqdm(total=len(src) or None, initial=start, unit="frame", desc="prepare", disable=not progress, leave=False)
+
+    def grow(i: int) -> None:
+        nonlocal arrays
+        if i >= len(arrays["found"]):
+            arrays = {k: np.concatenate([v, np.full((max(64, i), *v.shape[1:]), np.nan if v.dtype.kind == "f" else 0, v.dtype)])
+                      for k, v in arrays.items()}  # fmt: skip
+
+    t_loop = time.perf_counter()
+    try:
+        with segmenter as seg:
+            frames = ((i, rgb) for i, rgb in enumerate(src) if i >= start - (prev_obj_full is not None))
+            nxt = next(frames, None)
+            if nxt is not None and nxt[0] < start:  # the frame before a resumed start: its accepted mask
+                prev_rgb = nxt[1]
+                prop.reset(resize_rgb(prev_rgb, (pw, ph)), resize_mask(prev_obj_full, (pw, ph)))
+                nxt = next(frames, None)
+            if nxt is not None:
+                nxt = (nxt[0], nxt[1], resize_rgb(nxt[1], (pw, ph)))
+                seg.submit(nxt[2])
+            while nxt is not None:
+                i, rgb, proc = nxt
+                nxt = next(frames, None)
+                if nxt is not None:
+                    nxt = (nxt[0], nxt[1], resize_rgb(nxt[1], (pw, ph)))
+                    seg.submit(nxt[2])
+                t0 = time.perf_counter()
+                pose = seg.result()
+                t1 = time.perf_counter()
+                prob = pose.prob.astype(np.float32) / 255.0
+                qc = None
+                if i in hints:
+                    h = hints[i]
+                    if h.box is not None:
+                        x, y, bw, bh = h.box
+                        b = (int(x * s), int(y * s), max(4, round(bw * s)), max(4, round(bh * s)))
+                        m = segment_from_box(proc, b, prob, iterations=cfg.propagation.init_iterations,
+                                             person_threshold=cfg.propagation.person_threshold,
+                                             min_fragment=cfg.propagation.min_fragment)  # fmt: skip
+                        if not m.any():
+                            what = "--box" if i == 0 else f"--box-at {i}:"
+                            raise ValueError(f"frame {i}: GrabCut found no object inside {what} {x},{y},{bw},{bh} (the "
+                                             "box holds only background or person colours); draw the box tightly around "
+                                             "the whole object, or give --mask PATH")  # fmt: skip
+                        obj_full = resize_mask(m, (W, H))
+                    else:
+                        obj_full = load_mask_hint(Path(h.mask), W, H)
+                        m = resize_mask(obj_full, (pw, ph))
+                        if not m.any():
+                            raise ValueError(f"{h.mask}: the mask vanishes at the processing size {pw}x{ph}; "
+                                             "raise --max-side or paint a larger mask")  # fmt: skip
+                    prop.reset(proc, m)
+                else:
+                    m, qc = prop.step(proc, prob)
+                    if not m.any():
+                        m = prop.prev_mask
+                    obj_full = resize_mask(m, (W, H))
+                    qc_all[i] = qc.to_json()
+                t2 = time.perf_counter()
+                human_full = (resize_prob(pose.prob, (W, H)) > 127) & ~obj_full
+                if not pose.found or not human_full.any():
+                    missing.append(i)
+                grow(i)
+                px = landmarks_to_pixels(pose, W, H)
+                arrays["image"][i], arrays["world"][i], arrays["found"][i] = px, pose.world, pose.found
+                t3 = time.perf_counter()
+                if qc is not None and not qc.ok:
+                    qc_failed[i] = qc.reason
+                    if cfg.qc == "stop":
+                        pic = qc_picture(state.dir / f"qc_{i:06d}.png", i, prev_rgb, prev_obj_full, rgb, obj_full,
+                                         human_full, qc.reason)  # fmt: skip
+                        for f in pending:
+                            f.result()
+                        pending.clear()
+                        state.save(hints, i, qc_all, missing, arrays, complete=False)
+                        raise PrepareQCError(
+                            f"frame {i}: object mask check failed: {qc.reason}. See {pic}. Rerun the same command adding "
+                            f"--box-at {i}:X,Y,W,H (a box around the object in frame {i}, in pixels of the {W}x{H} video; "
+                            f"in frame {i - 1} it was {_box_json(prev_obj_full)}): frames 0-{i - 1} are kept and the "
+                            "run restarts there. Or add --qc warn to go on regardless.", i, qc.reason, pic)  # fmt: skip
+                    log.warning("frame %d: object mask check failed: %s (going on: --qc warn)", i, qc.reason)
+                while len(pending) >= 4:
+                    pending.popleft().result()
+                pending.append(pool.submit(writer.write_frame, i, rgb, human_full, obj_full))
+                t4 = time.perf_counter()
+                times["pose_wait"] += t1 - t0
+                times["object"] += t2 - t1
+                times["masks"] += t3 - t2
+                times["write_wait"] += t4 - t3
+                prev_rgb, prev_obj_full = rgb, obj_full
+                done = i + 1
+                bar.update(1)
+            for f in pending:
+                f.result()
+            pending.clear()
+    finally:
+        bar.close()
+        pool.shutdown(wait=True)
+    elapsed = time.perf_counter() - t_loop
+    n = done
+    if n == 0:
+        raise ValueError(f"{video}: no frames were read")
+    if max(hints) >= n:
+        raise ValueError(f"--box-at {max(hints)}: the clip has {n} frames (0-{n - 1})")
+    found = [i for i in range(n) if i not in set(missing)]
+    if not found:
+        raise ValueError(f"{video}: the pose model found no person in any of the {n} frames (too small, cropped, "
+                         "or hidden?); the tracker needs the person visible")  # fmt: skip
+    if missing:
+        log.warning("no person found in %d of %d frames (%s%s): their person masks are copied from the nearest frame "
+                    "with one; check preview.png", len(missing), n, ", ".join(map(str, missing[:10])),
+                    " ..." if len(missing) > 10 else "")  # fmt: skip
+        arr = np.asarray(found)
+        for i in sorted(set(missing)):
+            j = int(arr[np.argmin(np.abs(arr - i))])
+            d = out / "frames"
+            hm = read_mask(d / f"{j:06d}" / "human_mask.png") & ~read_mask(d / f"{i:06d}" / "object_mask.png")
+            write_png_atomic(d / f"{i:06d}" / "human_mask.png", np.where(hm, 255, 0).astype(np.uint8))
+    frames_done = n - start
+    fps_run = frames_done / elapsed if frames_done and elapsed > 0 else 0.0
+    timings = {k: 1000 * v / max(frames_done, 1) for k, v in times.items()}
+    timings["total"] = 1000 * elapsed / max(frames_done, 1)
+    arrays = {k: v[:n] for k, v in arrays.items()}
+    arrays.update({k: np.full((n, *shape), np.nan, np.float32) for k, shape in arrays_pnp.items()})
+    for i in np.flatnonzero(arrays["found"]):  # with the final K (a rerun may change it)
+        arrays["R_world_to_cam"][i], arrays["t_hips_cam"][i] = pnp_hips(arrays["image"][i], arrays["world"][i], intr.K)
+    write_npz_atomic(out / "pose" / "mediapipe.npz", **arrays, names=np.array(LANDMARK_NAMES),
+                     K=np.asarray(intr.K, np.float32))  # fmt: skip
+    meta.num_frames = n
+    meta.extra = {
+        "intrinsics": intr.to_json(),
+        "prepare": {
+            "video": str(video),
+            "processing_size": [pw, ph],
+            "hints": {str(k): h.to_json() for k, h in hints.items()},
+            "qc_failed": {str(k): v for k, v in sorted(qc_failed.items())},
+            "person_missing": sorted(set(missing)),
+            "human_model": _model_name(segmenter),
+            "landmarks": "pose/mediapipe.npz",
+        },
+    }
+    writer.finish()
+    state.save(hints, n, qc_all, missing, arrays, complete=True)
+    contact_sheet(out, num=cfg.preview_frames)
+    return PrepareResult(out, n, intr, fps_run, timings, dict(sorted(qc_failed.items())), sorted(set(missing)), start)

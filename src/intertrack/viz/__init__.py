@@ -1,0 +1,1 @@
+"""Visualisation: overlay videos and rerun recordings of tracking results."""

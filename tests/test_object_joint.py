@@ -1,0 +1,172 @@
+"""Object optimisation, contacts, joint refinement and template mode on small known scenes."""
+
+import numpy as np
+import pytest
+import torch
+
+from intertrack.joint.contacts import find_contacts
+from intertrack.object.optimize import ObjectOptConfig, crop_masks, optimize_object, remove_outliers
+from intertrack.object.stage import load_template
+from intertrack.ops.mesh import sample_surface
+from intertrack.ops.rotations import axis_angle_to_matrix, geodesic_distance
+
+FAST = ObjectOptConfig(steps=150, num_points=400, target_points=400, lr=5e-3, search_every=2)
+
+
+def _box(n=4000, seed=0, size=(0.4, 0.3, 0.2)):
+    import trimesh
+
+    m = trimesh.creation.box(extents=size)
+    v, f = torch.as_tensor(m.vertices), torch.as_tensor(m.faces)
+    return sample_surface(v[None], f, n, generator=torch.Generator().manual_seed(seed)).points[0].numpy(), m
+
+
+def _scene(t=12, noise=0.003, seed=0):
+    """A box turning about Y by 60 degrees while moving right, 2.5 m in front of the camera."""
+    rng = np.random.default_rng(seed)
+    can, mesh = _box(seed=seed)
+    ang = np.linspace(0, np.pi / 3, t)
+    R = axis_angle_to_matrix(torch.as_tensor(np.stack([0.2 * np.ones(t), ang, np.zeros(t)], 1))).numpy()
+    tr = np.stack([np.linspace(-0.2, 0.2, t), np.full(t, 0.3), np.full(t, 2.5)], 1)
+    pts = np.einsum("tij,nj->tni", R, can) + tr[:, None] + rng.normal(scale=noise, size=(t, len(can), 3))
+    human = tr[:, None] + np.array([0.0, -0.6, 0.1]) + rng.normal(scale=0.15, size=(t, 1000, 3))
+    return can, mesh, R, tr, pts, human
+
+
+def _perturbed(R, deg=12, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    aa = torch.randn(len(R), 3, generator=g, dtype=torch.float64)
+    aa = aa / aa.norm(dim=1, keepdim=True) * np.deg2rad(deg)
+    return (axis_angle_to_matrix(aa) @ torch.as_tensor(R)).numpy()
+
+
+def _deg(Ra, Rb):
+    return torch.rad2deg(geodesic_distance(torch.as_tensor(Ra), torch.as_tensor(Rb))).numpy()
+
+
+def test_object_optimisation_recovers_a_known_transform_sequence():
+    _, _, R, _, pts, human = _scene()
+    R0 = _perturbed(R, 12)
+    res = optimize_object(pts, human, R0, np.ones(len(R)), None, FAST)
+    # the rotations improve on the noisy initialisation (the 12 degree errors are not smooth)
+    assert _deg(res.R, R).mean() < 0.6 * _deg(R0, R).mean()
+    # the tracked points lie on the observed surface (metres)
+    live = res.points_cam()
+    d = np.linalg.norm(live[:, :, None] - pts[:, None, ::8], axis=-1).min(-1)
+    assert np.median(d) < 0.02
+    assert res.R.shape == (12, 3, 3) and res.t.shape == (12, 3) and res.scale.shape == (12,)
+    assert np.allclose(res.scale, 1.0, atol=0.05)
+
+
+def test_hidden_frames_get_a_smooth_pose():
+    _, _, R, _, pts, human = _scene(t=16)
+    vis = np.ones(16)
+    vis[6:10] = 0.0  # fully hidden: their points are garbage near the origin
+    pts = pts.copy()
+    pts[6:10] = np.random.default_rng(0).normal(scale=0.05, size=pts[6:10].shape)
+    res = optimize_object(pts, human, R, vis, None, FAST)
+    # no jump to the origin: the hidden frames' translations follow the motion
+    centre = res.points_cam().mean(1)
+    assert np.abs(centre[6:10, 2] - 2.5).max() < 0.1
+    assert np.linalg.norm(np.diff(centre, 2, axis=0), axis=1).max() < 0.05
+
+
+def test_template_mode_keeps_the_shape_and_fits_the_transforms():
+    can, _, R, tr, pts, human = _scene()
+    tmpl = can[::10].copy()
+    res = optimize_object(pts, human, _perturbed(R, 8), np.ones(len(R)), None, FAST, template=tmpl)
+    np.testing.assert_allclose(res.canonical, tmpl, atol=1e-6)
+    assert _deg(res.R, R).mean() < 5.0
+    np.testing.assert_allclose(res.t, tr, atol=0.03)
+
+
+def test_silhouette_term_pulls_towards_the_mask():
+    """With masks only of a shifted object, the silhouette term moves the points towards it."""
+    can, _, R, tr, pts, human = _scene(t=4, noise=0.0)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    shifted = pts + np.array([0.03, 0.0, 0.0])
+    uvw = shifted @ K.T
+    uv = uvw[..., :2] / uvw[..., 2:]
+    obj = np.zeros((4, 240, 320), bool)
+    for i in range(4):
+        u, v = np.rint(uv[i]).astype(int).T
+        ok = (u >= 0) & (u < 320) & (v >= 0) & (v < 240)
+        obj[i, v[ok], u[ok]] = True
+    from scipy.ndimage import binary_closing
+
+    obj = np.stack([binary_closing(o, iterations=2) for o in obj])
+    masks = crop_masks(obj, np.zeros_like(obj), K, 64)
+    cfg = ObjectOptConfig(steps=60, num_points=400, target_points=400, lr=3e-3, chamfer_weight=0.0, silhouette_weight=1e-1,
+                          edge_weight=0.0, render_size=64, splat_radius=2.0)  # fmt: skip
+    res = optimize_object(pts, human, R, np.ones(4), masks, cfg, template=can[::10] - 0)
+    dx = res.t[:, 0] - tr[:, 0]
+    assert dx.mean() > 0.01  # moved most of the 3 cm towards the mask
+
+
+def test_remove_outliers_drops_far_points():
+    rng = np.random.default_rng(0)
+    p = np.concatenate([rng.normal(scale=0.05, size=(500, 3)), [[1.0, 1.0, 1.0], [-1.0, 0.5, 0.2]]])
+    q = remove_outliers(p, k=20)
+    assert len(q) <= 500 and np.abs(q).max() < 0.5
+
+
+def test_contacts_transfer_to_body_vertices_and_object_points():
+    rng = np.random.default_rng(0)
+    obj_live = rng.uniform(-0.2, 0.2, size=(1, 300, 3)) + np.array([0, 0, 2.0])
+    body = rng.uniform(-0.2, 0.2, size=(1, 200, 3)) + np.array([0.0, -0.8, 2.0])
+    # the hand: body vertices 0..9 touch object point 0
+    body[0, :10] = obj_live[0, 0] + rng.normal(scale=0.002, size=(10, 3))
+    human_pts = body + rng.normal(scale=0.001, size=body.shape)
+    object_pts = obj_live + rng.normal(scale=0.001, size=obj_live.shape)
+    c = find_contacts(human_pts, object_pts, body, obj_live, threshold=0.01, min_pairs=5)
+    assert len(c.frame) >= 5 and set(c.human_vertex) <= set(range(10)) and set(c.object_point) == {0}
+    # too few pairs: none
+    c2 = find_contacts(human_pts, object_pts, body, obj_live, threshold=0.01, min_pairs=50)
+    assert len(c2.frame) == 0
+    with pytest.raises(ValueError, match="object_live"):
+        find_contacts(human_pts, object_pts, body, obj_live[0])
+
+
+def test_joint_refinement_closes_contact_gaps():
+    from intertrack.body import load_body_model
+    from intertrack.human.optimize import HumanOptConfig
+    from intertrack.joint.contacts import Contacts
+    from intertrack.joint.optimize import JointOptConfig, optimize_joint
+    from intertrack.object.optimize import ObjectTrack
+
+    body = load_body_model("anny", topology="tracking")
+    t = 4
+    p = body.random_params(1, generator=torch.Generator().manual_seed(0))
+    params = type(p)(p.global_orient.expand(t, -1).clone(), p.body_pose.expand(t, -1, -1).clone(), p.shape.expand(t, -1).clone(),
+                     torch.tensor([[0.0, 0.0, 3.0]]).expand(t, -1).clone(), torch.ones(t))  # fmt: skip
+    with torch.no_grad():
+        verts = body(params).vertices.numpy()
+    hand = 500
+    can, _ = _box(n=600)
+    target = verts[:, hand] + np.array([0.25, 0.0, 0.0])  # object point 0 sits 25 cm to the side of the vertex
+    track = ObjectTrack(can.astype(np.float32), np.tile(np.eye(3, dtype=np.float32), (t, 1, 1)),
+                        (target - can[0]).astype(np.float32), np.ones(t, np.float32), 0, {})  # fmt: skip
+    contacts = Contacts(np.arange(t), np.full(t, hand), np.zeros(t, dtype=np.int64), np.zeros(t))
+    hp = verts[:, ::2]
+    op = track.points_cam()
+    res = optimize_joint(body, params, hp, op, track, np.ones(t), None, contacts,
+                         JointOptConfig(steps=40, lr_human=1e-2, lr_object=1e-2, contact_weight=1e3),
+                         human_cfg=HumanOptConfig(num_points=300))  # fmt: skip
+    after = np.linalg.norm(res.object.points_cam()[:, 0] - res.vertices[:, hand], axis=-1)
+    assert after.mean() < 0.2  # the 25 cm gap shrank
+    np.testing.assert_allclose(res.object.t, track.t)  # translations stay frozen
+
+
+def test_template_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        load_template(tmp_path / "missing.obj")
+    bad = tmp_path / "bad.obj"
+    bad.write_text("this is not a mesh\n")
+    with pytest.raises(ValueError, match=r"bad\.obj"):
+        load_template(bad)
+    _, mesh = _box()
+    big = tmp_path / "mm.ply"
+    mesh.apply_scale(1000.0)
+    mesh.export(big)
+    with pytest.raises(ValueError, match="metres"):
+        load_template(big)

@@ -1,0 +1,314 @@
+"""`intertrack prepare` without the mediapipe tool environment: intrinsics sources and their
+provenance, hints and their errors, object-mask propagation and its checks, resume from a keyframe,
+the CLI's one-line errors. The person segmenter is a stand-in (tests/test_prepare_mediapipe.py
+runs the real one)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from intertrack.data import FormatError, read_sequence
+from intertrack.prepare.hints import parse_box, parse_hints
+from intertrack.prepare.intrinsics import (
+    assumed_warning,
+    calibrate_checkerboard,
+    intrinsics_from_exif,
+    intrinsics_from_file,
+    intrinsics_prior,
+    resolve_intrinsics,
+)
+from intertrack.prepare.masks_object import ObjectPropagator, segment_from_box
+from intertrack.prepare.run import PrepareConfig, PrepareQCError, prepare_video
+from intertrack.prepare.toolenv import PoseFrame
+
+cv2 = pytest.importorskip("cv2")
+
+W, H = 160, 120
+
+
+class FakeSegmenter:
+    """Person = a fixed rectangle; landmarks: a random point cloud
+    seen from 3 m."""
+
+    def __init__(self, box=(10, 20, 30, 90)):
+        self.box, self.queue, self.info = box, [], {"fake": True}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def submit(self, rgb):
+        h, w = rgb.shape[:2]
+        prob = np.zeros((h, w), np.uint8)
+        x, y, bw, bh = (round(v * w / W) for v in self.box)
+        prob[y:y + bh, x:x + bw] = 255
+        world = np.ones((33, 4), np.float32)  # hip-centred metres, seen from 3 m by fx = fy = 150
+        world[:, :3] = np.random.default_rng(1).uniform(-0.5, 0.5, (33, 3))
+        lm = np.ones((33, 5), np.float32)
+        lm[:, 0] = (150 * world[:, 0] / (world[:, 2] + 3) + 80) / W
+        lm[:, 1] = (150 * world[:, 1] / (world[:, 2] + 3) + 60) / H
+        self.queue.append(PoseFrame(True, prob, lm, world))
+
+    def result(self):
+        return self.queue.pop(0)
+
+
+def _background(seed=0):
+    rng = np.random.default_rng(seed)
+    bg = rng.integers(0, 256, (H // 8, W // 8, 3)).astype(np.uint8)
+    bg = cv2.resize(bg, (W, H), interpolation=cv2.INTER_CUBIC)
+    return np.clip(bg.astype(int) // 2 + 60 + rng.integers(-6, 7, (H, W, 3)), 0, 255).astype(np.uint8)
+
+
+def _clip(folder, n=8, jump_at=None, vanish_at=None):
+    """A textured background, a grey 'person' rectangle, and a saturated patterned square moving
+    right 2 px a frame (jumping far at ``jump_at``, gone from ``vanish_at``). Returns GT masks."""
+    folder.mkdir(parents=True, exist_ok=True)
+    gts = []
+    for i in range(n):
+        im = _background().copy()
+        im[20:110, 10:40] = (128, 128, 128)
+        x = 70 + 2 * i + (60 if jump_at is not None and i >= jump_at else 0)
+        gt = np.zeros((H, W), bool)
+        if vanish_at is None or i < vanish_at:
+            x0, x1 = min(x, W - 1), min(x + 30, W)
+            yy, xx = np.mgrid[40:70, x0:x1]
+            im[40:70, x0:x1] = np.where(((yy // 5 + xx // 5) % 2 == 0)[..., None], (230, 30, 30), (250, 200, 20))
+            gt[40:70, x0:x1] = True
+        Image.fromarray(im).save(folder / f"{i:04d}.png")
+        gts.append(gt)
+    return gts
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+# ---------------------------------------------------------------- intrinsics
+
+
+def _render_board(K, R, t, cols, rows, square, size):
+    """A checkerboard (cols x rows inner corners) rendered through K, [R|t] by a homography."""
+    n_x, n_y, px = cols + 1, rows + 1, 20
+    tex = np.kron((np.indices((n_y, n_x)).sum(0) % 2) * 255, np.ones((px, px))).astype(np.uint8)
+    tex = np.pad(tex, px, constant_values=255)
+    # texture pixel (u, v) -> board point ((u - px) / px - 1, ...) * square (first inner corner at the origin)
+    A = np.array([[square / px, 0, -(px + px) * square / px], [0, square / px, -(px + px) * square / px], [0, 0, 1]])
+    Hm = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+    img = cv2.warpPerspective(tex, Hm, size, flags=cv2.INTER_AREA, borderValue=128)
+    return np.repeat(img[..., None], 3, axis=2)
+
+
+def test_checkerboard_calibration_recovers_K(tmp_path):
+    K = np.array([[520.0, 0, 330.0], [0, 520.0, 235.0], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "board"
+    folder.mkdir()
+    for k in range(10):
+        rvec = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)])
+        R = cv2.Rodrigues(rvec)[0]
+        t = np.array([-0.1 + rng.uniform(-0.03, 0.03), -0.07 + rng.uniform(-0.03, 0.03), rng.uniform(0.45, 0.6)])
+        Image.fromarray(_render_board(K, R, t, 9, 6, 0.025, (640, 480))).save(folder / f"{k:02d}.png")
+    intr = calibrate_checkerboard(folder, (9, 6), 1280, 960)  # the video: same camera at twice the size
+    assert intr.source == "checkerboard" and not intr.assumed and intr.extra["views"] >= 8
+    assert intr.K[0, 0] == pytest.approx(2 * 520.0, rel=0.01) and intr.K[1, 1] == pytest.approx(2 * 520.0, rel=0.01)
+    assert intr.K[0, 2] == pytest.approx(2 * 330.0, abs=8) and intr.K[1, 2] == pytest.approx(2 * 235.0, abs=8)
+    assert intr.extra["rms_px"] < 0.5 and "rescaled from 640x480" in intr.detail
+    with pytest.raises(FormatError, match="found the 7x5 checkerboard in 0 of"):
+        calibrate_checkerboard(folder, (7, 5), 640, 480)
+
+
+def test_exif_round_trip(tmp_path):
+    photo = tmp_path / "photo.jpg"
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 26  # FocalLengthIn35mmFilm
+    Image.new("RGB", (400, 300), (90, 90, 90)).save(photo, exif=exif)
+    intr = intrinsics_from_exif(photo, 1920, 1440)
+    f_photo = 26 * 500 / 43.27  # f35 * diagonal / 43.27 mm
+    assert intr.source == "exif" and intr.K[0, 0] == pytest.approx(f_photo * 1920 / 400, rel=1e-6)
+    assert intr.K[0, 2] == 960 and intr.K[1, 2] == 720
+    assert intr.extra["fov_long_side_deg"] == pytest.approx(2 * math.degrees(math.atan(200 / f_photo)), rel=1e-6)
+    # FocalLength + focal-plane resolution when the 35 mm equivalent is missing
+    exif2 = Image.Exif()
+    ifd = exif2.get_ifd(0x8769)
+    ifd[0x920A], ifd[0xA20E], ifd[0xA210] = 4.0, 100.0, 4  # 4 mm lens, 100 px/mm
+    Image.new("RGB", (400, 300)).save(tmp_path / "p2.jpg", exif=exif2)
+    assert intrinsics_from_exif(tmp_path / "p2.jpg", 400, 300).K[0, 0] == pytest.approx(400.0)
+    Image.new("RGB", (40, 30)).save(tmp_path / "bare.jpg")
+    with pytest.raises(FormatError, match="no FocalLengthIn35mmFilm"):
+        intrinsics_from_exif(tmp_path / "bare.jpg", 40, 30)
+
+
+def test_prior_and_its_warning():
+    intr = intrinsics_prior(1920, 1080)
+    f = 960 / math.tan(math.radians(30))
+    assert intr.assumed and intr.source == "prior" and intr.K[0, 0] == pytest.approx(f) and intr.K[1, 2] == 540
+    portrait = intrinsics_prior(1080, 1920)  # across the long side, whatever the orientation
+    assert portrait.K[0, 0] == pytest.approx(f)
+    msg = assumed_warning(intr, 1920, 1080)
+    assert "depth" in msg and "x1.8" in msg and "--K" in msg
+    with pytest.raises(ValueError, match="between 1 and 179"):
+        intrinsics_prior(100, 100, 200.0)
+
+
+def test_calibration_files_and_precedence(tmp_path):
+    K = np.array([[800.0, 0, 640], [0, 800, 360], [0, 0, 1]])
+    fs = cv2.FileStorage(str(tmp_path / "cam.yml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 1280)
+    fs.write("image_height", 720)
+    fs.write("camera_matrix", K)
+    fs.release()
+    intr = intrinsics_from_file(tmp_path / "cam.yml", 640, 360)
+    assert intr.source == "calibration-file" and np.allclose(intr.K, np.diag([0.5, 0.5, 1]) @ K)
+    (tmp_path / "K.json").write_text(json.dumps({"K": K.tolist(), "width": 1280, "height": 720}))
+    assert np.allclose(intrinsics_from_file(tmp_path / "K.json", 1280, 720).K, K)
+    with pytest.raises(FormatError, match="another aspect ratio"):
+        intrinsics_from_file(tmp_path / "K.json", 1000, 1000)
+    # --K wins over the others; the prior only when nothing is given
+    r = resolve_intrinsics(1280, 720, K="700,700,640,360", calib=tmp_path / "K.json", fov=50.0)
+    assert r.source == "K" and r.K[0, 0] == 700
+    assert resolve_intrinsics(1280, 720, calib=tmp_path / "K.json").source == "calibration-file"
+    assert resolve_intrinsics(1280, 720).source == "prior"
+
+
+# ---------------------------------------------------------------- hints
+
+
+def test_box_checks():
+    assert parse_box("10,10,50,40", W, H) == (10, 10, 50, 40)
+    assert parse_box("150,10,20,40", W, H) == (150, 10, 10, 40)  # a little past the edge: clipped
+    with pytest.raises(ValueError, match="outside the 160x120 frame"):
+        parse_box("500,10,50,40", W, H)
+    with pytest.raises(ValueError, match="mostly outside"):
+        parse_box("140,100,50,40", W, H)
+    with pytest.raises(ValueError, match="x,y,w,h"):
+        parse_box("10,10,50", W, H)
+    with pytest.raises(ValueError, match="no object hint for frame 0"):
+        parse_hints(W, H, box_at=("3:10,10,20,20",))
+    with pytest.raises(ValueError, match="FRAME:x,y,w,h"):
+        parse_hints(W, H, box="1,1,20,20", box_at=("10,10,20,20",))
+
+
+# ---------------------------------------------------------------- masks
+
+
+def test_grabcut_and_propagation_follow_the_object(tmp_path):
+    gts = _clip(tmp_path / "c", n=10)
+    frames = [np.asarray(Image.open(p)) for p in sorted((tmp_path / "c").glob("*.png"))]
+    m = segment_from_box(frames[0], (66, 36, 38, 38))
+    assert _iou(m, gts[0]) > 0.95
+    # a pose mask spread over the whole held object says nothing about it
+    assert _iou(segment_from_box(frames[0], (66, 36, 38, 38), np.ones((H, W), np.float32)), gts[0]) > 0.95
+    prop = ObjectPropagator()
+    prop.reset(frames[0], m)
+    for f, gt in zip(frames[1:], gts[1:], strict=True):
+        m, qc = prop.step(f)
+        assert qc.ok, qc.reason
+        assert _iou(m, gt) > 0.9
+
+
+def test_prepare_end_to_end_and_resume_from_a_keyframe(tmp_path):
+    clip = tmp_path / "clip"
+    gts = _clip(clip, n=8, jump_at=5)
+    out = tmp_path / "seq"
+    with pytest.raises(PrepareQCError) as e:
+        prepare_video(clip, out, box="66,36,38,38", K="150,150,80,60", segmenter=FakeSegmenter(), progress=False)
+    msg = str(e.value)
+    assert e.value.frame == 5 and msg.startswith("frame 5: object mask check failed")
+    assert "--box-at 5:X,Y,W,H" in msg and "frames 0-4 are kept" in msg and "--qc warn" in msg
+    assert e.value.picture.is_file()
+    assert not (out / "sequence.json").exists()  # unfinished
+    # the fix the message names: a box on frame 5; frames 0-4 are kept
+    r = prepare_video(clip, out, box="66,36,38,38", box_at=("5:126,36,34,38",), K="150,150,80,60",
+                      segmenter=FakeSegmenter(), progress=False)  # fmt: skip
+    assert r.resumed_from == 5 and r.num_frames == 8 and not r.qc_failed
+    seq = read_sequence(out)  # validates
+    assert seq.meta.extra["intrinsics"]["source"] == "K" and seq.meta.extra["intrinsics"]["assumed"] is False
+    assert seq.meta.extra["prepare"]["hints"] == {"0": {"box": [66, 36, 38, 38]}, "5": {"box": [126, 36, 34, 38]}}
+    for i in range(8):
+        f = seq.frame(i)
+        assert _iou(f.object_mask, gts[i]) > 0.9, i
+        assert f.human_mask[60, 20] and not (f.human_mask & f.object_mask).any()
+    pose = np.load(out / "pose" / "mediapipe.npz")
+    assert pose["image"].shape == (8, 33, 4) and pose["found"].all()
+    assert np.allclose(pose["t_hips_cam"], [0, 0, 3], atol=1e-3)  # PnP with the sequence's K
+    assert (out / "preview.png").is_file()
+    # unchanged rerun with another K: nothing recomputed, provenance updated
+    r2 = prepare_video(clip, out, box="66,36,38,38", box_at=("5:126,36,34,38",), segmenter=FakeSegmenter(),
+                       progress=False)  # fmt: skip
+    assert r2.resumed_from == 8 and read_sequence(out).meta.extra["intrinsics"]["source"] == "prior"
+
+
+def test_qc_warn_goes_on_and_records(tmp_path):
+    clip = tmp_path / "clip"
+    _clip(clip, n=6, vanish_at=3)
+    r = prepare_video(clip, tmp_path / "seq", box="66,36,38,38", segmenter=FakeSegmenter(), progress=False,
+                      config=PrepareConfig(qc="warn"))  # fmt: skip
+    assert 3 in r.qc_failed
+    meta = json.loads((tmp_path / "seq" / "sequence.json").read_text())
+    assert "3" in meta["prepare"]["qc_failed"] and meta["intrinsics"]["assumed"] is True
+    read_sequence(tmp_path / "seq")
+
+
+def test_error_paths(tmp_path):
+    clip = tmp_path / "clip"
+    _clip(clip, n=2)
+    with pytest.raises(ValueError, match="outside the 160x120 frame"):
+        prepare_video(clip, tmp_path / "a", box="400,300,20,20", segmenter=FakeSegmenter(), progress=False)
+    with pytest.raises(ValueError, match=r"no object hint for frame 0.*frame_000000_grid\.png"):
+        prepare_video(clip, tmp_path / "a", segmenter=FakeSegmenter(), progress=False)
+    assert (tmp_path / "a" / ".prepare" / "frame_000000_grid.png").is_file()
+    # a box on a blank wall: GrabCut finds no object, an empty first-frame mask
+    blank = tmp_path / "blank"
+    blank.mkdir()
+    for i in range(2):
+        Image.new("RGB", (W, H), (128, 128, 128)).save(blank / f"{i}.png")
+    with pytest.raises(ValueError, match="frame 0: GrabCut found no object inside --box 66,36,38,38"):
+        prepare_video(blank, tmp_path / "b", box="66,36,38,38", segmenter=FakeSegmenter(), progress=False)
+    Image.new("L", (W, H)).save(tmp_path / "empty.png")
+    with pytest.raises(FormatError, match="the mask is empty"):
+        prepare_video(clip, tmp_path / "c", mask=tmp_path / "empty.png", segmenter=FakeSegmenter(), progress=False)
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 8)
+    with pytest.raises(FormatError, match="cannot decode this video"):
+        prepare_video(bad, tmp_path / "d", box="1,1,20,20", segmenter=FakeSegmenter(), progress=False)
+    with pytest.raises(ValueError, match="the clip has 2 frames"):
+        prepare_video(clip, tmp_path / "e", box="66,36,38,38", box_at=("9:66,36,38,38",), segmenter=FakeSegmenter(),
+                      progress=False)  # fmt: skip
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys, monkeypatch):
+    from intertrack.cli.main import main
+
+    monkeypatch.setenv("INTERTRACK_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("INTERTRACK_VIDEO_ENV", raising=False)
+    clip = tmp_path / "clip"
+    _clip(clip, n=2)
+    assert main(["prepare", str(clip), "--out", str(tmp_path / "s"), "--box", "66,36,38,38", "--K", "150,150,80,60"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("intertrack: error:") and "intertrack prepare --setup" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert main(["prepare", str(tmp_path / "nothing.mp4"), "--out", str(tmp_path / "s2"), "--box", "1,1,9,9"]) == 2
+    assert "no such video file" in capsys.readouterr().err
+
+
+def test_video_file_input(tmp_path):
+    import imageio.v3 as iio
+
+    clip = tmp_path / "clip"
+    gts = _clip(clip, n=6)
+    frames = np.stack([np.asarray(Image.open(p)) for p in sorted(clip.glob("*.png"))])
+    video = tmp_path / "clip.mp4"
+    iio.imwrite(video, frames, fps=12, codec="libx264", quality=10, macro_block_size=8)
+    r = prepare_video(video, tmp_path / "seq", box="66,36,38,38", K="150,150,80,60", segmenter=FakeSegmenter(),
+                      progress=False)  # fmt: skip
+    seq = read_sequence(tmp_path / "seq")
+    assert r.num_frames == 6 and seq.meta.fps == pytest.approx(12) and (seq.meta.width, seq.meta.height) == (W, H)
+    assert min(_iou(seq.frame(i).object_mask, gts[i]) for i in range(6)) > 0.85

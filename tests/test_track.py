@@ -1,0 +1,141 @@
+"""``intertrack track`` end to end on a tiny sequence: the four stages, their caches, the outputs,
+template mode, presets and the error paths."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from intertrack.configs import apply_preset
+from intertrack.human.optimize import HumanOptConfig
+from intertrack.human.stage import HumanStageConfig
+from intertrack.joint.optimize import JointOptConfig
+from intertrack.models import CorrAE
+from intertrack.models.topnet import TOPNet, TOPNetConfig
+from intertrack.models.weights import save_state
+from intertrack.object.optimize import ObjectOptConfig
+from intertrack.object.stage import ObjectStageConfig
+from intertrack.pipeline import TrackConfig, run_track
+from intertrack.recon.noisy_gt import NoisyGTConfig
+from intertrack.viz.result import TrackResult
+
+from seq_fixture import write_seq
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    d = tmp_path_factory.mktemp("weights")
+    torch.manual_seed(0)
+    c = CorrAE()
+    corrae = save_state(d / "corrae.safetensors", c, {"model": "corrae", "config": c.config.to_json()})
+    tcfg = TOPNetConfig(image_size=32, cnn_widths=(8, 16), cnn_double=(False, False), image_dim=16, d_model=32, ff_dim=32,
+                        layers=1)  # fmt: skip
+    t = TOPNet(tcfg)
+    topnet = save_state(d / "topnet.safetensors", t, {"model": "topnet", "config": tcfg.to_json()})
+    return corrae, topnet
+
+
+def _cfg(weights, **kw) -> TrackConfig:
+    corrae, topnet = weights
+    obj = kw.pop("object", ObjectStageConfig(opt=ObjectOptConfig(steps=4, num_points=200, target_points=200, render_size=32),
+                                             topnet_weights=topnet))  # fmt: skip
+    return TrackConfig(noisy=NoisyGTConfig(num_points=300, seed=kw.pop("seed", 0)),
+                       human=HumanStageConfig(opt=HumanOptConfig(steps=3, num_points=200), corrae_weights=corrae),
+                       object=obj, joint=JointOptConfig(steps=2), eval_samples=500, **kw)  # fmt: skip
+
+
+def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monkeypatch):
+    seq = write_seq(tmp_path / "seq", t=3)
+    run = tmp_path / "run"
+    metrics = run_track(seq, run, _cfg(weights))
+    for f in ("recon/points.npz", "human/track.npz", "object/track.npz", "joint/track.npz", "result.npz", "metrics.json",
+              "overlay.mp4", "overlay.png", "result.rrd"):  # fmt: skip
+        assert (run / f).is_file(), f
+    res = TrackResult.load(run / "result.npz")
+    assert res.human_vertices.shape == (3, 13718, 3) and res.has_object and not res.is_template
+    assert res.R.shape == (3, 3, 3) and res.visibility.shape == (3,)
+    for name in ("tracked", "input_points"):
+        assert set(metrics[name]) == {"normalized", "procrustes-frame", "procrustes-window", "metric"}
+        for part in ("human", "object", "combined"):
+            m = metrics[name]["normalized"][part]
+            assert 0 <= m["fscore@0.01"] <= 1 and {"fscore@0.005", "fscore@0.02", "fscore@0.05", "chamfer"} <= set(m)
+    assert set(metrics["rotation"]) == {"tracked", "topnet", "object_stage"}
+    assert json.loads((run / "metrics.json").read_text())["num_frames"] == 3
+
+    # unchanged settings: every stage comes from the cache
+    import intertrack.pipeline as pl
+
+    def boom(*a, **k):
+        raise AssertionError("stage recomputed")
+
+    for name in ("noisy_gt_points", "run_human_stage", "run_object_stage"):
+        monkeypatch.setattr(pl, name, boom)
+    monkeypatch.setattr("intertrack.joint.stage.optimize_joint", boom)
+    run_track(seq, run, _cfg(weights, overlay=False, recording=False))
+    monkeypatch.undo()
+    # new object settings: object and joint are recomputed, recon and human are not
+    stamps = {s: (run / s / "track.npz").stat().st_mtime_ns for s in ("human", "object", "joint")}
+    obj = ObjectStageConfig(opt=ObjectOptConfig(steps=5, num_points=200, target_points=200, render_size=32),
+                            topnet_weights=weights[1])  # fmt: skip
+    run_track(seq, run, _cfg(weights, object=obj, overlay=False, recording=False))
+    assert (run / "human/track.npz").stat().st_mtime_ns == stamps["human"]
+    assert (run / "object/track.npz").stat().st_mtime_ns != stamps["object"]
+    assert (run / "joint/track.npz").stat().st_mtime_ns != stamps["joint"]
+    # retrained TOPNet weights at the same path: the object stage is recomputed
+    before = (run / "object/track.npz").stat().st_mtime_ns
+    os.utime(weights[1], ns=(before + 10**9, before + 10**9))
+    run_track(seq, run, _cfg(weights, object=obj, overlay=False, recording=False))
+    assert (run / "object/track.npz").stat().st_mtime_ns != before
+
+
+def test_template_mode(tmp_path, weights):
+    import trimesh
+
+    seq = write_seq(tmp_path / "seq", t=3)
+    tmpl = tmp_path / "box.ply"
+    trimesh.creation.box(extents=(0.4, 0.3, 0.2)).export(tmpl)
+    obj = ObjectStageConfig(opt=ObjectOptConfig(steps=4, target_points=200, render_size=32), topnet_weights=weights[1],
+                            template=tmpl, template_points=300)  # fmt: skip
+    run_track(seq, tmp_path / "run", _cfg(weights, object=obj, overlay=False, recording=False))
+    res = TrackResult.load(tmp_path / "run/result.npz")
+    assert res.is_template and res.object_template_vertices.shape == (8, 3) and res.object_faces.shape == (12, 3)
+    # the shape is the template's: per-frame object vertices are a similarity of it
+    v = res.object_points_cam()
+    d0 = np.linalg.norm(v[0, 0] - v[0, 1])
+    d1 = np.linalg.norm(v[1, 0] - v[1, 1])
+    assert np.isclose(d0 / res.scale[0], d1 / res.scale[1], rtol=1e-4)
+
+
+def test_track_errors(tmp_path, weights):
+    seq = write_seq(tmp_path / "seq", t=3)
+    with pytest.raises(ValueError, match="unknown stage"):
+        run_track(seq, tmp_path / "run", TrackConfig(stages=("recon", "objekt")))
+    with pytest.raises(FileNotFoundError, match="recon stage first"):
+        run_track(seq, tmp_path / "run2", _cfg(weights, stages=("human",)))
+    # a sequence whose object masks are all empty
+    empty = write_seq(tmp_path / "empty", t=3)
+    for i in range(3):
+        from PIL import Image
+
+        p = empty / "frames" / f"{i:06d}" / "object_mask.png"
+        Image.fromarray(np.zeros_like(np.asarray(Image.open(p)))).save(p)
+    with pytest.raises(ValueError, match=r"object_mask\.png is empty in every frame"):
+        run_track(empty, tmp_path / "run3", _cfg(weights, overlay=False, recording=False))
+    bad = tmp_path / "bad.obj"
+    bad.write_text("not a mesh")
+    obj = ObjectStageConfig(template=bad, topnet_weights=weights[1])
+    with pytest.raises(ValueError, match=r"bad\.obj"):
+        run_track(seq, tmp_path / "run4", _cfg(weights, object=obj, overlay=False, recording=False))
+
+
+def test_paper_preset_keeps_explicit_settings():
+    cfg = apply_preset(TrackConfig(), "paper")
+    assert cfg.object.opt.steps == 16000 and cfg.joint.steps == 2500 and cfg.human.opt.steps == 5000
+    mine = TrackConfig(object=ObjectStageConfig(opt=ObjectOptConfig(steps=500)))
+    cfg = apply_preset(mine, "paper")
+    assert cfg.object.opt.steps == 500 and cfg.object.opt.num_points == 8192
+    assert apply_preset(TrackConfig(), "fast") == TrackConfig()
+    with pytest.raises(ValueError, match="unknown preset"):
+        apply_preset(TrackConfig(), "slow")
