@@ -65,6 +65,12 @@ def _rotation_ablation(seq_dir: Path, run: Path) -> dict:
     return out
 
 
+def _run(seq: Path, run: Path, cfg: TrackConfig, reuse: bool) -> dict:
+    if reuse and (run / "metrics.json").is_file() and (run / "joint" / "track.npz").is_file():
+        return json.loads((run / "metrics.json").read_text())
+    return run_track(seq, run, cfg)
+
+
 def _f(m: dict, run: str, part: str, protocol: str = "normalized") -> float:
     return m[run][protocol][part]["fscore@0.01"]
 
@@ -77,6 +83,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench_track"))
     ap.add_argument("--no-template", action="store_true", help="skip the template-mode runs")
     ap.add_argument("--preset-sequence", default=None, help="also run --preset paper on this sequence")
+    ap.add_argument("--reuse", action="store_true", help="read the metrics.json of finished runs instead of re-running")
     args = ap.parse_args()
     index = json.loads((args.dataset / "index.json").read_text())
     seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split][: args.sequences]
@@ -87,20 +94,23 @@ def main() -> None:
     base = TrackConfig(overlay=False, recording=False)
     for seq in seqs:
         run = args.out / seq.name / "default"
-        m = run_track(seq, run, base)
-        row = {"seq": seq.name, "category": read_sequence(seq).meta.category, "metrics": m,
-               "rotation_ablation": _rotation_ablation(seq, run)}  # fmt: skip
+        m = _run(seq, run, base, args.reuse)
+        row = {"seq": seq.name, "category": read_sequence(seq).meta.category, "metrics": m}
         if not args.no_template:
             trun = args.out / seq.name / "template"
             for stage in ("recon", "human"):  # same settings: reuse the cached stages
                 if not (trun / stage).exists():
                     shutil.copytree(run / stage, trun / stage)
-            tcfg = dataclasses.replace(base, object=ObjectStageConfig(template=_template(seq, trun / "template.ply")))
-            row["template"] = run_track(seq, trun, tcfg)
+            tcfg = dataclasses.replace(base, object=ObjectStageConfig(template=_template(seq, trun / "template.ply")),
+                                       protocols=("normalized",))  # fmt: skip
+            row["template"] = _run(seq, trun, tcfg, args.reuse)
         rows.append(row)
         print(f"{seq.name}: object F@1cm {_f(m, 'input_points', 'object'):.3f} -> {_f(m, 'tracked', 'object'):.3f}, "
               f"combined {_f(m, 'input_points', 'combined'):.3f} -> {_f(m, 'tracked', 'combined'):.3f}  "
               f"({time.time() - t_start:.0f} s)", flush=True)
+
+    for seq, row in zip(seqs, rows, strict=True):  # after all runs: the ablation weights may have come meanwhile
+        row["rotation_ablation"] = _rotation_ablation(seq, args.out / seq.name / "default")
 
     def mean(key) -> float:
         return float(np.mean([key(r) for r in rows]))

@@ -362,8 +362,11 @@ def test_packaged_weights_load_and_beat_the_constant_predictor(name, tmp_path):
     # recorded at training time on the held-out val split: well below the per-category constant
     assert meta["val"]["chamfer_cm"] < 0.8 * meta["val_constant"]["chamfer_cm"]
     assert meta["val"]["deg"] < 0.8 * meta["val_constant"]["deg"]
+    if m.config.use_human:  # and below the body-heading rule (R_body @ a per-category offset, no image)
+        assert meta["val"]["deg"] < meta["val_body_heading"]["deg"]
     root = write_seq(tmp_path / "s", t=3)
-    inp = sequence_inputs(root, np.zeros((3, m.config.human_dim), np.float32), np.ones(3), image_size=m.config.image_size)
+    rest = human_features(torch.zeros(3, 25, 3), torch.zeros(3, 3), torch.zeros(3, 35, 3), 15.0)  # a valid (rest) body
+    inp = sequence_inputs(root, rest, np.ones(3), image_size=m.config.image_size)
     R = predict_rotations(m, inp)
     assert torch.allclose(torch.linalg.det(R), torch.ones(3), atol=1e-4)
 

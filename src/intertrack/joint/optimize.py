@@ -32,9 +32,9 @@ from intertrack.object.optimize import (
     ObjectOptConfig,
     ObjectPose,
     ObjectTrack,
-    _lr_factor,
-    _subset,
     normalising_frame,
+    random_subset,
+    warmup_cosine,
 )
 from intertrack.structures.body import BodyParams
 
@@ -94,7 +94,7 @@ def optimize_joint(
     vis = np.asarray(visibility, dtype=np.float64)
     gate = ocfg.visibility_gate if (vis > ocfg.visibility_gate).any() else vis.max() - 1e-9
     rng = np.random.default_rng(ocfg.seed)
-    target_n = (_subset(object_points, ocfg.target_points, rng) - centre) / D
+    target_n = (random_subset(object_points, ocfg.target_points, rng) - centre) / D
     olosses = ObjectLosses(target_n, masks, ocfg, centre, D, frame_weight=vis, chamfer_frame_weight=(vis > gate).astype(np.float64))
     oweights = {"chamfer": ocfg.chamfer_weight, "silhouette": ocfg.silhouette_weight, "edge": ocfg.edge_weight,
                 "acc_rotation": ocfg.acc_rotation_weight}  # fmt: skip
@@ -136,7 +136,7 @@ def optimize_joint(
         if step == 0:
             history["start"] = {k: float(v.detach()) for k, v in tm.items()}
         for g, lr in zip(opt.param_groups, base_lr, strict=True):
-            g["lr"] = lr * _lr_factor(step, cfg.steps)
+            g["lr"] = lr * warmup_cosine(step, cfg.steps)
         opt.zero_grad()
         total.backward()
         opt.step()

@@ -36,13 +36,13 @@ import torch
 from torch import Tensor
 
 from intertrack.ops.crop import crop_image, crop_intrinsics, mask_box, square_box
-from intertrack.ops.knn import CachedChamfer, nearest
+from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.rotations import axis_angle_to_matrix
 from intertrack.ops.splat import edge_distance_map, edge_loss, silhouette_loss, soft_silhouette
 from intertrack.ops.temporal import acceleration
 
-__all__ = ["MaskCrops", "ObjectLosses", "ObjectOptConfig", "ObjectPose", "ObjectTrack", "canonical_correspondence",
-           "crop_masks", "normalising_frame", "optimize_object", "remove_outliers"]  # fmt: skip
+__all__ = ["MaskCrops", "ObjectLosses", "ObjectOptConfig", "ObjectPose", "ObjectTrack", "crop_masks",
+           "normalising_frame", "optimize_object", "random_subset", "remove_outliers", "warmup_cosine"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -159,14 +159,17 @@ def remove_outliers(points: np.ndarray, *, k: int = 50, std: float = 3.0) -> np.
     return points[keep]
 
 
-def _subset(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def random_subset(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(T, min(N, n), 3): a random subset of each frame's points (T, N, 3), without replacement."""
     if points.shape[1] <= n:
         return points
     idx = np.stack([rng.choice(points.shape[1], n, replace=False) for _ in range(points.shape[0])])
     return np.take_along_axis(points, idx[..., None], axis=1)
 
 
-def _lr_factor(step: int, steps: int) -> float:
+def warmup_cosine(step: int, steps: int) -> float:
+    """The release's schedule: 10% linear warm-up, then cosine to zero at 1.5 x ``steps`` (so the
+    learning rate ends at ~30% of its peak)."""
     warm = max(steps // 10, 1)
     if step < warm:
         return (step + 1) / warm
@@ -286,7 +289,7 @@ def optimize_object(
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
     centre, D = normalising_frame(human_points, object_points)
-    target_n = (_subset(object_points, cfg.target_points, rng) - centre) / D
+    target_n = (random_subset(object_points, cfg.target_points, rng) - centre) / D
     vis = np.asarray(visibility, dtype=np.float64)
     gate = cfg.visibility_gate if (vis > cfg.visibility_gate).any() else vis.max() - 1e-9
     good = vis > gate
@@ -321,7 +324,7 @@ def optimize_object(
         if step == 0:
             history["start"] = {k: float(v.detach()) for k, v in tm.items()}
         for gr in opt.param_groups:
-            gr["lr"] = cfg.lr * _lr_factor(step, cfg.steps)
+            gr["lr"] = cfg.lr * warmup_cosine(step, cfg.steps)
         opt.zero_grad()
         losses.total(tm).backward()
         opt.step()
@@ -333,9 +336,3 @@ def optimize_object(
     history.update(seconds=time.time() - t0, canonical_frame=k, gate=float(gate), frames_gated=int(good.sum()),
                    normalising_size_m=D)  # fmt: skip
     return ObjectTrack(o.astype(np.float32), R.astype(np.float32), t_m.astype(np.float32), s.astype(np.float32), k, history)
-
-
-def canonical_correspondence(track: ObjectTrack, points: np.ndarray, frame: int) -> np.ndarray:
-    """Index into ``track.canonical`` of the live point nearest to each of ``points`` (M, 3) in ``frame``."""
-    live = track.scale[frame] * track.canonical @ track.R[frame].T + track.t[frame]
-    return nearest(torch.as_tensor(points)[None], torch.as_tensor(live)[None]).idx[0].numpy()
