@@ -169,3 +169,17 @@ def test_atomic_write_leaves_nothing_on_crash(tmp_path):
         raise RuntimeError("killed")
     assert not target.exists()
     assert list((tmp_path / "x").iterdir()) == []
+
+
+def test_atomic_write_gives_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    from intertrack.data.files import write_json_atomic
+
+    umask = os.umask(0o022)
+    try:
+        write_json_atomic(tmp_path / "a.json", {"x": 1})
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o644
