@@ -27,6 +27,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--dataset", type=Path, required=True, help="a folder of sequences (e.g. DS/test)")
     ap.add_argument("--per-category", type=int, default=1, help="sequences per category")
+    ap.add_argument("--names", default=None, help="only these comma-separated sequence names")
     ap.add_argument("--qc", choices=("warn", "stop"), default="warn")
     ap.add_argument("--max-side", type=int, default=640)
     args = ap.parse_args()
@@ -37,6 +38,8 @@ def main() -> None:
     seqs, seen = [], defaultdict(int)
     for d in sorted(p for p in args.dataset.iterdir() if (p / "sequence.json").is_file()):
         cat = read_sequence(d, validate=False).meta.category
+        if args.names and d.name not in args.names.split(","):
+            continue
         if seen[cat] < args.per_category:
             seen[cat] += 1
             seqs.append(d)
@@ -59,8 +62,12 @@ def main() -> None:
                 except PrepareQCError as e:
                     stop = str(e.frame)
             t0 = time.perf_counter()
-            r = prepare_video(f"{d}/frames/*/rgb.png", out / "warn", box=box, fps=gt.meta.fps, progress=False,
-                              K=gt.meta.K, config=PrepareConfig(qc="warn", max_side=args.max_side))  # fmt: skip
+            try:
+                r = prepare_video(f"{d}/frames/*/rgb.png", out / "warn", box=box, fps=gt.meta.fps, progress=False,
+                                  K=gt.meta.K, config=PrepareConfig(qc="warn", max_side=args.max_side))  # fmt: skip
+            except ValueError as e:  # what a user would see, e.g. GrabCut finding nothing in a small box
+                print(f"| {d.name} | {gt.meta.category} | - | - | - | - | - | failed: {e} |", flush=True)
+                continue
             wall = time.perf_counter() - t0
             p = read_sequence(out / "warn")
             hi = [_iou(p.frame(i).human_mask, gt.frame(i).human_mask) for i in range(len(gt))]
@@ -68,6 +75,8 @@ def main() -> None:
             rows.append((gt.meta.category, np.mean(hi), np.mean(oi), r.fps))
             print(f"| {d.name} | {gt.meta.category} | {np.mean(hi):.3f} | {np.mean(oi):.3f} | {oi[-1]:.3f} | "
                   f"{len(r.qc_failed)} | {stop} | {r.fps:.1f} ({len(gt) / wall:.1f} with start-up) |", flush=True)  # fmt: skip
+    if not rows:
+        return
     a = np.array([r[1:] for r in rows])
     print(f"| **mean of {len(rows)}** | | **{a[:, 0].mean():.3f}** | **{a[:, 1].mean():.3f}** | | | | {a[:, 2].mean():.1f} |")
 
