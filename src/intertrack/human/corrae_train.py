@@ -21,7 +21,7 @@ import torch
 from intertrack.data.files import atomic_path, write_json_atomic
 from intertrack.human.corrae_data import BodyPointSampler, load_procigen_bodies
 from intertrack.models.corrae import CorrAE, CorrAEConfig, normalize_points
-from intertrack.models.weights import save_state
+from intertrack.models.weights import resume_checkpoint, save_state
 from intertrack.ops.knn import chamfer_distance
 
 __all__ = ["CorrAETrainConfig", "corrae_loss", "evaluate_corrae", "train_corrae"]
@@ -108,14 +108,8 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
     torch.manual_seed(cfg.seed)
     model = CorrAE(CorrAEConfig(num_vertices=sampler.tracking.num_vertices))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    step = 0
     ckpt = out / "checkpoint.pt"
-    if ckpt.exists():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        step = int(state["step"])
-        log.info("resuming %s at step %d", ckpt, step)
+    step = resume_checkpoint(ckpt, model, opt)
     logf = open(out / "log.jsonl", "a")
     bar = tqdm(total=cfg.steps, initial=step, desc="train corrae", disable=not progress, unit="step")
     t0 = time.time()

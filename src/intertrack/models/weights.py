@@ -12,7 +12,7 @@ from torch import nn
 
 from intertrack.data.files import atomic_path
 
-__all__ = ["WEIGHTS_DIR", "file_id", "load_state", "packaged_weights", "save_state", "weights_id"]
+__all__ = ["WEIGHTS_DIR", "file_id", "load_state", "packaged_weights", "resume_checkpoint", "save_state", "weights_id"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
@@ -67,4 +67,20 @@ def weights_id(path: str | os.PathLike | None, packaged: str, what: str) -> str:
     if not p.is_file():
         raise FileNotFoundError(f"{what} weights {p} not found")
     return file_id(p)
+
+
+def resume_checkpoint(path: str | os.PathLike, model: nn.Module, optimizer: torch.optim.Optimizer) -> int:
+    """Load a training checkpoint (``{"model", "optimizer", "step"}``, written by the training
+    commands) into ``model`` and ``optimizer`` when ``path`` exists; returns its step (0 if none)."""
+    import logging
+
+    path = Path(path)
+    if not path.exists():
+        return 0
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    step = int(state["step"])
+    logging.getLogger(__name__).info("resuming %s at step %d", path, step)
+    return step
 

@@ -36,7 +36,7 @@ import torch
 
 from intertrack.data.files import atomic_path, write_json_atomic
 from intertrack.models.topnet import TOPNet, TOPNetConfig, category_index, human_feature_dim
-from intertrack.models.weights import save_state
+from intertrack.models.weights import resume_checkpoint, save_state
 from intertrack.object.rotation import predict_rotations
 from intertrack.object.topnet_data import (
     CropJitter,
@@ -313,15 +313,10 @@ def train_topnet(cfg: TopNetTrainConfig, *, progress: bool = True) -> Path:
     model = TOPNet(mcfg)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
-    step = 0
     ckpt = out / "checkpoint.pt"
+    step = resume_checkpoint(ckpt, model, opt)
     log_path = out / "log.jsonl"
-    if ckpt.exists():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        step = int(state["step"])
-        log.info("resuming %s at step %d", ckpt, step)
+    if step:
         if log_path.exists():  # drop rows an interrupted run wrote after its last checkpoint
             rows = [r for r in log_path.read_text().splitlines() if r.strip() and json.loads(r).get("step", 0) <= step]
             with atomic_path(log_path) as tmp:
