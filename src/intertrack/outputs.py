@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import time
 from pathlib import Path
 
@@ -15,8 +14,6 @@ from intertrack.human.stage import full_mesh
 from intertrack.recon.points import PointsSeq
 
 __all__ = ["build_result", "write_outputs"]
-
-log = logging.getLogger(__name__)
 
 
 def build_result(human: dict, obj: dict | None, joint: dict | None):

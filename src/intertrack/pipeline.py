@@ -29,7 +29,7 @@ from typing import Literal
 import numpy as np
 
 from intertrack.data.files import write_json_atomic, write_npz_atomic
-from intertrack.data.sequence import IntertrackSequence, read_sequence
+from intertrack.data.sequence import read_sequence
 from intertrack.human.stage import HumanStageConfig, corrae_weights_id, run_human_stage
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.models.weights import file_id
@@ -114,11 +114,11 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     asd = dataclasses.asdict
 
     fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.noisy))
-    recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"], lambda: _points_arrays(cfg, seq),
-                          file="points.npz")  # fmt: skip
+    recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"],
+                          lambda: noisy_gt_points(seq, cfg.noisy, progress=True).to_arrays(), file="points.npz")
     if recon is None:
         raise FileNotFoundError(f"{out / 'recon/points.npz'} missing: run the recon stage first")
-    points = PointsSeq(recon["human_points"], recon["object_points"], str(recon["source"]))
+    points = PointsSeq.from_arrays(recon, str(out / "recon/points.npz"))
     if len(points) != len(seq):
         raise ValueError(f"{out / 'recon/points.npz'} has {len(points)} frames, the sequence {len(seq)}")
 
@@ -146,9 +146,3 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
 
     return write_outputs(seq, out, points, human, obj, joint, overlay=cfg.overlay, recording=cfg.recording,
                          eval_samples=cfg.eval_samples, protocols=cfg.protocols)  # fmt: skip
-
-
-def _points_arrays(cfg: TrackConfig, seq: IntertrackSequence) -> dict[str, np.ndarray]:
-    p = noisy_gt_points(seq, cfg.noisy, progress=True)
-    return {"human_points": p.human_points, "object_points": p.object_points, "source": np.array(p.source),
-            "info": np.array(json.dumps(p.info))}  # fmt: skip

@@ -247,6 +247,18 @@ class IntertrackSequence:
     def __iter__(self):
         return (self.frame(i) for i in range(len(self)))
 
+    def masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(object (T, H, W), human (T, H, W), object_full (T, H, W) or None) bool masks of every
+        frame; only the mask files are read. ``object_full`` is None unless every frame has one."""
+        obj, hum, full = [], [], []
+        for i in range(len(self)):
+            d = self.frame_dir(i)
+            obj.append(read_mask(d / "object_mask.png"))
+            hum.append(read_mask(d / "human_mask.png"))
+            full.append(read_mask(d / "object_full_mask.png") if (d / "object_full_mask.png").is_file() else None)
+        full_arr = np.stack(full) if all(m is not None for m in full) else None
+        return np.stack(obj), np.stack(hum), full_arr
+
     @property
     def has_gt(self) -> bool:
         return (self.root / "gt" / "human.npz").is_file() and (self.root / "gt" / "object.npz").is_file()

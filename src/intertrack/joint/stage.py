@@ -7,18 +7,23 @@ import json
 import time
 
 import numpy as np
-import torch
 
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.contacts import find_contacts
 from intertrack.joint.optimize import JointOptConfig, optimize_joint
 from intertrack.object.optimize import ObjectOptConfig, crop_masks
-from intertrack.object.stage import object_track_from_arrays, read_masks
+from intertrack.object.stage import object_track_from_arrays
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
 __all__ = ["run_joint_stage"]
+
+
+def _contact_distances(object_live: np.ndarray, body_vertices: np.ndarray, contacts) -> np.ndarray:
+    """(P,) metres between each contact pair's object point and body vertex."""
+    return np.linalg.norm(object_live[contacts.frame, contacts.object_point]
+                          - body_vertices[contacts.frame, contacts.human_vertex], axis=-1)  # fmt: skip
 
 
 def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: PointsSeq, human: dict[str, np.ndarray],
@@ -37,18 +42,14 @@ def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: Points
     live = track.points_cam()
     contacts = find_contacts(points.human_points, points.object_points, human["vertices_tracking"], live,
                              threshold=cfg.contact_threshold, min_pairs=cfg.min_pairs)  # fmt: skip
-    m_obj, m_hum, _ = read_masks(seq)
+    m_obj, m_hum, _ = seq.masks()
     masks = crop_masks(m_obj, m_hum, seq.camera.K, object_cfg.render_size)
     contact_s = time.time() - t0
     res = optimize_joint(body, BodyParams.from_numpy(human, "param_", dtype=body.dtype), points.human_points,
                          points.object_points, track, obj["visibility"], masks, contacts, cfg, human_cfg=human_cfg,
                          object_cfg=object_cfg, prior=GaussianPosePrior.fit(body), progress=progress)  # fmt: skip
-    with torch.no_grad():
-        before = np.linalg.norm(live[contacts.frame, contacts.object_point]
-                                - human["vertices_tracking"][contacts.frame, contacts.human_vertex], axis=-1)  # fmt: skip
-        after_live = res.object.points_cam()
-        after = np.linalg.norm(after_live[contacts.frame, contacts.object_point]
-                               - res.vertices[contacts.frame, contacts.human_vertex], axis=-1)  # fmt: skip
+    before = _contact_distances(live, human["vertices_tracking"], contacts)
+    after = _contact_distances(res.object.points_cam(), res.vertices, contacts)
     log = {**res.log, "contact_search_s": contact_s,
            "contact_distance_cm_before": float(before.mean() * 100) if len(before) else None,
            "contact_distance_cm_after": float(after.mean() * 100) if len(after) else None}  # fmt: skip

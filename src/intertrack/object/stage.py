@@ -4,7 +4,6 @@ per-frame pose (arrays out; ``pipeline.py`` caches them in ``RUN/object/track.np
 from __future__ import annotations
 
 import json
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,10 +16,7 @@ from intertrack.object.optimize import ObjectOptConfig, ObjectTrack, crop_masks,
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
-__all__ = ["ObjectStageConfig", "load_template", "object_track_from_arrays", "read_masks", "run_object_stage",
-           "topnet_weights_id"]  # fmt: skip
-
-log = logging.getLogger(__name__)
+__all__ = ["ObjectStageConfig", "load_template", "object_track_from_arrays", "run_object_stage", "topnet_weights_id"]
 
 
 @dataclass(frozen=True)
@@ -74,21 +70,6 @@ def load_template(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return v.astype(np.float32), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def read_masks(seq: IntertrackSequence) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(object (T, H, W), human (T, H, W), object_full (T, H, W) or None) masks of every frame
-    (only the mask files are read)."""
-    from intertrack.data.files import read_mask
-
-    obj, hum, full = [], [], []
-    for i in range(len(seq)):
-        d = seq.frame_dir(i)
-        obj.append(read_mask(d / "object_mask.png"))
-        hum.append(read_mask(d / "human_mask.png"))
-        full.append(read_mask(d / "object_full_mask.png") if (d / "object_full_mask.png").is_file() else None)
-    full_arr = np.stack(full) if all(m is not None for m in full) else None
-    return np.stack(obj), np.stack(hum), full_arr
-
-
 def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: PointsSeq, human: dict[str, np.ndarray],
                      *, progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
     """Object track arrays: ``canonical`` (N, 3) (or the template's vertices + ``template_faces``),
@@ -98,7 +79,7 @@ def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: Po
 
     timings: dict[str, float] = {}
     t0 = time.time()
-    m_obj, m_hum, m_full = read_masks(seq)
+    m_obj, m_hum, m_full = seq.masks()
     if not m_obj.any():
         raise ValueError(f"{seq.root}: object_mask.png is empty in every frame; the object stage needs object masks "
                          "(make them with `intertrack prepare`, or run --stages recon,human)")  # fmt: skip
@@ -108,7 +89,7 @@ def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: Po
     vis_pts = visibility_sequence(points.human_points, points.object_points, seq.camera.K,
                                   (seq.meta.width, seq.meta.height), progress=progress)  # fmt: skip
     vis_masks = None
-    if m_full is not None:
+    if m_full is not None:  # the masks are already read: no second pass through the files
         vis_masks = np.array([visibility_from_masks(o, f) for o, f in zip(m_obj, m_full, strict=True)], dtype=np.float32)
     if cfg.visibility == "masks":
         if vis_masks is None:

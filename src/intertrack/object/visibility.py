@@ -197,18 +197,14 @@ def visibility_from_sequence_masks(seq: object, *, progress: bool = False) -> Fl
     """Per-frame :func:`visibility_from_masks` (T,) float32 of an
     :class:`intertrack.data.sequence.IntertrackSequence`, or None when its frames have no
     ``object_full_mask`` (real data: use :func:`visibility_sequence` on reconstructed points)."""
-    if not hasattr(seq, "frame") or not hasattr(seq, "__len__"):
+    if not hasattr(seq, "masks"):
         raise ValueError(f"seq must be an IntertrackSequence (read_sequence), got {type(seq).__name__}")
-    t = len(seq)  # type: ignore[arg-type]
-    out = np.ones(t, dtype=np.float32)
-    frames = range(t)
+    obj, _, full = seq.masks()  # type: ignore[attr-defined]
+    if full is None:
+        return None
+    frames = range(len(obj))
     if progress:
         from tqdm import tqdm
 
         frames = tqdm(frames, desc="visibility", unit="frame")
-    for i in frames:
-        f = seq.frame(i)  # type: ignore[attr-defined]
-        if f.object_full_mask is None:
-            return None
-        out[i] = visibility_from_masks(f.object_mask, f.object_full_mask)
-    return out
+    return np.array([visibility_from_masks(obj[i], full[i]) for i in frames], dtype=np.float32)

@@ -38,10 +38,23 @@ class PointsSeq:
     def __len__(self) -> int:
         return self.human_points.shape[0]
 
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of ``points.npz``."""
+        return {"human_points": self.human_points, "object_points": self.object_points,
+                "source": np.array(self.source), "info": np.array(json.dumps(self.info))}  # fmt: skip
+
+    @classmethod
+    def from_arrays(cls, d, where: str = "points") -> PointsSeq:
+        missing = [k for k in ("human_points", "object_points") if k not in d]
+        if missing:
+            raise FormatError(f"{where}: missing arrays {', '.join(missing)}")
+        source = str(d["source"]) if "source" in d else "unknown"
+        info = json.loads(str(d["info"])) if "info" in d else {}
+        return cls(d["human_points"], d["object_points"], source, info)
+
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)
-        write_npz_atomic(path, human_points=self.human_points, object_points=self.object_points,
-                         source=np.array(self.source), info=np.array(json.dumps(self.info)))  # fmt: skip
+        write_npz_atomic(path, **self.to_arrays())
         return path
 
     @classmethod
@@ -50,9 +63,4 @@ class PointsSeq:
         if not path.is_file():
             raise FormatError(f"{path}: missing")
         with np.load(path) as d:
-            missing = [k for k in ("human_points", "object_points") if k not in d]
-            if missing:
-                raise FormatError(f"{path}: missing arrays {', '.join(missing)}")
-            source = str(d["source"]) if "source" in d else "unknown"
-            info = json.loads(str(d["info"])) if "info" in d else {}
-            return cls(d["human_points"], d["object_points"], source, info)
+            return cls.from_arrays(d, str(path))
