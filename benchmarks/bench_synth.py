@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from intertrack.synth.generate import SynthConfig, _Context, generate_sequence
+from intertrack.synth.generate import SynthConfig, _Context, generate_interaction
 
 from common import record
 
@@ -19,22 +19,22 @@ def main(n: int = 2) -> None:
         cfg = SynthConfig(out=Path(tmp), sequences=n, categories=("box", "chair"))
         ctx = _Context(cfg)
         t0 = time.perf_counter()
-        paths = [generate_sequence(i, cfg, ctx) for i in range(n)]
+        paths = [p for i in range(n) for p in generate_interaction(i, cfg, ctx)]
         per_seq = (time.perf_counter() - t0) / n
         # rendering alone: re-render the first sequence's GT
         from intertrack.data import read_sequence
 
         s = read_sequence(paths[0])
         h, o = s.gt_human(), s.gt_object()
-        from intertrack.synth.appearance import body_colors
+        from intertrack.synth.appearance import body_appearance
         from intertrack.synth.render import Lighting
 
-        colors = body_colors(ctx.full, np.random.default_rng(0))
+        body = body_appearance(ctx.full, np.random.default_rng(0))
         oc = np.full((len(o.canonical_vertices), 4), 200, np.uint8)
         light = Lighting(np.array([0.0, 0.5, 1.0]))
         t0 = time.perf_counter()
         for t in range(len(s)):
-            ctx.renderer.render((h.vertices[t], h.faces, colors), (o.vertices_cam(t), o.faces, oc), lighting=light)
+            ctx.renderer.render((h.vertices[t], h.faces, body.colors, body.roughness), (o.vertices_cam(t), o.faces, oc), lighting=light)
         fps = len(s) / (time.perf_counter() - t0)
     record([
         ("synth sequence", f"{cfg.frames} frames, {cfg.width}x{cfg.height}, {cfg.optimisation_steps} optimisation steps", per_seq * 1000, None),

@@ -108,3 +108,93 @@ def test_solver_pose_layer_is_applied_and_checked():
     turned = axis_angle_to_matrix(b.params.body_pose[:, neck]) @ axis_angle_to_matrix(a.params.body_pose[:, neck]).transpose(-1, -2)
     torch.testing.assert_close(turned, layer[:, neck], atol=1e-5, rtol=0)
     torch.testing.assert_close(a.params.body_pose[:, : neck[0]], b.params.body_pose[:, : neck[0]], atol=1e-6, rtol=0)
+
+
+FPS = 15.0
+CARRIED = {"carry", "hold", "push"}
+
+
+def _object_speed(sc, obj) -> np.ndarray:
+    """(T - 1,) fastest object vertex per frame step, m/s."""
+    v = np.einsum("nj,tij->tni", np.asarray(obj.mesh.vertices), sc.R_obj) + sc.t_obj[:, None]
+    return np.linalg.norm(np.diff(v, axis=0), axis=-1).max(-1) * FPS
+
+
+@pytest.mark.parametrize("family,category", CASES)
+def test_motion_plays_at_real_speed_whatever_the_frame_count(family, category):
+    """A script is a window of the whole motion (DURATIONS seconds) at real speed: 16 and 64 frames
+    show the same motion at the same speed, and carried objects and the body stay under 2 m/s.
+    (Before, the whole motion was squeezed into the frame count: a 16-frame carry moved the box at
+    5.6 m/s, a 64-frame one at 1.4 m/s.)"""
+    from intertrack.synth.motion.script import DURATIONS
+
+    obj = procedural_instance(category, 0)
+    n = round(DURATIONS[family] * FPS) + 1
+    for seed in range(4):
+        whole = make_script(family, obj, n, np.random.default_rng(seed), fps=FPS)
+        assert whole.start_s == 0 and whole.num_frames == n
+        peaks = {}
+        for T in (16, 64):
+            sc = make_script(family, obj, T, np.random.default_rng(seed), fps=FPS)
+            assert sc.num_frames == T
+            start = round(sc.start_s * FPS)
+            if T <= n:  # the same frames of the same motion
+                assert 0 <= start <= n - T
+                np.testing.assert_allclose(sc.t_obj, whole.t_obj[start : start + T], atol=1e-12)
+                np.testing.assert_allclose(sc.R_obj, whole.R_obj[start : start + T], atol=1e-12)
+                np.testing.assert_allclose(sc.root_xz, whole.root_xz[start : start + T], atol=1e-12)
+            # the window's middle frame has contact
+            assert any(T // 2 in c.frames for c in sc.contacts)
+            # frames of context around it (for the optimisation) leave the window as it is
+            padded = make_script(family, obj, T, np.random.default_rng(seed), fps=FPS, context=4)
+            inner = padded.window(4, T, FPS)
+            assert padded.num_frames == T + 8 and abs(inner.start_s - sc.start_s) < 1e-9
+            np.testing.assert_allclose(inner.t_obj, sc.t_obj, atol=1e-12)
+            assert [list(c.frames) for c in inner.contacts] == [list(c.frames) for c in sc.contacts]
+            peaks[T] = _object_speed(sc, obj).max()
+            root = np.linalg.norm(np.diff(sc.root_xz, axis=0), axis=-1) * FPS
+            assert root.max() < 2.0
+            if family in CARRIED:
+                assert peaks[T] < 2.0, (T, peaks[T])
+        assert peaks[16] <= peaks[64] + 0.05 * max(peaks[64], 0.1)  # 64 frames see most of the motion, 16 a part
+    peak_whole = _object_speed(whole, obj).max()
+    assert peak_whole < 2.0 or family not in CARRIED
+
+
+def test_body_speed_does_not_depend_on_the_frame_count():
+    """The body of the scripted motion (reference pose, no optimisation) moves identically in a
+    16-frame and a 64-frame window: same per-frame joint velocities at the same times."""
+    model = load_body_model("anny", topology="tracking")
+    obj = procedural_instance("box", 1)
+    shape = model.mean_shape(1)
+    from intertrack.synth.motion.script import DURATIONS
+
+    n = round(DURATIONS["carry"] * FPS) + 1
+
+    def joints(sc):
+        with torch.no_grad():
+            return model(solve_interaction(model, sc, obj, shape, iters=0).params).joints.numpy()
+
+    whole = joints(make_script("carry", obj, n, np.random.default_rng(2), fps=FPS))
+    for T in (16, 64):
+        sc = make_script("carry", obj, T, np.random.default_rng(2), fps=FPS)
+        j = joints(sc)
+        start = round(sc.start_s * FPS)
+        np.testing.assert_allclose(j, whole[start : start + T], atol=1e-5)
+        pelvis = np.linalg.norm(np.diff(j[:, model.joint_names.index("pelvis")], axis=0), axis=-1) * FPS
+        assert pelvis.max() < 2.0
+    speed = np.linalg.norm(np.diff(whole, axis=0), axis=-1) * FPS
+    assert speed.max() < 4.0  # m/s, the swinging feet of the carry walk
+
+
+def test_a_window_longer_than_the_motion_holds_its_ends():
+    from intertrack.synth.motion.script import DURATIONS
+
+    obj = procedural_instance("box", 0)
+    n = round(DURATIONS["carry"] * FPS) + 1
+    sc = make_script("carry", obj, n + 30, np.random.default_rng(0), fps=FPS)
+    assert sc.num_frames == n + 30 and -30 / FPS <= sc.start_s <= 0
+    lead = int(np.floor(-sc.start_s * FPS))  # frames before the motion starts
+    assert np.allclose(sc.t_obj[:lead], sc.t_obj[0]) and not sc.moving[:lead].any()
+    with pytest.raises(ValueError, match="fps"):
+        make_script("carry", obj, 16, np.random.default_rng(0), fps=0.0)

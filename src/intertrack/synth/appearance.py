@@ -1,20 +1,38 @@
-"""Appearance of the synthetic person: skin, clothing and shoe colours painted on the rest mesh."""
+"""Appearance of the synthetic person and object: skin, clothing and shoe colours painted on the
+rest mesh, and the roughness of each (non-metallic materials; see :mod:`intertrack.synth.render`)."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from intertrack.body.base import BodyModel
 
-__all__ = ["body_colors"]
+__all__ = ["CLOTH_ROUGHNESS", "OBJECT_ROUGHNESS", "SHOE_ROUGHNESS", "SKIN_ROUGHNESS", "BodyAppearance", "body_appearance",
+           "object_roughness"]  # fmt: skip
 
 SKIN_TONES = np.array([[255, 224, 196], [241, 194, 125], [224, 172, 105], [198, 134, 66], [141, 85, 36], [92, 56, 30]])
+SKIN_ROUGHNESS = 0.55
+"""Skin: a soft sheen (the usual PBR value for skin is 0.5-0.6)."""
+CLOTH_ROUGHNESS = 0.9
+"""Cotton and denim: nearly matte."""
+SHOE_ROUGHNESS = 0.65
+"""Leather and rubber."""
+OBJECT_ROUGHNESS = (0.45, 0.9)
+"""Range of an object's roughness (painted wood and plastic to fabric), drawn per sequence."""
 
 
-def body_colors(model: BodyModel, rng: np.random.Generator) -> np.ndarray:
-    """Per-vertex RGBA (V, 4) uint8: a skin tone, a shirt (random sleeve length), trousers or shorts,
-    shoes; regions are chosen on the rest mesh so they follow the body when it moves."""
+class BodyAppearance(NamedTuple):
+    colors: np.ndarray  # (V, 4) uint8 sRGBA
+    roughness: np.ndarray  # (V,) float
+
+
+def body_appearance(model: BodyModel, rng: np.random.Generator) -> BodyAppearance:
+    """Per-vertex sRGBA colours (V, 4) uint8 and roughness (V,): a skin tone, a shirt (random
+    sleeve length), trousers or shorts, shoes; regions are chosen on the rest mesh so they follow
+    the body when it moves."""
     with torch.no_grad():
         out = model(model.rest_params(1))
     v, j = out.vertices[0].numpy(), out.joints[0].numpy()
@@ -22,6 +40,7 @@ def body_colors(model: BodyModel, rng: np.random.Generator) -> np.ndarray:
     skin = SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.9, 1.05)
     shirt, trousers, shoes = (rng.integers(20, 235, 3) for _ in range(3))
     colors = np.tile(np.clip(skin, 0, 255), (len(v), 1))
+    roughness = np.full(len(v), SKIN_ROUGHNESS)
     pelvis_y, neck_y = J["pelvis"][1], J["neck"][1]
     # shirt: the trunk, and the arms out to the sleeve length
     sleeve = rng.uniform(0.15, 1.0)
@@ -34,6 +53,14 @@ def body_colors(model: BodyModel, rng: np.random.Generator) -> np.ndarray:
     leg_end = ankle_y + 0.05 if rng.random() < 0.7 else knee_y + 0.05
     legs = (v[:, 1] <= pelvis_y - 0.05) & (v[:, 1] > leg_end)
     colors[legs] = trousers
-    colors[v[:, 1] < ankle_y + 0.04] = shoes
+    roughness[torso | legs] = CLOTH_ROUGHNESS
+    feet = v[:, 1] < ankle_y + 0.04
+    colors[feet] = shoes
+    roughness[feet] = SHOE_ROUGHNESS
     rgba = np.concatenate([np.clip(colors, 0, 255), np.full((len(v), 1), 255)], 1)
-    return rgba.astype(np.uint8)
+    return BodyAppearance(rgba.astype(np.uint8), roughness)
+
+
+def object_roughness(rng: np.random.Generator) -> float:
+    """An object's roughness, drawn from :data:`OBJECT_ROUGHNESS`."""
+    return float(rng.uniform(*OBJECT_ROUGHNESS))

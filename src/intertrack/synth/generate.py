@@ -1,9 +1,13 @@
-"""ProciGen-Video sequence generation: object + interaction script + optimisation + camera +
-rendering -> an ``intertrack-seq/1`` folder with full 3D ground truth.
+"""ProciGen-Video sequence generation: object + interaction script + optimisation + cameras +
+rendering -> ``intertrack-seq/1`` folders with full 3D ground truth.
 
-Every sequence is a pure function of (seed, index, configuration): the same seed gives the same
-bytes. Finished sequences (with ``sequence.json``) are skipped on a re-run; an unfinished folder is
-removed and redone. ``index.json`` lists every finished sequence with its split and licence.
+Each interaction is optimised once and rendered from ``views`` cameras, each written as its own
+sequence (``<index>_<category>_<family>``, with ``_v0`` ... ``_v<views-1>`` when there are several).
+Every sequence is a pure function of (seed, index, view, configuration): the same seed gives the
+same bytes, and camera 0 of an interaction is the same for any number of views. Finished sequences
+(with ``sequence.json``) are skipped on a re-run (an interaction whose views are all finished is not
+optimised again); an unfinished folder is removed and redone. ``index.json`` lists every finished
+sequence with its split and licence.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -24,7 +29,14 @@ from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from intertrack.structures.sequence import ObjectGT
 from intertrack.synth.objects.canonical import CATEGORIES
 
-__all__ = ["SynthConfig", "generate_dataset", "generate_sequence", "sequence_name"]
+if TYPE_CHECKING:
+    from intertrack.synth.appearance import BodyAppearance
+    from intertrack.synth.motion.script import InteractionScript
+    from intertrack.synth.motion.solve import SolvedMotion
+    from intertrack.synth.objects.canonical import ObjectInstance
+    from intertrack.synth.render import Lighting
+
+__all__ = ["SynthConfig", "generate_dataset", "generate_interaction", "sequence_name", "validate_config"]
 
 log = logging.getLogger(__name__)
 
@@ -36,11 +48,14 @@ class SynthConfig:
     out: Path
     """output folder (sequences go to out/<split>/<name>)."""
     sequences: int = 10
-    """number of sequences."""
+    """number of interactions (each written as ``views`` sequences)."""
     frames: int = 64
-    """frames per sequence (the paper: 64)."""
+    """frames per sequence (the paper: 64): a window of the interaction, which plays at real speed."""
     fps: float = 15.0
     """frame rate (the paper: 15)."""
+    views: int = 1
+    """cameras per interaction: the interaction is optimised once and each camera's rendering is its own
+    sequence (named ..._v0, ..._v1, ... when more than one)."""
     categories: tuple[str, ...] = CATEGORIES
     """object categories, cycled over the sequences."""
     split: str = "train"
@@ -69,13 +84,29 @@ _LEGS = ["left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "righ
 MOCAP_JOINTS = {"carry": ["neck", "spine"], "hold": ["neck", "spine", *_LEGS], "sit": ["neck", "spine"],
                 "push": ["neck"]}  # fmt: skip
 """The joints each family leaves to motion capture (the others are the interaction's)."""
+SOLVE_CONTEXT = 4
+"""Frames of the motion optimised before and after each window and then dropped, so that the
+window's first and last frames have neighbours (the acceleration term; mid-motion windows)."""
 MOCAP_GAIN = 0.5
 """Share of the mocap's deviation from its mean pose that is layered on: the packaged 64-frame calm
 windows are boxing footwork (a full share turns each of Anny's five spine bones by up to 13 deg)."""
 
 
-def sequence_name(index: int, category: str, family: str) -> str:
-    return f"{index:05d}_{category}_{family}"
+def sequence_name(index: int, category: str, family: str, view: int | None = None) -> str:
+    """``<index>_<category>_<family>``, with ``_v<view>`` for one of several views."""
+    return f"{index:05d}_{category}_{family}" + ("" if view is None else f"_v{view}")
+
+
+def validate_config(cfg: SynthConfig) -> None:
+    """Raise ``ValueError`` naming the option for settings that cannot make a dataset."""
+    for name in ("sequences", "frames", "views", "width", "height"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"--{name} must be at least 1, got {getattr(cfg, name)}")
+    if not cfg.fps > 0:
+        raise ValueError(f"--fps must be positive, got {cfg.fps}")
+    for c in cfg.categories:
+        if c not in CATEGORIES and c != cfg.object_category:
+            raise ValueError(f"unknown category {c!r}; choose from {', '.join(CATEGORIES)}")
 
 
 class _Context:
@@ -98,7 +129,7 @@ class _Context:
         if cfg.mocap:
             from intertrack.synth.motion.mocap import load_mocap_library
 
-            self.mocap = load_mocap_library(self.tracking)
+            self.mocap = load_mocap_library(self.tracking, fps=cfg.fps)  # real speed at any frame rate
         self.camera = behave_like_camera(cfg.width, cfg.height)
         self.renderer = Renderer(self.camera)
 
@@ -107,14 +138,32 @@ def _to_camera(R_cw: np.ndarray, eye: np.ndarray, pts: np.ndarray) -> np.ndarray
     return (pts - eye) @ R_cw.T
 
 
-def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
-    """Generate sequence ``index`` of the dataset described by ``cfg``."""
-    from intertrack.synth.appearance import body_colors
-    from intertrack.synth.camera import random_extrinsics
-    from intertrack.synth.motion.mocap import mocap_layer
-    from intertrack.synth.motion.script import FAMILIES, make_script
-    from intertrack.synth.motion.sdf import ObjectSDF
-    from intertrack.synth.motion.solve import body_part_vertices, signed_distance, solve_interaction
+@dataclass
+class _Interaction:
+    """An optimised interaction in the world frame (Y up), with its contacts: what every view shares."""
+
+    index: int
+    name: str  # the sequence name without a view suffix
+    category: str
+    instance_id: str
+    obj: ObjectInstance
+    family: str
+    script: InteractionScript
+    sol: SolvedMotion
+    v_world: np.ndarray  # (T, V, 3) full body mesh
+    j_world: np.ndarray  # (T, J, 3)
+    mocap: dict
+    human_contact: np.ndarray  # (T, V) bool
+    object_contact: np.ndarray  # (T, N) bool
+    parts: dict  # body_part_vertices of the full mesh
+
+
+def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Path]:
+    """Generate interaction ``index`` of the dataset described by ``cfg``: one optimisation, rendered
+    from ``cfg.views`` cameras; returns the view sequences' folders. Finished views are kept."""
+    from intertrack.synth.appearance import body_appearance, object_roughness
+    from intertrack.synth.camera import random_extrinsics, spread_extrinsics
+    from intertrack.synth.motion.script import FAMILIES
     from intertrack.synth.render import Lighting, random_background
 
     rng = np.random.default_rng([cfg.seed, index])
@@ -126,64 +175,108 @@ def generate_sequence(index: int, cfg: SynthConfig, ctx: _Context) -> Path:
         category = cfg.categories[index % len(cfg.categories)]
         ids = ctx.library.instance_ids(category, cfg.split)
     instance_id = ids[int(rng.integers(len(ids)))]
-    obj = ctx.library.get(instance_id)
     family = str(rng.choice(FAMILIES.get(category, ("carry",))))
     name = sequence_name(index, category, family)
-    root = cfg.out / cfg.split / name
-    if (root / "sequence.json").is_file():
-        return root
-    if root.exists():
-        shutil.rmtree(root)  # an unfinished sequence from an interrupted run
-    T = cfg.frames
-    script = make_script(family, obj, T, rng)
-    layer, mocap = mocap_layer(ctx.tracking, ctx.mocap, T, rng, MOCAP_JOINTS[family], gain=MOCAP_GAIN) if ctx.mocap else (None, {})
+    suffixes = [None] if cfg.views == 1 else list(range(cfg.views))  # one view keeps the plain name
+    roots = [cfg.out / cfg.split / sequence_name(index, category, family, v) for v in suffixes]
+    todo = [k for k, root in enumerate(roots) if not (root / "sequence.json").is_file()]
+    if not todo:
+        return roots
+    for k in todo:
+        if roots[k].exists():
+            shutil.rmtree(roots[k])  # an unfinished sequence from an interrupted run
+    it = _solve(index, name, category, instance_id, family, cfg, ctx, rng, gen)
+    # camera 0 and the appearance from the interaction's generator (as for a single view); the other
+    # cameras and their backgrounds from generators of their own; the key light is fixed in the world
+    centre = np.array([it.v_world[:, :, 0].mean(), 0.0, it.v_world[:, :, 2].mean()])
+    facing = float(np.mean(it.script.yaw))
+    R0, eye0 = random_extrinsics(rng, centre, facing)
+    body = body_appearance(ctx.full, rng)
+    obj_rough = object_roughness(rng)
+    light0 = Lighting.random(rng)
+    background0 = random_background(rng, cfg.height, cfg.width, plain=cfg.plain_background)
+    for k in todo:
+        if k == 0:
+            R_cw, eye, light, background = R0, eye0, light0, background0
+        else:
+            vrng = np.random.default_rng([cfg.seed, index, k])
+            R_cw, eye = spread_extrinsics(vrng, centre, facing, eye0, k, cfg.views)
+            light = light0.rotated(R_cw @ R0.T)
+            background = random_background(vrng, cfg.height, cfg.width, plain=cfg.plain_background)
+        _write_view(roots[k], it, k, cfg, ctx, R_cw, eye, light=light, background=background, body=body, obj_rough=obj_rough)
+    return roots
+
+
+def _solve(index: int, name: str, category: str, instance_id: str, family: str, cfg: SynthConfig, ctx: _Context,
+           rng: np.random.Generator, gen: torch.Generator) -> _Interaction:  # fmt: skip
+    """Script, mocap layer, body shape and the interaction optimisation, and the contacts."""
+    from intertrack.synth.motion.mocap import mocap_layer
+    from intertrack.synth.motion.script import make_script
+    from intertrack.synth.motion.sdf import ObjectSDF
+    from intertrack.synth.motion.solve import body_part_vertices, signed_distance, solve_interaction
+
+    obj = ctx.library.get(instance_id)
+    T, c = cfg.frames, SOLVE_CONTEXT
+    padded = make_script(family, obj, T, rng, fps=cfg.fps, context=c)
+    layer, mocap = mocap_layer(ctx.tracking, ctx.mocap, T + 2 * c, rng, MOCAP_JOINTS[family], gain=MOCAP_GAIN) if ctx.mocap else (None, {})
     shape = ctx.tracking.random_shape(1, generator=gen)
     sdf = ObjectSDF(obj.mesh, num_samples=40_000, seed=index)  # one SDF serves the solver and the contacts
-    sol = solve_interaction(ctx.tracking, script, obj, shape, skin_model=ctx.full, iters=cfg.optimisation_steps, sdf=sdf,
+    sol = solve_interaction(ctx.tracking, padded, obj, shape, skin_model=ctx.full, iters=cfg.optimisation_steps, sdf=sdf,
                             pose_layer=layer)  # fmt: skip
+    script = padded.window(c, T, cfg.fps)
+    if mocap:
+        mocap = {**mocap, "start_frame": mocap["start_frame"] + c}  # the clip frame of the sequence's frame 0
+    sol = dataclasses.replace(sol, params=sol.params[c : c + T], R_obj=sol.R_obj[c : c + T], t_obj=sol.t_obj[c : c + T])
     with torch.no_grad():
         out = ctx.full(sol.params)
     v_world, j_world = out.vertices.numpy().astype(np.float64), out.joints.numpy().astype(np.float64)
-    centre = np.array([v_world[:, :, 0].mean(), 0.0, v_world[:, :, 2].mean()])
-    R_cw, eye = random_extrinsics(rng, centre, float(np.mean(script.yaw)))
-    v_cam = _to_camera(R_cw, eye, v_world).astype(np.float32)
-    j_cam = _to_camera(R_cw, eye, j_world).astype(np.float32)
+    # contacts: body vertices within 2 cm of the object surface, and the object vertices near them
+    d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),
+                              torch.tensor(sol.t_obj, dtype=torch.float32), sdf, radius=float(np.linalg.norm(obj.extents)))  # fmt: skip
+    human_contact = (d < 0.02).numpy()
+    o_world = np.einsum("nj,tij->tni", np.asarray(obj.mesh.vertices, dtype=np.float64), sol.R_obj) + sol.t_obj[:, None]
+    object_contact = _object_contacts(v_world, human_contact, o_world)
+    return _Interaction(index, name, category, instance_id, obj, family, script, sol, v_world, j_world, mocap,
+                        human_contact, object_contact, body_part_vertices(ctx.full))  # fmt: skip
+
+
+def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: _Context, R_cw: np.ndarray,
+                eye: np.ndarray, *, light: Lighting, background: np.ndarray, body: BodyAppearance,
+                obj_rough: float) -> Path:  # fmt: skip
+    """Render the interaction from the camera (``R_cw``, ``eye``) and write it, GT in that camera, to ``root``."""
+    T, obj, sol = cfg.frames, it.obj, it.sol
+    v_cam = _to_camera(R_cw, eye, it.v_world).astype(np.float32)
+    j_cam = _to_camera(R_cw, eye, it.j_world).astype(np.float32)
     R_obj = np.einsum("ij,tjk->tik", R_cw, sol.R_obj)
     t_obj = _to_camera(R_cw, eye, sol.t_obj)
     canon = np.asarray(obj.mesh.vertices, dtype=np.float64)
     obj_gt = ObjectGT(canon.astype(np.float32), np.asarray(obj.mesh.faces), R_obj, t_obj, np.ones(T))
     o_cam = obj_gt.vertices_cam()
-    colors_h = body_colors(ctx.full, rng)
     colors_o = np.asarray(obj.mesh.visual.vertex_colors, dtype=np.uint8)
     faces_h, faces_o = ctx.full.faces.numpy(), obj_gt.faces
-    light = Lighting.random(rng)
-    background = random_background(rng, cfg.height, cfg.width, plain=cfg.plain_background)
     # body params in the camera frame (Anny's root is its model origin, so the rotation composes)
     go = matrix_to_axis_angle(torch.tensor(R_cw, dtype=torch.float32) @ axis_angle_to_matrix(sol.params.global_orient))
     transl = torch.tensor(_to_camera(R_cw, eye, sol.params.transl.numpy().astype(np.float64)), dtype=torch.float32)
     params = dataclasses.replace(sol.params, global_orient=go, transl=transl)
     meta = SequenceMeta(
-        fps=cfg.fps, width=cfg.width, height=cfg.height, K=ctx.camera.K.tolist(), num_frames=T, category=category,
-        object_id=instance_id, body_model="anny", source="procigen-video",
-        extra={"split": cfg.split, "family": family, "seed": cfg.seed, "index": index, "licence": obj.licence,
-               "attribution": obj.attribution, "R_cam_from_world": R_cw.tolist(), "camera_centre_world": eye.tolist(),
-               "optimisation_losses": sol.losses, "mocap": mocap},
+        fps=cfg.fps, width=cfg.width, height=cfg.height, K=ctx.camera.K.tolist(), num_frames=T, category=it.category,
+        object_id=it.instance_id, body_model="anny", source="procigen-video",
+        extra={"split": cfg.split, "family": it.family, "seed": cfg.seed, "index": it.index, "interaction": it.name,
+               "view": view, "views": cfg.views, "licence": obj.licence, "attribution": obj.attribution,
+               "R_cam_from_world": R_cw.tolist(), "camera_centre_world": eye.tolist(),
+               "motion_start_s": it.script.start_s, "optimisation_losses": sol.losses, "mocap": it.mocap},
     )  # fmt: skip
     writer = SequenceWriter(root, meta)
     for t in range(T):
-        f = ctx.renderer.render((v_cam[t], faces_h, colors_h), (o_cam[t], faces_o, colors_o), lighting=light, background=background)
+        f = ctx.renderer.render((v_cam[t], faces_h, body.colors, body.roughness), (o_cam[t], faces_o, colors_o, obj_rough),
+                                lighting=light, background=background)  # fmt: skip
         writer.write_frame(t, f.rgb, f.human_mask, f.object_mask, object_full_mask=f.object_full_mask, depth=f.depth)
     writer.write_gt_human(v_cam, faces_h, j_cam, params.to_numpy())
     writer.write_gt_object(obj_gt)
-    # contacts: body vertices within 2 cm of the object surface, and the object vertices near them
-    d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),
-                              torch.tensor(sol.t_obj, dtype=torch.float32), sdf, radius=float(np.linalg.norm(obj.extents)))  # fmt: skip
-    human_contact = (d < 0.02).numpy()
-    object_contact = _object_contacts(v_cam, human_contact, o_cam)
-    parts = body_part_vertices(ctx.full)
-    writer.write_gt_contacts(human=np.packbits(human_contact, axis=1), num_vertices=np.array(v_world.shape[1]),
-                             object=np.packbits(object_contact, axis=1), num_object_vertices=np.array(o_cam.shape[1]),
-                             **{f"{p}_frames": np.asarray(c.frames) for c in script.contacts for p in [c.part]},
+    parts = it.parts
+    writer.write_gt_contacts(human=np.packbits(it.human_contact, axis=1), num_vertices=np.array(v_cam.shape[1]),
+                             object=np.packbits(it.object_contact, axis=1), num_object_vertices=np.array(o_cam.shape[1]),
+                             **{f"{p}_frames": np.asarray(c.frames) for c in it.script.contacts for p in [c.part]},
                              hand_vertices_left=parts["left_hand"].numpy(), hand_vertices_right=parts["right_hand"].numpy())  # fmt: skip
     return writer.finish()
 
@@ -210,9 +303,9 @@ def _init_worker(cfg: SynthConfig) -> None:
     _WORKER = _Context(cfg)
 
 
-def _run(args: tuple[int, SynthConfig]) -> str:
+def _run(args: tuple[int, SynthConfig]) -> list[str]:
     index, cfg = args
-    return str(generate_sequence(index, cfg, _WORKER))
+    return [str(p) for p in generate_interaction(index, cfg, _WORKER)]
 
 
 def write_index(out: Path) -> Path:
@@ -221,7 +314,8 @@ def write_index(out: Path) -> Path:
     for meta_path in sorted(out.glob("*/*/sequence.json")):
         m = json.loads(meta_path.read_text())
         rows.append({"path": str(meta_path.parent.relative_to(out)), "split": m.get("split"), "category": m["category"],
-                     "family": m.get("family"), "object_id": m["object_id"], "licence": m.get("licence"),
+                     "family": m.get("family"), "interaction": m.get("interaction"), "view": m.get("view"),
+                     "object_id": m["object_id"], "licence": m.get("licence"),
                      "attribution": m.get("attribution"), "num_frames": m["num_frames"],
                      "mocap": (m.get("mocap") or {}).get("clip")})  # fmt: skip
     licences = sorted({(r["object_id"], r["licence"], r["attribution"]) for r in rows})
@@ -238,15 +332,14 @@ def write_index(out: Path) -> Path:
 
 
 def generate_dataset(cfg: SynthConfig, *, workers: int = 1, progress: bool = True) -> Path:
-    """Generate ``cfg.sequences`` sequences (resumable) with ``workers`` processes; returns the index."""
+    """Generate ``cfg.sequences`` interactions of ``cfg.views`` sequences each (resumable) with
+    ``workers`` processes; returns the index."""
     from tqdm import tqdm
 
-    for c in cfg.categories:
-        if c not in CATEGORIES and c != cfg.object_category:
-            raise ValueError(f"unknown category {c!r}; choose from {', '.join(CATEGORIES)}")
+    validate_config(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     jobs = [(i, cfg) for i in range(cfg.sequences)]
-    bar = tqdm(total=len(jobs), desc="synth", unit="seq", disable=not progress)
+    bar = tqdm(total=len(jobs), desc="synth", unit="interaction", disable=not progress)
     if workers <= 1:
         _init_worker(cfg)
         for j in jobs:

@@ -5,6 +5,11 @@ World frame: Y up, the ground at y = 0, the person starts at the origin facing +
 ``carry`` (lift, carry, put down), ``sit`` (sit down on and get up), ``push`` (push the object
 along the ground while turning it) and ``hold`` (hold it at the chest and turn it). Objects move
 only while held or pushed; otherwise they rest on the ground.
+
+Timing: each family's whole motion lasts :data:`DURATIONS` seconds, played at real speed whatever
+the frame count; a script is a window of ``num_frames`` frames at ``fps`` of it, chosen by the
+random generator among the windows whose middle frame has contact (a window longer than the motion
+holds the first and last poses around it).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import numpy as np
 
 from intertrack.synth.objects.canonical import ObjectInstance
 
-__all__ = ["FAMILIES", "InteractionScript", "make_script", "smoothstep"]
+__all__ = ["DURATIONS", "FAMILIES", "InteractionScript", "make_script", "smoothstep"]
 
 FAMILIES: dict[str, tuple[str, ...]] = {
     "box": ("carry", "hold"), "backpack": ("carry",), "suitcase": ("carry",), "toolbox": ("carry",),
@@ -23,6 +28,10 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "table": ("push",), "monitor": ("push", "hold"),
 }  # fmt: skip
 """Which interaction families each category performs."""
+
+DURATIONS: dict[str, float] = {"carry": 5.0, "hold": 4.0, "sit": 4.5, "push": 4.5}
+"""Seconds of each family's whole motion at real speed (carry: squat and lift in about 2 s, carry
+0.4-0.8 m in 1 s, put down; the peak speed of a carried object is about 1.2 m/s)."""
 
 STAND = {"spine": (3, 0, 0), "left_shoulder": (5, 15, 0), "right_shoulder": (5, 15, 0),
          "left_elbow": (15, 0, 0), "right_elbow": (15, 0, 0), "left_hip": (2, 3, 0), "right_hip": (2, 3, 0),
@@ -97,11 +106,21 @@ class InteractionScript:
     R_obj: np.ndarray  # (T, 3, 3) object rotation, canonical -> world
     t_obj: np.ndarray  # (T, 3) object centre in the world
     contacts: list[Contact]
-    moving: np.ndarray  # (T,) bool: the object moves at this frame (must be held/pushed)
+    moving: np.ndarray  # (T,) bool: the object moves at this frame or is off the ground (must be held/pushed)
+    start_s: float = 0.0  # time of frame 0 after the start of the whole motion (negative: before it)
 
     @property
     def num_frames(self) -> int:
         return len(self.angles)
+
+    def window(self, start: int, length: int, fps: float) -> InteractionScript:
+        """Frames ``start`` ... ``start + length - 1`` of this script (at ``fps``)."""
+        sl = slice(start, start + length)
+        contacts = [Contact(c.part, c.frames[(c.frames >= start) & (c.frames < start + length)] - start, c.anchor, c.normal)
+                    for c in self.contacts]  # fmt: skip
+        return InteractionScript(self.family, self.angles[sl], self.root_xz[sl], self.yaw[sl], self.pelvis_height[sl],
+                                 self.R_obj[sl], self.t_obj[sl], contacts, self.moving[sl],
+                                 self.start_s + start / fps)  # fmt: skip
 
 
 def _seat_height(obj: ObjectInstance) -> float:
@@ -115,12 +134,45 @@ def _seat_height(obj: ObjectInstance) -> float:
     return float(top - v[:, 1].min())
 
 
-def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.random.Generator) -> InteractionScript:
-    """The interaction script of ``family`` with object ``obj`` over ``num_frames`` frames."""
-    if family not in {f for fs in FAMILIES.values() for f in fs}:
+def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.random.Generator, *,
+                fps: float = 15.0, context: int = 0) -> InteractionScript:  # fmt: skip
+    """The interaction script of ``family`` with object ``obj``: ``num_frames`` frames at ``fps`` of
+    its motion at real speed (:data:`DURATIONS`), a random window whose middle frame has contact.
+    The same generator state gives the same motion for every ``num_frames``. ``context``: frames
+    of the motion kept before and after the window (``num_frames + 2 * context`` in all, the window
+    the same), for an optimisation whose first and last frames need neighbours."""
+    if family not in DURATIONS:
         raise ValueError(f"unknown interaction family {family!r}")
-    T = num_frames
-    u = np.linspace(0, 1, T)
+    if num_frames < 1 or context < 0 or not fps > 0:
+        raise ValueError(f"a script needs at least one frame, context >= 0 and a positive fps, got {num_frames} "
+                         f"frames, context {context}, at {fps} fps")  # fmt: skip
+    n = max(2, round(DURATIONS[family] * fps) + 1)  # frames of the whole motion
+    # both draws are made for every frame count, so that the motion's own draws do not depend on it
+    lead, pick = rng.uniform(), rng.uniform()
+    offset = lead * max(0, num_frames - n)  # where the motion starts in a window longer than it
+    frames = np.arange(-context, max(n, num_frames) + context)
+    u = np.clip((frames - offset) / (n - 1), 0.0, 1.0)  # motion phase per frame
+    full = _script(family, obj, u, rng)
+    full.start_s = -(offset + context) / fps
+    start = _window_start(full, num_frames, pick, context)
+    return full.window(start - context, num_frames + 2 * context, fps)
+
+
+def _window_start(script: InteractionScript, length: int, pick: float, context: int) -> int:
+    """The first frame of the ``length``-frame window number ``pick`` (in [0, 1)) among those whose
+    middle frame has contact (among all windows if none has), ``context`` frames off either end."""
+    starts = np.arange(context, script.num_frames - context - length + 1)
+    touching = np.zeros(script.num_frames, bool)
+    for c in script.contacts:
+        touching[c.frames] = True
+    ok = starts[touching[starts + length // 2]]
+    ok = ok if len(ok) else starts
+    return int(ok[min(int(pick * len(ok)), len(ok) - 1)])
+
+
+def _script(family: str, obj: ObjectInstance, u: np.ndarray, rng: np.random.Generator) -> InteractionScript:
+    """The script of ``family`` at the motion phases ``u`` (T,) in [0, 1]."""
+    T = len(u)
     ext = obj.extents
     half_h = ext[1] / 2
     yaw0 = rng.uniform(-0.3, 0.3)
@@ -143,11 +195,12 @@ def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.rando
             elif x < up1:
                 w = smoothstep((x - down1) / (up1 - down1))
                 angles.append(_blend(REACH_LOW, HOLD_CHEST, w))
-            elif x < carry_end:
-                g = np.sin(2 * np.pi * 2 * (x - up1) / (carry_end - up1))
+            elif x < carry_end:  # one gait cycle (two steps) over the 0.4-0.8 m walk
+                g = np.sin(2 * np.pi * (x - up1) / (carry_end - up1))
                 a = dict(HOLD_CHEST)
-                a["left_hip"], a["right_hip"] = (10 + 20 * g, 3, 0), (10 - 20 * g, 3, 0)
-                a["left_knee"], a["right_knee"] = (-10 - 15 * max(-g, 0), 0, 0), (-10 - 15 * max(g, 0), 0, 0)
+                # about the chest hold's legs (hips 2, knees -5 deg), which it starts and ends with
+                a["left_hip"], a["right_hip"] = (2 + 20 * g, 3, 0), (2 - 20 * g, 3, 0)
+                a["left_knee"], a["right_knee"] = (-5 - 15 * max(-g, 0), 0, 0), (-5 - 15 * max(g, 0), 0, 0)
                 angles.append(a)
             elif x < down2:
                 w = smoothstep((x - carry_end) / (down2 - carry_end))
@@ -226,4 +279,5 @@ def make_script(family: str, obj: ObjectInstance, num_frames: int, rng: np.rando
     moving = np.zeros(T, bool)
     moving[1:] |= step > 0
     moving[:-1] |= step > 0
+    moving |= hands & (t_obj[:, 1] > half_h + 1e-9)  # held off the ground, even while still
     return InteractionScript(family, angles, root, yaw, pelvis_h, R_obj, t_obj, contacts, moving)
