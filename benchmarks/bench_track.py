@@ -11,7 +11,8 @@
 Run: ``python benchmarks/bench_track.py --dataset DS [--sequences N]`` with DS from
 ``intertrack synth --out DS --split test --sequences 10 --seed 1``. Writes
 ``runs/bench_track/results.{json,md}`` and appends the per-stage timings to BENCHMARKS.md.
-``--preset-sequence NAME`` also runs ``--preset paper`` on that sequence and reports the time ratio.
+``--recon hdm`` tracks HDM's per-frame points instead (runs in ``<out>/<seq>/hdm``; the "input" columns
+are then HDM per frame: the paper's main comparison). ``--preset-sequence NAME`` also runs ``--preset paper`` on that sequence and reports the time ratio.
 """
 
 from __future__ import annotations
@@ -84,6 +85,7 @@ def main() -> None:
     ap.add_argument("--no-template", action="store_true", help="skip the template-mode runs")
     ap.add_argument("--preset-sequence", default=None, help="also run --preset paper on this sequence")
     ap.add_argument("--reuse", action="store_true", help="read the metrics.json of finished runs instead of re-running")
+    ap.add_argument("--recon", choices=("noisy-gt", "hdm"), default="noisy-gt", help="per-frame points to track")
     args = ap.parse_args()
     index = json.loads((args.dataset / "index.json").read_text())
     seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split][: args.sequences]
@@ -91,9 +93,10 @@ def main() -> None:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
     rows = []
     t_start = time.time()
-    base = TrackConfig(overlay=False, recording=False)
+    base = TrackConfig(recon=args.recon, overlay=False, recording=False)
+    run_name = "default" if args.recon == "noisy-gt" else args.recon
     for seq in seqs:
-        run = args.out / seq.name / "default"
+        run = args.out / seq.name / run_name
         m = _run(seq, run, base, args.reuse)
         row = {"seq": seq.name, "category": read_sequence(seq).meta.category, "metrics": m}
         if not args.no_template:
@@ -110,12 +113,12 @@ def main() -> None:
               f"({time.time() - t_start:.0f} s)", flush=True)
 
     for seq, row in zip(seqs, rows, strict=True):  # after all runs: the ablation weights may have come meanwhile
-        row["rotation_ablation"] = _rotation_ablation(seq, args.out / seq.name / "default")
+        row["rotation_ablation"] = _rotation_ablation(seq, args.out / seq.name / run_name)
 
     def mean(key) -> float:
         return float(np.mean([key(r) for r in rows]))
 
-    lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from noisy-gt points (F@1cm, normalized protocol)", "",
+    lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {args.recon} points (F@1cm, normalized protocol)", "",
              "| sequence | object input | object track | combined input | combined track | human input | human track |"
              + (" object template | combined template |" if not args.no_template else ""),
              "|---|---|---|---|---|---|---|" + ("---|---|" if not args.no_template else "")]  # fmt: skip
@@ -153,14 +156,14 @@ def main() -> None:
     lines += ["", "Seconds per stage (mean per sequence): " + ", ".join(f"{s} {secs[s]:.1f}" for s in stages)
               + f", total {sum(secs.values()):.1f}"]  # fmt: skip
     nf = rows[0]["metrics"]["num_frames"]
-    rec = [(f"track stage {s}", f"{nf} frames, noisy-gt, default preset, mean of {len(rows)} test seqs", secs[s] * 1000, None)
+    rec = [(f"track stage {s}", f"{nf} frames, {args.recon}, default preset, mean of {len(rows)} test seqs", secs[s] * 1000, None)
            for s in stages]  # fmt: skip
     if args.preset_sequence:
         seq = next(s for s in seqs if s.name == args.preset_sequence)
         prun = args.out / seq.name / "paper"
         for stage in ("recon",):
             if not (prun / stage).exists():
-                shutil.copytree(args.out / seq.name / "default" / stage, prun / stage)
+                shutil.copytree(args.out / seq.name / run_name / stage, prun / stage)
         t0 = time.time()
         pm = run_track(seq, prun, apply_preset(base, "paper"))
         paper_s = time.time() - t0

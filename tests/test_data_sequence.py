@@ -183,3 +183,19 @@ def test_atomic_write_gives_the_usual_permissions(tmp_path):
     finally:
         os.umask(umask)
     assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o644
+
+
+def test_saved_weights_get_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    import torch
+
+    from intertrack.models.weights import save_state
+
+    umask = os.umask(0o022)
+    try:
+        p = save_state(tmp_path / "w.safetensors", torch.nn.Linear(2, 2), {"x": 1})
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o644

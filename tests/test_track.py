@@ -41,7 +41,7 @@ def _cfg(weights, **kw) -> TrackConfig:
     corrae, topnet = weights
     obj = kw.pop("object", ObjectStageConfig(opt=ObjectOptConfig(steps=4, num_points=200, target_points=200, render_size=32),
                                              topnet_weights=topnet))  # fmt: skip
-    return TrackConfig(noisy=NoisyGTConfig(num_points=300, seed=kw.pop("seed", 0)),
+    return TrackConfig(recon="noisy-gt", noisy=NoisyGTConfig(num_points=300, seed=kw.pop("seed", 0)),
                        human=HumanStageConfig(opt=HumanOptConfig(steps=3, num_points=200), corrae_weights=corrae),
                        object=obj, joint=JointOptConfig(steps=2), eval_samples=500, **kw)  # fmt: skip
 

@@ -34,6 +34,7 @@ from intertrack.human.stage import HumanStageConfig, corrae_weights_id, run_huma
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.models.weights import file_id
 from intertrack.object.stage import ObjectStageConfig, run_object_stage, topnet_weights_id
+from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
 
@@ -50,8 +51,10 @@ class TrackConfig:
 
     stages: tuple[str, ...] = STAGES
     """stages to run, in order (recon, human, object, joint); later stages need the earlier ones' caches."""
-    recon: Literal["noisy-gt"] = "noisy-gt"
-    """per-frame reconstruction source (noisy-gt: a benchmark source from the sequence's GT)."""
+    recon: Literal["hdm", "noisy-gt"] = "hdm"
+    """per-frame reconstruction source: hdm (from the frames and masks) or noisy-gt (a benchmark source
+    made from the sequence's GT)."""
+    hdm: HDMConfig = field(default_factory=HDMConfig)
     noisy: NoisyGTConfig = field(default_factory=NoisyGTConfig)
     human: HumanStageConfig = field(default_factory=HumanStageConfig)
     object: ObjectStageConfig = field(default_factory=ObjectStageConfig)
@@ -113,9 +116,16 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     redo = {s: cfg.redo and s in cfg.stages for s in STAGES}
     asd = dataclasses.asdict
 
-    fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.noisy))
-    recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"],
-                          lambda: noisy_gt_points(seq, cfg.noisy, progress=True).to_arrays(), file="points.npz")
+    if cfg.recon == "hdm":
+        fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.hdm), hdm_weights_ids(cfg.hdm))
+        reconstruct = lambda: hdm_points(seq, cfg.hdm, progress=True)  # noqa: E731
+    elif cfg.recon == "noisy-gt":
+        fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.noisy))
+        reconstruct = lambda: noisy_gt_points(seq, cfg.noisy, progress=True)  # noqa: E731
+    else:
+        raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
+    recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"], lambda: reconstruct().to_arrays(),
+                          file="points.npz")  # fmt: skip
     if recon is None:
         raise FileNotFoundError(f"{out / 'recon/points.npz'} missing: run the recon stage first")
     points = PointsSeq.from_arrays(recon, str(out / "recon/points.npz"))

@@ -11,12 +11,14 @@ from typing import Annotated, Literal
 import tyro
 
 from intertrack.cli.common import save_config
+from intertrack.cli.hdm import recon, train_hdm
 from intertrack.cli.prepare import prepare
 from intertrack.cli.topnet import train_topnet
 from intertrack.human.corrae_train import CorrAETrainConfig
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.object.optimize import ObjectOptConfig
+from intertrack.recon.hdm import HDMConfig
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
 log = logging.getLogger("intertrack")
@@ -239,6 +241,7 @@ def synth(
     width: int = 480,
     height: int = 360,
     fps: float = 15.0,
+    views: int = 1,
     plain_background: bool = False,
     mocap: bool = True,
     optimisation_steps: int = 150,
@@ -250,8 +253,9 @@ def synth(
 
     Args:
         out: dataset folder (sequences in out/<split>/<name>).
-        sequences: how many sequences.
-        frames: frames per sequence.
+        sequences: how many interactions (each written as --views sequences).
+        frames: frames per sequence: a window of the interaction, which plays at real speed
+            (a longer window than the motion holds its first and last poses).
         categories: comma-separated categories, or "all" (chair,table,monitor,stool,box,backpack,
             suitcase,trashbin,ball,toolbox).
         split: object-instance split to draw shapes from (no instance is in two splits).
@@ -260,6 +264,8 @@ def synth(
         width: image width (BEHAVE's k1 intrinsics scaled to it).
         height: image height.
         fps: frame rate.
+        views: cameras per interaction: the interaction is optimised once and rendered from each
+            camera (spread around the person's front) as its own sequence, <name>_v0 ... <name>_v<K-1>.
         plain_background: plain colour backgrounds instead of random textures.
         mocap: layer real motion capture (packaged CMU clips) onto the scripted neck, spine and,
             standing, legs (--no-mocap: scripted motion only).
@@ -267,15 +273,16 @@ def synth(
         object_mesh: your own mesh (OBJ/PLY/GLB, Y up, +Z front, metres) used for every sequence.
         object_category: category of --object-mesh.
     """
-    from intertrack.synth.generate import SynthConfig, generate_dataset
+    from intertrack.synth.generate import SynthConfig, generate_dataset, validate_config
     from intertrack.synth.objects.canonical import CATEGORIES
 
     cats = CATEGORIES if categories == "all" else tuple(c.strip() for c in categories.split(",") if c.strip())
     if object_mesh is not None:
         cats = (object_category,) if object_category else cats
     cfg = SynthConfig(out=out, sequences=sequences, frames=frames, categories=cats, split=split, width=width,
-                      height=height, fps=fps, seed=seed, plain_background=plain_background, mocap=mocap,
+                      height=height, fps=fps, views=views, seed=seed, plain_background=plain_background, mocap=mocap,
                       optimisation_steps=optimisation_steps, object_mesh=object_mesh, object_category=object_category)  # fmt: skip
+    validate_config(cfg)  # before anything is written
     save_config(out, "synth", **dataclasses.asdict(cfg), workers=workers)
     index = generate_dataset(cfg, workers=workers)
     n = len(json.loads(index.read_text())["sequences"])
@@ -357,6 +364,7 @@ def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) ->
 
 
 _NOISY_DEFAULT = NoisyGTConfig()
+_HDM_DEFAULT = HDMConfig()
 _HUMAN_DEFAULT = HumanOptConfig()
 _OBJECT_DEFAULT = ObjectOptConfig()
 _JOINT_DEFAULT = JointOptConfig()
@@ -367,12 +375,13 @@ def track(
     out: Path,
     stages: str = "recon,human,object,joint",
     preset: Literal["fast", "paper"] = "fast",
-    recon: Literal["noisy-gt"] = "noisy-gt",
+    recon: Literal["hdm", "noisy-gt"] = "hdm",
     object_template: Path | None = None,
     human_method: Literal["corrae", "nicp", "latent"] = "corrae",
     rotations: Literal["topnet", "gt"] = "topnet",
     visibility: Literal["points", "masks"] = "points",
     topnet_window: int = 64,
+    hdm: HDMConfig = _HDM_DEFAULT,
     noisy: NoisyGTConfig = _NOISY_DEFAULT,
     human: HumanOptConfig = _HUMAN_DEFAULT,
     object: ObjectOptConfig = _OBJECT_DEFAULT,
@@ -394,7 +403,8 @@ def track(
         stages: comma-separated stages to run: recon, human, object, joint.
         preset: fast (default: ~1.5 min for 64 frames on 2 cores) or paper (the paper's step counts,
             point counts and learning rates: hours); options you set explicitly win over the preset.
-        recon: per-frame reconstruction source; noisy-gt is a benchmark source made from the GT.
+        recon: per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM
+            weights) or noisy-gt (a benchmark source made from the GT).
         object_template: template mode: a known object mesh (metres, the category's canonical frame:
             Y up, +Z front); only the object's per-frame transforms are optimised.
         human_method: corrae (ours), nicp (no learned correspondence) or latent (optimise CorrAE's
@@ -403,6 +413,7 @@ def track(
         visibility: object visibility ratio: rendered from the per-frame points (test time, the
             paper) or from GT masks (synthetic data).
         topnet_window: TOPNet's test-time window (stride 1, overlapping predictions averaged).
+        hdm: HDM settings (DDIM steps, stage 2, point counts, depth source, weights, seed).
         noisy: noisy-gt corruption (defaults documented in intertrack.recon.noisy_gt).
         human: temporal human optimisation (paper weights by default).
         object: object shape + pose optimisation (paper weights by default).
@@ -418,25 +429,17 @@ def track(
     from intertrack.object.stage import ObjectStageConfig
     from intertrack.pipeline import TrackConfig, run_track
 
-    cfg = TrackConfig(stages=tuple(x.strip() for x in stages.split(",") if x.strip()), recon=recon, noisy=noisy,
-                      human=HumanStageConfig(method=human_method, opt=human, corrae_weights=corrae_weights),
+    cfg = TrackConfig(stages=tuple(x.strip() for x in stages.split(",") if x.strip()), recon=recon, hdm=hdm,
+                      noisy=noisy, human=HumanStageConfig(method=human_method, opt=human, corrae_weights=corrae_weights),
                       object=ObjectStageConfig(opt=object, rotations=rotations, topnet_weights=topnet_weights,
                                                topnet_window=topnet_window, visibility=visibility,
                                                template=object_template),
                       joint=joint, overlay=overlay, recording=recording, redo=redo)  # fmt: skip
     cfg = apply_preset(cfg, preset)
-    save_config(out, "track", sequence=sequence, preset=preset, **_plain(dataclasses.asdict(cfg)))
+    save_config(out, "track", sequence=sequence, preset=preset, **dataclasses.asdict(cfg))
     metrics = run_track(sequence, out, cfg)
     print(f"wrote {out / 'result.npz'}")
     print_track_metrics(metrics)
-
-
-def _plain(d):
-    if isinstance(d, dict):
-        return {k: _plain(v) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return [_plain(v) for v in d]
-    return str(d) if isinstance(d, Path) else d
 
 
 def print_track_metrics(metrics: dict) -> None:
@@ -475,6 +478,8 @@ COMMANDS = {
     "synth-summary": synth_summary,
     "train-corrae": train_corrae,
     "track": track,
+    "recon": recon,
+    "train-hdm": train_hdm,
     "train-topnet": train_topnet,
     "prepare": prepare,
 }

@@ -19,13 +19,22 @@ def setup_logging(verbose: bool = False) -> None:
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
+def _plain(v):
+    """YAML-safe copy: paths as strings, tuples as lists, recursively."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return str(v) if isinstance(v, Path) else v
+
+
 def save_config(out_dir: Path, command: str, /, **values) -> Path:
     """Write the resolved arguments of a run to ``out/config.yaml`` (atomically)."""
     from intertrack import __version__
     from intertrack.data.files import atomic_path
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    plain = {k: (str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v) for k, v in values.items()}
+    plain = _plain(values)
     path = out_dir / "config.yaml"
     with atomic_path(path) as tmp:
         tmp.write_text(yaml.safe_dump({"command": command, "intertrack": __version__, "args": plain}, sort_keys=False))

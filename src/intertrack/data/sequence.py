@@ -37,6 +37,7 @@ __all__ = [
     "IntertrackSequence",
     "SequenceMeta",
     "SequenceWriter",
+    "find_sequences",
     "read_sequence",
     "validate_sequence",
 ]
@@ -281,6 +282,15 @@ class IntertrackSequence:
     def gt_contacts(self) -> dict[str, np.ndarray] | None:
         p = self.root / "gt" / "contacts.npz"
         return _load_npz(p, ()) if p.is_file() else None
+
+
+def find_sequences(dataset: str | os.PathLike, split: str) -> list[Path]:
+    """Finished sequences (folders with ``sequence.json``) of ``dataset/<split>/``, sorted by name."""
+    root = Path(dataset)
+    if not (root / split).is_dir():
+        raise FileNotFoundError(f"{root / split}: no such folder; --data must be a dataset written by `intertrack synth` "
+                                f"with a {split!r} split")  # fmt: skip
+    return sorted(p.parent for p in (root / split).glob("*/sequence.json"))
 
 
 def read_sequence(root: str | os.PathLike, *, validate: bool = True) -> IntertrackSequence:

@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from intertrack.data.files import atomic_path
+from intertrack.data.files import _umask, atomic_path
 
 __all__ = ["WEIGHTS_DIR", "file_id", "load_state", "packaged_weights", "resume_checkpoint", "save_state", "weights_id"]
 
@@ -37,6 +37,7 @@ def save_state(path: str | os.PathLike, model: nn.Module, metadata: dict) -> Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata={"intertrack": json.dumps(metadata)})
+        os.chmod(tmp, 0o666 & ~_umask())  # safetensors re-creates the file with mode 0600
     return path
 
 

@@ -36,7 +36,7 @@ from torch import Tensor
 
 from intertrack.body import BodyParams, load_body_model
 from intertrack.data.files import FormatError, atomic_path, read_mask, read_rgb
-from intertrack.data.sequence import IntertrackSequence, read_sequence
+from intertrack.data.sequence import IntertrackSequence, find_sequences, read_sequence
 from intertrack.models.topnet import IMAGENET_MEAN, IMAGENET_STD
 from intertrack.ops.crop import crop_image, mask_box, square_box
 from intertrack.ops.rotations import (
@@ -351,15 +351,6 @@ def render_crops(
 
 
 # --- dataset cache --------------------------------------------------------------------------------
-def find_sequences(dataset: str | os.PathLike, split: str) -> list[Path]:
-    """Finished sequences (folders with ``sequence.json``) of ``dataset/<split>/``, sorted by name."""
-    root = Path(dataset)
-    if not (root / split).is_dir():
-        raise FileNotFoundError(f"{root / split}: no such folder; --data must be a dataset written by `intertrack synth` "
-                                f"with a {split!r} split")  # fmt: skip
-    return sorted(p.parent for p in (root / split).glob("*/sequence.json"))
-
-
 def build_cache(
     dataset: str | os.PathLike,
     split: str,

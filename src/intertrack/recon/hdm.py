@@ -1,0 +1,161 @@
+"""``hdm``: per-frame template-free reconstruction from the RGB frame and the two masks (HDM, Xie et
+al., CVPR 2024), the tracker's default first stage.
+
+Per frame: crops (:mod:`intertrack.recon.hdm_data`), stage 1 samples one cloud of human + object
+points with DDIM and labels it, stage 2 refines the two parts from stage 1 (noised to step
+``stage2_start``, then ``stage2_steps`` DDIM steps), and the unit-depth result is scaled to metres by the
+learned depth (or the GT depth, ``depth="gt"``, as HDM's BEHAVE numbers are computed). Frames without
+any mask pixel copy the nearest frame that has some (listed in ``info["empty_frames"]``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from intertrack.data.sequence import IntertrackSequence
+from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2
+from intertrack.models.weights import load_state, packaged_weights, weights_id
+from intertrack.recon.hdm_data import VIEWS, frame_views, views_to_torch
+from intertrack.recon.hdm_sample import refine_stage2, sample_stage1, split_parts
+from intertrack.recon.points import PointsSeq
+
+__all__ = ["HDMConfig", "hdm_points", "hdm_weights_ids", "load_hdm"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HDMConfig:
+    """Settings of the ``hdm`` reconstruction source."""
+
+    steps: int = 25
+    """stage-1 DDIM steps (from pure noise)."""
+    stage2: bool = True
+    """refine the two parts with stage 2 (False: the stage-1-only ablation)."""
+    stage2_steps: int = 10
+    """stage-2 DDIM steps, from step ``stage2_start`` down."""
+    stage2_start: int = 499
+    """diffusion step stage 2 starts from (HDM: 499)."""
+    stage1_points: int = 4096
+    """points of the stage-1 cloud (human + object; the packaged model was trained with 2,048)."""
+    num_points: int = 8192
+    """points per part in the output (stage 2 samples this many per part)."""
+    depth: Literal["learned", "gt"] = "learned"
+    """metric depth of each frame: the learned scale head, or the GT (needs gt/; for evaluating shape alone)."""
+    eta: float = 1.0
+    """DDIM eta (1 = DDPM variance, HDM's setting)."""
+    batch: int = 4
+    """frames per batch."""
+    weights_stage1: Path | None = None
+    """stage-1 weights (default: the packaged hdm_stage1)."""
+    weights_stage2: Path | None = None
+    """stage-2 weights (default: the packaged hdm_stage2)."""
+    seed: int = 0
+    """random seed (same seed, same points)."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "stage2_steps", "batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"hdm.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.stage2_start < 1000:
+            raise ValueError(f"hdm.stage2_start must be in 1..999, got {self.stage2_start}")
+        if self.stage1_points < 64 or self.num_points < 16:
+            raise ValueError("hdm.stage1_points must be >= 64 and hdm.num_points >= 16")
+
+
+def _weights(path: Path | None, name: str) -> Path:
+    return Path(path) if path else packaged_weights(name)
+
+
+def hdm_weights_ids(cfg: HDMConfig) -> list[str]:
+    """File ids of the weights ``cfg`` uses (for cache fingerprints)."""
+    ids = [weights_id(cfg.weights_stage1, "hdm_stage1", "HDM stage-1")]
+    if cfg.stage2:
+        ids.append(weights_id(cfg.weights_stage2, "hdm_stage2", "HDM stage-2"))
+    return ids
+
+
+def load_hdm(path: Path | None, stage: int) -> tuple[torch.nn.Module, dict]:
+    """An HDM stage from a weights file written by ``intertrack train hdm`` (default: the packaged one)."""
+    p = _weights(path, f"hdm_stage{stage}")
+    state, meta = load_state(p)
+    if meta.get("stage") != stage or "net" not in meta:
+        raise ValueError(f"{p}: not HDM stage-{stage} weights (its header says stage {meta.get('stage')!r})")
+    model = (HDMStage1 if stage == 1 else HDMStage2)(HDMNetConfig.from_dict(meta["net"]))
+    model.load_state_dict(state)
+    return model.eval(), meta
+
+
+def _frame_inputs(seq: IntertrackSequence, frames: list[int], size: int) -> tuple[list, list[int]]:
+    """Crops of the frames (None for frames without any mask pixel) and the positions of those."""
+    K = np.asarray(seq.meta.K, dtype=np.float64)
+    out, empty = [], []
+    for pos, i in enumerate(frames):
+        f = seq.frame(i)
+        if not (f.human_mask | f.object_mask).any():
+            out.append(None)
+            empty.append(pos)
+            continue
+        out.append(frame_views(f.rgb, f.human_mask, f.object_mask, K, size))
+    if len(empty) == len(frames):
+        raise ValueError(f"{seq.root}: no frame has human or object mask pixels; HDM needs the masks")
+    return out, empty
+
+
+def _gt_depths(seq: IntertrackSequence) -> np.ndarray:
+    gh, go = seq.gt_human(), seq.gt_object()
+    if gh is None or go is None:
+        raise ValueError(f"{seq.root}: hdm.depth='gt' needs gt/human.npz and gt/object.npz; use depth='learned'")
+    allv = np.concatenate([gh.vertices, go.vertices_cam()], axis=1)
+    return allv[..., 2].mean(1)
+
+
+@torch.no_grad()
+def hdm_points(seq: IntertrackSequence, cfg: HDMConfig | None = None, *, frames: list[int] | None = None,
+               progress: bool = True) -> PointsSeq:  # fmt: skip
+    """HDM's per-frame human and object points of ``seq`` (camera space, metres), of every frame or of
+    the listed ``frames`` (in that order)."""
+    from tqdm import tqdm
+
+    cfg = cfg or HDMConfig()
+    frames = list(range(len(seq))) if frames is None else [int(i) for i in frames]
+    if not frames or min(frames) < 0 or max(frames) >= len(seq):
+        raise ValueError(f"frames must be a non-empty list of indices in [0, {len(seq)})")
+    s1, meta1 = load_hdm(cfg.weights_stage1, 1)
+    s2 = load_hdm(cfg.weights_stage2, 2)[0] if cfg.stage2 else None
+    size = s1.cfg.image_size
+    views, empty = _frame_inputs(seq, frames, size)
+    valid = [i for i, v in enumerate(views) if v is not None]
+    gt_depth = _gt_depths(seq)[frames] if cfg.depth == "gt" else None
+    g = torch.Generator().manual_seed(cfg.seed)
+    n = cfg.num_points
+    hum = np.zeros((len(frames), n, 3), np.float32)
+    obj = np.zeros((len(frames), n, 3), np.float32)
+    depths = np.zeros(len(frames), np.float32)
+    for a in tqdm(range(0, len(valid), cfg.batch), desc="hdm", disable=not progress, unit="batch"):
+        idx = valid[a : a + cfg.batch]
+        fv = [views[i] for i in idx]
+        kind = {w: views_to_torch(*(np.stack([getattr(v, k)[j] for v in fv]) for k in ("image", "masks", "dist", "K")))
+                for j, w in enumerate(VIEWS)}  # fmt: skip
+        union = kind["union"]
+        x, logits, log_scale = sample_stage1(s1, union, cfg.stage1_points, cfg.steps, eta=cfg.eta, generator=g)
+        ph, po = split_parts(union.to_camera(x), logits, n, g)
+        if s2 is not None:
+            ph, po = refine_stage2(s2, (kind["human"], kind["object"]), union, (ph, po), start=cfg.stage2_start,
+                                   steps=cfg.stage2_steps, eta=cfg.eta, generator=g)  # fmt: skip
+        d = torch.as_tensor(gt_depth[idx], dtype=torch.float32) if gt_depth is not None else log_scale.exp() / union.radius
+        hum[idx] = (ph * d[:, None, None]).numpy()
+        obj[idx] = (po * d[:, None, None]).numpy()
+        depths[idx] = d.numpy()
+    for i in empty:
+        j = min(valid, key=lambda k: abs(k - i))
+        hum[i], obj[i], depths[i] = hum[j], obj[j], depths[j]
+    info = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+            "weights_step": meta1.get("step"), "empty_frames": [frames[i] for i in empty], "depth_m": depths.round(4).tolist()}  # fmt: skip
+    return PointsSeq(hum, obj, "hdm" if cfg.stage2 else "hdm-stage1", info)

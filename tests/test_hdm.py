@@ -1,0 +1,300 @@
+"""HDM: diffusion closed forms, PointNet++ ops against naive loops, projection conditioning,
+cross-attention symmetry, shapes/determinism, training resume, and the `recon` command."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from intertrack.models.diffusion import NoiseSchedule, ddim_timesteps
+from intertrack.models.hdm import (
+    GeoCrossAttention,
+    HDMNetConfig,
+    HDMStage1,
+    HDMStage2,
+    View,
+    project_conditioning,
+)
+from intertrack.ops.pointnet2 import farthest_point_sample, group_knn, three_nn_interpolate
+
+from seq_fixture import write_seq
+
+SMALL = HDMNetConfig(image_size=32, width=8, feat_dim=8, centres=(32, 16, 8), k=4, seg_width=8, cross_dim=8,
+                     train_points=128)  # fmt: skip
+
+
+# --- diffusion ---------------------------------------------------------------------------------------
+def test_schedule_closed_forms():
+    s = NoiseSchedule()
+    betas = np.linspace(1e-5, 8e-3, 1000)
+    ab = np.cumprod(1 - betas)
+    np.testing.assert_allclose(s.alpha_bar.numpy(), ab, rtol=1e-10)
+    assert abs(float(s.alpha_bar[999]) - 0.018) < 1e-3 and abs(float(s.alpha_bar[499]) - 0.366) < 1e-3
+    x0, eps = torch.randn(3, 5, 3, dtype=torch.float64), torch.randn(3, 5, 3, dtype=torch.float64)
+    t = torch.tensor([0, 499, 999])
+    xt = s.q_sample(x0, t, eps)
+    for i in range(3):
+        a = ab[t[i]]
+        np.testing.assert_allclose(xt[i].numpy(), np.sqrt(a) * x0[i].numpy() + np.sqrt(1 - a) * eps[i].numpy())
+    torch.testing.assert_close(s.predict_x0(xt, t, eps), x0)
+
+
+def test_ddim_step_matches_ddpm_posterior_and_deterministic_limit():
+    s = NoiseSchedule()
+    x0, eps = torch.randn(2, 7, 3, dtype=torch.float64), torch.randn(2, 7, 3, dtype=torch.float64)
+    t, tp = torch.tensor([300, 300]), torch.tensor([299, 299])
+    xt = s.q_sample(x0, t, eps)
+    # eta = 0 with the true noise lands exactly on q(x_{t'} | x0) along the same noise
+    torch.testing.assert_close(s.ddim_step(xt, eps, t, tp, eta=0.0), s.q_sample(x0, tp, eps))
+    torch.testing.assert_close(s.ddim_step(xt, eps, t, torch.tensor([-1, -1]), eta=0.0), x0)
+    # eta = 1, one step: DDPM's posterior mean and variance
+    ab_t, ab_p = s.alpha_bar[300], s.alpha_bar[299]
+    beta = s.betas[300]
+    mean = (ab_p.sqrt() * beta / (1 - ab_t)) * x0 + ((1 - beta).sqrt() * (1 - ab_p) / (1 - ab_t)) * xt
+    var = (1 - ab_p) / (1 - ab_t) * beta
+    z = torch.randn_like(x0)
+    out = s.ddim_step(xt, eps, t, tp, eta=1.0, noise=z)
+    torch.testing.assert_close(out, mean + var.sqrt() * z)
+    with pytest.raises(ValueError, match="noise"):
+        s.ddim_step(xt, eps, t, tp, eta=1.0)
+
+
+def test_ddim_timesteps():
+    ts = ddim_timesteps(25)
+    assert ts[0] == 999 and ts[-1] == 0 and len(ts) == 25 and np.all(np.diff(ts) < 0)
+    ts = ddim_timesteps(10, start=499)
+    assert ts[0] == 499 and ts[-1] == 0 and len(ts) == 10
+    assert len(ddim_timesteps(50, start=10)) == 11
+    with pytest.raises(ValueError):
+        ddim_timesteps(0)
+
+
+# --- PointNet++ ops ----------------------------------------------------------------------------------
+def test_fps_matches_naive(gen):
+    p = torch.randn(2, 60, 3, generator=gen)
+    idx = farthest_point_sample(p, 10)
+    for b in range(2):
+        chosen = [0]
+        d = np.full(60, np.inf)
+        pts = p[b].numpy()
+        for _ in range(9):
+            d = np.minimum(d, ((pts - pts[chosen[-1]]) ** 2).sum(-1))
+            chosen.append(int(d.argmax()))
+        assert idx[b].tolist() == chosen
+    with pytest.raises(ValueError):
+        farthest_point_sample(p, 61)
+
+
+def test_group_knn_and_interpolation_match_naive(gen):
+    c, p = torch.randn(1, 5, 3, generator=gen), torch.randn(1, 40, 3, generator=gen)
+    idx = group_knn(c, p, 4, radius=0.8)
+    d = torch.cdist(c, p)[0]
+    for m in range(5):
+        order = d[m].argsort()[:4]
+        want = [int(j) if d[m, j] <= 0.8 else int(order[0]) for j in order]
+        assert idx[0, m].tolist() == want
+    f = torch.randn(1, 6, 40, generator=gen, dtype=torch.float64, requires_grad=True)
+    out = three_nn_interpolate(c.double(), p.double(), f)
+    d64 = torch.cdist(c.double(), p.double())[0]
+    for m in range(5):
+        j = d64[m].argsort()[:3]
+        w = 1 / (d64[m, j] + 1e-8)
+        torch.testing.assert_close(out[0, :, m], (f[0][:, j] * (w / w.sum())).sum(-1))
+    torch.autograd.gradcheck(lambda x: three_nn_interpolate(c.double(), p.double(), x), (f,))
+
+
+# --- conditioning ------------------------------------------------------------------------------------
+def _view(b=1, s=32, f=40.0):
+    K = torch.tensor([[f, 0, (s - 1) / 2], [0, f, (s - 1) / 2], [0, 0, 1]]).expand(b, 3, 3)
+    return View(torch.zeros(b, 3, s, s), torch.zeros(b, 2, s, s), torch.ones(b, 2, s, s), K,
+                torch.tensor([0.0, 0, 1]).expand(b, 3), torch.full((b,), s / (2 * f)))  # fmt: skip
+
+
+def test_projection_reads_the_marked_pixel_and_respects_occlusion():
+    v = _view()
+    fmap = torch.zeros(1, 4, 32, 32)
+    fmap[0, :, 20, 9] = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    v.masks[0, 1, 20, 9] = 1
+    v.dist[0, 1, 20, 9] = 0
+    # a point on the ray of pixel (u=9, v=20) at depth 2, one behind it, one elsewhere
+    ray = torch.tensor([(9 - 15.5) / 40, (20 - 15.5) / 40, 1.0])
+    pts = torch.stack([2 * ray, 3 * ray, torch.tensor([0.2, -0.2, 2.0])])[None]
+    c = project_conditioning(pts, v, fmap)
+    assert c.shape == (1, 4 + 3 + 1 + 4, 3)
+    torch.testing.assert_close(c[0, :4, 0], torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    assert c[0, 7, 0] == 1 and c[0, 7, 1] == 0  # the front point owns the pixel, the hidden one does not
+    assert torch.all(c[0, :4, 1] == 0)
+    assert c[0, 9, 1] == 1 and c[0, 11, 1] == 0  # masks and distance transforms are read for hidden points too
+    # a point outside the crop: no feature, masks 0, distance 1
+    out = project_conditioning(torch.tensor([[[5.0, 0, 1]]]), v, fmap)
+    assert torch.all(out[0, :10, 0] == 0) and torch.all(out[0, 10:, 0] == 1)
+
+
+def test_cross_attention_permutation_symmetry(gen):
+    att = GeoCrossAttention(out_dim=6)
+    own, other = torch.randn(2, 9, 3, generator=gen) * 0.3, torch.randn(2, 13, 3, generator=gen) * 0.3
+    out = att(own, other, 1)
+    assert out.shape == (2, 6, 9)
+    po, pk = torch.randperm(9, generator=gen), torch.randperm(13, generator=gen)
+    torch.testing.assert_close(att(own, other[:, pk], 1), out)
+    torch.testing.assert_close(att(own[:, po], other, 1), out[:, :, po])
+
+
+def test_stage_shapes_and_gradients(gen):
+    torch.manual_seed(0)
+    m1, m2 = HDMStage1(SMALL), HDMStage2(SMALL)
+    v = _view(2)
+    v.image.normal_(generator=gen)
+    fmap, glob = m1.encode(v)
+    x = torch.randn(2, 100, 3, generator=gen)
+    t = torch.tensor([10, 900])
+    eps = m1.eps(x, t, v, fmap)
+    assert eps.shape == (2, 100, 3) and m1.segment(x, v, fmap).shape == (2, 100)
+    assert m1.scale_head(glob).shape == (2, 1)
+    fm = m2.encode((v, v))
+    eh, eo = m2.eps((x, x[:, :50]), t, (v, v), fm, v)
+    assert eh.shape == (2, 100, 3) and eo.shape == (2, 50, 3)
+    (eh.square().sum() + eo.square().sum()).backward()
+    assert all(p.grad is not None for p in m2.denoisers.parameters() if p.requires_grad)
+
+
+# --- training and the command ------------------------------------------------------------------------
+def _dataset(tmp_path: Path) -> Path:
+    root = tmp_path / "ds"
+    for split, seeds in (("train", (0, 1)), ("val", (2,))):
+        for s in seeds:
+            seq = write_seq(root / split / f"{s:05d}_box", t=3, seed=s)
+            # the fixture's random GT straddles the camera; put it 3 m in front
+            for name, key in (("human", "vertices"), ("object", "t")):
+                with np.load(seq / "gt" / f"{name}.npz") as z:
+                    d = dict(z)
+                d[key] = d[key] + np.array([0, 0, 3.0], dtype=d[key].dtype)
+                np.savez(seq / "gt" / f"{name}.npz", **d)
+    return root
+
+
+def test_train_resumes_and_writes_weights(tmp_path):
+    from intertrack.recon.hdm_train import HDMTrainConfig, train_hdm
+
+    ds = _dataset(tmp_path)
+    cfg = HDMTrainConfig(data=ds, out=tmp_path / "hdm", steps=2, batch=2, points=128, image_size=32, width=8,
+                         feat_dim=8, val_every=100, val_frames=2, val_steps=2, save_every=1)  # fmt: skip
+    w = train_hdm(cfg, progress=False)
+    from intertrack.models.weights import load_state
+
+    _, meta = load_state(w)
+    assert meta["stage"] == 1 and meta["step"] == 2 and "combined" in meta["val"]
+    train_hdm(replace(cfg, steps=3), progress=False)
+    assert load_state(w)[1]["step"] == 3
+    lines = [json.loads(x) for x in (tmp_path / "hdm/stage1/log.jsonl").read_text().splitlines()]
+    assert [x["val"]["step"] for x in lines if "val" in x] == [2, 3]
+    w2 = train_hdm(replace(cfg, stage=2), progress=False)
+    assert load_state(w2)[1]["stage"] == 2
+
+
+@pytest.fixture(scope="module")
+def small_weights(tmp_path_factory):
+    from intertrack.models.weights import save_state
+
+    d = tmp_path_factory.mktemp("w")
+    torch.manual_seed(0)
+    p1 = save_state(d / "s1.safetensors", HDMStage1(SMALL), {"net": SMALL.to_dict(), "stage": 1, "step": 0})
+    p2 = save_state(d / "s2.safetensors", HDMStage2(SMALL), {"net": SMALL.to_dict(), "stage": 2, "step": 0})
+    return p1, p2
+
+
+def test_hdm_points_determinism_and_errors(tmp_path, small_weights):
+    from intertrack.data.sequence import read_sequence
+    from intertrack.recon.hdm import HDMConfig, hdm_points, load_hdm
+
+    seq = read_sequence(write_seq(tmp_path / "s", t=3, synthetic=False))
+    cfg = HDMConfig(steps=2, stage2_steps=2, stage1_points=128, num_points=64, weights_stage1=small_weights[0],
+                    weights_stage2=small_weights[1])  # fmt: skip
+    a, b = hdm_points(seq, cfg, progress=False), hdm_points(seq, cfg, progress=False)
+    assert a.human_points.shape == (3, 64, 3) and a.object_points.shape == (3, 64, 3) and a.source == "hdm"
+    np.testing.assert_array_equal(a.human_points, b.human_points)
+    c = hdm_points(seq, replace(cfg, seed=1), progress=False)
+    assert not np.array_equal(a.human_points, c.human_points)
+    assert hdm_points(seq, replace(cfg, stage2=False), progress=False).source == "hdm-stage1"
+    assert len(a.info["depth_m"]) == 3 and all(d > 0 for d in a.info["depth_m"])  # metric depth from the scale head
+    with pytest.raises(ValueError, match="stage-2"):
+        load_hdm(small_weights[0], 2)
+    shutil.rmtree(seq.root / "gt")
+    with pytest.raises(ValueError, match="needs gt"):
+        hdm_points(read_sequence(seq.root), replace(cfg, depth="gt"), progress=False)
+    with pytest.raises(ValueError, match="stage2_start"):
+        HDMConfig(stage2_start=1000)
+
+
+def test_recon_command_without_gt(tmp_path, small_weights):
+    from intertrack.cli.main import main
+    from intertrack.recon.points import PointsSeq
+
+    root = write_seq(tmp_path / "s", t=3, synthetic=False)
+    shutil.rmtree(root / "gt")
+    args = ["recon", str(root), "--out", str(tmp_path / "run"), "--steps", "2", "--hdm.stage2-steps", "2",
+            "--hdm.stage1-points", "128", "--hdm.num-points", "32", "--hdm.weights-stage1", str(small_weights[0]),
+            "--hdm.weights-stage2", str(small_weights[1])]  # fmt: skip
+    assert main(args) == 0
+    pts = PointsSeq.load(tmp_path / "run/recon/points.npz")
+    assert len(pts) == 3 and pts.source == "hdm" and pts.info["config"]["steps"] == 2
+    assert main(["recon", str(root), "--out", str(tmp_path / "run2"), "--hdm.weights-stage1", str(tmp_path / "nope")]) == 2
+
+
+def test_track_runs_end_to_end_from_hdm_without_gt(tmp_path, small_weights):
+    from intertrack.human.optimize import HumanOptConfig
+    from intertrack.human.stage import HumanStageConfig
+    from intertrack.joint.optimize import JointOptConfig
+    from intertrack.models import CorrAE
+    from intertrack.models.topnet import TOPNet, TOPNetConfig
+    from intertrack.models.weights import save_state
+    from intertrack.object.optimize import ObjectOptConfig
+    from intertrack.object.stage import ObjectStageConfig
+    from intertrack.pipeline import TrackConfig, run_track
+    from intertrack.recon.hdm import HDMConfig
+
+    torch.manual_seed(0)
+    c = CorrAE()
+    corrae = save_state(tmp_path / "corrae.safetensors", c, {"model": "corrae", "config": c.config.to_json()})
+    tcfg = TOPNetConfig(image_size=32, cnn_widths=(8, 16), cnn_double=(False, False), image_dim=16, d_model=32, ff_dim=32,
+                        layers=1)  # fmt: skip
+    topnet = save_state(tmp_path / "topnet.safetensors", TOPNet(tcfg), {"model": "topnet", "config": tcfg.to_json()})
+    root = write_seq(tmp_path / "s", t=3, synthetic=False)
+    shutil.rmtree(root / "gt")
+    cfg = TrackConfig(
+        hdm=HDMConfig(steps=2, stage2_steps=2, stage1_points=128, num_points=200, weights_stage1=small_weights[0],
+                      weights_stage2=small_weights[1]),
+        human=HumanStageConfig(opt=HumanOptConfig(steps=2, num_points=100), corrae_weights=corrae),
+        object=ObjectStageConfig(opt=ObjectOptConfig(steps=2, num_points=100, target_points=100, render_size=32),
+                                 topnet_weights=topnet),
+        joint=JointOptConfig(steps=1), overlay=False, recording=False)  # fmt: skip
+    assert cfg.recon == "hdm"  # the default source
+    metrics = run_track(root, tmp_path / "run", cfg)
+    assert (tmp_path / "run/result.npz").is_file() and "stage_seconds" in metrics
+    with np.load(tmp_path / "run/recon/points.npz") as z:
+        assert str(z["source"]) == "hdm"
+
+
+def test_train_can_start_from_packaged_style_weights(tmp_path):
+    from intertrack.models.weights import load_state
+    from intertrack.recon.hdm_train import HDMTrainConfig, _lr, train_hdm
+
+    ds = _dataset(tmp_path)
+    cfg = HDMTrainConfig(data=ds, out=tmp_path / "a", steps=2, batch=2, points=128, image_size=32, width=8, feat_dim=8,
+                         val_every=100, val_frames=2, val_steps=2)  # fmt: skip
+    w = train_hdm(cfg, progress=False)
+    w2 = train_hdm(replace(cfg, out=tmp_path / "b", steps=3, init_from=w), progress=False)
+    assert load_state(w2)[1]["step"] == 3
+    with pytest.raises(ValueError, match="stage-1 weights"):
+        train_hdm(replace(cfg, out=tmp_path / "c", stage=2, init_from=w), progress=False)
+    # warm-up again after a restart from weights, then the cosine schedule
+    big = replace(cfg, steps=1000)
+    assert _lr(big, 0) < _lr(big, 199) == pytest.approx(big.lr)
+    assert _lr(big, 500, warm_from=500) < 0.01 * _lr(big, 500)
+    assert _lr(big, 999) == pytest.approx(0.1 * big.lr, rel=0.01)
