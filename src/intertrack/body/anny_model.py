@@ -61,7 +61,18 @@ _POSE_TARGETS = {
 }  # fmt: skip
 
 
+def _quiet_warp() -> None:
+    """Anny skins with NVIDIA Warp, which prints a banner on start-up: keep it to warnings."""
+    try:
+        import warp
+
+        warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
+    except (ImportError, AttributeError):
+        pass
+
+
 def _build_anny(anny_topology: str):
+    _quiet_warp()
     import anny
     import anny.paths
 

@@ -15,7 +15,7 @@ __all__ = ["USER_ERRORS", "save_config", "setup_logging"]
 def setup_logging(verbose: bool = False) -> None:
     level = os.environ.get("INTERTRACK_LOG_LEVEL", "DEBUG" if verbose else "INFO").upper()
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    for noisy in ("trimesh", "PIL", "matplotlib", "OpenGL"):
+    for noisy in ("trimesh", "PIL", "matplotlib", "OpenGL", "anny"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
