@@ -37,6 +37,7 @@ __all__ = [
     "IntertrackSequence",
     "SequenceMeta",
     "SequenceWriter",
+    "dataset_cache",
     "find_sequences",
     "read_sequence",
     "validate_sequence",
@@ -291,6 +292,25 @@ def find_sequences(dataset: str | os.PathLike, split: str) -> list[Path]:
         raise FileNotFoundError(f"{root / split}: no such folder; --data must be a dataset written by `intertrack synth` "
                                 f"with a {split!r} split")  # fmt: skip
     return sorted(p.parent for p in (root / split).glob("*/sequence.json"))
+
+
+def dataset_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, settings: dict) -> tuple[list[Path], str, bool]:
+    """For a training cache ``out`` of the finished sequences of ``dataset/split``: (those sequences,
+    a digest of their paths + ``settings``, whether ``out`` already holds a cache with that digest in
+    its ``key`` array). A clear error when the split has no finished sequence."""
+    import hashlib
+
+    seqs = find_sequences(dataset, split)
+    if not seqs:
+        raise FileNotFoundError(f"{Path(dataset) / split}: no finished sequences (*/sequence.json)")
+    key = {"split": split, "sequences": [str(s.resolve()) for s in seqs], **settings}
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+    out = Path(out)
+    fresh = False
+    if out.is_file():
+        with np.load(out) as z:
+            fresh = "key" in z.files and str(z["key"]) == digest
+    return seqs, digest, fresh
 
 
 def read_sequence(root: str | os.PathLike, *, validate: bool = True) -> IntertrackSequence:

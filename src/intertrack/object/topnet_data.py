@@ -21,8 +21,6 @@ those into network images (identity at test time; jittered crops, colours and ma
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
 from dataclasses import dataclass, replace
@@ -36,7 +34,12 @@ from torch import Tensor
 
 from intertrack.body import BodyParams, load_body_model
 from intertrack.data.files import FormatError, atomic_path, read_mask, read_rgb
-from intertrack.data.sequence import IntertrackSequence, find_sequences, read_sequence
+from intertrack.data.sequence import (
+    IntertrackSequence,
+    dataset_cache,
+    find_sequences,
+    read_sequence,
+)
 from intertrack.models.topnet import IMAGENET_MEAN, IMAGENET_STD
 from intertrack.ops.crop import crop_image, mask_box, square_box
 from intertrack.ops.rotations import (
@@ -367,17 +370,11 @@ def build_cache(
     metrics, with the per-frame GT ``scale``). Rebuilt only when the sequence list or the crop settings change."""
     from tqdm import tqdm
 
-    seqs = find_sequences(dataset, split)
-    if not seqs:
-        raise FileNotFoundError(f"{Path(dataset) / split}: no finished sequences (*/sequence.json)")
-    key = {"version": CACHE_VERSION, "split": split, "sequences": [str(s.resolve()) for s in seqs],
-           "image_size": image_size, "context": context, "object_points": object_points}  # fmt: skip
-    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+    settings = {"version": CACHE_VERSION, "image_size": image_size, "context": context, "object_points": object_points}
+    seqs, digest, fresh = dataset_cache(dataset, split, out, settings)
     out = Path(out)
-    if out.is_file():
-        with np.load(out) as z:
-            if "key" in z.files and str(z["key"]) == digest:
-                return out
+    if fresh:
+        return out
     rgb, mask, human, vis, R, scale, offsets, names, cats, fps, verts, rays = [], [], [], [], [], [], [0], [], [], [], [], []
     for s in tqdm(seqs, desc=f"cache {split}", disable=not progress, unit="seq"):
         seq = read_sequence(s, validate=False)

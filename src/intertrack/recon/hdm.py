@@ -21,7 +21,7 @@ import torch
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2
 from intertrack.models.weights import load_state, packaged_weights, weights_id
-from intertrack.recon.hdm_data import VIEWS, frame_views, views_to_torch
+from intertrack.recon.hdm_data import VIEWS, read_frame_views, views_to_torch
 from intertrack.recon.hdm_sample import refine_stage2, sample_stage1, split_parts
 from intertrack.recon.points import PointsSeq
 
@@ -94,15 +94,8 @@ def load_hdm(path: Path | None, stage: int) -> tuple[torch.nn.Module, dict]:
 
 def _frame_inputs(seq: IntertrackSequence, frames: list[int], size: int) -> tuple[list, list[int]]:
     """Crops of the frames (None for frames without any mask pixel) and the positions of those."""
-    K = np.asarray(seq.meta.K, dtype=np.float64)
-    out, empty = [], []
-    for pos, i in enumerate(frames):
-        f = seq.frame(i)
-        if not (f.human_mask | f.object_mask).any():
-            out.append(None)
-            empty.append(pos)
-            continue
-        out.append(frame_views(f.rgb, f.human_mask, f.object_mask, K, size))
+    out = [read_frame_views(seq, i, size) for i in frames]
+    empty = [pos for pos, v in enumerate(out) if v is None]
     if len(empty) == len(frames):
         raise ValueError(f"{seq.root}: no frame has human or object mask pixels; HDM needs the masks")
     return out, empty

@@ -21,8 +21,6 @@ and radius).
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,12 +30,13 @@ import torch
 from scipy.ndimage import distance_transform_edt
 
 from intertrack.data.files import FormatError, atomic_path, read_mask, read_rgb
-from intertrack.data.sequence import IntertrackSequence, find_sequences, read_sequence
+from intertrack.data.sequence import IntertrackSequence, dataset_cache, read_sequence
 from intertrack.models.hdm import View
 from intertrack.ops.crop import crop_image, crop_intrinsics, mask_box, square_box
 from intertrack.ops.mesh import sample_surface
 
-__all__ = ["CROP_SCALES", "FrameViews", "HDMCache", "build_cache", "frame_views", "unit_frame", "views_to_torch"]
+__all__ = ["CROP_SCALES", "FrameViews", "HDMCache", "build_cache", "frame_views", "read_frame_views", "unit_frame",
+           "views_to_torch"]  # fmt: skip
 
 CROP_SCALES = {"union": 1.1, "human": 1.05, "object": 1.5}
 VIEWS = ("union", "human", "object")
@@ -103,6 +102,16 @@ def frame_views(rgb: np.ndarray, human_mask: np.ndarray, object_mask: np.ndarray
     return FrameViews(np.stack(imgs), np.stack(masks), np.stack(dists), np.stack(Ks).astype(np.float32))
 
 
+def read_frame_views(seq: IntertrackSequence, i: int, size: int) -> FrameViews | None:
+    """:func:`frame_views` of frame ``i`` of ``seq`` (only its RGB and its two masks are read), or
+    None when the frame has no human or object pixel."""
+    d = seq.frame_dir(i)
+    hm, om = read_mask(d / "human_mask.png"), read_mask(d / "object_mask.png")
+    if not (hm | om).any():
+        return None
+    return frame_views(read_rgb(d / "rgb.png"), hm, om, np.asarray(seq.meta.K, dtype=np.float64), size)
+
+
 def unit_frame(K_crop: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(centre (B, 3), radius (B,)) of the normalised frame of crops with intrinsics (B, 3, 3), at z = 1."""
     c = (size - 1) / 2
@@ -140,34 +149,24 @@ def build_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, 
     the depth ``d``. Rebuilt only when the sequence list or the settings change."""
     from tqdm import tqdm
 
-    seqs = find_sequences(dataset, split)
-    if not seqs:
-        raise FileNotFoundError(f"{Path(dataset) / split}: no finished sequences (*/sequence.json)")
-    key = {"version": CACHE_VERSION, "split": split, "sequences": [str(s.resolve()) for s in seqs],
-           "image_size": image_size, "stride": frame_stride, "gt_points": GT_POINTS}  # fmt: skip
-    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+    settings = {"version": CACHE_VERSION, "image_size": image_size, "stride": frame_stride, "gt_points": GT_POINTS}
+    seqs, digest, fresh = dataset_cache(dataset, split, out, settings)
     out = Path(out)
-    if out.is_file():
-        with np.load(out) as z:
-            if "key" in z.files and str(z["key"]) == digest:
-                return out
+    if fresh:
+        return out
     g = torch.Generator().manual_seed(0)
     cols: dict[str, list] = {k: [] for k in ("image", "masks", "dist", "K", "human", "object", "seq", "frame")}
     names, cats = [], []
     for si, s in enumerate(tqdm(seqs, desc=f"hdm cache {split}", disable=not progress, unit="seq")):
         seq = read_sequence(s, validate=False)
-        frames = np.arange(0, len(seq), frame_stride)
-        K = np.asarray(seq.meta.K, dtype=np.float64)
         keep = []
-        for i in frames:
-            d = seq.frame_dir(int(i))
-            hm, om = read_mask(d / "human_mask.png"), read_mask(d / "object_mask.png")
-            if not (hm | om).any():
+        for i in range(0, len(seq), frame_stride):
+            v = read_frame_views(seq, i, image_size)
+            if v is None:
                 continue
-            v = frame_views(read_rgb(d / "rgb.png"), hm, om, K, image_size)
             for k in ("image", "masks", "dist", "K"):
                 cols[k].append(getattr(v, k))
-            keep.append(int(i))
+            keep.append(i)
         h, o = _gt_samples(seq, np.array(keep), GT_POINTS, g)
         depth = np.concatenate([h, o], 1)[..., 2].mean(1)
         if np.any(depth <= 0.05):
