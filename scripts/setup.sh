@@ -7,8 +7,9 @@ cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 # Debian packages: OSMesa for offscreen rendering; SweetHome3D's furniture (real object meshes);
-# assimp's test models (the CMU motion-capture BVH files behind the packaged mocap, for rebuilding it)
-APT_PACKAGES=${APT_PACKAGES:-libosmesa6 sweethome3d-furniture assimp-testmodels}
+# assimp's test models (the CMU motion-capture BVH files behind the packaged mocap, for rebuilding it);
+# Blender's data files (its CC0 HDRI panoramas light the synthetic scenes)
+APT_PACKAGES=${APT_PACKAGES:-libosmesa6 sweethome3d-furniture assimp-testmodels blender-data}
 
 missing=()
 for p in $APT_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
@@ -23,7 +24,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip
   # exactly this torch: the CPU wheel on disk (anything else pulls multi-GB CUDA builds)
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q -e ".[dev,video]"
+  "$VENV/bin/python" -m pip install -q -e ".[dev,video,ray]"
   touch "$stamp"
 fi
 # Anny builds its model data on first use (about a minute, once per machine)

@@ -39,3 +39,20 @@ def write_seq(root: Path, t: int = 3, *, synthetic: bool = True, seed: int = 0) 
     w.write_gt_object(ObjectGT(rng.normal(size=(8, 3)).astype(np.float32), np.array([[0, 1, 2], [2, 3, 4]]), R,
                                rng.normal(size=(t, 3)), np.full(t, 1.2)))  # fmt: skip
     return w.finish()
+
+
+def tiny_track_weights(folder: Path) -> tuple[Path, Path]:
+    """(CorrAE, TOPNet) weight files of untrained small models (seeded), for running the tracker fast."""
+    import torch
+
+    from intertrack.models.corrae import CorrAE
+    from intertrack.models.topnet import TOPNet, TOPNetConfig
+    from intertrack.models.weights import save_state
+
+    torch.manual_seed(0)
+    c = CorrAE()
+    corrae = save_state(folder / "corrae.safetensors", c, {"model": "corrae", "config": c.config.to_json()})
+    tcfg = TOPNetConfig(image_size=32, cnn_widths=(8, 16), cnn_double=(False, False), image_dim=16, d_model=32, ff_dim=32,
+                        layers=1)  # fmt: skip
+    topnet = save_state(folder / "topnet.safetensors", TOPNet(tcfg), {"model": "topnet", "config": tcfg.to_json()})
+    return corrae, topnet

@@ -26,6 +26,17 @@ def _seqs(root):
     return [read_sequence(p.parent) for p in sorted(root.glob("train/*/sequence.json"))]
 
 
+def _room_occluder(s):
+    """(H, W) bool: where the room's furniture stands in the view (room/occluder_depth.png), or None."""
+    from PIL import Image
+
+    p = s.root / "room" / "occluder_depth.png"
+    if not p.is_file():
+        return None
+    with Image.open(p) as im:
+        return np.asarray(im) > 0
+
+
 def _in_image(uv, w, h):
     return (uv[..., 0] >= 0) & (uv[..., 0] < w - 0.5) & (uv[..., 1] >= 0) & (uv[..., 1] < h - 0.5)
 
@@ -39,6 +50,12 @@ def test_index_lists_sequences_splits_and_licences(dataset):
     clips = {r["mocap"] for r in idx["sequences"]}
     assert clips and None not in clips
     assert {m["clip"] for m in idx["motion_capture"]} == clips and all(m["credit"] for m in idx["motion_capture"])
+    # every room asset (floor texture, furniture) with its licence and attribution
+    rooms = [json.loads((dataset / r["path"] / "sequence.json").read_text())["room"] for r in idx["sequences"]]
+    used = {a["source"] for room in rooms for a in room["licences"]}
+    assert used and used == {a["source"] for a in idx["room_licences"]}
+    assert all(a["licence"] in ("CC0-1.0", "CC-BY-3.0", "CC-BY-3.0-US") and a["attribution"] for a in idx["room_licences"])
+    assert all(room["floor"]["source"] in used and len(room["furniture"]) >= 1 for room in rooms)
 
 
 def check_object_projects_into_its_full_mask(s, step: int = 1) -> None:
@@ -63,7 +80,11 @@ def check_human_mask_matches_the_body(s, step: int = 3) -> None:
         uv = cam.project(torch.tensor(h.vertices[t])).numpy()
         ok = _in_image(uv, cam.width, cam.height)
         px = np.round(uv[ok]).astype(int)
-        body_or_occluder = ndimage.binary_dilation(f.human_mask | f.object_mask, np.ones((3, 3), bool))
+        occluders = f.human_mask | f.object_mask
+        room = _room_occluder(s)
+        if room is not None:
+            occluders = occluders | room  # furniture in front hides the body
+        body_or_occluder = ndimage.binary_dilation(occluders, np.ones((3, 3), bool))
         assert body_or_occluder[px[:, 1], px[:, 0]].mean() > 0.98
         # and the mask holds nothing the body does not explain
         drawn = np.zeros_like(f.human_mask)
@@ -233,3 +254,39 @@ def test_views_resume_per_view(tmp_path, views_dataset):
 def test_bad_settings_are_named(tmp_path, field):
     with pytest.raises(ValueError, match=f"--{field} must be at least 1"):
         generate_dataset(SynthConfig(out=tmp_path, **{**CFG, field: 0}), progress=False)
+
+
+OCCLUDER_CFG = dict(sequences=1, frames=8, categories=("box",), width=320, height=240, optimisation_steps=20, seed=4,
+                    procedural_per_category=4, occluder_share=1.0)  # fmt: skip
+
+
+def test_a_forced_occluder_hides_part_of_the_object_from_the_visible_masks_only(tmp_path):
+    """With occluder_share=1 every view has a piece of furniture between the camera and the object:
+    in some frames it hides object pixels, which are out of object_mask (and human_mask), inside
+    object_full_mask, have no depth, lie where the furniture stands and do not show the object; the GT
+    still projects onto the (full) masks."""
+    generate_dataset(SynthConfig(out=tmp_path, **OCCLUDER_CFG), progress=False)
+    (s,) = _seqs(tmp_path)
+    occ = s.meta.extra["room"]["occluder"]
+    assert occ and occ["role"] == "occluder" and occ["licence"] and occ["attribution"]
+    room = _room_occluder(s)
+    assert room is not None and room.any()
+    hidden_total = 0
+    for t in range(len(s)):
+        f = s.frame(t)
+        hidden = f.object_full_mask & ~f.object_mask & ~f.human_mask  # neither the object nor the person in front
+        hidden_total += int(hidden.sum())
+        assert not (f.object_mask & ~f.object_full_mask).any()
+        assert room[hidden].all()  # only furniture hides the object from the camera
+        assert (f.depth[hidden] == 0).all() and (f.depth[f.object_mask] > 0).all()
+        assert not (room & (f.object_mask | f.human_mask) & (f.depth == 0)).any()
+    assert hidden_total > 50, hidden_total
+    check_object_projects_into_its_full_mask(s)
+    check_human_mask_matches_the_body(s, step=2)
+
+
+def test_no_room_keeps_the_old_backgrounds(tmp_path):
+    generate_dataset(SynthConfig(out=tmp_path, **{**OCCLUDER_CFG, "frames": 2, "room": False}), progress=False)
+    (s,) = _seqs(tmp_path)
+    assert s.meta.extra["room"] is None and _room_occluder(s) is None
+    check_object_projects_into_its_full_mask(s)

@@ -6,35 +6,23 @@ import os
 
 import numpy as np
 import pytest
-import torch
 
 from intertrack.configs import apply_preset
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.human.stage import HumanStageConfig
 from intertrack.joint.optimize import JointOptConfig
-from intertrack.models import CorrAE
-from intertrack.models.topnet import TOPNet, TOPNetConfig
-from intertrack.models.weights import save_state
 from intertrack.object.optimize import ObjectOptConfig
 from intertrack.object.stage import ObjectStageConfig
 from intertrack.pipeline import TrackConfig, run_track
 from intertrack.recon.noisy_gt import NoisyGTConfig
 from intertrack.viz.result import TrackResult
 
-from seq_fixture import write_seq
+from seq_fixture import tiny_track_weights, write_seq
 
 
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory):
-    d = tmp_path_factory.mktemp("weights")
-    torch.manual_seed(0)
-    c = CorrAE()
-    corrae = save_state(d / "corrae.safetensors", c, {"model": "corrae", "config": c.config.to_json()})
-    tcfg = TOPNetConfig(image_size=32, cnn_widths=(8, 16), cnn_double=(False, False), image_dim=16, d_model=32, ff_dim=32,
-                        layers=1)  # fmt: skip
-    t = TOPNet(tcfg)
-    topnet = save_state(d / "topnet.safetensors", t, {"model": "topnet", "config": tcfg.to_json()})
-    return corrae, topnet
+    return tiny_track_weights(tmp_path_factory.mktemp("weights"))
 
 
 def _cfg(weights, **kw) -> TrackConfig:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -18,6 +19,7 @@ from intertrack.human.corrae_train import CorrAETrainConfig
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.object.optimize import ObjectOptConfig
+from intertrack.pipeline import TrackConfig
 from intertrack.recon.hdm import HDMConfig
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
@@ -237,11 +239,18 @@ def synth(
     categories: str = "all",
     split: Literal["train", "val", "test"] = "train",
     seed: int = 0,
-    workers: int = 1,
+    workers: int | None = None,
+    engine: Literal["local", "ray"] = "local",
+    ray_address: str | None = None,
     width: int = 480,
     height: int = 360,
     fps: float = 15.0,
     views: int = 1,
+    room: bool = True,
+    occluder_share: float = 0.25,
+    textures: bool = True,
+    light: Literal["hdri", "random"] = "hdri",
+    sensor: bool = True,
     plain_background: bool = False,
     mocap: bool = True,
     optimisation_steps: int = 150,
@@ -260,13 +269,28 @@ def synth(
             suitcase,trashbin,ball,toolbox).
         split: object-instance split to draw shapes from (no instance is in two splits).
         seed: random seed (same seed, same bytes).
-        workers: parallel processes.
+        workers: interactions generated at once (default: 1 with --engine local, every CPU Ray has
+            with --engine ray; 0: one per CPU).
+        engine: local (this process with --workers 1, else that many processes) or ray (Ray tasks of
+            one CPU each; needs `pip install 'intertrack[ray]'`).
+        ray_address: a running Ray cluster (e.g. ray://head:10001 or auto; default: $RAY_ADDRESS,
+            else a local Ray started and stopped by this command); only with --engine ray. The
+            cluster's workers must reach --out (a shared file system).
         width: image width (BEHAVE's k1 intrinsics scaled to it).
         height: image height.
         fps: frame rate.
         views: cameras per interaction: the interaction is optimised once and rendered from each
             camera (spread around the person's front) as its own sequence, <name>_v0 ... <name>_v<K-1>.
-        plain_background: plain colour backgrounds instead of random textures.
+        room: put each interaction in a furnished, textured room with floor shadows (--no-room: the
+            older colour-noise backgrounds; faster).
+        occluder_share: share of views with a piece of furniture between the camera and the person
+            (hidden pixels leave the visible masks, not object_full_mask).
+        textures: textured skin and clothing (--no-textures: flat colours per body region).
+        light: hdri (ambient colour and key lights from Blender's CC0 HDRI panoramas, shadow maps on
+            30% of interactions) or random (the older white key light).
+        sensor: camera effects on the colour images (exposure, white balance, noise, blur,
+            vignetting, JPEG), drawn per view; masks and depth stay exact.
+        plain_background: plain colour backgrounds instead of random textures (with --no-room).
         mocap: layer real motion capture (packaged CMU clips) onto the scripted neck, spine and,
             standing, legs (--no-mocap: scripted motion only).
         optimisation_steps: steps of the interaction optimisation per sequence (coarse body mesh).
@@ -280,11 +304,14 @@ def synth(
     if object_mesh is not None:
         cats = (object_category,) if object_category else cats
     cfg = SynthConfig(out=out, sequences=sequences, frames=frames, categories=cats, split=split, width=width,
-                      height=height, fps=fps, views=views, seed=seed, plain_background=plain_background, mocap=mocap,
+                      height=height, fps=fps, views=views, seed=seed, room=room, occluder_share=occluder_share,
+                      textures=textures, light=light, sensor=sensor, plain_background=plain_background, mocap=mocap,
                       optimisation_steps=optimisation_steps, object_mesh=object_mesh, object_category=object_category)  # fmt: skip
     validate_config(cfg)  # before anything is written
-    save_config(out, "synth", **dataclasses.asdict(cfg), workers=workers)
-    index = generate_dataset(cfg, workers=workers)
+    _check_engine(engine, ray_address)
+    n_workers = _workers(workers, engine)
+    save_config(out, "synth", **dataclasses.asdict(cfg), workers=n_workers, engine=engine, ray_address=ray_address)
+    index = generate_dataset(cfg, workers=n_workers, engine=engine, ray_address=ray_address)
     n = len(json.loads(index.read_text())["sequences"])
     print(f"{n} sequences in {out}; index {index}")
 
@@ -363,34 +390,73 @@ def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) ->
     print(f"wrote {path}")
 
 
-_NOISY_DEFAULT = NoisyGTConfig()
-_HDM_DEFAULT = HDMConfig()
-_HUMAN_DEFAULT = HumanOptConfig()
-_OBJECT_DEFAULT = ObjectOptConfig()
-_JOINT_DEFAULT = JointOptConfig()
+@dataclasses.dataclass
+class TrackOptions:
+    """The tracker's settings, shared by ``intertrack track`` and ``intertrack track-dataset``."""
+
+    stages: str = "recon,human,object,joint"
+    """comma-separated stages to run: recon, human, object, joint."""
+    preset: Literal["fast", "paper"] = "fast"
+    """fast (default: ~1.5 min for 64 frames on 2 cores) or paper (the paper's step counts, point counts
+    and learning rates: hours); options you set explicitly win over the preset."""
+    recon: Literal["hdm", "noisy-gt"] = "hdm"
+    """per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM weights) or
+    noisy-gt (a benchmark source made from the GT)."""
+    object_template: Path | None = None
+    """template mode: a known object mesh (metres, the category's canonical frame: Y up, +Z front);
+    only the object's per-frame transforms are optimised."""
+    human_method: Literal["corrae", "nicp", "latent"] = "corrae"
+    """corrae (ours), nicp (no learned correspondence) or latent (optimise CorrAE's latent codes), the
+    paper's ablation."""
+    rotations: Literal["topnet", "gt"] = "topnet"
+    """initial object rotations: topnet, or gt (an upper bound; needs GT)."""
+    visibility: Literal["points", "masks"] = "points"
+    """object visibility ratio: rendered from the per-frame points (test time, the paper) or from GT
+    masks (synthetic data)."""
+    topnet_window: int = 64
+    """TOPNet's test-time window (stride 1, overlapping predictions averaged)."""
+    hdm: HDMConfig = dataclasses.field(default_factory=HDMConfig)
+    """HDM settings (DDIM steps, stage 2, point counts, depth source, weights, seed)."""
+    noisy: NoisyGTConfig = dataclasses.field(default_factory=NoisyGTConfig)
+    """noisy-gt corruption (defaults documented in intertrack.recon.noisy_gt)."""
+    human: HumanOptConfig = dataclasses.field(default_factory=HumanOptConfig)
+    """temporal human optimisation (paper weights by default)."""
+    object: ObjectOptConfig = dataclasses.field(default_factory=ObjectOptConfig)
+    """object shape + pose optimisation (paper weights by default)."""
+    joint: JointOptConfig = dataclasses.field(default_factory=JointOptConfig)
+    """contact-aware joint refinement."""
+    corrae_weights: Path | None = None
+    """CorrAE weights file (default: the packaged corrae_anny)."""
+    topnet_weights: Path | None = None
+    """TOPNet weights file (default: the packaged topnet)."""
+    overlay: bool = True
+    """write overlay.mp4 and overlay.png."""
+    recording: bool = True
+    """write result.rrd."""
+    redo: bool = False
+    """recompute the listed stages even when cached."""
+
+    def config(self) -> TrackConfig:
+        """The TrackConfig these options describe, with the preset applied."""
+        from intertrack.configs import apply_preset
+        from intertrack.human.stage import HumanStageConfig
+        from intertrack.object.stage import ObjectStageConfig
+
+        cfg = TrackConfig(stages=tuple(x.strip() for x in self.stages.split(",") if x.strip()), recon=self.recon,
+                          hdm=self.hdm, noisy=self.noisy,
+                          human=HumanStageConfig(method=self.human_method, opt=self.human,
+                                                 corrae_weights=self.corrae_weights),
+                          object=ObjectStageConfig(opt=self.object, rotations=self.rotations,
+                                                   topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
+                                                   visibility=self.visibility, template=self.object_template),
+                          joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo)  # fmt: skip
+        return apply_preset(cfg, self.preset)
 
 
 def track(
     sequence: tyro.conf.Positional[Path],
     out: Path,
-    stages: str = "recon,human,object,joint",
-    preset: Literal["fast", "paper"] = "fast",
-    recon: Literal["hdm", "noisy-gt"] = "hdm",
-    object_template: Path | None = None,
-    human_method: Literal["corrae", "nicp", "latent"] = "corrae",
-    rotations: Literal["topnet", "gt"] = "topnet",
-    visibility: Literal["points", "masks"] = "points",
-    topnet_window: int = 64,
-    hdm: HDMConfig = _HDM_DEFAULT,
-    noisy: NoisyGTConfig = _NOISY_DEFAULT,
-    human: HumanOptConfig = _HUMAN_DEFAULT,
-    object: ObjectOptConfig = _OBJECT_DEFAULT,
-    joint: JointOptConfig = _JOINT_DEFAULT,
-    corrae_weights: Path | None = None,
-    topnet_weights: Path | None = None,
-    overlay: bool = True,
-    recording: bool = True,
-    redo: bool = False,
+    opts: Annotated[TrackOptions, tyro.conf.arg(name="")],
 ) -> None:
     """Track the human and the object of a sequence into a run folder: per-frame points (recon),
     the body (human), the object's shape and poses (object), contact-aware refinement (joint).
@@ -400,46 +466,80 @@ def track(
         sequence: an intertrack-seq/1 folder (`intertrack synth`, `import-behave`, `import-video`).
         out: run folder: config.yaml, recon/ human/ object/ joint/, result.npz, metrics.json (with
             GT), overlay.mp4 + overlay.png, result.rrd (open with `rerun result.rrd`).
-        stages: comma-separated stages to run: recon, human, object, joint.
-        preset: fast (default: ~1.5 min for 64 frames on 2 cores) or paper (the paper's step counts,
-            point counts and learning rates: hours); options you set explicitly win over the preset.
-        recon: per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM
-            weights) or noisy-gt (a benchmark source made from the GT).
-        object_template: template mode: a known object mesh (metres, the category's canonical frame:
-            Y up, +Z front); only the object's per-frame transforms are optimised.
-        human_method: corrae (ours), nicp (no learned correspondence) or latent (optimise CorrAE's
-            latent codes), the paper's ablation.
-        rotations: initial object rotations: topnet, or gt (an upper bound; needs GT).
-        visibility: object visibility ratio: rendered from the per-frame points (test time, the
-            paper) or from GT masks (synthetic data).
-        topnet_window: TOPNet's test-time window (stride 1, overlapping predictions averaged).
-        hdm: HDM settings (DDIM steps, stage 2, point counts, depth source, weights, seed).
-        noisy: noisy-gt corruption (defaults documented in intertrack.recon.noisy_gt).
-        human: temporal human optimisation (paper weights by default).
-        object: object shape + pose optimisation (paper weights by default).
-        joint: contact-aware joint refinement.
-        corrae_weights: CorrAE weights file (default: the packaged corrae_anny).
-        topnet_weights: TOPNet weights file (default: the packaged topnet).
-        overlay: write overlay.mp4 and overlay.png.
-        recording: write result.rrd.
-        redo: recompute the listed stages even when cached.
+        opts: the tracker's settings.
     """
-    from intertrack.configs import apply_preset
-    from intertrack.human.stage import HumanStageConfig
-    from intertrack.object.stage import ObjectStageConfig
-    from intertrack.pipeline import TrackConfig, run_track
+    from intertrack.pipeline import run_track
 
-    cfg = TrackConfig(stages=tuple(x.strip() for x in stages.split(",") if x.strip()), recon=recon, hdm=hdm,
-                      noisy=noisy, human=HumanStageConfig(method=human_method, opt=human, corrae_weights=corrae_weights),
-                      object=ObjectStageConfig(opt=object, rotations=rotations, topnet_weights=topnet_weights,
-                                               topnet_window=topnet_window, visibility=visibility,
-                                               template=object_template),
-                      joint=joint, overlay=overlay, recording=recording, redo=redo)  # fmt: skip
-    cfg = apply_preset(cfg, preset)
-    save_config(out, "track", sequence=sequence, preset=preset, **dataclasses.asdict(cfg))
+    cfg = opts.config()
+    save_config(out, "track", sequence=sequence, preset=opts.preset, **dataclasses.asdict(cfg))
     metrics = run_track(sequence, out, cfg)
     print(f"wrote {out / 'result.npz'}")
     print_track_metrics(metrics)
+
+
+def track_dataset(
+    dataset: tyro.conf.Positional[Path],
+    out: Path,
+    opts: Annotated[TrackOptions, tyro.conf.arg(name="")],
+    split: str = "test",
+    sequences: int | None = None,
+    engine: Literal["local", "ray"] = "local",
+    ray_address: str | None = None,
+    workers: int | None = None,
+) -> None:
+    """Track every sequence of a dataset, one task per sequence (in this process, local processes or
+    Ray tasks), into <out>/<sequence>/ (each as `intertrack track` would, with the same settings), and
+    write <out>/summary.{json,md,csv}: per-sequence F@1cm (normalized protocol) of the track and of its
+    input points for the human, the object and both, the object rotation error and seconds, with
+    per-category and overall means. Resumable: a sequence already tracked with these settings is not
+    run again. A failing sequence is recorded in the summary and the others go on; the exit code is
+    then 1.
+
+    Args:
+        dataset: a dataset folder (`intertrack synth --out`; sequences in <dataset>/<split>/), or a
+            folder of sequence folders.
+        out: runs folder: one run folder per sequence, config.yaml and the summary.
+        opts: the tracker's settings (as for `intertrack track`).
+        split: which split folder of the dataset to track.
+        sequences: track only the first N sequences (sorted by name).
+        engine: local (this process with --workers 1, else that many processes) or ray (Ray tasks of
+            one CPU each; needs `pip install 'intertrack[ray]'`).
+        ray_address: a running Ray cluster (e.g. ray://head:10001 or auto; default: $RAY_ADDRESS,
+            else a local Ray started and stopped by this command); only with --engine ray.
+        workers: sequences tracked at once (default: 1 with --engine local, every CPU Ray has with
+            --engine ray; 0: one per CPU).
+    """
+    from intertrack.eval.dataset import track_dataset as run
+
+    _check_engine(engine, ray_address)
+    cfg, workers = opts.config(), _workers(workers, engine)
+    save_config(out, "track-dataset", dataset=dataset, split=split, sequences=sequences, engine=engine,
+                ray_address=ray_address, workers=workers, preset=opts.preset, **dataclasses.asdict(cfg))  # fmt: skip
+    summary = run(dataset, out, cfg, split=split, sequences=sequences, engine=engine, workers=workers,
+                  address=ray_address)  # fmt: skip
+    print((out / "summary.md").read_text(), end="")
+    print(f"wrote {out / 'summary.json'}, summary.md and summary.csv")
+    if summary["failed"]:
+        print(f"intertrack: error: {len(summary['failed'])} of {len(summary['rows'])} sequences failed "
+              f"(see {out / 'summary.md'}): " + ", ".join(f["sequence"] for f in summary["failed"]), file=sys.stderr)  # fmt: skip
+        raise SystemExit(1)
+
+
+def _check_engine(engine: str, ray_address: str | None) -> None:
+    """A one-line CLI error for an unusable engine (Ray not installed, an address without Ray)."""
+    from intertrack.engine import check_engine
+
+    if ray_address and engine != "ray":
+        raise ValueError("--ray-address needs --engine ray")
+    try:
+        check_engine(engine)
+    except ImportError as e:
+        raise ValueError(str(e)) from e
+
+
+def _workers(workers: int | None, engine: str) -> int:
+    """--workers' default: 1 in this process for local, every CPU Ray has (0) for ray."""
+    return workers if workers is not None else (1 if engine == "local" else 0)
 
 
 def print_track_metrics(metrics: dict) -> None:
@@ -478,6 +578,7 @@ COMMANDS = {
     "synth-summary": synth_summary,
     "train-corrae": train_corrae,
     "track": track,
+    "track-dataset": track_dataset,
     "recon": recon,
     "train-hdm": train_hdm,
     "train-topnet": train_topnet,

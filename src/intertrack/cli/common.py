@@ -17,6 +17,8 @@ def setup_logging(verbose: bool = False) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     for noisy in ("trimesh", "PIL", "matplotlib", "OpenGL", "anny"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    if not verbose:  # Ray's start-up and scheduling INFO lines (`--engine ray`); --verbose shows them
+        logging.getLogger("ray").setLevel(logging.WARNING)
 
 
 def _plain(v):

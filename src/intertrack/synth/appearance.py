@@ -1,5 +1,9 @@
 """Appearance of the synthetic person and object: skin, clothing and shoe colours painted on the
-rest mesh, and the roughness of each (non-metallic materials; see :mod:`intertrack.synth.render`)."""
+rest mesh, and the roughness of each (non-metallic materials; see :mod:`intertrack.synth.render`).
+
+With ``textured=True`` the person also gets a painted texture in MakeHuman's UV layout
+(:mod:`intertrack.synth.texture`: skin detail, hair, fabrics); its per-vertex colours are then the
+texture's local average, for code paths that draw vertex colours."""
 
 from __future__ import annotations
 
@@ -9,9 +13,10 @@ import numpy as np
 import torch
 
 from intertrack.body.base import BodyModel
+from intertrack.synth.shading import SurfaceTexture
 
-__all__ = ["CLOTH_ROUGHNESS", "OBJECT_ROUGHNESS", "SHOE_ROUGHNESS", "SKIN_ROUGHNESS", "BodyAppearance", "body_appearance",
-           "object_roughness"]  # fmt: skip
+__all__ = ["CLOTH_ROUGHNESS", "OBJECT_ROUGHNESS", "SHOE_ROUGHNESS", "SKIN_ROUGHNESS", "SKIN_TONES", "BodyAppearance",
+           "body_appearance", "object_roughness"]  # fmt: skip
 
 SKIN_TONES = np.array([[255, 224, 196], [241, 194, 125], [224, 172, 105], [198, 134, 66], [141, 85, 36], [92, 56, 30]])
 SKIN_ROUGHNESS = 0.55
@@ -27,36 +32,46 @@ OBJECT_ROUGHNESS = (0.45, 0.9)
 class BodyAppearance(NamedTuple):
     colors: np.ndarray  # (V, 4) uint8 sRGBA
     roughness: np.ndarray  # (V,) float
+    texture: SurfaceTexture | None = None  # painted texture on the model's faces (textured=True)
 
 
-def body_appearance(model: BodyModel, rng: np.random.Generator) -> BodyAppearance:
+def body_appearance(model: BodyModel, rng: np.random.Generator, *, textured: bool = False,
+                    size: int = 1024) -> BodyAppearance:  # fmt: skip
     """Per-vertex sRGBA colours (V, 4) uint8 and roughness (V,): a skin tone, a shirt (random
     sleeve length), trousers or shorts, shoes; regions are chosen on the rest mesh so they follow
-    the body when it moves."""
+    the body when it moves.
+
+    ``textured``: also paint a ``size`` x ``size`` texture (Anny's full topology only; about 0.3 s,
+    the UV rasterisation once per model and size a few seconds more); the vertex colours are then
+    the texture's average around each vertex and the regions also give hair (from the texture's
+    layout). Without it the draws and the result are those of the flat look."""
+    from intertrack.synth import texture as tx
+
     with torch.no_grad():
         out = model(model.rest_params(1))
     v, j = out.vertices[0].numpy(), out.joints[0].numpy()
     J = {n: j[i] for i, n in enumerate(model.joint_names)}
-    skin = SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.9, 1.05)
+    skin = np.clip(SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.9, 1.05), 0, 255)
+    if textured:
+        atlas = tx.uv_atlas(model, size)
+        layout = tx.ClothingLayout.random(rng)
+        texture = tx.paint_body_texture(atlas, rng, layout, skin)
+        labels = tx.region_labels(v, J, layout)
+        roughness = np.select([labels == tx.SHIRT, labels == tx.LEGS, labels == tx.SHOES],
+                              [CLOTH_ROUGHNESS, CLOTH_ROUGHNESS, SHOE_ROUGHNESS], SKIN_ROUGHNESS).astype(float)  # fmt: skip
+        colors = tx.vertex_colors(atlas, texture.image)
+        rgba = np.concatenate([colors, np.full((len(v), 1), 255, np.uint8)], 1)
+        return BodyAppearance(rgba, roughness, texture)
     shirt, trousers, shoes = (rng.integers(20, 235, 3) for _ in range(3))
-    colors = np.tile(np.clip(skin, 0, 255), (len(v), 1))
+    layout = tx.ClothingLayout(sleeve=float(rng.uniform(0.15, 1.0)), shorts=bool(rng.random() >= 0.7), hair=None)
+    labels = tx.region_labels(v, J, layout)
+    colors = np.tile(skin, (len(v), 1))
+    colors[labels == tx.SHIRT] = shirt
+    colors[labels == tx.LEGS] = trousers
+    colors[labels == tx.SHOES] = shoes
     roughness = np.full(len(v), SKIN_ROUGHNESS)
-    pelvis_y, neck_y = J["pelvis"][1], J["neck"][1]
-    # shirt: the trunk, and the arms out to the sleeve length
-    sleeve = rng.uniform(0.15, 1.0)
-    shoulder_x, wrist_x = abs(J["left_shoulder"][0]), abs(J["left_wrist"][0])
-    arm_limit = shoulder_x + sleeve * (wrist_x - shoulder_x)
-    torso = (v[:, 1] > pelvis_y - 0.05) & (v[:, 1] < neck_y + 0.01) & (np.abs(v[:, 0]) < arm_limit)
-    colors[torso] = shirt
-    # trousers (or shorts) from the waist down
-    knee_y, ankle_y = J["left_knee"][1], J["left_ankle"][1]
-    leg_end = ankle_y + 0.05 if rng.random() < 0.7 else knee_y + 0.05
-    legs = (v[:, 1] <= pelvis_y - 0.05) & (v[:, 1] > leg_end)
-    colors[legs] = trousers
-    roughness[torso | legs] = CLOTH_ROUGHNESS
-    feet = v[:, 1] < ankle_y + 0.04
-    colors[feet] = shoes
-    roughness[feet] = SHOE_ROUGHNESS
+    roughness[(labels == tx.SHIRT) | (labels == tx.LEGS)] = CLOTH_ROUGHNESS
+    roughness[labels == tx.SHOES] = SHOE_ROUGHNESS
     rgba = np.concatenate([np.clip(colors, 0, 255), np.full((len(v), 1), 255)], 1)
     return BodyAppearance(rgba.astype(np.uint8), roughness)
 

@@ -1,4 +1,12 @@
-"""Camera placement for synthetic sequences: a BEHAVE-like camera looking at the interaction."""
+"""Camera placement for synthetic sequences: cameras placed like the BEHAVE and InterCap rigs.
+
+BEHAVE's four Kinects stand about 2-3.5 m from the capture centre at about 1-1.5 m, looking slightly
+down (k0 sits 3.35 m from k1, about 96 degrees round, at the same height); InterCap's six are
+similar or closer. Cameras here: 75 % at 2.0-3.4 m and 1.0-1.5 m high, 25 % closer (1.3-2.0 m,
+0.9-1.4 m high), all aimed at a point 0.7-1.0 m above the floor within :data:`FRONT_ARC_DEG` of
+the person's front; a camera whose view would cut the person or the object off by more than a few
+pixels backs away (up to :data:`MAX_DISTANCE`) until the whole interaction is in frame.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +14,8 @@ import numpy as np
 
 from intertrack.structures.camera import Camera
 
-__all__ = ["BEHAVE_LIKE", "FRONT_ARC_DEG", "behave_like_camera", "look_at", "random_extrinsics", "spread_extrinsics"]
+__all__ = ["BEHAVE_LIKE", "CLOSE_SHARE", "FRONT_ARC_DEG", "MAX_DISTANCE", "behave_like_camera", "fit_in_frame", "look_at",
+           "random_extrinsics", "spread_extrinsics"]  # fmt: skip
 
 BEHAVE_LIKE = {"fx": 979.7844, "fy": 979.840, "cx": 1018.952, "cy": 779.486, "width": 2048, "height": 1536}
 
@@ -22,6 +31,18 @@ def behave_like_camera(width: int = 320, height: int = 240) -> Camera:
 WORLD_UP = np.array([0.0, 1.0, 0.0])
 FRONT_ARC_DEG = 100.0
 """Cameras sit within this many degrees of the person's front, either side."""
+FAR_DISTANCE = (2.0, 3.4)
+"""Distance range (m, horizontal) of the BEHAVE/InterCap-like views."""
+FAR_HEIGHT = (1.0, 1.5)
+CLOSE_DISTANCE = (1.3, 2.0)
+"""Distance range of the closer views."""
+CLOSE_HEIGHT = (0.9, 1.4)
+CLOSE_SHARE = 0.25
+"""Share of closer views."""
+MAX_DISTANCE = 3.8
+"""No camera is farther than this from the interaction's centre (rooms leave this much space)."""
+FRAME_SLACK = 0.03
+"""How far (share of the image size) the interaction may leave the frame before the camera backs away."""
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = WORLD_UP) -> np.ndarray:
@@ -34,22 +55,59 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = WORLD_UP) -> n
     return np.stack([x, y, z])
 
 
-def random_extrinsics(rng: np.random.Generator, centre: np.ndarray, facing: float, *,
-                      azimuth: float | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def _overflow(R: np.ndarray, eye: np.ndarray, points: np.ndarray, camera: Camera) -> float:
+    """How far (share of the image size, 0 = inside) the projected ``points`` (N, 3 world) reach outside the image;
+    inf if any point is behind the camera."""
+    p = (points - eye) @ R.T
+    if np.any(p[:, 2] < 0.1):
+        return float("inf")
+    uv = p @ camera.K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    w, h = camera.width, camera.height
+    return float(max(-uv[:, 0].min() / w, (uv[:, 0].max() - (w - 1)) / w, -uv[:, 1].min() / h, (uv[:, 1].max() - (h - 1)) / h, 0.0))
+
+
+def fit_in_frame(R: np.ndarray, eye: np.ndarray, target: np.ndarray, points: np.ndarray, camera: Camera, *,
+                 centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Back the camera away from ``target`` horizontally (keeping its height and aim) in 5 % steps
+    until ``points`` (N, 3 world) are in frame up to :data:`FRAME_SLACK` or it is :data:`MAX_DISTANCE`
+    from ``centre`` (3,)."""
+    d = eye - target
+    d[1] = 0.0
+    for _ in range(40):
+        if _overflow(R, eye, points, camera) <= FRAME_SLACK:
+            break
+        new = eye + 0.05 * d
+        if np.linalg.norm((new - centre)[[0, 2]]) > MAX_DISTANCE:
+            break
+        eye = new
+        R = look_at(eye, target)
+    return R, eye
+
+
+def random_extrinsics(rng: np.random.Generator, centre: np.ndarray, facing: float, *, azimuth: float | None = None,
+                      points: np.ndarray | None = None, camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """(R_cam_from_world, camera centre) around ``centre`` (world, Y up): within 100 degrees of
     the person's front ``facing`` (a heading about +Y; ``azimuth``: the camera's heading relative
-    to it, in radians, instead of a random one), 1.8-2.8 m away, 0.8-1.7 m high."""
+    to it, in radians, instead of a random one), a BEHAVE-like far view or (:data:`CLOSE_SHARE`) a
+    closer one. With ``points`` (N, 3 world: the interaction over all frames) and ``camera``, backs
+    away until they are in frame (:func:`fit_in_frame`)."""
     az = facing + (np.deg2rad(rng.uniform(-FRONT_ARC_DEG, FRONT_ARC_DEG)) if azimuth is None else azimuth)
-    dist = rng.uniform(1.8, 2.8)
+    close = rng.random() < CLOSE_SHARE
+    dist = rng.uniform(*(CLOSE_DISTANCE if close else FAR_DISTANCE))
     eye = centre + np.array([dist * np.sin(az), 0.0, dist * np.cos(az)])
-    eye[1] = rng.uniform(0.8, 1.7)
+    eye[1] = rng.uniform(*(CLOSE_HEIGHT if close else FAR_HEIGHT))
     target = centre.copy()
     target[1] = rng.uniform(0.7, 1.0)
-    return look_at(eye, target), eye
+    R = look_at(eye, target)
+    if points is not None and camera is not None:
+        R, eye = fit_in_frame(R, eye, target, np.asarray(points, float), camera, centre=np.asarray(centre, float))
+    return R, eye
 
 
 def spread_extrinsics(rng: np.random.Generator, centre: np.ndarray, facing: float, first_eye: np.ndarray, view: int,
-                      views: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                      views: int, *, points: np.ndarray | None = None,
+                      camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """(R_cam_from_world, camera centre) of camera ``view`` (1 ... ``views`` - 1) of an interaction
     whose camera 0 sits at ``first_eye``: the heading moves on from camera 0's by ``view / views``
     of the front arc (wrapping round within it; jittered by up to a quarter of that step), so that
@@ -59,4 +117,4 @@ def spread_extrinsics(rng: np.random.Generator, centre: np.ndarray, facing: floa
     first = (np.arctan2(d[0], d[2]) - facing + np.pi) % (2 * np.pi) - np.pi  # camera 0's heading from the front
     step = 2 * arc / views
     rel = (first + arc + step * (view + rng.uniform(-0.25, 0.25))) % (2 * arc) - arc
-    return random_extrinsics(rng, centre, facing, azimuth=float(rel))
+    return random_extrinsics(rng, centre, facing, azimuth=float(rel), points=points, camera=camera)

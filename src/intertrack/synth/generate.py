@@ -7,7 +7,15 @@ Every sequence is a pure function of (seed, index, view, configuration): the sam
 same bytes, and camera 0 of an interaction is the same for any number of views. Finished sequences
 (with ``sequence.json``) are skipped on a re-run (an interaction whose views are all finished is not
 optimised again); an unfinished folder is removed and redone. ``index.json`` lists every finished
-sequence with its split and licence.
+sequence with its split and licence, and every room asset's licence.
+
+Scene (``--room``, the default): each interaction stands in a room (:mod:`intertrack.synth.room`)
+shared by its views, lit by one world-fixed light rig (:func:`light_rig`); on ``occluder_share`` of
+the views one more piece of furniture stands between that camera and the person. The room is
+rendered once per view and every frame is composited onto it (:mod:`intertrack.synth.render`). Each
+view also writes ``room/occluder_depth.png`` (uint16 mm, 0 = none): the depth of the furniture,
+which hides what lies behind it (the visible masks leave those pixels; ``object_full_mask`` does
+not). ``--no-room``: the older colour-noise backgrounds.
 """
 
 from __future__ import annotations
@@ -18,12 +26,12 @@ import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
 
-from intertrack.data.files import write_json_atomic
+from intertrack.data.files import write_json_atomic, write_png_atomic
 from intertrack.data.sequence import SequenceMeta, SequenceWriter
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from intertrack.structures.sequence import ObjectGT
@@ -35,8 +43,10 @@ if TYPE_CHECKING:
     from intertrack.synth.motion.solve import SolvedMotion
     from intertrack.synth.objects.canonical import ObjectInstance
     from intertrack.synth.render import Lighting
+    from intertrack.synth.room import Room
+    from intertrack.synth.shading import LightRig
 
-__all__ = ["SynthConfig", "generate_dataset", "generate_interaction", "sequence_name", "validate_config"]
+__all__ = ["SynthConfig", "generate_dataset", "generate_interaction", "light_rig", "sequence_name", "validate_config"]
 
 log = logging.getLogger(__name__)
 
@@ -66,8 +76,22 @@ class SynthConfig:
     """image height."""
     seed: int = 0
     """random seed: the same seed gives the same bytes."""
+    room: bool = True
+    """put the interaction in a furnished, textured room with floor shadows (False: the older colour-noise
+    backgrounds, faster)."""
+    occluder_share: float = 0.25
+    """share of views with a piece of furniture between the camera and the person (with --room)."""
+    textures: bool = True
+    """textured skin and clothing (MakeHuman UVs; fabrics from the furniture catalogs and procedural
+    patterns); False: flat colours per body region."""
+    light: Literal["hdri", "random"] = "hdri"
+    """hdri: ambient colour and key lights from one of Blender's CC0 HDRI panoramas (shadow maps on a
+    share); random: the older white key light from above the first camera."""
+    sensor: bool = True
+    """a camera model on the rendered colour (exposure, white balance, shot and read noise, blur,
+    vignetting, JPEG) drawn per view; the masks and depth stay exact."""
     plain_background: bool = False
-    """plain colour backgrounds instead of random textures."""
+    """plain colour backgrounds instead of random textures (without --room)."""
     optimisation_steps: int = 150
     """steps of the interaction optimisation on the coarse (tracking) body mesh."""
     procedural_per_category: int = 24
@@ -104,6 +128,10 @@ def validate_config(cfg: SynthConfig) -> None:
             raise ValueError(f"--{name} must be at least 1, got {getattr(cfg, name)}")
     if not cfg.fps > 0:
         raise ValueError(f"--fps must be positive, got {cfg.fps}")
+    if cfg.light not in ("hdri", "random"):
+        raise ValueError(f"--light must be hdri or random, got {cfg.light!r}")
+    if not 0.0 <= cfg.occluder_share <= 1.0:
+        raise ValueError(f"--occluder-share must be between 0 and 1, got {cfg.occluder_share}")
     for c in cfg.categories:
         if c not in CATEGORIES and c != cfg.object_category:
             raise ValueError(f"unknown category {c!r}; choose from {', '.join(CATEGORIES)}")
@@ -132,6 +160,23 @@ class _Context:
             self.mocap = load_mocap_library(self.tracking, fps=cfg.fps)  # real speed at any frame rate
         self.camera = behave_like_camera(cfg.width, cfg.height)
         self.renderer = Renderer(self.camera)
+        self.furniture = None
+        if cfg.room:
+            from intertrack.synth.room import FurnitureLibrary
+
+            self.furniture = FurnitureLibrary()
+
+
+def light_rig(rng: np.random.Generator, kind: str, R_cam_from_world: np.ndarray) -> LightRig:
+    """The light of one interaction, fixed in the world (``kind``: :attr:`SynthConfig.light`; the
+    random light is placed relative to the first camera ``R_cam_from_world``): the one place that picks it."""
+    from intertrack.synth.light import hdri_light_rig, random_light_rig
+
+    if kind == "hdri":
+        return hdri_light_rig(rng)
+    if kind == "random":
+        return random_light_rig(rng, R_cam_from_world)
+    raise ValueError(f"--light must be hdri or random, got {kind!r}")
 
 
 def _to_camera(R_cw: np.ndarray, eye: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -165,6 +210,7 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
     from intertrack.synth.camera import random_extrinsics, spread_extrinsics
     from intertrack.synth.motion.script import FAMILIES
     from intertrack.synth.render import Lighting, random_background
+    from intertrack.synth.room import build_room, place_occluder
 
     rng = np.random.default_rng([cfg.seed, index])
     gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
@@ -187,23 +233,37 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
             shutil.rmtree(roots[k])  # an unfinished sequence from an interrupted run
     it = _solve(index, name, category, instance_id, family, cfg, ctx, rng, gen)
     # camera 0 and the appearance from the interaction's generator (as for a single view); the other
-    # cameras and their backgrounds from generators of their own; the key light is fixed in the world
+    # cameras and their backgrounds from generators of their own; the light and the room are fixed in
+    # the world (the room from a generator of its own), an occluder belongs to one view
     centre = np.array([it.v_world[:, :, 0].mean(), 0.0, it.v_world[:, :, 2].mean()])
     facing = float(np.mean(it.script.yaw))
-    R0, eye0 = random_extrinsics(rng, centre, facing)
-    body = body_appearance(ctx.full, rng)
+    o_world = np.einsum("nj,tij->tni", np.asarray(it.obj.mesh.vertices, dtype=np.float64), it.sol.R_obj) + it.sol.t_obj[:, None]
+    points = np.concatenate([it.v_world[:, ::7].reshape(-1, 3), o_world.reshape(-1, 3)])  # the interaction, all frames
+    R0, eye0 = random_extrinsics(rng, centre, facing, points=points, camera=ctx.camera)
+    body = body_appearance(ctx.full, rng, textured=cfg.textures)
     obj_rough = object_roughness(rng)
-    light0 = Lighting.random(rng)
-    background0 = random_background(rng, cfg.height, cfg.width, plain=cfg.plain_background)
+    rig = light_rig(rng, cfg.light, R0)
+    background0 = None if cfg.room else random_background(rng, cfg.height, cfg.width, plain=cfg.plain_background)
+    room = None
+    if cfg.room:
+        room = build_room(np.random.default_rng([cfg.seed, index, 0, 1]), ctx.furniture, points, centre, facing,
+                          category=it.category)
     for k in todo:
         if k == 0:
-            R_cw, eye, light, background = R0, eye0, light0, background0
+            R_cw, eye, background = R0, eye0, background0
         else:
             vrng = np.random.default_rng([cfg.seed, index, k])
-            R_cw, eye = spread_extrinsics(vrng, centre, facing, eye0, k, cfg.views)
-            light = light0.rotated(R_cw @ R0.T)
-            background = random_background(vrng, cfg.height, cfg.width, plain=cfg.plain_background)
-        _write_view(roots[k], it, k, cfg, ctx, R_cw, eye, light=light, background=background, body=body, obj_rough=obj_rough)
+            R_cw, eye = spread_extrinsics(vrng, centre, facing, eye0, k, cfg.views, points=points, camera=ctx.camera)
+            background = None if cfg.room else random_background(vrng, cfg.height, cfg.width, plain=cfg.plain_background)
+        view_room = room
+        if room is not None:
+            orng = np.random.default_rng([cfg.seed, index, k, 2])
+            if orng.random() < cfg.occluder_share:
+                view_room = place_occluder(room, orng, ctx.furniture, eye, points, o_world.reshape(-1, 3),
+                                           category=it.category)
+        light = Lighting.from_rig(rig, R_cw)
+        _write_view(roots[k], it, k, cfg, ctx, R_cw, eye, light=light, background=background, body=body, obj_rough=obj_rough,
+                    room=view_room, rig=rig)  # fmt: skip
     return roots
 
 
@@ -241,10 +301,16 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
 
 
 def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: _Context, R_cw: np.ndarray,
-                eye: np.ndarray, *, light: Lighting, background: np.ndarray, body: BodyAppearance,
-                obj_rough: float) -> Path:  # fmt: skip
+                eye: np.ndarray, *, light: Lighting, background: np.ndarray | None, body: BodyAppearance,
+                obj_rough: float, room: Room | None, rig: LightRig) -> Path:  # fmt: skip
     """Render the interaction from the camera (``R_cw``, ``eye``) and write it, GT in that camera, to ``root``."""
     T, obj, sol = cfg.frames, it.obj, it.sol
+    sensor, srng = None, None
+    if cfg.sensor:  # the camera's own settings and noise, from a generator of this view's own
+        from intertrack.synth.sensor import SensorModel
+
+        srng = np.random.default_rng([cfg.seed, it.index, view, 3])
+        sensor = SensorModel.random(srng)
     v_cam = _to_camera(R_cw, eye, it.v_world).astype(np.float32)
     j_cam = _to_camera(R_cw, eye, it.j_world).astype(np.float32)
     R_obj = np.einsum("ij,tjk->tik", R_cw, sol.R_obj)
@@ -264,13 +330,28 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
         extra={"split": cfg.split, "family": it.family, "seed": cfg.seed, "index": it.index, "interaction": it.name,
                "view": view, "views": cfg.views, "licence": obj.licence, "attribution": obj.attribution,
                "R_cam_from_world": R_cw.tolist(), "camera_centre_world": eye.tolist(),
-               "motion_start_s": it.script.start_s, "optimisation_losses": sol.losses, "mocap": it.mocap},
+               "motion_start_s": it.script.start_s, "optimisation_losses": sol.losses, "mocap": it.mocap,
+               "light": {"source": rig.source, "licence": rig.licence, "shadows": bool(rig.shadows)},
+               "sensor": None if sensor is None else dataclasses.asdict(sensor),
+               "body_texture": None if body.texture is None else list(body.texture.credits),
+               "room": None if room is None else {**room.credits, "licences": room.licences()}},
     )  # fmt: skip
     writer = SequenceWriter(root, meta)
+    ctx.renderer.reset()  # a fresh GL context per view: Mesa keeps freed buffers and textures until then
+    room_view = None
+    if room is not None:
+        p0, n = room.floor_plane_in_camera(R_cw, eye)
+        room_view = ctx.renderer.render_room(room.parts_in_camera(R_cw, eye), lighting=light, floor_point=p0, floor_normal=n)
+        mm = np.clip(np.round(room_view.occluder_depth * 1000.0), 0, 65535).astype(np.uint16)
+        (root / "room").mkdir(parents=True, exist_ok=True)
+        write_png_atomic(root / "room" / "occluder_depth.png", mm)
     for t in range(T):
-        f = ctx.renderer.render((v_cam[t], faces_h, body.colors, body.roughness), (o_cam[t], faces_o, colors_o, obj_rough),
-                                lighting=light, background=background)  # fmt: skip
-        writer.write_frame(t, f.rgb, f.human_mask, f.object_mask, object_full_mask=f.object_full_mask, depth=f.depth)
+        human = (v_cam[t], faces_h, body.colors, body.roughness) if body.texture is None else \
+            (v_cam[t], faces_h, None, body.roughness, body.texture)  # the texture alone (colours would multiply it)
+        f = ctx.renderer.render(human, (o_cam[t], faces_o, colors_o, obj_rough), lighting=light, background=background,
+                                room=room_view)  # fmt: skip
+        rgb = f.rgb if sensor is None else sensor.apply(f.rgb, srng)
+        writer.write_frame(t, rgb, f.human_mask, f.object_mask, object_full_mask=f.object_full_mask, depth=f.depth)
     writer.write_gt_human(v_cam, faces_h, j_cam, params.to_numpy())
     writer.write_gt_object(obj_gt)
     parts = it.parts
@@ -310,7 +391,7 @@ def _run(args: tuple[int, SynthConfig]) -> list[str]:
 
 def write_index(out: Path) -> Path:
     """Collect every finished sequence under ``out`` into ``out/index.json``."""
-    rows = []
+    rows, room_assets, lights = [], set(), set()
     for meta_path in sorted(out.glob("*/*/sequence.json")):
         m = json.loads(meta_path.read_text())
         rows.append({"path": str(meta_path.parent.relative_to(out)), "split": m.get("split"), "category": m["category"],
@@ -318,10 +399,17 @@ def write_index(out: Path) -> Path:
                      "object_id": m["object_id"], "licence": m.get("licence"),
                      "attribution": m.get("attribution"), "num_frames": m["num_frames"],
                      "mocap": (m.get("mocap") or {}).get("clip")})  # fmt: skip
+        for a in (m.get("room") or {}).get("licences", []):
+            room_assets.add((a["source"], a["licence"], a["attribution"]))
+        light = m.get("light") or {}
+        if light.get("source"):
+            lights.add((light["source"], light.get("licence")))
     licences = sorted({(r["object_id"], r["licence"], r["attribution"]) for r in rows})
     index = {"dataset": "ProciGen-Video (intertrack)", "format": "intertrack-seq/1", "sequences": rows,
              "object_licences": [{"object_id": i, "licence": lic, "attribution": a} for i, lic, a in licences],
-             "notes": "CC-BY-3.0 objects must be credited with their attribution when the data is used."}  # fmt: skip
+             "room_licences": [{"source": s, "licence": lic, "attribution": a} for s, lic, a in sorted(room_assets)],
+             "light_sources": [{"source": s, "licence": lic} for s, lic in sorted(lights)],
+             "notes": "CC-BY-3.0 objects and room assets must be credited with their attribution when the data is used."}  # fmt: skip
     if any(r["mocap"] for r in rows):
         from intertrack.synth.motion.mocap import clip_credit
 
@@ -331,26 +419,22 @@ def write_index(out: Path) -> Path:
     return out / "index.json"
 
 
-def generate_dataset(cfg: SynthConfig, *, workers: int = 1, progress: bool = True) -> Path:
-    """Generate ``cfg.sequences`` interactions of ``cfg.views`` sequences each (resumable) with
-    ``workers`` processes; returns the index."""
-    from tqdm import tqdm
+def generate_dataset(cfg: SynthConfig, *, workers: int = 1, progress: bool = True, engine: str = "local",
+                     ray_address: str | None = None) -> Path:  # fmt: skip
+    """Generate ``cfg.sequences`` interactions of ``cfg.views`` sequences each (resumable), one task per
+    interaction on ``engine`` (:func:`intertrack.engine.map_tasks`: this process, ``workers``
+    processes, or Ray tasks, at ``ray_address`` when given); returns the index, which lists the
+    finished sequences even when a task failed."""
+    from intertrack.engine import map_tasks
 
     validate_config(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     jobs = [(i, cfg) for i in range(cfg.sequences)]
-    bar = tqdm(total=len(jobs), desc="synth", unit="interaction", disable=not progress)
-    if workers <= 1:
-        _init_worker(cfg)
-        for j in jobs:
-            _run(j)
-            bar.update()
-    else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
-            for _ in pool.imap_unordered(_run, jobs):
-                bar.update()
-    bar.close()
-    return write_index(cfg.out)
+    try:
+        for _ in map_tasks(_run, jobs, engine=engine, workers=workers, address=ray_address, init=_init_worker,
+                           init_args=(cfg,), desc="synth", unit="interaction", progress=progress,
+                           label=lambda job: f"interaction {job[0]}"):  # fmt: skip
+            pass
+    finally:
+        index = write_index(cfg.out)
+    return index

@@ -149,18 +149,30 @@ def to_single_mesh(loaded) -> trimesh.Trimesh:
     return _colored(loaded)
 
 
+GREY = (160, 160, 160, 255)
+"""Colour of a part whose material gives none."""
+
+
+def material_color(visual) -> np.ndarray | None:
+    """(4,) uint8 RGBA main colour of a trimesh visual's material (its diffuse colour), or None."""
+    mat = getattr(visual, "material", None)
+    main = getattr(mat, "main_color", None) if mat is not None else None
+    return None if main is None else np.asarray(main, np.uint8).reshape(-1)[:4]
+
+
 def _colored(m: trimesh.Trimesh) -> trimesh.Trimesh:
-    """The mesh with per-vertex colours (textures and material colours baked in)."""
+    """The mesh with per-vertex colours: textures baked in, else the material's colour (most catalog
+    parts carry a material colour and no texture, which trimesh cannot bake), else grey."""
+    colors = None
     try:
-        vis = m.visual.to_color()
-        colors = np.asarray(vis.vertex_colors)
-    except Exception:  # some materials cannot be baked; fall back to grey
+        colors = np.asarray(m.visual.to_color().vertex_colors)
+    except Exception:  # a material without a texture image cannot be baked
         colors = None
+    if colors is None or len(colors) != len(m.vertices):
+        main = material_color(m.visual)
+        colors = np.tile(main if main is not None else GREY, (len(m.vertices), 1))
     out = trimesh.Trimesh(m.vertices, m.faces, process=False)
-    if colors is not None and len(colors) == len(m.vertices):
-        out.visual.vertex_colors = colors
-    else:
-        out.visual.vertex_colors = np.tile([160, 160, 160, 255], (len(m.vertices), 1))
+    out.visual.vertex_colors = colors
     return out
 
 

@@ -1,0 +1,199 @@
+"""The execution engine: in this process, a pool of 2 spawned processes, and Ray with 2 CPUs (one
+Ray instance for the module): complete results, the initialiser once per process, errors naming
+the failing item without losing the finished tasks, the missing-Ray error."""
+
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from intertrack.engine import TaskError, check_engine, map_tasks
+
+# The task functions live in this module: spawned processes import it (they get this process's
+# sys.path), Ray workers through PYTHONPATH (the fixture below).
+
+_STATE: dict = {}
+
+
+def _init(log_path: str, tag: str) -> None:
+    with open(log_path, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    _STATE["tag"] = tag
+
+
+def _task(x: int) -> tuple[int, int, str | None]:
+    time.sleep(0.05)  # long enough for both workers to get tasks
+    return x * x, os.getpid(), _STATE.get("tag")
+
+
+def _fail_on_3(x: int) -> int:
+    if x == 3:  # fails at once, while the task started with it (2) still runs
+        raise ValueError(f"no threes please ({x})")
+    time.sleep(0.3)
+    return x
+
+
+def _die_on_1(x: int) -> int:
+    if x == 1:
+        os._exit(3)  # a worker killed mid-task (out of memory, a crash in native code)
+    time.sleep(0.05)
+    return x
+
+
+def _threads(_) -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def _noisy(x: int) -> int:
+    print(f"print from task {x}")
+    logging.getLogger("intertrack.test").info("info from task %d", x)
+    logging.getLogger("intertrack.test").warning("warning from task %d", x)
+    return x
+
+
+def _init_log(tmp_path: Path) -> list[int]:
+    p = tmp_path / "init.txt"
+    return [int(x) for x in p.read_text().split()] if p.is_file() else []
+
+
+def _check_run(results: dict, init_pids: list[int], n: int, tag: str) -> set[int]:
+    assert sorted(results) == list(range(n))
+    assert all(results[i][0] == i * i for i in range(n))
+    assert all(r[2] == tag for r in results.values())  # the initialiser ran in the task's process first
+    task_pids = {r[1] for r in results.values()}
+    assert len(init_pids) == len(set(init_pids)), "a process was initialised twice"
+    assert task_pids <= set(init_pids)
+    assert len(init_pids) < n  # once per process, not per task
+    return task_pids
+
+
+def test_local_in_process(tmp_path):
+    log = str(tmp_path / "init.txt")
+    out = dict(map_tasks(_task, range(6), init=_init, init_args=(log, "a"), progress=False))
+    pids = _check_run(out, _init_log(tmp_path), 6, "a")
+    assert pids == {os.getpid()} and _init_log(tmp_path) == [os.getpid()]
+
+
+def test_local_pool_two_processes(tmp_path):
+    log = str(tmp_path / "init.txt")
+    out = dict(map_tasks(_task, range(8), workers=2, init=_init, init_args=(log, "b"), progress=False))
+    pids = _check_run(out, _init_log(tmp_path), 8, "b")
+    assert os.getpid() not in pids and len(_init_log(tmp_path)) <= 2
+    # one torch thread per task process
+    assert {t for _, t in map_tasks(_threads, range(2), workers=2, progress=False)} == {1}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_local_error_names_the_item_and_keeps_the_finished(workers):
+    got = []
+    with pytest.raises(TaskError, match=r"numbers 3: ValueError: no threes please \(3\)") as e:
+        for _, r in map_tasks(_fail_on_3, range(8), workers=workers, desc="numbers", label=str, progress=False):
+            got.append(r)
+    assert e.value.index == 3 and e.value.item == 3 and e.value.error_type == "ValueError"
+    assert isinstance(e.value.__cause__, ValueError) and "_fail_on_3" in e.value.remote_traceback
+    # every task started before the failure finished and came back; nothing after it was started
+    assert {0, 1, 2} <= set(got) and 3 not in got and set(got) <= set(range(3 + workers))
+    # on_error="return": the failure is one result among the others
+    res = dict(map_tasks(_fail_on_3, range(6), workers=workers, on_error="return", progress=False))
+    assert sorted(res) == list(range(6)) and isinstance(res[3], TaskError)
+    assert all(res[i] == i for i in range(6) if i != 3)
+
+
+def test_a_dead_worker_fails_its_task_and_the_pool_goes_on():
+    res = dict(map_tasks(_die_on_1, range(5), workers=2, on_error="return", progress=False))
+    assert sorted(res) == list(range(5))
+    assert isinstance(res[1], TaskError) and res[1].error_type == "WorkerDied" and "item 1" in str(res[1])
+    assert res[3] == 3 and res[4] == 4  # run by the restarted pool (a task running beside 1 may fail with it)
+    with pytest.raises(TaskError, match="WorkerDied"):
+        list(map_tasks(_die_on_1, range(3), workers=2, progress=False))
+
+
+def test_initialiser_failure_is_a_task_error():
+    with pytest.raises(TaskError, match=r"item 0 \(0\): FileNotFoundError: in the worker initialiser .*_init"):
+        list(map_tasks(_task, range(2), init=_init, init_args=("/nonexistent/dir/init.txt", "x"), progress=False))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_quiet_tasks(capfd, caplog, workers):
+    with caplog.at_level(logging.INFO):
+        assert [r for _, r in map_tasks(_noisy, [7], workers=workers, quiet=True, progress=False)] == [7]
+        out, err = capfd.readouterr()
+        assert "print from task 7" not in out + err and "info from task 7" not in out + err
+        msgs = [r.getMessage() for r in caplog.records]  # a task process's warning comes back with the result
+        assert any(m.endswith("warning from task 7") for m in msgs) and not any("info from" in m for m in msgs)
+        if workers == 1:
+            caplog.clear()
+            list(map_tasks(_noisy, [8], quiet=False, progress=False))
+            assert "print from task 8" in capfd.readouterr().out
+            assert "info from task 8" in [r.getMessage() for r in caplog.records]
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="unknown engine"):
+        map_tasks(_task, [1], engine="slurm")
+    with pytest.raises(ValueError, match="needs --engine ray"):
+        map_tasks(_task, [1], address="auto")
+    with pytest.raises(ValueError, match="unknown engine"):
+        check_engine("dask")
+    assert list(map_tasks(_task, [], progress=False)) == []
+
+
+def test_missing_ray_says_how_to_install(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now fails as if it were not installed
+    with pytest.raises(ImportError, match=r"pip install 'intertrack\[ray\]'"):
+        map_tasks(_task, [1], engine="ray")
+    with pytest.raises(ImportError, match=r"intertrack\[ray\]"):
+        check_engine("ray")
+    from intertrack.cli.main import main
+
+    assert main(["track-dataset", str(tmp_path), "--out", str(tmp_path / "runs"), "--engine", "ray"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pip install 'intertrack[ray]'" in err
+    assert main(["synth", "--out", str(tmp_path / "ds"), "--engine", "ray"]) == 2
+    assert "intertrack[ray]" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()  # the error comes before anything is written
+
+
+@pytest.fixture(scope="module")
+def ray_2cpu():
+    ray = pytest.importorskip("ray")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    here = str(Path(__file__).parent)
+    path = os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH")) if p)
+    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING,
+             runtime_env={"env_vars": {"PYTHONPATH": path}})  # fmt: skip
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_results_and_initialiser_once_per_worker(ray_2cpu, tmp_path):
+    log = str(tmp_path / "init.txt")
+    out = dict(map_tasks(_task, range(8), engine="ray", workers=2, init=_init, init_args=(log, "r"), progress=False))
+    pids = _check_run(out, _init_log(tmp_path), 8, "r")
+    assert os.getpid() not in pids
+    assert {t for _, t in map_tasks(_threads, range(2), engine="ray", workers=2, progress=False)} == {1}
+    assert ray_2cpu.is_initialized()  # a Ray this process started is left running
+
+
+def test_ray_error_names_the_item_and_keeps_the_finished(ray_2cpu):
+    got = []
+    with pytest.raises(TaskError, match=r"numbers 3: ValueError: no threes please") as e:
+        for _, r in map_tasks(_fail_on_3, range(8), engine="ray", workers=2, desc="numbers", label=str,
+                              progress=False):  # fmt: skip
+            got.append(r)
+    assert e.value.index == 3 and isinstance(e.value.__cause__, ValueError)
+    assert {0, 1, 2} <= set(got) and 3 not in got and set(got) <= set(range(5))
+    res = dict(map_tasks(_fail_on_3, range(6), engine="ray", workers=2, on_error="return", progress=False))
+    assert sorted(res) == list(range(6)) and isinstance(res[3], TaskError) and res[5] == 5
+
+
+def test_ray_quiet_tasks_send_their_warnings_back(ray_2cpu, caplog):
+    with caplog.at_level(logging.INFO):
+        assert sorted(r for _, r in map_tasks(_noisy, [1, 2], engine="ray", workers=2, quiet=True, progress=False)) == [1, 2]
+    msgs = sorted(r.getMessage() for r in caplog.records if r.name == "intertrack.test")
+    assert msgs == ["[item 0 (1)] warning from task 1", "[item 1 (2)] warning from task 2"]
