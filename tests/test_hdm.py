@@ -23,7 +23,7 @@ from intertrack.models.hdm import (
 )
 from intertrack.ops.pointnet2 import farthest_point_sample, group_knn, three_nn_interpolate
 
-from seq_fixture import write_seq
+from seq_fixture import tiny_track_weights, write_seq
 
 SMALL = HDMNetConfig(image_size=32, width=8, feat_dim=8, centres=(32, 16, 8), k=4, seg_width=8, cross_dim=8,
                      train_points=128)  # fmt: skip
@@ -251,20 +251,12 @@ def test_track_runs_end_to_end_from_hdm_without_gt(tmp_path, small_weights):
     from intertrack.human.optimize import HumanOptConfig
     from intertrack.human.stage import HumanStageConfig
     from intertrack.joint.optimize import JointOptConfig
-    from intertrack.models import CorrAE
-    from intertrack.models.topnet import TOPNet, TOPNetConfig
-    from intertrack.models.weights import save_state
     from intertrack.object.optimize import ObjectOptConfig
     from intertrack.object.stage import ObjectStageConfig
     from intertrack.pipeline import TrackConfig, run_track
     from intertrack.recon.hdm import HDMConfig
 
-    torch.manual_seed(0)
-    c = CorrAE()
-    corrae = save_state(tmp_path / "corrae.safetensors", c, {"model": "corrae", "config": c.config.to_json()})
-    tcfg = TOPNetConfig(image_size=32, cnn_widths=(8, 16), cnn_double=(False, False), image_dim=16, d_model=32, ff_dim=32,
-                        layers=1)  # fmt: skip
-    topnet = save_state(tmp_path / "topnet.safetensors", TOPNet(tcfg), {"model": "topnet", "config": tcfg.to_json()})
+    corrae, topnet = tiny_track_weights(tmp_path)
     root = write_seq(tmp_path / "s", t=3, synthetic=False)
     shutil.rmtree(root / "gt")
     cfg = TrackConfig(
@@ -298,3 +290,39 @@ def test_train_can_start_from_packaged_style_weights(tmp_path):
     assert _lr(big, 0) < _lr(big, 199) == pytest.approx(big.lr)
     assert _lr(big, 500, warm_from=500) < 0.01 * _lr(big, 500)
     assert _lr(big, 999) == pytest.approx(0.1 * big.lr, rel=0.01)
+
+
+def test_background_and_mask_augmentation_match_training():
+    """The removed background is 0 in the network's image range wherever a View is made (training's
+    colour jitter always left it there), and the mask augmentation keeps image, masks and distance
+    transforms consistent."""
+    from intertrack.recon.hdm_data import _distance, views_to_torch
+    from intertrack.recon.hdm_train import _augment_masks, _jitter_colour
+
+    rng = np.random.default_rng(0)
+    s = 32
+    masks = np.zeros((2, 2, s, s), np.uint8)
+    masks[:, 0, 4:20, 6:16] = 1
+    masks[:, 1, 18:28, 10:26] = 1
+    masks[:, 1, 18:20] = 0
+    masks[:, 0] &= 1 - masks[:, 1]
+    image = rng.integers(0, 256, (2, s, s, 3)).astype(np.uint8)  # background pixels not zeroed on purpose
+    dist = np.stack([np.stack([_distance(m[0] > 0), _distance(m[1] > 0)]) for m in masks])
+    K = np.tile(np.array([[40.0, 0, s / 2], [0, 40.0, s / 2], [0, 0, 1]]), (2, 1, 1))
+    view = views_to_torch(image, masks, dist, K)
+    fg = view.masks.amax(1, keepdim=True) > 0
+    assert torch.all(view.image.masked_select(~fg.expand_as(view.image)) == 0)
+    jittered = _jitter_colour(view, rng)
+    assert torch.all(jittered.image.masked_select(~fg.expand_as(view.image)) == 0)  # as in training
+    assert _augment_masks(view, rng, 0.0) is view
+    aug = _augment_masks(view, np.random.default_rng(3), 2.0)
+    assert aug.masks.shape == view.masks.shape and not torch.equal(aug.masks, view.masks)
+    assert not (aug.masks[:, 0] * aug.masks[:, 1]).any()  # still disjoint
+    for b in range(2):
+        for k in range(2):
+            want = _distance(aug.masks[b, k].numpy() > 0) / 255
+            assert np.allclose(aug.dist[b, k].numpy(), want, atol=1e-6)
+    new_fg = aug.masks.amax(1, keepdim=True) > 0
+    assert torch.all(aug.image.masked_select(~new_fg.expand_as(aug.image)) == 0)
+    keep = (new_fg & fg).expand_as(aug.image)
+    assert torch.equal(aug.image[keep], view.image[keep])  # pixels in both masks untouched

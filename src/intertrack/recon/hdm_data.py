@@ -127,8 +127,10 @@ def views_to_torch(image: np.ndarray, masks: np.ndarray, dist: np.ndarray, K: np
     :class:`View` in the union frame (part views get their own centre and radius later)."""
     Kt = torch.as_tensor(K, dtype=torch.float32)
     centre, radius = unit_frame(Kt, image.shape[1])
-    return View(torch.as_tensor(image).permute(0, 3, 1, 2).float() / 127.5 - 1,
-                torch.as_tensor(masks).float(), torch.as_tensor(dist).float() / 255, Kt, centre, radius)  # fmt: skip
+    m = torch.as_tensor(masks).float()
+    # the network's image range is [-1, 1] with the removed background at 0 (as training always had it)
+    img = (torch.as_tensor(image).permute(0, 3, 1, 2).float() / 127.5 - 1) * m.amax(1, keepdim=True)
+    return View(img, m, torch.as_tensor(dist).float() / 255, Kt, centre, radius)
 
 
 def _gt_samples(seq: IntertrackSequence, frames: np.ndarray, n: int, g: torch.Generator) -> tuple[np.ndarray, np.ndarray]:

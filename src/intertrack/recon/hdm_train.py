@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class HDMTrainConfig:
-    """Training settings (defaults: the committed weights' recipe)."""
+    """Training settings (defaults: the committed weights' recipe, except ``mask_aug``, added after
+    them: they were trained with 0)."""
 
     data: Path
     """dataset written by `intertrack synth` (its train split is trained on)."""
@@ -74,6 +75,10 @@ class HDMTrainConfig:
     """stage 1: weight of the log-scale MSE."""
     part_jitter: float = 0.05
     """stage 2: jitter of each part's centre (x its radius) and log radius, as stage-1 estimates are not exact."""
+    mask_aug: float = 0.5
+    """strength of the mask-realism augmentation (:func:`intertrack.data.augment.augment_masks`: edges
+    in or out, boundary jitter, holes, occluder cut-outs, JPEG round trip) applied to the crops' masks,
+    their distance transforms and the masked image; 0 = GT masks as rendered."""
     val_every: int = 500
     val_frames: int = 32
     val_steps: int = 20
@@ -110,6 +115,26 @@ def _jitter_colour(view: View, rng: np.random.Generator) -> View:
     fg = (view.masks.amax(1, keepdim=True) > 0).float()
     img = (((view.image + 1) * gain - 1 + bias).clamp(-1, 1)) * fg
     return replace(view, image=img)
+
+
+def _augment_masks(view: View, rng: np.random.Generator, strength: float) -> View:
+    """``view`` with :func:`~intertrack.data.augment.augment_masks` applied to each crop's masks (at the
+    crop's resolution), their distance transforms recomputed and the image re-masked (pixels the
+    masks gain take the background's value)."""
+    if strength <= 0:
+        return view
+    from intertrack.data.augment import augment_masks
+    from intertrack.recon.hdm_data import _distance
+
+    masks = view.masks.numpy() > 0.5
+    new_m, new_d = np.empty(masks.shape, np.float32), np.empty(masks.shape, np.float32)
+    for b in range(len(masks)):
+        h, o = augment_masks(masks[b, 0], masks[b, 1], rng, strength=strength)
+        new_m[b] = np.stack([h, o])
+        new_d[b] = np.stack([_distance(h), _distance(o)]) / 255
+    m = torch.as_tensor(new_m)
+    image = view.image * m.amax(1, keepdim=True)  # the removed background is 0 in the network's range
+    return replace(view, image=image, masks=m, dist=torch.as_tensor(new_d))
 
 
 def stage1_batch(cache: HDMCache, idx: np.ndarray, n: int, rng: np.random.Generator):
@@ -288,11 +313,11 @@ def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:
             dev = cfg.device
             if cfg.stage == 1:
                 view, x0, labels, log_scale, _ = stage1_batch(train, idx, cfg.points, rng)
-                loss, parts = stage1_loss(model, _to(_jitter_colour(view, rng), dev), x0.to(dev), labels.to(dev),
+                loss, parts = stage1_loss(model, _to(_jitter_colour(_augment_masks(view, rng, cfg.mask_aug), rng), dev), x0.to(dev), labels.to(dev),
                                           log_scale.to(dev), cfg, g)  # fmt: skip
             else:
                 views, shared, xs = stage2_batch(train, idx, cfg.points // 2, rng, cfg.part_jitter)
-                views = tuple(_to(_jitter_colour(v, rng), dev) for v in views)
+                views = tuple(_to(_jitter_colour(_augment_masks(v, rng, cfg.mask_aug), rng), dev) for v in views)
                 loss, parts = stage2_loss(model, views, _to(shared, dev), tuple(x.to(dev) for x in xs), g)
             for grp in opt.param_groups:
                 grp["lr"] = _lr(cfg, step, warm_from)
