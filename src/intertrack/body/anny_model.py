@@ -9,6 +9,8 @@ shared axis-angle pose convention into Anny's ``local-ref`` bone deltas.
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
@@ -62,13 +64,31 @@ _POSE_TARGETS = {
 
 
 def _quiet_warp() -> None:
-    """Anny skins with NVIDIA Warp, which prints a banner on start-up: keep it to warnings."""
+    """Anny skins with NVIDIA Warp, which prints a banner on start-up and, on a machine without an
+    NVIDIA driver, a line from its C library saying so: initialise Warp here with its log level at
+    warnings and that one line filtered out of stderr (everything else it prints is passed on)."""
     try:
         import warp
 
         warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
     except (ImportError, AttributeError):
-        pass
+        return
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            warp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read().decode(errors="replace")
+    for line in text.splitlines():
+        if "Could not find or load the NVIDIA CUDA driver" not in line:
+            print(line, file=sys.stderr)
 
 
 def _build_anny(anny_topology: str):
