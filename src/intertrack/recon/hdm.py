@@ -73,9 +73,14 @@ def _weights(path: Path | None, name: str) -> Path:
     return Path(path) if path else packaged_weights(name)
 
 
+INFERENCE_VERSION = 2
+"""Bumped when inference changes its output for the same weights and settings (2: the removed
+background at 0, as in training), so that cached recon stages are recomputed."""
+
+
 def hdm_weights_ids(cfg: HDMConfig) -> list[str]:
-    """File ids of the weights ``cfg`` uses (for cache fingerprints)."""
-    ids = [weights_id(cfg.weights_stage1, "hdm_stage1", "HDM stage-1")]
+    """File ids of the weights ``cfg`` uses, and the inference version (for cache fingerprints)."""
+    ids = [f"inference-v{INFERENCE_VERSION}", weights_id(cfg.weights_stage1, "hdm_stage1", "HDM stage-1")]
     if cfg.stage2:
         ids.append(weights_id(cfg.weights_stage2, "hdm_stage2", "HDM stage-2"))
     return ids
