@@ -197,3 +197,17 @@ def test_ray_quiet_tasks_send_their_warnings_back(ray_2cpu, caplog):
         assert sorted(r for _, r in map_tasks(_noisy, [1, 2], engine="ray", workers=2, quiet=True, progress=False)) == [1, 2]
     msgs = sorted(r.getMessage() for r in caplog.records if r.name == "intertrack.test")
     assert msgs == ["[item 0 (1)] warning from task 1", "[item 1 (2)] warning from task 2"]
+
+
+def test_a_failed_task_is_one_line_on_the_command_line(tmp_path, monkeypatch, capsys):
+    import intertrack.synth.generate as generate
+    from intertrack.cli.main import main
+
+    def fail(*a, **k):
+        raise TaskError("synth interaction 4", 4, None, "WorkerDied", "a worker process died", "Traceback: in the worker")
+
+    monkeypatch.setattr(generate, "generate_dataset", fail)
+    assert main(["synth", "--out", str(tmp_path / "ds"), "--sequences", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "intertrack: error: synth interaction 4: WorkerDied: a worker process died"
+    assert not any("Traceback" in line for line in err)

@@ -46,8 +46,10 @@ def save_config(out_dir: Path, command: str, /, **values) -> Path:
 def _user_errors() -> tuple[type[BaseException], ...]:
     from intertrack.body.smpl_model import BodyModelFileNotFound
     from intertrack.data.files import FormatError
+    from intertrack.engine import TaskError
 
-    return (FormatError, BodyModelFileNotFound, FileNotFoundError, ValueError, KeyError)
+    # TaskError: a failed task of synth / track-dataset, printed as one line naming it
+    return (FormatError, BodyModelFileNotFound, FileNotFoundError, ValueError, KeyError, TaskError)
 
 
 USER_ERRORS = _user_errors

@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     except USER_ERRORS() as e:
         if debug:
+            if getattr(e, "remote_traceback", ""):  # a failed task: where it failed, in its worker
+                print(e.remote_traceback, file=sys.stderr)
             raise
         msg = str(e).strip() or type(e).__name__
         print(f"intertrack: error: {msg}", file=sys.stderr)
