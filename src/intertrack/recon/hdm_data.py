@@ -209,8 +209,9 @@ class HDMCache:
 
     def points(self, idx: np.ndarray, n: int | None, rng: np.random.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """GT human and object samples (B, n, 3), camera space (a random subset of n, or all)."""
+        from intertrack.object.optimize import random_subset
+
         h, o = self.human[idx], self.object[idx]
-        if n is not None and n < h.shape[1]:
-            pick = lambda a: np.stack([x[rng.choice(x.shape[0], n, replace=False)] for x in a])  # noqa: E731
-            h, o = pick(h), pick(o)
+        if n is not None:
+            h, o = random_subset(h, n, rng), random_subset(o, n, rng)
         return torch.as_tensor(h), torch.as_tensor(o)

@@ -263,13 +263,9 @@ class Renderer:
         self._renderer.delete()
 
     def reset(self) -> None:
-        """Start afresh (a new GL context, nothing cached): call it between sequences, so that what
-        Mesa keeps of freed buffers and textures (see :data:`RECYCLE_EVERY`) never piles up."""
-        self._recycle()
-
-    def _recycle(self) -> None:
-        """Destroy the GL context and make a new one (frees what Mesa holds on to; see
-        :data:`RECYCLE_EVERY`). Textures and the keep-alive mesh belonged to the old context."""
+        """Start afresh: destroy the GL context and make a new one, so that what Mesa keeps of freed
+        buffers and textures (see :data:`RECYCLE_EVERY`) never piles up; call it between sequences.
+        Textures and the keep-alive mesh belonged to the old context and go with it."""
         self._renderer.delete()
         self._renderer = self._pr.OffscreenRenderer(self.camera.width, self.camera.height)
         _use_framebuffers(self._renderer)
@@ -461,7 +457,7 @@ class Renderer:
         object winning ties as in the colour pass. Same input, same bytes."""
         pr = self._pr
         if self._frames >= RECYCLE_EVERY:
-            self._recycle()
+            self.reset()
         self._frames += 1
         hv, hf, hc, hr, ht = _mesh_parts(human)
         ov, of, oc, orough, ot = _mesh_parts(obj)

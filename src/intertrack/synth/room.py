@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import io
 import itertools
 import logging
 import re
@@ -42,6 +41,7 @@ from intertrack.synth.objects.sweethome3d import (
     _extract,
     _parse_properties,
     material_color,
+    read_catalog_image,
 )
 from intertrack.synth.shading import SurfaceTexture
 
@@ -121,13 +121,6 @@ def _catalog(folder: Path, catalog: str) -> dict[str, str]:
 def _prop(props: dict[str, str], i: int, key: str) -> str | None:
     return props.get(f"{key}#{i}")
 
-
-@functools.lru_cache(maxsize=64)
-def _read_image(folder: Path, catalog: str, member: str) -> np.ndarray:
-    from PIL import Image
-
-    with zipfile.ZipFile(folder / f"{catalog}.sh3f") as z, Image.open(io.BytesIO(z.read(member))) as im:
-        return np.asarray(im.convert("RGB"))
 
 
 def texture_credit(catalog: str, member: str, folder: Path = SH3D_DIR) -> dict:
@@ -233,7 +226,7 @@ def _carpet(img: np.ndarray, rng: np.random.Generator, size_m: float) -> tuple[n
 def floor_texture(rng: np.random.Generator, folder: Path = SH3D_DIR) -> tuple[np.ndarray, float, dict]:
     """(image (N, N, 3) uint8 sRGB, metres it spans, its credit) of a random floor."""
     catalog, member, style = FLOOR_SOURCES[int(rng.integers(len(FLOOR_SOURCES)))]
-    img = _read_image(folder, catalog, member)
+    img = read_catalog_image(catalog, member, folder)
     if style == "planks":
         size, (out, info) = 2.0, _planks(img, rng, 2.0)
     elif style == "tiles":

@@ -22,8 +22,6 @@ colour of the nearest covered texel, so filtering does not bleed black into the 
 from __future__ import annotations
 
 import functools
-import io
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -312,11 +310,10 @@ def uv_atlas(model: BodyModel, size: int = 1024) -> UVAtlas:
 
 @functools.lru_cache(maxsize=64)
 def _catalog_image(catalog: str, path: str) -> np.ndarray:
-    from PIL import Image
+    """A catalog image as read-only float sRGB in [0, 1] (cached)."""
+    from intertrack.synth.objects.sweethome3d import read_catalog_image
 
-    with zipfile.ZipFile(SH3D_DIR / f"{catalog}.sh3f") as z:
-        im = Image.open(io.BytesIO(z.read(path))).convert("RGB")
-    a = np.asarray(im, np.float32) / 255.0
+    a = read_catalog_image(catalog, path).astype(np.float32) / 255.0
     a.setflags(write=False)
     return a
 

@@ -12,6 +12,8 @@ use must credit the creator (``ObjectInstance.attribution``).
 
 from __future__ import annotations
 
+import functools
+import io
 import logging
 import re
 import zipfile
@@ -174,6 +176,15 @@ def _colored(m: trimesh.Trimesh) -> trimesh.Trimesh:
     out = trimesh.Trimesh(m.vertices, m.faces, process=False)
     out.visual.vertex_colors = colors
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def read_catalog_image(catalog: str, member: str, folder: Path = SH3D_DIR) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of the image ``member`` inside catalog ``catalog``'s ``.sh3f`` zip (cached)."""
+    from PIL import Image
+
+    with zipfile.ZipFile(folder / f"{catalog}.sh3f") as z, Image.open(io.BytesIO(z.read(member))) as im:
+        return np.asarray(im.convert("RGB"))
 
 
 def load_entry(entry: CatalogEntry, folder: Path = SH3D_DIR) -> ObjectInstance:
