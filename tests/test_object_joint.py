@@ -1,11 +1,19 @@
 """Object optimisation, contacts, joint refinement and template mode on small known scenes."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from intertrack.joint.contacts import find_contacts
-from intertrack.object.optimize import ObjectOptConfig, crop_masks, optimize_object, remove_outliers
+from intertrack.object.optimize import (
+    ObjectOptConfig,
+    carry_points,
+    crop_masks,
+    optimize_object,
+    remove_outliers,
+)
 from intertrack.object.stage import load_template
 from intertrack.ops.mesh import sample_surface
 from intertrack.ops.rotations import axis_angle_to_matrix, geodesic_distance
@@ -56,6 +64,36 @@ def test_object_optimisation_recovers_a_known_transform_sequence():
     assert np.median(d) < 0.02
     assert res.R.shape == (12, 3, 3) and res.t.shape == (12, 3) and res.scale.shape == (12,)
     assert np.allclose(res.scale, 1.0, atol=0.05)
+
+
+def test_carry_points_matches_a_brute_force_reference():
+    rng = np.random.default_rng(0)
+    before = rng.normal(size=(30, 3))
+    after = before + rng.normal(scale=0.1, size=(30, 3))
+    pts = np.concatenate([rng.normal(size=(50, 3)), before[:5]])
+    got = carry_points(pts, before, after, k=4)
+    for p, g in zip(pts, got, strict=True):
+        d = np.linalg.norm(before - p, axis=1)
+        j = np.argsort(d)[:4]
+        if d[j[0]] < 1e-9:  # on a before point: moves exactly as it did
+            want = p + (after - before)[j[0]]
+        else:
+            w = 1 / d[j]
+            want = p + (w[:, None] * (after - before)[j]).sum(0) / w.sum()
+        assert np.allclose(g, want, atol=1e-9)
+    # a rigid shift carries everything by the shift
+    shift = np.array([0.1, -0.2, 0.3])
+    assert np.allclose(carry_points(pts, before, before + shift), pts + shift)
+
+
+def test_dense_output_keeps_the_observed_surface():
+    _, _, R, _, pts, human = _scene()
+    sparse = optimize_object(pts, human, R, np.ones(len(R)), None, dataclasses.replace(FAST, output_points=0))
+    dense = optimize_object(pts, human, R, np.ones(len(R)), None, dataclasses.replace(FAST, output_points=3000))
+    assert len(sparse.canonical) <= FAST.num_points and 2900 <= len(dense.canonical) <= 3000  # outliers removed
+    assert np.allclose(sparse.R, dense.R) and np.allclose(sparse.t, dense.t)  # same optimisation
+    d = np.linalg.norm(dense.points_cam()[:, :, None] - pts[:, None, ::8], axis=-1).min(-1)
+    assert np.median(d) < 0.02
 
 
 def test_hidden_frames_get_a_smooth_pose():

@@ -33,9 +33,9 @@ from intertrack.object.optimize import (
     ObjectPose,
     ObjectTrack,
     normalising_frame,
-    random_subset,
     warmup_cosine,
 )
+from intertrack.ops.subset import random_subset
 from intertrack.structures.body import BodyParams
 
 __all__ = ["JointOptConfig", "JointResult", "optimize_joint"]
@@ -81,9 +81,12 @@ def optimize_joint(
     human_cfg: HumanOptConfig | None = None,
     object_cfg: ObjectOptConfig | None = None,
     prior: GaussianPosePrior | None = None,
+    human_masks: MaskCrops | None = None,
     progress: bool = False,
 ) -> JointResult:
-    """Refine ``params`` (the tracked body, T frames) and ``obj``'s rotations with the contacts."""
+    """Refine ``params`` (the tracked body, T frames) and ``obj``'s rotations with the contacts;
+    ``human_masks`` (:func:`~intertrack.human.optimize.human_mask_crops`) keep the human stage's
+    silhouette term when it has one."""
     from tqdm import tqdm
 
     cfg, hcfg, ocfg = cfg or JointOptConfig(), human_cfg or HumanOptConfig(), object_cfg or ObjectOptConfig()
@@ -99,9 +102,13 @@ def optimize_joint(
     oweights = {"chamfer": ocfg.chamfer_weight, "silhouette": ocfg.silhouette_weight, "edge": ocfg.edge_weight,
                 "acc_rotation": ocfg.acc_rotation_weight}  # fmt: skip
     w = torch.zeros(t_frames, 3, dtype=dt, requires_grad=True)
-    pose = ObjectPose(torch.as_tensor(obj.canonical / D, dtype=dt), w, torch.as_tensor((obj.t - centre) / D, dtype=dt),
-                      torch.as_tensor(np.log(obj.scale), dtype=dt), torch.as_tensor(obj.R, dtype=dt), recentre=False)  # fmt: skip
-    hlosses = HumanLosses(body, torch.as_tensor(human_points), hcfg, prior=prior)
+    canonical = torch.as_tensor(obj.canonical / D, dtype=dt)
+    # the object terms see ocfg.num_points of the canonical points (a dense result would only slow them); contacts use their own
+    sub = canonical[torch.as_tensor(np.sort(rng.choice(len(canonical), ocfg.num_points, replace=False)))] \
+        if len(canonical) > ocfg.num_points else canonical
+    pose = ObjectPose(sub, w, torch.as_tensor((obj.t - centre) / D, dtype=dt), torch.as_tensor(np.log(obj.scale), dtype=dt),
+                      torch.as_tensor(obj.R, dtype=dt), recentre=False)  # fmt: skip
+    hlosses = HumanLosses(body, torch.as_tensor(human_points), hcfg, prior=prior, masks=human_masks)
     p = params.to(dtype=body.dtype)
     go = p.global_orient.detach().clone().requires_grad_(True)
     bp = p.body_pose.detach().clone().requires_grad_(True)
@@ -121,9 +128,10 @@ def optimize_joint(
         o = olosses(pose, slice(0, t_frames), step)
         total = hlosses.total(h) + olosses.total(o, oweights)
         if len(cf):
-            x_obj, _ = pose.live()
+            R = pose.rotations()
+            x_obj = pose.log_s[cf].exp()[:, None] * (R[cf] @ canonical[co][..., None])[..., 0] + pose.t[cf]
             v = (hlosses.last_vertices.to(dt) - olosses.centre) / D
-            d2 = (x_obj[cf, co] - v[cf, ch]).pow(2).sum(-1)
+            d2 = (x_obj - v[cf, ch]).pow(2).sum(-1)
             per_frame = torch.zeros(t_frames, dtype=dt).index_add(0, cf, d2) / counts
             contact = (vis_t * per_frame).sum()
             total = total + cfg.contact_weight * contact

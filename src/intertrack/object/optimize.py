@@ -39,9 +39,10 @@ from intertrack.ops.crop import crop_image, crop_intrinsics, mask_box, square_bo
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.rotations import axis_angle_to_matrix
 from intertrack.ops.splat import edge_distance_map, edge_loss, silhouette_loss, soft_silhouette
+from intertrack.ops.subset import random_subset
 from intertrack.ops.temporal import acceleration
 
-__all__ = ["MaskCrops", "ObjectLosses", "ObjectOptConfig", "ObjectPose", "ObjectTrack", "crop_masks",
+__all__ = ["MaskCrops", "ObjectLosses", "ObjectOptConfig", "ObjectPose", "ObjectTrack", "carry_points", "crop_masks",
            "normalising_frame", "optimize_object", "random_subset", "remove_outliers", "warmup_cosine"]  # fmt: skip
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,13 @@ class ObjectOptConfig:
     window: int = 64
     """frames per step (paper: batch 64); shorter sequences use all frames."""
     num_points: int = 2048
-    """canonical points (release: 8,192)."""
+    """canonical points optimised (release: 8,192)."""
+    output_points: int = 8192
+    """canonical points written out (at most the most visible frame's point count): that frame's
+    points in the canonical frame, each moved as its nearest optimised points moved (inverse-
+    distance weights of 4 neighbours). F-scores at 1 cm reward density, so a 2,048-point result
+    would be scored below its 8,192-point input for the sparsity alone; ``num_points`` or fewer
+    returns the optimised points themselves."""
     target_points: int = 2048
     """per-frame object points used by the Chamfer term (a fixed random subset)."""
     lr: float = 3e-3
@@ -159,12 +166,18 @@ def remove_outliers(points: np.ndarray, *, k: int = 50, std: float = 3.0) -> np.
     return points[keep]
 
 
-def random_subset(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(T, min(N, n), 3): a random subset of each frame's points (T, N, 3), without replacement."""
-    if points.shape[1] <= n:
-        return points
-    idx = np.stack([rng.choice(points.shape[1], n, replace=False) for _ in range(points.shape[0])])
-    return np.take_along_axis(points, idx[..., None], axis=1)
+def carry_points(points: np.ndarray, before: np.ndarray, after: np.ndarray, *, k: int = 4) -> np.ndarray:
+    """``points`` (M, 3) moved by the displacement field that took ``before`` (N, 3) to ``after``
+    (N, 3): each point adds the inverse-distance-weighted displacement of its ``k`` nearest
+    ``before`` points (a point on a ``before`` point moves exactly as it did)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(before))
+    d, j = cKDTree(before).query(points, k)
+    d, j = d.reshape(len(points), k), j.reshape(len(points), k)
+    w = 1.0 / np.maximum(d, 1e-9)
+    w /= w.sum(1, keepdims=True)
+    return points + np.einsum("mk,mkc->mc", w, (after - before)[j])
 
 
 def warmup_cosine(step: int, steps: int) -> float:
@@ -302,8 +315,8 @@ def optimize_object(
     if template is None:
         p = target_n[k] - cents[k]
         p = p[rng.choice(len(p), cfg.num_points, replace=len(p) < cfg.num_points)]
-        can0 = torch.as_tensor(p, dtype=dt) @ Rp[k]  # camera -> canonical: R^T x, as rows x R
-        can0 = can0 + cfg.init_noise * torch.randn(can0.shape, dtype=dt)
+        can_clean = torch.as_tensor(p, dtype=dt) @ Rp[k]  # camera -> canonical: R^T x, as rows x R
+        can0 = can_clean + cfg.init_noise * torch.randn(can_clean.shape, dtype=dt)
         shape = can0.clone().requires_grad_(True)
     else:
         shape = torch.as_tensor(template / D, dtype=dt)
@@ -332,6 +345,11 @@ def optimize_object(
         history["end"] = {k: float(v) for k, v in losses(pose, slice(0, t_frames), None).items()}
         o, R, t_m, s = pose.metric(D, centre)
     if template is None:
+        if cfg.output_points > cfg.num_points:
+            dense = ((object_points[k] - centre) / D - cents[k]) @ Rp[k].double().numpy()
+            dense = dense[rng.choice(len(dense), min(cfg.output_points, len(dense)), replace=False)]
+            moved = carry_points(dense, can_clean.double().numpy(), shape.detach().double().numpy())
+            o = (moved - shape.detach().double().numpy().mean(0)) * D
         o = remove_outliers(o)
     history.update(seconds=time.time() - t0, canonical_frame=k, gate=float(gate), frames_gated=int(good.sum()),
                    normalising_size_m=D)  # fmt: skip

@@ -209,7 +209,7 @@ class HDMCache:
 
     def points(self, idx: np.ndarray, n: int | None, rng: np.random.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """GT human and object samples (B, n, 3), camera space (a random subset of n, or all)."""
-        from intertrack.object.optimize import random_subset
+        from intertrack.ops.subset import random_subset
 
         h, o = self.human[idx], self.object[idx]
         if n is not None:

@@ -7,7 +7,7 @@ its unoccluded (full) mask.
 
 Colour: pyrender multiplies its shaded colour by the vertex colour and writes ``c ** (1 / 2.2)``
 (no sRGB decode of vertex colours, unlike textures). Vertex colours are sRGB, so they are decoded
-with the same 2.2 power (:func:`srgb_to_linear`): under :meth:`Lighting.neutral` (unit white ambient
+with the same 2.2 power (:func:`gamma_to_linear_rgba`): under :meth:`Lighting.neutral` (unit white ambient
 light, no key light) a colour ``v`` renders as ``v``. Textures (:class:`~intertrack.synth.shading.SurfaceTexture`)
 are decoded by pyrender with the piecewise sRGB curve, so their texels are re-encoded once
 (:func:`texture_texels`) to render as themselves too. Materials are non-metallic (skin and cloth
@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from intertrack.synth.room import RoomPart
 
 __all__ = ["DEFAULT_ROUGHNESS", "GAMMA", "SHADOW_MAP_SIZE", "Lighting", "RenderedFrame", "Renderer", "RoomView",
-           "random_background", "srgb_to_linear", "texture_texels"]  # fmt: skip
+           "gamma_to_linear_rgba", "random_background", "texture_texels"]  # fmt: skip
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -64,7 +64,7 @@ grows linearly per frame and returns to its start level when the context is recr
 """Textures kept on the GL context (most recently used); older ones are uploaded again when drawn."""
 
 
-def srgb_to_linear(colors: np.ndarray) -> np.ndarray:
+def gamma_to_linear_rgba(colors: np.ndarray) -> np.ndarray:
     """(..., 3 or 4) uint8 sRGB colours -> (..., 4) float32 linear RGB in [0, 1] and alpha 1: the
     inverse of pyrender's ``c ** (1 / 2.2)`` output encoding (not the piecewise sRGB curve, which
     pyrender does not apply), so that a colour renders as itself under unit light."""
@@ -337,7 +337,7 @@ class Renderer:
         v = np.asarray(vertices, np.float32)[f]  # (F, 3, 3)
         n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-        lin = srgb_to_linear(colors)[f] if colors is not None else None  # (F, 3, 4)
+        lin = gamma_to_linear_rgba(colors)[f] if colors is not None else None  # (F, 3, 4)
         if texture is not None:
             uv = np.asarray(texture.uv, np.float32)
             if uv.shape != (len(f), 3, 2):
