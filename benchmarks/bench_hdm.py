@@ -30,6 +30,7 @@ from common import record
 
 SETTINGS = {
     "hdm 25+10 (default)": HDMConfig(),
+    "no silhouette snapping": HDMConfig(snap=False),
     "stage 1 only (25)": HDMConfig(stage2=False),
     "hdm 10+5": HDMConfig(steps=10, stage2_steps=5),
     "hdm 50+20": HDMConfig(steps=50, stage2_steps=20),

@@ -199,3 +199,23 @@ def test_saved_weights_get_the_usual_permissions(tmp_path):
     finally:
         os.umask(umask)
     assert stat.S_IMODE(p.stat().st_mode) == 0o644
+
+
+def test_find_sequences_and_caches_over_several_datasets(tmp_path):
+    from intertrack.data.sequence import dataset_cache, find_sequences
+
+    for ds, names in (("a", ["s0", "s1"]), ("b", ["s0"])):
+        for n in names:
+            write_seq(tmp_path / ds / "train" / n, t=2)
+    (tmp_path / "b" / "train" / "unfinished").mkdir()
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert find_sequences([a, b], "train") == [a / "train/s0", a / "train/s1", b / "train/s0"]
+    assert find_sequences(a, "train") == find_sequences([a], "train")
+    seqs, key_ab, _ = dataset_cache([a, b], "train", tmp_path / "c.npz", {"v": 1})
+    _, key_a, _ = dataset_cache(a, "train", tmp_path / "c.npz", {"v": 1})
+    assert len(seqs) == 3 and key_ab != key_a  # another sequence list, another cache
+    (tmp_path / "e" / "train").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="no finished sequences"):
+        dataset_cache([tmp_path / "e"], "train", tmp_path / "d.npz", {})
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        find_sequences([a, tmp_path / "missing"], "train")

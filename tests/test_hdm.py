@@ -196,6 +196,12 @@ def test_train_resumes_and_writes_weights(tmp_path):
     assert [x["val"]["step"] for x in lines if "val" in x] == [2, 3]
     w2 = train_hdm(replace(cfg, stage=2), progress=False)
     assert load_state(w2)[1]["stage"] == 2
+    # two datasets' train splits in one cache, every 2nd frame
+    ds2 = _dataset(tmp_path / "second")
+    w3 = train_hdm(replace(cfg, data=(ds, ds2), out=tmp_path / "two", frame_stride=2, steps=1), progress=False)
+    meta = load_state(w3)[1]
+    assert meta["train_frames"] == 4 * 2 and len(meta["sequences"]) == 4  # 4 sequences x frames 0, 2
+    assert meta["train"]["data"] == f"{ds},{ds2}"
 
 
 @pytest.fixture(scope="module")
@@ -223,6 +229,11 @@ def test_hdm_points_determinism_and_errors(tmp_path, small_weights):
     assert not np.array_equal(a.human_points, c.human_points)
     assert hdm_points(seq, replace(cfg, stage2=False), progress=False).source == "hdm-stage1"
     assert len(a.info["depth_m"]) == 3 and all(d > 0 for d in a.info["depth_m"])  # metric depth from the scale head
+    raw = hdm_points(seq, replace(cfg, snap=False), progress=False)
+    assert 0 < a.info["snapped_fraction"] < 1 and raw.info["snapped_fraction"] == 0.0  # untrained nets spill over
+    moved = np.any(a.human_points != raw.human_points, axis=-1)
+    np.testing.assert_allclose(a.human_points[..., 2], raw.human_points[..., 2])  # depths kept
+    assert 0 < moved.mean() < 1
     with pytest.raises(ValueError, match="stage-2"):
         load_hdm(small_weights[0], 2)
     shutil.rmtree(seq.root / "gt")
@@ -230,6 +241,39 @@ def test_hdm_points_determinism_and_errors(tmp_path, small_weights):
         hdm_points(read_sequence(seq.root), replace(cfg, depth="gt"), progress=False)
     with pytest.raises(ValueError, match="stage2_start"):
         HDMConfig(stage2_start=1000)
+
+
+def test_snap_to_silhouette_matches_a_naive_reference():
+    from intertrack.recon.hdm import snap_to_silhouette
+
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    mask = np.zeros((48, 64), bool)
+    mask[10:30, 20:40] = True  # 20 x 20 box: snap_max 0.25 -> 5 px
+    rng = np.random.default_rng(0)
+    uvz = np.stack([rng.uniform(-5, 70, 400), rng.uniform(-5, 53, 400), rng.uniform(1, 3, 400)], 1)
+    pts = np.stack([(uvz[:, 0] - 32) * uvz[:, 2] / 100, (uvz[:, 1] - 24) * uvz[:, 2] / 100, uvz[:, 2]], 1)
+    out, frac = snap_to_silhouette(pts, K, mask, 0.25)
+    on = np.argwhere(mask)
+    moved = 0
+    for p, o, (u, v, _) in zip(pts, out, uvz, strict=True):
+        ui, vi = round(u), round(v)
+        inside = 0 <= ui < 64 and 0 <= vi < 48
+        d = np.hypot(on[:, 1] - ui, on[:, 0] - vi) if inside else None
+        if not inside or d.min() == 0 or d.min() > 5:
+            np.testing.assert_allclose(o, p)  # in the mask, out of the image or too far: unchanged
+            continue
+        moved += 1
+        assert o[2] == p[2]  # depth kept
+        q = K @ o
+        nu, nv = q[0] / q[2], q[1] / q[2]
+        assert mask[round(nv), round(nu)]  # on the mask now, at its nearest pixel
+        assert np.isclose(np.hypot(nu - ui, nv - vi), d.min())
+    assert moved > 20 and np.isclose(frac, moved / len(pts))
+    assert snap_to_silhouette(pts, K, np.zeros_like(mask), 0.25)[1] == 0.0
+    with pytest.raises(ValueError, match="snap_max"):
+        from intertrack.recon.hdm import HDMConfig
+
+        HDMConfig(snap_max=-1)
 
 
 def test_recon_command_without_gt(tmp_path, small_weights):

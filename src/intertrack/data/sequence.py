@@ -15,6 +15,7 @@ import dataclasses
 import json
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -285,8 +286,11 @@ class IntertrackSequence:
         return _load_npz(p, ()) if p.is_file() else None
 
 
-def find_sequences(dataset: str | os.PathLike, split: str) -> list[Path]:
-    """Finished sequences (folders with ``sequence.json``) of ``dataset/<split>/``, sorted by name."""
+def find_sequences(dataset: str | os.PathLike | Sequence[str | os.PathLike], split: str) -> list[Path]:
+    """Finished sequences (folders with ``sequence.json``) of ``dataset/<split>/``, sorted by name;
+    several datasets: their lists one after the other."""
+    if not isinstance(dataset, (str, os.PathLike)):
+        return [s for d in dataset for s in find_sequences(d, split)]
     root = Path(dataset)
     if not (root / split).is_dir():
         raise FileNotFoundError(f"{root / split}: no such folder; --data must be a dataset written by `intertrack synth` "
@@ -294,15 +298,18 @@ def find_sequences(dataset: str | os.PathLike, split: str) -> list[Path]:
     return sorted(p.parent for p in (root / split).glob("*/sequence.json"))
 
 
-def dataset_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, settings: dict) -> tuple[list[Path], str, bool]:
-    """For a training cache ``out`` of the finished sequences of ``dataset/split``: (those sequences,
+def dataset_cache(dataset: str | os.PathLike | Sequence[str | os.PathLike], split: str, out: str | os.PathLike,
+                  settings: dict) -> tuple[list[Path], str, bool]:  # fmt: skip
+    """For a training cache ``out`` of the finished sequences of ``dataset/split`` (or of several
+    datasets, see :func:`find_sequences`): (those sequences,
     a digest of their paths + ``settings``, whether ``out`` already holds a cache with that digest in
     its ``key`` array). A clear error when the split has no finished sequence."""
     import hashlib
 
     seqs = find_sequences(dataset, split)
     if not seqs:
-        raise FileNotFoundError(f"{Path(dataset) / split}: no finished sequences (*/sequence.json)")
+        where = dataset if isinstance(dataset, (str, os.PathLike)) else ", ".join(map(str, dataset))
+        raise FileNotFoundError(f"{where} ({split} split): no finished sequences (*/sequence.json)")
     key = {"split": split, "sequences": [str(s.resolve()) for s in seqs], **settings}
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
     out = Path(out)

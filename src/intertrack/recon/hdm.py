@@ -6,6 +6,13 @@ points with DDIM and labels it, stage 2 refines the two parts from stage 1 (nois
 ``stage2_start``, then ``stage2_steps`` DDIM steps), and the unit-depth result is scaled to metres by the
 learned depth (or the GT depth, ``depth="gt"``, as HDM's BEHAVE numbers are computed). Frames without
 any mask pixel copy the nearest frame that has some (listed in ``info["empty_frames"]``).
+
+Silhouette snapping (``snap``, ours, not in HDM): a point of either part whose projection falls
+outside both masks, but within ``snap_max`` of them (a fraction of the masks' box), moves in the
+image plane, at its depth, to the nearest mask pixel. The networks' clouds spread past the
+silhouette by a few pixels (on two test sequences 14-22% of their points, against 2-7% of GT
+surface points, most within 3-5% of the box); points further out are left alone, since they may
+be parts hidden behind something that is in neither mask.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from intertrack.data.files import read_mask
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2
 from intertrack.models.weights import load_state, packaged_weights, weights_id
@@ -25,7 +33,7 @@ from intertrack.recon.hdm_data import VIEWS, read_frame_views, views_to_torch
 from intertrack.recon.hdm_sample import refine_stage2, sample_stage1, split_parts
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["HDMConfig", "hdm_points", "hdm_weights_ids", "load_hdm"]
+__all__ = ["HDMConfig", "hdm_points", "hdm_weights_ids", "load_hdm", "snap_to_silhouette"]
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +66,10 @@ class HDMConfig:
     """stage-2 weights (default: the packaged hdm_stage2)."""
     seed: int = 0
     """random seed (same seed, same points)."""
+    snap: bool = True
+    """move points projecting just outside both masks onto them (see the module docstring)."""
+    snap_max: float = 0.1
+    """farthest a point is snapped, as a fraction of the larger side of the masks' bounding box."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "stage2_steps", "batch"):
@@ -65,6 +77,8 @@ class HDMConfig:
                 raise ValueError(f"hdm.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.stage2_start < 1000:
             raise ValueError(f"hdm.stage2_start must be in 1..999, got {self.stage2_start}")
+        if not self.snap_max >= 0:
+            raise ValueError(f"hdm.snap_max must be >= 0, got {self.snap_max}")
         if self.stage1_points < 64 or self.num_points < 16:
             raise ValueError("hdm.stage1_points must be >= 64 and hdm.num_points >= 16")
 
@@ -73,9 +87,9 @@ def _weights(path: Path | None, name: str) -> Path:
     return Path(path) if path else packaged_weights(name)
 
 
-INFERENCE_VERSION = 2
+INFERENCE_VERSION = 3
 """Bumped when inference changes its output for the same weights and settings (2: the removed
-background at 0, as in training), so that cached recon stages are recomputed."""
+background at 0, as in training; 3: silhouette snapping), so that cached recon stages are recomputed."""
 
 
 def hdm_weights_ids(cfg: HDMConfig) -> list[str]:
@@ -95,6 +109,33 @@ def load_hdm(path: Path | None, stage: int) -> tuple[torch.nn.Module, dict]:
     model = (HDMStage1 if stage == 1 else HDMStage2)(HDMNetConfig.from_dict(meta["net"]))
     model.load_state_dict(state)
     return model.eval(), meta
+
+
+def snap_to_silhouette(points: np.ndarray, K: np.ndarray, mask: np.ndarray, max_frac: float) -> tuple[np.ndarray, float]:
+    """``points`` (N, 3, camera space) whose projection with ``K`` falls outside ``mask`` (H, W, bool)
+    but within ``max_frac`` x the larger side of its bounding box move, at their depth, to the
+    nearest mask pixel; points outside the image or further away stay. Returns (points, fraction moved)."""
+    from scipy.ndimage import distance_transform_edt
+
+    ys, xs = np.nonzero(mask)
+    if len(ys) == 0 or len(points) == 0:
+        return points, 0.0
+    limit = max_frac * max(np.ptp(xs) + 1, np.ptp(ys) + 1)
+    dist, (iy, ix) = distance_transform_edt(~mask, return_indices=True)
+    z = points[:, 2]
+    front = z > 1e-6
+    uv = np.full((len(points), 2), -1.0)
+    uv[front] = (points[front] @ np.asarray(K, dtype=np.float64).T)[:, :2] / z[front, None]
+    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    h, w = mask.shape
+    move = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    move[move] = (dist[v[move], u[move]] > 0) & (dist[v[move], u[move]] <= limit)
+    out = np.array(points, dtype=np.float64, copy=True)
+    if move.any():
+        nu, nv = ix[v[move], u[move]], iy[v[move], u[move]]
+        out[move, 0] = (nu - K[0][2]) * z[move] / K[0][0]
+        out[move, 1] = (nv - K[1][2]) * z[move] / K[1][1]
+    return out.astype(points.dtype), float(move.mean())
 
 
 def _frame_inputs(seq: IntertrackSequence, frames: list[int], size: int) -> tuple[list, list[int]]:
@@ -151,9 +192,18 @@ def hdm_points(seq: IntertrackSequence, cfg: HDMConfig | None = None, *, frames:
         hum[idx] = (ph * d[:, None, None]).numpy()
         obj[idx] = (po * d[:, None, None]).numpy()
         depths[idx] = d.numpy()
+    snapped = []
+    if cfg.snap:
+        K = np.asarray(seq.meta.K, dtype=np.float64)
+        for i in valid:
+            d = seq.frame_dir(frames[i])
+            union = read_mask(d / "human_mask.png") | read_mask(d / "object_mask.png")
+            (hum[i], a), (obj[i], b) = (snap_to_silhouette(p, K, union, cfg.snap_max) for p in (hum[i], obj[i]))
+            snapped.append((a + b) / 2)
     for i in empty:
         j = min(valid, key=lambda k: abs(k - i))
         hum[i], obj[i], depths[i] = hum[j], obj[j], depths[j]
     info = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
-            "weights_step": meta1.get("step"), "empty_frames": [frames[i] for i in empty], "depth_m": depths.round(4).tolist()}  # fmt: skip
+            "weights_step": meta1.get("step"), "empty_frames": [frames[i] for i in empty], "depth_m": depths.round(4).tolist(),
+            "snapped_fraction": float(np.mean(snapped)) if snapped else 0.0}  # fmt: skip
     return PointsSeq(hum, obj, "hdm" if cfg.stage2 else "hdm-stage1", info)

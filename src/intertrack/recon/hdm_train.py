@@ -14,6 +14,7 @@ import copy
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -44,8 +45,8 @@ class HDMTrainConfig:
     """Training settings (defaults: the committed weights' recipe, except ``mask_aug``, added after
     them: they were trained with 0)."""
 
-    data: Path
-    """dataset written by `intertrack synth` (its train split is trained on)."""
+    data: tuple[Path, ...]
+    """dataset(s) written by `intertrack synth` (their train splits are trained on together)."""
     val_data: Path | None = None
     """dataset whose val split gives the held-out curve (default: --data)."""
     out: Path = Path("runs/hdm")
@@ -58,6 +59,9 @@ class HDMTrainConfig:
     """stop after this many minutes of training (checkpoint and weights are written); None = run to --steps."""
     batch: int = 8
     """frames per step."""
+    frame_stride: int = 1
+    """every k-th frame of each training sequence goes into the cache (neighbouring frames are
+    near-duplicates; 2 halves the cache of a many-view dataset)."""
     points: int = 2048
     """training points per frame: stage 1 the joint cloud (half human, half object); stage 2 per part, half of it."""
     lr: float = 6e-4
@@ -250,8 +254,10 @@ def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:
     out = Path(cfg.out)
     sdir = out / f"stage{cfg.stage}"
     sdir.mkdir(parents=True, exist_ok=True)
-    train = HDMCache(build_cache(cfg.data, "train", out / f"train{cfg.image_size}.npz", image_size=cfg.image_size, progress=progress))
-    val = HDMCache(build_cache(cfg.val_data or cfg.data, "val", out / f"val{cfg.image_size}.npz", image_size=cfg.image_size,
+    data = (cfg.data,) if isinstance(cfg.data, (str, os.PathLike)) else tuple(cfg.data)
+    train = HDMCache(build_cache(data, "train", out / f"train{cfg.image_size}.npz", image_size=cfg.image_size,
+                                 frame_stride=cfg.frame_stride, progress=progress))  # fmt: skip
+    val = HDMCache(build_cache(cfg.val_data or data[0], "val", out / f"val{cfg.image_size}.npz", image_size=cfg.image_size,
                                frame_stride=4, progress=progress))  # fmt: skip
     val_idx = np.linspace(0, len(val) - 1, min(cfg.val_frames, len(val))).round().astype(int)
     ncfg = net_config(cfg)
@@ -284,7 +290,8 @@ def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:
     last_val: dict = {}
 
     def save_weights() -> None:
-        meta = {"net": ncfg.to_dict(), "stage": cfg.stage, "step": step, "train": {k: str(v) for k, v in asdict(cfg).items()},
+        meta = {"net": ncfg.to_dict(), "stage": cfg.stage, "step": step, "train": {k: ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
+                                                                          for k, v in asdict(cfg).items()},
                 "train_frames": len(train), "sequences": train.names, "val": last_val}  # fmt: skip
         save_state(weights, ema, meta)
 
