@@ -86,3 +86,37 @@ def test_latent_baseline_shapes():
     assert secs > 0
     assert out.shape == (3, 1229, 3) and torch.isfinite(out).all()
     assert all(p.requires_grad for p in model.parameters())
+
+
+def test_silhouette_term_pulls_the_body_onto_its_mask(tracking, prior):
+    import numpy as np
+
+    from intertrack.human.optimize import human_mask_crops
+    from intertrack.ops.splat import soft_silhouette
+
+    p, v = _smooth_motion(tracking, t=4)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    # full-frame masks of the true bodies (splatted densely); the object mask covers the lower left
+    hm = (soft_silhouette(v, torch.as_tensor(K), (240, 320), radius_px=4.0) > 0.5).numpy()
+    om = np.zeros_like(hm)
+    om[:, 170:, :150] = True
+    masks = human_mask_crops(hm & ~om, om, K, 64)
+    # the points say nothing about x (a sideways-shifted copy); the masks do
+    shifted = BodyParams(p.global_orient, p.body_pose, p.shape, p.transl + torch.tensor([0.15, 0, 0]), p.scale)
+    with torch.no_grad():
+        pts = tracking(shifted).vertices
+    cfg = HumanOptConfig(steps=60, chamfer_weight=0.0, acc_weight=0.0, silhouette_weight=1e-2, silhouette_size=64,
+                         silhouette_frames=2)  # fmt: skip
+    out, hist = optimize_human(tracking, pts, shifted, cfg, prior=prior, masks=masks)
+    assert hist["end"]["silhouette"] < 0.5 * hist["start"]["silhouette"]
+    assert (out.transl[:, 0] - p.transl[:, 0]).abs().mean() < 0.5 * 0.15  # moved back towards the masks
+    _, hist_off = optimize_human(tracking, pts, shifted, HumanOptConfig(steps=2, silhouette_weight=0.0), prior=prior,
+                                 masks=masks)  # fmt: skip
+    assert "silhouette" not in hist_off["end"]  # weight 0: no term, masks or not
+    with pytest.raises(ValueError, match="silhouette_size"):
+        optimize_human(tracking, pts, shifted, HumanOptConfig(steps=1), prior=prior, masks=masks)  # 112 px vs 64
+    with pytest.raises(ValueError, match="frames"):
+        from intertrack.human.optimize import HumanLosses
+
+        HumanLosses(tracking, pts[:3], cfg, prior=prior, masks=masks)
+

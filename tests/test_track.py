@@ -121,6 +121,7 @@ def test_track_errors(tmp_path, weights):
 def test_paper_preset_keeps_explicit_settings():
     cfg = apply_preset(TrackConfig(), "paper")
     assert cfg.object.opt.steps == 16000 and cfg.joint.steps == 2500 and cfg.human.opt.steps == 5000
+    assert cfg.human.opt.silhouette_weight == 0.0 and not cfg.hdm.snap  # ours, not the paper's
     mine = TrackConfig(object=ObjectStageConfig(opt=ObjectOptConfig(steps=500)))
     cfg = apply_preset(mine, "paper")
     assert cfg.object.opt.steps == 500 and cfg.object.opt.num_points == 8192

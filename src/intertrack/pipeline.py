@@ -135,7 +135,7 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     weights = corrae_weights_id(cfg.human.corrae_weights) if cfg.human.method != "nicp" else None
     fp = _fingerprint(fp, asd(cfg.human), weights)
     human, fresh = _stage(out, "human", fp, "human" in cfg.stages, redo["human"] or fresh,
-                          lambda: run_human_stage(cfg.human, points))  # fmt: skip
+                          lambda: run_human_stage(cfg.human, points, seq=seq))  # fmt: skip
     obj = joint = None
     if human is not None:
         tn = topnet_weights_id(cfg.object.topnet_weights) if cfg.object.rotations == "topnet" else None

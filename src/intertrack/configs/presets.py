@@ -8,6 +8,7 @@ point counts, batch sizes and learning rates: hours on a CPU, as the paper's tak
 | object steps / window / canonical points / lr | 300 / 64 / 2,048 / 3e-3 | 16,000 / 64 / 8,192 / 6e-4 |
 | object silhouette size | 112 px | 224 px (release: 224) |
 | joint steps / lr human / lr object | 100 / 3e-3 / 2e-3 | 2,500 / 1e-3 / 6e-4 |
+| ours, not in the paper: human silhouette term, HDM silhouette snapping | on | off |
 
 A preset replaces only the settings a user left at their defaults: ``--preset paper --object.opt.steps 500``
 keeps the 500.
@@ -23,7 +24,8 @@ __all__ = ["PRESETS", "apply_preset"]
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "fast": {},
     "paper": {
-        "human.opt": {"steps": 5000},
+        "human.opt": {"steps": 5000, "silhouette_weight": 0.0},
+        "hdm": {"snap": False},
         "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,
                        "render_size": 224},
         "joint": {"steps": 2500, "lr_human": 1e-3, "lr_object": 6e-4},

@@ -11,6 +11,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from intertrack.data.sequence import IntertrackSequence
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
@@ -40,9 +41,11 @@ def corrae_weights_id(path: Path | None) -> str:
     return weights_id(path, "corrae_anny", "CorrAE")
 
 
-def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, progress: bool = True) -> dict[str, np.ndarray]:
+def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: IntertrackSequence | None = None,
+                    progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
     """Tracked body: ``vertices_tracking`` (T, V, 3), ``faces_tracking``, ``param_*`` (tracking
-    topology, camera space) and ``timings`` (JSON)."""
+    topology, camera space) and ``timings`` (JSON). ``seq`` gives the masks of the optional
+    silhouette term (``cfg.opt.silhouette_weight``)."""
     from intertrack.body import load_body_model
     from intertrack.human.optimize import optimize_human
     from intertrack.human.prior import GaussianPosePrior
@@ -54,14 +57,23 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, progress: bool 
     prior = GaussianPosePrior.fit(body)
     t0 = time.time()
     out: dict[str, np.ndarray] = {}
+    masks = None
+    if cfg.opt.silhouette_weight > 0:
+        if seq is None:
+            raise ValueError("--human.silhouette-weight > 0 needs the sequence's masks (pass seq)")
+        from intertrack.human.optimize import human_mask_crops
+
+        m_obj, m_hum, _ = seq.masks()
+        masks = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
     if cfg.method == "corrae":
-        res = track_human(body, load_corrae(cfg.corrae_weights), hp, opt=cfg.opt, prior=prior, progress=progress)
+        res = track_human(body, load_corrae(cfg.corrae_weights), hp, opt=cfg.opt, prior=prior, masks=masks,
+                          progress=progress)  # fmt: skip
         params, verts, timings = res.params, res.vertices, res.timings
         timings["correspondence"] = timings["corrae"] + timings["fit"]
     elif cfg.method == "nicp":
         init = nicp_fit(body, hp, prior=prior)
         timings = {"correspondence": time.time() - t0}
-        params, hist = optimize_human(body, hp, init, cfg.opt, prior=prior, progress=progress)
+        params, hist = optimize_human(body, hp, init, cfg.opt, prior=prior, masks=masks, progress=progress)
         timings["optimise"] = hist["seconds"]
         with torch.no_grad():
             verts = body(params).vertices

@@ -19,6 +19,7 @@ from intertrack.body.fitting import fit_to_vertices
 from intertrack.human.optimize import HumanOptConfig, _subset, adam_body_fit, optimize_human
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.models.corrae import CorrAE
+from intertrack.object.optimize import MaskCrops
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from intertrack.ops.temporal import acceleration
@@ -63,6 +64,7 @@ def track_human(
     prior: GaussianPosePrior | None = None,
     shape_frames: int = 8,
     fit_iterations: int = 30,
+    masks: MaskCrops | None = None,
     progress: bool = False,
 ) -> HumanResult:
     """Ours: CorrAE -> body shape fitted on ``shape_frames`` evenly spaced frames and averaged ->
@@ -78,7 +80,7 @@ def track_human(
     mean_shape = fit_to_vertices(body, corr[pick]).params.shape.mean(0)
     fit2 = fit_to_vertices(body, corr, shape=mean_shape, fit_scale=True, iterations=fit_iterations)
     timings["fit"] = time.time() - t0
-    params, hist = optimize_human(body, points, fit2.params, opt, prior=prior, progress=progress)
+    params, hist = optimize_human(body, points, fit2.params, opt, prior=prior, masks=masks, progress=progress)
     timings["optimise"] = hist["seconds"]
     with torch.no_grad():
         verts = body(params).vertices

@@ -44,10 +44,16 @@ def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: Points
                              threshold=cfg.contact_threshold, min_pairs=cfg.min_pairs)  # fmt: skip
     m_obj, m_hum, _ = seq.masks()
     masks = crop_masks(m_obj, m_hum, seq.camera.K, object_cfg.render_size)
+    human_masks = None
+    if human_cfg is not None and human_cfg.silhouette_weight > 0:
+        from intertrack.human.optimize import human_mask_crops
+
+        human_masks = human_mask_crops(m_hum, m_obj, seq.camera.K, human_cfg.silhouette_size)
     contact_s = time.time() - t0
     res = optimize_joint(body, BodyParams.from_numpy(human, "param_", dtype=body.dtype), points.human_points,
                          points.object_points, track, obj["visibility"], masks, contacts, cfg, human_cfg=human_cfg,
-                         object_cfg=object_cfg, prior=GaussianPosePrior.fit(body), progress=progress)  # fmt: skip
+                         object_cfg=object_cfg, prior=GaussianPosePrior.fit(body), human_masks=human_masks,
+                         progress=progress)  # fmt: skip
     before = _contact_distances(live, human["vertices_tracking"], contacts)
     after = _contact_distances(res.object.points_cam(), res.vertices, contacts)
     log = {**res.log, "contact_search_s": contact_s,
