@@ -206,6 +206,16 @@ def test_grabcut_and_propagation_follow_the_object(tmp_path):
     assert _iou(m, gts[0]) > 0.95
     # a pose mask spread over the whole held object says nothing about it
     assert _iou(segment_from_box(frames[0], (66, 36, 38, 38), np.ones((H, W), np.float32)), gts[0]) > 0.95
+    # a person dressed in the object's colours beside it, the pose mask over most of the object
+    # (under 60% of the box): as probable background it takes the object's colours with it, and
+    # GrabCut keeps nothing; the retry without it keeps the object
+    im = frames[0].copy()
+    yy, xx = np.mgrid[20:110, 10:60]
+    im[20:110, 10:60] = np.where(((yy // 5 + xx // 5) % 2 == 0)[..., None], (230, 30, 30), (250, 200, 20))
+    person = np.zeros((H, W), np.float32)
+    person[20:110, 10:60] = person[40:70, 70:95] = 1.0
+    assert _iou(segment_from_box(im, (66, 36, 38, 38), person, min_fill=0.0), gts[0]) < 0.5
+    assert _iou(segment_from_box(im, (66, 36, 38, 38), person), gts[0]) > 0.95
     prop = ObjectPropagator()
     prop.reset(frames[0], m)
     for f, gt in zip(frames[1:], gts[1:], strict=True):

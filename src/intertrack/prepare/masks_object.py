@@ -119,15 +119,20 @@ def _roi(mask: np.ndarray, margin: float, extra: int = 24) -> tuple[slice, slice
 
 
 def segment_from_box(rgb: np.ndarray, box: tuple[int, int, int, int], person_prob: np.ndarray | None = None, *,
-                     iterations: int = 5, person_threshold: float = 0.5, min_fragment: float = 0.15) -> np.ndarray:  # fmt: skip
+                     iterations: int = 5, person_threshold: float = 0.5, min_fragment: float = 0.15,
+                     min_fill: float = 0.2) -> np.ndarray:  # fmt: skip
     """GrabCut of ``rgb`` (H, W, 3) from ``box`` = (x, y, w, h) in its pixels: outside the box is
-    background, inside probably foreground except person pixels (probably background)."""
+    background, inside probably foreground except person pixels (probably background). The pose
+    mask also spreads onto objects in front of the person (a chair pushed from behind): when the
+    result with it fills under ``min_fill`` of the box, GrabCut runs again without it and the
+    larger mask is kept (a box is drawn around the object, so the object fills a good part of it)."""
     import cv2
 
     x, y, bw, bh = box
     h, w = rgb.shape[:2]
     tri = np.full((h, w), cv2.GC_BGD, np.uint8)
     tri[y:y + bh, x:x + bw] = cv2.GC_PR_FGD
+    plain = tri.copy()
     if person_prob is not None:
         inside = tri == cv2.GC_PR_FGD
         person = inside & (person_prob > person_threshold)
@@ -137,9 +142,19 @@ def segment_from_box(rgb: np.ndarray, box: tuple[int, int, int, int], person_pro
     # work on the box plus a margin: GrabCut needs background colour samples around the object
     m = max(bw, bh) + 16
     ys, xs = slice(max(0, y - m), min(h, y + bh + m)), slice(max(0, x - m), min(w, x + bw + m))
-    out = np.zeros((h, w), bool)
-    out[ys, xs] = _grabcut(rgb[ys, xs], tri[ys, xs], iterations)
-    return _clean(out, min_fragment)
+
+    def cut(trimap: np.ndarray) -> np.ndarray:
+        out = np.zeros((h, w), bool)
+        out[ys, xs] = _grabcut(rgb[ys, xs], trimap[ys, xs], iterations)
+        return _clean(out, min_fragment)
+
+    out = cut(tri)
+    area = max(bw * bh, 1)
+    if (tri != plain).any() and out.sum() < min_fill * area:
+        alt = cut(plain)
+        if alt.sum() > out.sum():
+            out = alt
+    return out
 
 
 class ObjectPropagator:
