@@ -4,12 +4,20 @@ the GT masks score the result. Prints per-sequence mean IoU of the person and ob
 frame, the checks that fired, and frames per second.
 
 Run: ``python benchmarks/bench_prepare.py --dataset DS/test [--per-category 1] [--qc warn]``.
+
+``--track RUNS`` goes on from the clip to the tracked result: each prepared sequence (the clip's
+masks, the GT K) gets the GT of its source for scoring and is tracked by ``intertrack track``
+(HDM points, all stages) into ``RUNS/<name>/prepared``; the source with its GT masks is tracked
+into ``RUNS/<name>/gt-masks``. A second table gives F@1cm (normalized) of both: what the
+front-end's masks cost the tracker.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import shutil
 import tempfile
 import time
 from collections import defaultdict
@@ -30,6 +38,7 @@ def main() -> None:
     ap.add_argument("--names", default=None, help="only these comma-separated sequence names")
     ap.add_argument("--qc", choices=("warn", "stop"), default="warn")
     ap.add_argument("--max-side", type=int, default=640)
+    ap.add_argument("--track", type=Path, default=None, help="also track each prepared clip and its source into this folder")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     from intertrack.data import read_sequence
@@ -45,7 +54,7 @@ def main() -> None:
             seqs.append(d)
     print("| sequence | category | person IoU | object IoU | object IoU, last frame | frames failing a check | first stop (--qc stop) | frames/s |")
     print("|---|---|---|---|---|---|---|---|")
-    rows = []
+    rows, tracked = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for d in seqs:
             gt = read_sequence(d, validate=False)
@@ -73,12 +82,44 @@ def main() -> None:
             hi = [_iou(p.frame(i).human_mask, gt.frame(i).human_mask) for i in range(len(gt))]
             oi = [_iou(p.frame(i).object_mask, gt.frame(i).object_mask) for i in range(len(gt))]
             rows.append((gt.meta.category, np.mean(hi), np.mean(oi), r.fps))
+            if args.track:
+                tracked.append((d.name, *_track_both(d, out / "warn", args.track / d.name)))
             print(f"| {d.name} | {gt.meta.category} | {np.mean(hi):.3f} | {np.mean(oi):.3f} | {oi[-1]:.3f} | "
                   f"{len(r.qc_failed)} | {stop} | {r.fps:.1f} ({len(gt) / wall:.1f} with start-up) |", flush=True)  # fmt: skip
     if not rows:
         return
     a = np.array([r[1:] for r in rows])
     print(f"| **mean of {len(rows)}** | | **{a[:, 0].mean():.3f}** | **{a[:, 1].mean():.3f}** | | | | {a[:, 2].mean():.1f} |")
+    if tracked:
+        print("\nTracked (HDM points, all stages; F@1cm normalized, human / object / combined):\n")
+        print("| sequence | GT masks: per-frame | GT masks: tracked | prepared: per-frame | prepared: tracked |")
+        print("|---|---|---|---|---|")
+        mean = ("**mean**", *(np.mean([t[k] for t in tracked], 0) for k in (1, 2)))
+        for name, g, p in [*tracked, mean]:
+            print(f"| {name} | " + " | ".join("/".join(f"{x:.3f}" for x in v) for v in (g[:3], g[3:], p[:3], p[3:])) + " |")
+
+
+def _scores(metrics: dict) -> np.ndarray:
+    """(input human, object, combined, tracked human, object, combined) F@1cm, normalized."""
+    return np.array([metrics[run]["normalized"][part]["fscore@0.01"] for run in ("input_points", "tracked")
+                     for part in ("human", "object", "combined")])  # fmt: skip
+
+
+def _track_both(source: Path, prepared: Path, runs: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Track the source (GT masks) and the prepared clip (its own masks, the source's GT copied in
+    for scoring); their F-scores."""
+    from intertrack.pipeline import TrackConfig, run_track
+
+    seq = runs / "prepared-seq"
+    if seq.exists():
+        shutil.rmtree(seq)
+    shutil.copytree(prepared, seq)
+    shutil.copytree(source / "gt", seq / "gt")
+    meta = json.loads((seq / "sequence.json").read_text())
+    meta["body_model"] = json.loads((source / "sequence.json").read_text()).get("body_model", "anny")
+    (seq / "sequence.json").write_text(json.dumps(meta, indent=1))
+    cfg = TrackConfig(overlay=False, recording=False, protocols=("normalized",))
+    return (_scores(run_track(source, runs / "gt-masks", cfg)), _scores(run_track(seq, runs / "prepared", cfg)))
 
 
 if __name__ == "__main__":

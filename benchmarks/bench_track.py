@@ -32,6 +32,7 @@ from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
 from intertrack.object.stage import ObjectStageConfig
 from intertrack.pipeline import TrackConfig, run_track
+from intertrack.recon.hdm import HDMConfig
 
 from common import record
 
@@ -86,6 +87,8 @@ def main() -> None:
     ap.add_argument("--preset-sequence", default=None, help="also run --preset paper on this sequence")
     ap.add_argument("--reuse", action="store_true", help="read the metrics.json of finished runs instead of re-running")
     ap.add_argument("--recon", choices=("noisy-gt", "hdm"), default="noisy-gt", help="per-frame points to track")
+    ap.add_argument("--hdm-depth", choices=("learned", "gt"), default="learned",
+                    help="HDM's metric depth: its learned head, or the GT's (the paper's BEHAVE setting: GT centre and scale)")
     args = ap.parse_args()
     index = json.loads((args.dataset / "index.json").read_text())
     seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split][: args.sequences]
@@ -93,8 +96,8 @@ def main() -> None:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
     rows = []
     t_start = time.time()
-    base = TrackConfig(recon=args.recon, overlay=False, recording=False)
-    run_name = "default" if args.recon == "noisy-gt" else args.recon
+    base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth))
+    run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
     for seq in seqs:
         run = args.out / seq.name / run_name
         m = _run(seq, run, base, args.reuse)
@@ -118,7 +121,8 @@ def main() -> None:
     def mean(key) -> float:
         return float(np.mean([key(r) for r in rows]))
 
-    lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {args.recon} points (F@1cm, normalized protocol)", "",
+    source = args.recon + (" (GT depth)" if args.recon == "hdm" and args.hdm_depth == "gt" else "")
+    lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {source} points (F@1cm, normalized protocol)", "",
              "| sequence | object input | object track | combined input | combined track | human input | human track |"
              + (" object template | combined template |" if not args.no_template else ""),
              "|---|---|---|---|---|---|---|" + ("---|---|" if not args.no_template else "")]  # fmt: skip
@@ -156,7 +160,7 @@ def main() -> None:
     lines += ["", "Seconds per stage (mean per sequence): " + ", ".join(f"{s} {secs[s]:.1f}" for s in stages)
               + f", total {sum(secs.values()):.1f}"]  # fmt: skip
     nf = rows[0]["metrics"]["num_frames"]
-    rec = [(f"track stage {s}", f"{nf} frames, {args.recon}, default preset, mean of {len(rows)} test seqs", secs[s] * 1000, None)
+    rec = [(f"track stage {s}", f"{nf} frames, {source}, default preset, mean of {len(rows)} test seqs", secs[s] * 1000, None)
            for s in stages]  # fmt: skip
     if args.preset_sequence:
         seq = next(s for s in seqs if s.name == args.preset_sequence)
