@@ -11,7 +11,7 @@ acceleration weight is 1000 because our term is a mean over vertices (see ``acc_
 with linear learning-rate decay; Chamfer on a fixed random subset of each frame's points.
 
 Ours (on by default; the paper's Eq. 2 has no image term, ``silhouette_weight=0`` is it): adds
-the occlusion-aware silhouette of the body's vertices (splatted) against ``human_mask`` in the
+the occlusion-aware silhouette of the body's surface (fixed surface points, splatted) against ``human_mask`` in the
 human crop, object pixels ignored (the object may hide the body there), on a few random frames
 per step: the term the object stage uses, with the parts' roles swapped.
 """
@@ -67,8 +67,15 @@ class HumanOptConfig:
     """silhouette resolution (human crop, square, box x 1.5)."""
     silhouette_frames: int = 16
     """frames per step whose silhouettes are rendered (a random subset)."""
-    splat_radius: float = 3.0
-    """splat radius in pixels of the body's vertices (the tracking mesh is sparse: 1,229 vertices)."""
+    silhouette_points: int = 16384
+    """surface points of the body splatted for the silhouette (fixed faces and barycentrics drawn
+    by area on the rest pose). A splat reaches ``splat_radius`` past the surface's outline, so the
+    rendered silhouette is that much fatter than the body and the term shrinks the body to
+    compensate: many points with a small radius keep it closed and thin. Human F@1cm of the human
+    stage on a noisy-gt test sequence: off 0.517; 1,229 vertices at 3 px 0.475 (scale -4%); 4,096
+    points at 1.7 px the same; 8,192 at 1.0 px 0.578; 16,384 at 0.7 px 0.613."""
+    splat_radius: float = 0.7
+    """splat radius in pixels."""
 
 
 def human_mask_crops(human_masks, object_masks, K, size: int) -> MaskCrops:
@@ -137,6 +144,13 @@ class HumanLosses:
             # MaskCrops of the human crop: `object` holds the human masks, `human` the occluding object's
             self.m_target, self.m_occluder = (torch.as_tensor(m, dtype=dt) for m in (masks.object, masks.human))
             self.K = torch.as_tensor(masks.K, dtype=dt)
+            from intertrack.ops.mesh import sample_surface
+
+            with torch.no_grad():
+                rest = body(body.rest_params(1)).vertices
+            g = torch.Generator().manual_seed(cfg.seed)
+            smp = sample_surface(rest, body.faces, cfg.silhouette_points, generator=g)
+            self.sil_faces, self.sil_bary = smp.face_idx[0], smp.bary[0]
 
     def __call__(self, params: BodyParams, step: int | None) -> dict[str, Tensor]:
         v = self.body(params).vertices
@@ -151,7 +165,10 @@ class HumanLosses:
             if step is not None and c.silhouette_frames < len(idx):
                 g = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
                 idx = idx[torch.randperm(len(idx), generator=g)[: c.silhouette_frames]].sort().values
-            S = soft_silhouette(v[idx], self.K[idx], (c.silhouette_size, c.silhouette_size), radius_px=c.splat_radius)
+            from intertrack.ops.mesh import interpolate_barycentric
+
+            surf = interpolate_barycentric(v[idx], self.body.faces, self.sil_faces, self.sil_bary)
+            S = soft_silhouette(surf, self.K[idx], (c.silhouette_size, c.silhouette_size), radius_px=c.splat_radius)
             out["silhouette"] = silhouette_loss(S, self.m_target[idx], self.m_occluder[idx]).mean() * (224 / c.silhouette_size) ** 2
         return out
 
