@@ -63,7 +63,10 @@ def main() -> None:
     ap.add_argument("--depth", choices=("learned", "gt"), default="learned")
     ap.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names of SETTINGS to run")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_hdm"))
+    ap.add_argument("--weights-stage1", type=Path, default=None, help="stage-1 weights to score (default: the packaged ones)")
+    ap.add_argument("--weights-stage2", type=Path, default=None, help="stage-2 weights to score (default: the packaged ones)")
     args = ap.parse_args()
+    weights = {"weights_stage1": args.weights_stage1, "weights_stage2": args.weights_stage2}
     seqs = find_sequences(args.dataset, args.split)[: args.sequences]
     if not seqs:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
@@ -79,7 +82,7 @@ def main() -> None:
                 p = noisy_gt_points(seq, NoisyGTConfig(), progress=False)
                 p = replace(p, human_points=p.human_points[frames], object_points=p.object_points[frames])
             else:
-                p = hdm_points(seq, replace(SETTINGS[name], depth=args.depth), frames=frames, progress=False)
+                p = hdm_points(seq, replace(SETTINGS[name], depth=args.depth, **weights), frames=frames, progress=False)
             secs += time.perf_counter() - t0
             nframes += len(frames)
             per_seq.append(_score(p, seq, frames))
@@ -87,7 +90,9 @@ def main() -> None:
                       **{part: _mean(per_seq, "normalized", part, "fscore@0.01") for part in ("human", "object", "combined")},
                       "metric_chamfer_cm": _mean(per_seq, "metric", "combined", "chamfer")}  # fmt: skip
         print(name, json.dumps(runs[name]), flush=True)
-    lines = [f"HDM per frame, {len(seqs)} {args.split} sequences, every {args.frame_stride}th frame, depth {args.depth} "
+    named = ", ".join(f"{k} {v}" for k, v in weights.items() if v)
+    lines = [f"HDM per frame{' (' + named + ')' if named else ''}, {len(seqs)} {args.split} sequences, every "
+             f"{args.frame_stride}th frame, depth {args.depth} "
              f"(F@1cm, normalized protocol; 2-core CPU, {torch.get_num_threads()} threads)", "",
              "| source | human | object | combined | metric Chamfer (cm) | s / frame |", "|---|---|---|---|---|---|"]  # fmt: skip
     for name, r in runs.items():
@@ -97,7 +102,7 @@ def main() -> None:
     (args.out / "results.json").write_text(json.dumps(runs, indent=1))
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    record([("hdm per frame", f"{name}, depth {args.depth}: F@1cm comb {runs[name]['combined']:.3f} ({runs[name]['frames']} "
+    record([("hdm per frame", f"{name}{', ' + named if named else ''}, depth {args.depth}: F@1cm comb {runs[name]['combined']:.3f} ({runs[name]['frames']} "
              "test frames)", runs[name]["seconds_per_frame"] * 1000, None) for name in names])  # fmt: skip
 
 
