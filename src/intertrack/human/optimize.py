@@ -30,6 +30,8 @@ from intertrack.body.base import BodyModel
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.object.optimize import MaskCrops, crop_masks
 from intertrack.ops.knn import CachedChamfer
+from intertrack.ops.mesh import interpolate_barycentric, sample_surface
+from intertrack.ops.splat import silhouette_loss, soft_silhouette
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
@@ -61,8 +63,9 @@ class HumanOptConfig:
     """seed of the point subset."""
     silhouette_weight: float = 1e-2
     """weight of the occlusion-aware silhouette term (sum over pixels at 224 px, rescaled to
-    ``silhouette_size``; 0 = off, as the paper); needs the sequence's masks. 1e-2 was best of
-    1e-3 / 1e-2 / 3e-2 / 1e-1 on two HDM-tracked test sequences."""
+    ``silhouette_size``; 0 = off, as the paper); needs the sequence's masks. Human F@1cm of the
+    human stage on a noisy-gt test sequence: 3e-3 / 1e-2 / 3e-2 gave 0.615 / 0.613 / 0.580 (off:
+    0.517); on HDM points (first, fatter splat) 1e-2 was best of 1e-3 / 1e-2 / 3e-2 / 1e-1."""
     silhouette_size: int = 112
     """silhouette resolution (human crop, square, box x 1.5)."""
     silhouette_frames: int = 16
@@ -144,8 +147,6 @@ class HumanLosses:
             # MaskCrops of the human crop: `object` holds the human masks, `human` the occluding object's
             self.m_target, self.m_occluder = (torch.as_tensor(m, dtype=dt) for m in (masks.object, masks.human))
             self.K = torch.as_tensor(masks.K, dtype=dt)
-            from intertrack.ops.mesh import sample_surface
-
             with torch.no_grad():
                 rest = body(body.rest_params(1)).vertices
             g = torch.Generator().manual_seed(cfg.seed)
@@ -158,15 +159,11 @@ class HumanLosses:
         out = {"chamfer": self.chamfer(v, step).mean(), "prior": self.prior(params.body_pose).mean()}
         out["acc"] = acceleration(v).pow(2).sum(-1).mean() if v.shape[0] >= 3 else v.new_zeros(())
         if self.masks is not None:
-            from intertrack.ops.splat import silhouette_loss, soft_silhouette
-
             c = self.cfg
             idx = torch.arange(v.shape[0])
             if step is not None and c.silhouette_frames < len(idx):
                 g = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
                 idx = idx[torch.randperm(len(idx), generator=g)[: c.silhouette_frames]].sort().values
-            from intertrack.ops.mesh import interpolate_barycentric
-
             surf = interpolate_barycentric(v[idx], self.body.faces, self.sil_faces, self.sil_bary)
             S = soft_silhouette(surf, self.K[idx], (c.silhouette_size, c.silhouette_size), radius_px=c.splat_radius)
             out["silhouette"] = silhouette_loss(S, self.m_target[idx], self.m_occluder[idx]).mean() * (224 / c.silhouette_size) ** 2
@@ -189,7 +186,8 @@ def optimize_human(
     progress: bool = False,
 ) -> tuple[BodyParams, dict]:
     """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape);
-    ``masks``: :func:`human_mask_crops` of the sequence, for the optional silhouette term.
+    ``masks``: :func:`human_mask_crops` of the sequence, for the silhouette term (no masks or
+    ``silhouette_weight=0``: no term).
 
     ``points`` (T, N, 3) are the per-frame human points; ``init`` (T) the per-frame fits. Returns the
     optimised params and a log (loss terms at the start and the end, seconds).
