@@ -208,3 +208,15 @@ def test_template_errors(tmp_path):
     mesh.export(big)
     with pytest.raises(ValueError, match="metres"):
         load_template(big)
+
+
+def test_pose_place_matches_live():
+    from intertrack.object.optimize import ObjectPose
+    from intertrack.ops.rotations import random_rotations
+
+    g = torch.Generator().manual_seed(0)
+    shape = torch.randn(20, 3, generator=g)
+    pose = ObjectPose(shape, 0.1 * torch.randn(5, 3, generator=g), torch.randn(5, 3, generator=g),
+                      0.1 * torch.randn(5, generator=g), random_rotations(5, generator=g).float(), recentre=False)  # fmt: skip
+    frames, idx = torch.tensor([0, 3, 3, 4]), torch.tensor([1, 7, 19, 0])
+    torch.testing.assert_close(pose.place(frames, shape[idx]), pose.live()[0][frames, idx])

@@ -58,7 +58,7 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     t0 = time.time()
     out: dict[str, np.ndarray] = {}
     masks = None
-    if cfg.opt.silhouette_weight > 0:
+    if cfg.opt.silhouette_weight > 0 and cfg.method != "latent":  # the latent baseline has no body to splat
         if seq is None:
             raise ValueError("--human.silhouette-weight > 0 needs the sequence's masks (pass seq)")
         from intertrack.human.optimize import human_mask_crops

@@ -128,8 +128,7 @@ def optimize_joint(
         o = olosses(pose, slice(0, t_frames), step)
         total = hlosses.total(h) + olosses.total(o, oweights)
         if len(cf):
-            R = pose.rotations()
-            x_obj = pose.log_s[cf].exp()[:, None] * (R[cf] @ canonical[co][..., None])[..., 0] + pose.t[cf]
+            x_obj = pose.place(cf, canonical[co])
             v = (hlosses.last_vertices.to(dt) - olosses.centre) / D
             d2 = (x_obj - v[cf, ch]).pow(2).sum(-1)
             per_frame = torch.zeros(t_frames, dtype=dt).index_add(0, cf, d2) / counts

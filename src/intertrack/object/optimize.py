@@ -213,6 +213,12 @@ class ObjectPose:
         R = self.rotations(sl)
         return self.log_s[sl].exp()[:, None, None] * (self.canonical() @ R.transpose(1, 2)) + self.t[sl][:, None], R
 
+    def place(self, frames: Tensor, points: Tensor) -> Tensor:
+        """Canonical-frame ``points`` (P, 3), each in its frame ``frames`` (P,): ``s R p + t``, the
+        transform of :meth:`live` for points that are not (or not all) the optimised shape."""
+        R = self.rotations()[frames]
+        return self.log_s[frames].exp()[:, None] * (R @ points[..., None])[..., 0] + self.t[frames]
+
     @torch.no_grad()
     def metric(self, D: float, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(canonical (N, 3) metres, R (T, 3, 3), t (T, 3) metres, scale (T,))."""

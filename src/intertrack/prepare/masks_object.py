@@ -133,12 +133,14 @@ def segment_from_box(rgb: np.ndarray, box: tuple[int, int, int, int], person_pro
     tri = np.full((h, w), cv2.GC_BGD, np.uint8)
     tri[y:y + bh, x:x + bw] = cv2.GC_PR_FGD
     plain = tri.copy()
+    person_used = False
     if person_prob is not None:
         inside = tri == cv2.GC_PR_FGD
         person = inside & (person_prob > person_threshold)
         # the pose mask spreads onto held objects: where it covers most of the box it says nothing
         if person.sum() < 0.6 * inside.sum():
             tri[person] = cv2.GC_PR_BGD
+            person_used = bool(person.any())
     # work on the box plus a margin: GrabCut needs background colour samples around the object
     m = max(bw, bh) + 16
     ys, xs = slice(max(0, y - m), min(h, y + bh + m)), slice(max(0, x - m), min(w, x + bw + m))
@@ -150,7 +152,7 @@ def segment_from_box(rgb: np.ndarray, box: tuple[int, int, int, int], person_pro
 
     out = cut(tri)
     area = max(bw * bh, 1)
-    if (tri != plain).any() and out.sum() < min_fill * area:
+    if person_used and out.sum() < min_fill * area:
         alt = cut(plain)
         if alt.sum() > out.sum():
             out = alt
