@@ -6,6 +6,12 @@ Old look: ``--no-room --no-textures --light random --no-sensor`` (the colour-noi
 flat colours of the first generator, with today's colour pipeline); new look: the defaults (room,
 floor shadows, occluders, textures, HDRI light, sensor model).
 
+Baseline (``--baseline``, on by default): the new look as the generator ran before the renderer
+fixes of 2026-12-15, rebuilt in this process: pyrender's shader programs compiled anew for every
+primitive of every pass (its program cache never hit on OSMesa, :func:`intertrack.synth.render.
+_cache_programs`), the GL context made anew every 32 frames and every view (what bounded the
+memory those programs took), PNGs at zlib level 6.
+
 Run: ``python benchmarks/bench_synth.py [--interactions N]`` (appends rows to BENCHMARKS.md and
 prints a table).
 """
@@ -13,6 +19,7 @@ prints a table).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import tempfile
 import time
@@ -22,7 +29,43 @@ from intertrack.synth.generate import SynthConfig, _Context, generate_interactio
 
 from common import record
 
-LOOKS = {"old": {"room": False, "textures": False, "light": "random", "sensor": False}, "new": {}}
+LOOKS = {"old": {"room": False, "textures": False, "light": "random", "sensor": False}, "new": {},
+         "new, baseline": {}}  # fmt: skip
+
+
+@contextlib.contextmanager
+def _as_before(ctx: _Context):
+    """The generator before the renderer fixes (see the module doc), for the baseline rows."""
+    import intertrack.data.files as files
+    import intertrack.synth.generate as generate
+    import intertrack.synth.render as render
+
+    cache, level = render._cache_programs, files.PNG_COMPRESS_LEVEL
+    r = ctx.renderer
+    render_frame, write_view, frames = r.render, generate._write_view, [0]
+
+    def recycled(*a, **k):
+        if frames[0] >= 32:
+            r.reset()
+            frames[0] = 0
+        frames[0] += 1
+        return render_frame(*a, **k)
+
+    def fresh_view(*a, **k):
+        r.reset()
+        frames[0] = 0
+        return write_view(*a, **k)
+
+    render._cache_programs, files.PNG_COMPRESS_LEVEL = (lambda renderer: None), 6
+    r.render, generate._write_view = recycled, fresh_view
+    r.reset()  # a context whose program cache misses
+    try:
+        yield
+    finally:
+        render._cache_programs, files.PNG_COMPRESS_LEVEL = cache, level
+        del r.render
+        generate._write_view = write_view
+        r.reset()
 
 
 def main() -> None:
@@ -37,17 +80,21 @@ def main() -> None:
         for look, opts in LOOKS.items():
             secs = {}
             for views in (1, 4):
-                cfg = dataclasses.replace(base, out=Path(tmp) / f"{look}{views}", views=views, **opts)
-                t0 = time.perf_counter()
-                for i in range(args.interactions):
-                    generate_interaction(i, cfg, ctx)
-                secs[views] = (time.perf_counter() - t0) / args.interactions
+                cfg = dataclasses.replace(base, out=Path(tmp) / f"{look}{views}".replace(", ", "_"), views=views, **opts)
+                with _as_before(ctx) if "baseline" in look else contextlib.nullcontext():
+                    t0 = time.perf_counter()
+                    for i in range(args.interactions):
+                        generate_interaction(i, cfg, ctx)
+                    secs[views] = (time.perf_counter() - t0) / args.interactions
             per_view_frame = (secs[4] - secs[1]) / (3 * args.frames)
             fps = {v: v * args.frames / s for v, s in secs.items()}
             table.append((look, secs[1], fps[1], secs[4], fps[4], per_view_frame * 1000))
-            rows += [(f"synth interaction, {look} look, 1 view", f"{args.frames} frames, {base.width}x{base.height}: {fps[1]:.2f} frames/s end to end", secs[1] * 1000, None),
-                     (f"synth interaction, {look} look, 4 views", f"{4 * args.frames} frames: {fps[4]:.2f} frames/s end to end", secs[4] * 1000, None),
-                     (f"synth view frame, {look} look", "render + sensor + write, per frame of an extra view", per_view_frame * 1000, None)]  # fmt: skip
+    base_row = {t[0]: t for t in table}.get("new, baseline")
+    for look, s1, f1, s4, f4, ms in table:
+        b = base_row if look == "new" else None  # the new look's rows carry the baseline's times
+        rows += [(f"synth interaction, {look} look, 1 view", f"{args.frames} frames, {base.width}x{base.height}: {f1:.2f} frames/s end to end", s1 * 1000, b and b[1] * 1000),
+                 (f"synth interaction, {look} look, 4 views", f"{4 * args.frames} frames: {f4:.2f} frames/s end to end", s4 * 1000, b and b[3] * 1000),
+                 (f"synth view frame, {look} look", "render + sensor + write, per frame of an extra view", ms, b and b[5])]  # fmt: skip
     record(rows)
     print("| look | s / interaction, 1 view | frames/s | s / interaction, 4 views | frames/s | ms per extra view frame |")
     print("|---|---|---|---|---|---|")

@@ -105,3 +105,23 @@ def test_lighting_fixed_in_the_world_turns_with_the_camera():
     R = trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])[:3, :3]
     np.testing.assert_allclose(light.rotated(R).direction, R @ [0.0, 0.0, 1.0])
     assert light.rotated(R).intensity == light.intensity
+
+
+def test_shader_programs_compile_once_per_context(renderer):
+    """pyrender's program cache keys on a context pointer object that OSMesa makes anew on every
+    call: unpatched, every pass of every frame compiled new programs and kept them (11 MB a frame)."""
+    human = _mesh((0.5, 1.6, 0.3), (0.0, 0.0, 3.0), [200, 150, 120, 255])
+    obj = _mesh((0.4, 0.3, 0.2), (0.25, 0.1, 2.6), [50, 100, 200, 255])
+    light = Lighting(np.array([0.0, 0.5, 1.0]), shadows=True)
+    cache = renderer._renderer._renderer._program_cache
+    renderer.render(human, obj, lighting=light)
+    n = len(cache._program_cache)
+    for dx in (0.01, 0.02, 0.03):
+        renderer.render((human[0] + [dx, 0, 0], *human[1:]), obj, lighting=light)
+    assert len(cache._program_cache) == n
+    renderer.reset()  # a new context gets a cache that works the same way
+    cache = renderer._renderer._renderer._program_cache
+    renderer.render(human, obj, lighting=light)
+    n = len(cache._program_cache)
+    renderer.render(human, obj, lighting=light)
+    assert 0 < n == len(cache._program_cache)

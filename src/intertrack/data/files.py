@@ -63,9 +63,15 @@ def write_npz_atomic(path: str | os.PathLike, **arrays) -> None:
             np.savez_compressed(f, **arrays)
 
 
+PNG_COMPRESS_LEVEL = 1
+"""zlib level of every PNG written: 1 encodes a 480x360 frame's five PNGs (colour, three masks,
+depth) in 16 ms instead of 47 ms at PIL's default 6, for 7% larger colour files (sensor noise does
+not compress) and masks of 1 KB instead of under 1 KB (measured on ProciGen-Video frames)."""
+
+
 def write_png_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
     with atomic_path(path) as tmp:
-        Image.fromarray(array).save(tmp, format="PNG")
+        Image.fromarray(array).save(tmp, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
 
 
 def read_rgb(path: Path) -> np.ndarray:

@@ -337,7 +337,6 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
                "room": None if room is None else {**room.credits, "licences": room.licences()}},
     )  # fmt: skip
     writer = SequenceWriter(root, meta)
-    ctx.renderer.reset()  # a fresh GL context per view: Mesa keeps freed buffers and textures until then
     room_view = None
     if room is not None:
         p0, n = room.floor_plane_in_camera(R_cw, eye)

@@ -57,10 +57,6 @@ DEFAULT_ROUGHNESS = 0.8
 SHADOW_MAP_SIZE = 1024
 """Shadow-map size for :attr:`Lighting.shadows` (pyrender's default 2048 costs more; 512 shows acne)."""
 TEXTURE_CACHE = 16
-RECYCLE_EVERY = 32
-"""Frames after which the GL context is made anew: Mesa's OSMesa keeps about 8 MB (vertex colours)
-to 26 MB (textured) of every frame's freed buffers until its context is destroyed (measured: RSS
-grows linearly per frame and returns to its start level when the context is recreated, 0.26 s)."""
 """Textures kept on the GL context (most recently used); older ones are uploaded again when drawn."""
 
 
@@ -206,6 +202,31 @@ def _use_framebuffers(renderer) -> None:
         platform.supports_framebuffers = lambda: True
 
 
+def _cache_programs(renderer) -> None:
+    """Make ``renderer``'s (a ``pyrender.OffscreenRenderer``) shader programs compile once per GL
+    context. pyrender keys its program cache on ``OpenGL.contextdata.getContext()``, which on OSMesa
+    is a new ctypes pointer object on every call; pointers compare by identity, so the key never
+    matches and every primitive of every pass compiled and linked its program anew (26 per frame, a
+    third of a frame's render time), keeping each one on the context until it was destroyed. The
+    cache belongs to one renderer and so to one context: shader files and defines are a full key."""
+    cache = renderer._renderer._program_cache
+    if getattr(cache, "_intertrack_keyed", False):
+        return
+    lookup, clear, programs = cache.get_program, cache.clear, {}
+
+    def get_program(vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        key = (vertex_shader, fragment_shader, geometry_shader, tuple(sorted((defines or {}).items())))
+        if key not in programs:
+            programs[key] = lookup(vertex_shader, fragment_shader, geometry_shader=geometry_shader, defines=defines)
+        return programs[key]
+
+    def clear_all():
+        programs.clear()
+        clear()
+
+    cache.get_program, cache.clear, cache._intertrack_keyed = get_program, clear_all, True
+
+
 def _set_shadow_map_size(size: int) -> None:
     """pyrender reads its shadow-map size from two module constants (the light's texture and the
     renderer's viewport): set both, before the first shadowed render."""
@@ -251,7 +272,7 @@ class Renderer:
         _set_shadow_map_size(SHADOW_MAP_SIZE)
         self._renderer = pyrender.OffscreenRenderer(camera.width, camera.height)
         _use_framebuffers(self._renderer)
-        self._frames = 0  # since the context was made
+        _cache_programs(self._renderer)
         # OpenCV puts pixel i's centre at coordinate i, OpenGL at i + 0.5: shift the principal point
         self._cam = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, znear=znear, zfar=zfar)
         self._materials: dict[tuple, object] = {}
@@ -263,15 +284,15 @@ class Renderer:
         self._renderer.delete()
 
     def reset(self) -> None:
-        """Start afresh: destroy the GL context and make a new one, so that what Mesa keeps of freed
-        buffers and textures (see :data:`RECYCLE_EVERY`) never piles up; call it between sequences.
-        Textures and the keep-alive mesh belonged to the old context and go with it."""
+        """Start afresh: destroy the GL context and make a new one. Textures and the keep-alive mesh
+        belonged to the old context and go with it. (Not needed to bound memory: with the programs
+        compiled once, :func:`_cache_programs`, a context's memory stays flat over any number of frames.)"""
         self._renderer.delete()
         self._renderer = self._pr.OffscreenRenderer(self.camera.width, self.camera.height)
         _use_framebuffers(self._renderer)
+        _cache_programs(self._renderer)
         self._textures.clear()
         self._keep = None
-        self._frames = 0
 
     def __enter__(self) -> Renderer:
         return self
@@ -456,9 +477,6 @@ class Renderer:
         and the object alone in the segmentation passes, whose depths decide the visible masks, the
         object winning ties as in the colour pass. Same input, same bytes."""
         pr = self._pr
-        if self._frames >= RECYCLE_EVERY:
-            self.reset()
-        self._frames += 1
         hv, hf, hc, hr, ht = _mesh_parts(human)
         ov, of, oc, orough, ot = _mesh_parts(obj)
         scene = self._scene(self._primitives(ov, of, oc, orough, ot) + self._primitives(hv, hf, hc, hr, ht), lighting)
