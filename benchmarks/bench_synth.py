@@ -1,19 +1,22 @@
-"""ProciGen-Video generation speed, old look vs new look, in one process: seconds per interaction and
-frames per second end to end (optimisation + rendering + sensor + writing) with 1 and with 4 views,
-and the per-frame cost of a view (the difference between 4 and 1 views, over the extra frames).
+"""ProciGen-Video generation speed in one process: the interaction optimisation, the cost of one
+rendered view frame (render + sensor + writing), and frames per second end to end (optimisation +
+rendering + writing) of an interaction written from 1 and from 4 cameras.
 
-Old look: ``--no-room --no-textures --light random --no-sensor`` (the colour-noise backgrounds and
-flat colours of the first generator, with today's colour pipeline); new look: the defaults (room,
-floor shadows, occluders, textures, HDRI light, sensor model).
+Each setting generates ``--interactions`` interactions with 4 views, timing the optimisation and
+each view on their own (1 view end to end = optimisation + the first view; 4 views = optimisation +
+all four), so that the ratios do not rest on differences of totals taken under changing load.
 
-Baseline (``--baseline``, on by default): the new look as the generator ran before the renderer
-fixes of 2026-12-15, rebuilt in this process: pyrender's shader programs compiled anew for every
-primitive of every pass (its program cache never hit on OSMesa, :func:`intertrack.synth.render.
-_cache_programs`), the GL context made anew every 32 frames and every view (what bounded the
-memory those programs took), PNGs at zlib level 6.
+Settings: the old look (``--no-room --no-textures --light random --no-sensor``: the colour-noise
+backgrounds and flat colours of the first generator, with today's colour pipeline); the new look
+(the defaults: room, floor shadows, occluders, textures, HDRI light, sensor model); and its
+baseline, the new look as the generator ran before the renderer fixes of 2026-12-15, rebuilt in
+this process: pyrender's shader programs compiled anew for every primitive of every pass (its
+program cache never hit on OSMesa, :func:`intertrack.synth.render._cache_programs`), the GL
+context made anew every 32 frames and every view (what bounded the memory those programs took),
+PNGs at zlib level 6, the step-by-step sensor (here: the same sensor, which gives the same bytes).
 
-Run: ``python benchmarks/bench_synth.py [--interactions N]`` (appends rows to BENCHMARKS.md and
-prints a table).
+Run: ``python benchmarks/bench_synth.py [--interactions N] [--frames T]`` (appends rows to
+BENCHMARKS.md and prints a table).
 """
 
 from __future__ import annotations
@@ -25,9 +28,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+import torch
+
 from intertrack.synth.generate import SynthConfig, _Context, generate_interaction
 
-from common import record
+from common import record, timeit
 
 LOOKS = {"old": {"room": False, "textures": False, "light": "random", "sensor": False}, "new": {},
          "new, baseline": {}}  # fmt: skip
@@ -69,37 +75,66 @@ def _as_before(ctx: _Context):
 
 
 def main() -> None:
+    import intertrack.synth.generate as generate
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--interactions", type=int, default=1, help="interactions per setting")
     ap.add_argument("--frames", type=int, default=64)
     args = ap.parse_args()
-    rows, table = [], []
+    torch.set_num_threads(1)  # as in a generator worker (intertrack.synth.generate._init_worker)
+    views, rows, table = 4, [], []
+    timings: dict[str, list[float]] = {}
+    solve, write_view = generate._solve, generate._write_view
+
+    def timed(key, fn):
+        def run(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            timings.setdefault(key, []).append(time.perf_counter() - t0)
+            return out
+
+        return run
+
     with tempfile.TemporaryDirectory() as tmp:
-        base = SynthConfig(out=Path(tmp), sequences=args.interactions, frames=args.frames, categories=("box", "chair"))
-        ctx = _Context(dataclasses.replace(base, room=True))  # one context (the furniture library) serves both looks
+        base = SynthConfig(out=Path(tmp), sequences=args.interactions, frames=args.frames, categories=("box", "chair"), views=views)
+        ctx = _Context(dataclasses.replace(base, room=True))  # one context (the furniture library) serves every setting
         for look, opts in LOOKS.items():
-            secs = {}
-            for views in (1, 4):
-                cfg = dataclasses.replace(base, out=Path(tmp) / f"{look}{views}".replace(", ", "_"), views=views, **opts)
-                with _as_before(ctx) if "baseline" in look else contextlib.nullcontext():
-                    t0 = time.perf_counter()
+            cfg = dataclasses.replace(base, out=Path(tmp) / look.replace(", ", "_"), **opts)
+            timings.clear()
+            with _as_before(ctx) if "baseline" in look else contextlib.nullcontext():
+                generate._solve, generate._write_view = timed("solve", generate._solve), timed("view", generate._write_view)
+                try:
                     for i in range(args.interactions):
                         generate_interaction(i, cfg, ctx)
-                    secs[views] = (time.perf_counter() - t0) / args.interactions
-            per_view_frame = (secs[4] - secs[1]) / (3 * args.frames)
-            fps = {v: v * args.frames / s for v, s in secs.items()}
-            table.append((look, secs[1], fps[1], secs[4], fps[4], per_view_frame * 1000))
+                finally:
+                    generate._solve, generate._write_view = solve, write_view
+            opt = float(np.mean(timings["solve"]))
+            per_view = np.asarray(timings["view"]).reshape(args.interactions, views)
+            frame_ms = 1000 * float(per_view.mean()) / args.frames
+            fps1 = args.frames / (opt + float(per_view[:, 0].mean()))
+            fps4 = views * args.frames / (opt + float(per_view.sum(1).mean()))
+            table.append((look, opt, frame_ms, fps1, fps4))
     base_row = {t[0]: t for t in table}.get("new, baseline")
-    for look, s1, f1, s4, f4, ms in table:
-        b = base_row if look == "new" else None  # the new look's rows carry the baseline's times
-        rows += [(f"synth interaction, {look} look, 1 view", f"{args.frames} frames, {base.width}x{base.height}: {f1:.2f} frames/s end to end", s1 * 1000, b and b[1] * 1000),
-                 (f"synth interaction, {look} look, 4 views", f"{4 * args.frames} frames: {f4:.2f} frames/s end to end", s4 * 1000, b and b[3] * 1000),
-                 (f"synth view frame, {look} look", "render + sensor + write, per frame of an extra view", ms, b and b[5])]  # fmt: skip
+    for look, _opt, frame_ms, fps1, fps4 in table:
+        b = base_row if look == "new" else None  # the new look's rows carry the baseline's
+        tag = f"{look} look, {args.frames} frames, {base.width}x{base.height}"
+        rows += [(f"synth view frame, {look} look", "render + sensor + write, per frame of a view", frame_ms, b and b[2]),
+                 (f"synth interaction, {look} look, 1 view", f"{tag}: {fps1:.2f} frames/s end to end", 1000 * args.frames / fps1, b and 1000 * args.frames / b[3]),
+                 (f"synth interaction, {look} look, 4 views", f"{tag}: {fps4:.2f} frames/s end to end", 1000 * views * args.frames / fps4, b and 1000 * views * args.frames / b[4])]  # fmt: skip
+    # the sensor model alone, against its step-by-step reference (same bytes), on a frame of that size
+    from intertrack.synth.sensor import SensorModel, apply_step_by_step
+
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (base.height, base.width, 3), dtype=np.uint8)
+    sensor = SensorModel.random(rng)
+    fast = timeit(lambda: sensor.apply(frame, np.random.default_rng(1)), repeat=15)
+    slow = timeit(lambda: apply_step_by_step(sensor, frame, np.random.default_rng(1)), repeat=15)
+    rows.append(("synth sensor model", f"{base.width}x{base.height} frame, apply vs apply_step_by_step", fast, slow))
     record(rows)
-    print("| look | s / interaction, 1 view | frames/s | s / interaction, 4 views | frames/s | ms per extra view frame |")
-    print("|---|---|---|---|---|---|")
-    for look, s1, f1, s4, f4, ms in table:
-        print(f"| {look} | {s1:.1f} | {f1:.2f} | {s4:.1f} | {f4:.2f} | {ms:.0f} |")
+    print("| setting | optimisation (s) | ms per view frame | frames/s, 1 view | frames/s, 4 views |")
+    print("|---|---|---|---|---|")
+    for look, opt, frame_ms, fps1, fps4 in table:
+        print(f"| {look} | {opt:.1f} | {frame_ms:.0f} | {fps1:.2f} | {fps4:.2f} |")
 
 
 if __name__ == "__main__":

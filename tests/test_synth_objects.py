@@ -150,3 +150,62 @@ def test_real_meshes_are_canonical():
                 assert _area_facing(m, 1, 1.0, band) > _area_facing(m, 1, -1.0, band), (i, "top not up")
         checked[cat] = len(ids)
     assert checked["chair"] >= 10 and checked["table"] >= 10
+
+
+def _checker_box(tmp_path: Path) -> Path:
+    """A 0.4 m box whose texture is red on its left half and blue on its right (OBJ + MTL + PNG)."""
+    from PIL import Image
+
+    m = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    m = trimesh.Trimesh(m.vertices[m.faces].reshape(-1, 3), np.arange(3 * len(m.faces)).reshape(-1, 3), process=False)
+    uv = np.stack([(m.vertices[:, 0] > 0).astype(float) * 0.5 + 0.25, np.full(len(m.vertices), 0.5)], 1)
+    img = np.zeros((8, 8, 3), np.uint8)
+    img[:, :4] = (220, 30, 30)
+    img[:, 4:] = (30, 30, 220)
+    m.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(img))
+    p = tmp_path / "checker.obj"
+    m.export(p)
+    return p
+
+
+def test_user_mesh_keeps_its_texture(tmp_path: Path):
+    """A textured user mesh renders with its texture (per face), not with the texture baked into
+    one colour per vertex; the baked colours stay on the mesh for what draws no textures."""
+    from intertrack.structures import Camera
+    from intertrack.synth.render import Lighting, Renderer
+
+    inst = load_user_mesh(_checker_box(tmp_path), "box")
+    assert len(inst.textures) == 1
+    tex = inst.textures[0]
+    assert sorted(tex.faces) == list(range(len(inst.mesh.faces))) and tex.uv.shape == (len(inst.mesh.faces), 3, 2)
+    v = np.asarray(inst.mesh.vertices) + np.array([0, 0, 2.0])
+    f = np.asarray(inst.mesh.faces)
+    colors = np.asarray(inst.mesh.visual.vertex_colors, np.uint8)
+    with Renderer(Camera.from_fov(120, 90, 40)) as r:
+        far = (np.array([[0, 0, 9.0], [0.01, 0, 9.0], [0, 0.01, 9.0]]), np.array([[0, 1, 2]]), np.full((3, 3), 128, np.uint8))
+        out = r.render(far, (v, f, colors, 0.8, inst.textures), lighting=Lighting.neutral())
+        mask = out.object_mask
+        left, right = mask.copy(), mask.copy()
+        left[:, 60:], right[:, :60] = False, False  # camera x to the right: the -x half is on the left
+        assert np.median(out.rgb[left], 0) == pytest.approx([220, 30, 30], abs=8)  # the texels (bar the seam)
+        assert np.median(out.rgb[right], 0) == pytest.approx([30, 30, 220], abs=8)
+        baked = r.render(far, (v, f, colors, 0.8), lighting=Lighting.neutral())  # per-vertex colours blend across faces
+        assert np.median(baked.rgb[left], 0)[2] > 60 and np.median(baked.rgb[right], 0)[0] > 60
+        with pytest.raises(ValueError, match="needs its faces"):
+            import dataclasses
+
+            r.render(far, (v, f, colors, 0.8, (dataclasses.replace(tex, faces=None),)), lighting=Lighting.neutral())
+
+
+def test_canonicalize_textured_follows_mirroring():
+    """A mirroring canonical frame reverses trimesh's face corners; the texture corners follow."""
+    from intertrack.synth.objects.canonical import canonicalize_textured
+    from intertrack.synth.shading import SurfaceTexture
+
+    m = trimesh.creation.box(extents=(0.3, 0.2, 0.1))
+    uv_v = np.random.default_rng(0).random((len(m.vertices), 2)).astype(np.float32)  # per-vertex coordinates
+    faces = np.arange(len(m.faces))[::2]
+    tex = SurfaceTexture(uv_v[m.faces[faces]], np.zeros((4, 4, 3), np.uint8), faces=faces)
+    out, (t,) = canonicalize_textured(m, (tex,), rotation=np.diag([-1.0, 1.0, 1.0]))
+    assert not np.array_equal(out.faces, m.faces)  # trimesh did reverse them
+    np.testing.assert_array_equal(t.uv, uv_v[np.asarray(out.faces)[faces]])

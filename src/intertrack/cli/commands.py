@@ -285,7 +285,8 @@ def synth(
             older colour-noise backgrounds; faster).
         occluder_share: share of views with a piece of furniture between the camera and the person
             (hidden pixels leave the visible masks, not object_full_mask).
-        textures: textured skin and clothing (--no-textures: flat colours per body region).
+        textures: textured skin and clothing, and objects with their own textures (--no-textures: flat colours
+            per body region, object textures baked into vertex colours).
         light: hdri (ambient colour and key lights from Blender's CC0 HDRI panoramas, shadow maps on
             30% of interactions) or random (the older white key light).
         sensor: camera effects on the colour images (exposure, white balance, noise, blur,

@@ -83,7 +83,8 @@ class SynthConfig:
     """share of views with a piece of furniture between the camera and the person (with --room)."""
     textures: bool = True
     """textured skin and clothing (MakeHuman UVs; fabrics from the furniture catalogs and procedural
-    patterns); False: flat colours per body region."""
+    patterns), and objects drawn with their own textures (catalog and user meshes with textured
+    materials); False: flat colours per body region, object textures baked into vertex colours."""
     light: Literal["hdri", "random"] = "hdri"
     """hdri: ambient colour and key lights from one of Blender's CC0 HDRI panoramas (shadow maps on a
     share); random: the older white key light from above the first camera."""
@@ -319,6 +320,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     obj_gt = ObjectGT(canon.astype(np.float32), np.asarray(obj.mesh.faces), R_obj, t_obj, np.ones(T))
     o_cam = obj_gt.vertices_cam()
     colors_o = np.asarray(obj.mesh.visual.vertex_colors, dtype=np.uint8)
+    obj_textures = obj.textures if cfg.textures and obj.textures else None  # its textured parts, else baked colours
     faces_h, faces_o = ctx.full.faces.numpy(), obj_gt.faces
     # body params in the camera frame (Anny's root is its model origin, so the rotation composes)
     go = matrix_to_axis_angle(torch.tensor(R_cw, dtype=torch.float32) @ axis_angle_to_matrix(sol.params.global_orient))
@@ -347,8 +349,8 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     for t in range(T):
         human = (v_cam[t], faces_h, body.colors, body.roughness) if body.texture is None else \
             (v_cam[t], faces_h, None, body.roughness, body.texture)  # the texture alone (colours would multiply it)
-        f = ctx.renderer.render(human, (o_cam[t], faces_o, colors_o, obj_rough), lighting=light, background=background,
-                                room=room_view)  # fmt: skip
+        f = ctx.renderer.render(human, (o_cam[t], faces_o, colors_o, obj_rough, obj_textures), lighting=light,
+                                background=background, room=room_view)  # fmt: skip
         rgb = f.rgb if sensor is None else sensor.apply(f.rgb, srng)
         writer.write_frame(t, rgb, f.human_mask, f.object_mask, object_full_mask=f.object_full_mask, depth=f.depth)
     writer.write_gt_human(v_cam, faces_h, j_cam, params.to_numpy())

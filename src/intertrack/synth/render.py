@@ -350,10 +350,25 @@ class Renderer:
         return self._keep[1]
 
     def _primitives(self, vertices, faces, colors, roughness: float | np.ndarray = DEFAULT_ROUGHNESS,
-                    texture: SurfaceTexture | None = None, *, double_sided: bool = False) -> list:  # fmt: skip
-        """Flat-shaded pyrender primitives with linear vertex colours (multiplying ``texture`` when one
-        is given; ``colors`` may then be None), one per roughness (of each face's first vertex).
+                    texture=None, *, double_sided: bool = False) -> list:  # fmt: skip
+        """Flat-shaded pyrender primitives with linear vertex colours, one per roughness (of each face's
+        first vertex). ``texture``: a :class:`SurfaceTexture` on all faces (the vertex colours multiply
+        it; ``colors`` may then be None), or a sequence of them each on its ``faces`` (a model's
+        textured parts: there the texture replaces the vertex colours, which draw the other faces).
         (``Mesh.from_trimesh`` with a material would drop the vertex colours.)"""
+        if texture is not None and not isinstance(texture, SurfaceTexture):
+            f = np.asarray(faces)
+            rest = np.ones(len(f), bool)
+            prims = []
+            for t in texture:
+                if t.faces is None:
+                    raise ValueError("a texture in a sequence of part textures needs its faces")
+                rest[t.faces] = False
+                # the same texture object every frame, so that it stays uploaded (its uv are its faces')
+                prims += self._primitives(vertices, f[t.faces], None, roughness, t, double_sided=double_sided)
+            if rest.any():
+                prims += self._primitives(vertices, f[rest], colors, roughness, double_sided=double_sided)
+            return prims
         f = np.asarray(faces)
         v = np.asarray(vertices, np.float32)[f]  # (F, 3, 3)
         n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])

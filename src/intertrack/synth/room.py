@@ -34,13 +34,12 @@ import numpy as np
 
 from intertrack.synth.camera import FRONT_ARC_DEG, MAX_DISTANCE
 from intertrack.synth.objects.sweethome3d import (
-    GREY,
     SH3D_DIR,
     CatalogEntry,
     _category_of,
     _extract,
     _parse_properties,
-    material_color,
+    part_appearance,
     read_catalog_image,
 )
 from intertrack.synth.shading import SurfaceTexture
@@ -425,19 +424,13 @@ def _load_model(entry: CatalogEntry, folder: Path) -> list[tuple]:
     for g in geoms:
         v = (np.asarray(g.vertices, float) @ R.T) * scale + shift
         f = np.asarray(g.faces)
-        vis, image, uv, color = g.visual, None, None, None
-        mat = getattr(vis, "material", None)
-        if mat is not None and getattr(mat, "image", None) is not None and getattr(vis, "uv", None) is not None and len(vis.uv) == len(v):
-            im = mat.image
-            if im.mode in ("RGBA", "LA", "P") and (np.asarray(im.convert("RGBA"))[..., 3] < 128).mean() > 0.05:
-                raise ValueError("see-through texture")
-            image, uv = np.asarray(im.convert("RGB")), np.asarray(vis.uv, np.float32)
-        elif vis.kind == "vertex" and len(getattr(vis, "vertex_colors", [])) == len(v):
-            color = np.asarray(vis.vertex_colors, np.uint8)[:, :3]
+        look = part_appearance(g)
+        if look.see_through:
+            raise ValueError("see-through texture")
+        if look.image is not None:
+            parts.append((v, f, None, np.asarray(look.image.convert("RGB")), look.uv))
         else:
-            main = material_color(vis)
-            color = np.tile(np.asarray(main if main is not None else GREY, np.uint8)[:3], (len(v), 1))
-        parts.append((v, f, color, image, uv))
+            parts.append((v, f, look.colors[:, :3], None, None))
     return parts
 
 

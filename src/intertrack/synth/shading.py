@@ -51,3 +51,7 @@ class SurfaceTexture:
     """(H, W, 3) uint8 sRGB."""
     credits: tuple[str, ...] = ()
     """sources and licences of what was painted into it."""
+    faces: np.ndarray | None = None
+    """(F,) indices of the mesh's faces it covers, in the order of ``uv`` (a textured part of a model
+    with several parts); there it replaces the vertex colours. None: all faces, in order, and
+    vertex colours given with it multiply it."""

@@ -8,6 +8,7 @@ what a category-level pose estimator (TOPNet) learns.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,9 @@ class ObjectInstance:
     licence: str
     attribution: str = ""
     meta: dict = field(default_factory=dict)
+    textures: tuple = ()
+    """the textures of its textured parts (:class:`~intertrack.synth.shading.SurfaceTexture`, each on
+    the faces it covers); the vertex colours carry them baked, for what draws no textures."""
 
     @property
     def extents(self) -> np.ndarray:
@@ -54,3 +58,19 @@ def canonicalize(mesh: trimesh.Trimesh, *, size_m: tuple[float, float, float] | 
     lo, hi = m.bounds
     m.apply_translation(-(lo + hi) / 2)
     return m
+
+
+def canonicalize_textured(mesh: trimesh.Trimesh, textures: tuple = (), **kw) -> tuple[trimesh.Trimesh, tuple]:
+    """:func:`canonicalize` for a mesh with part textures (``SurfaceTexture`` with ``faces``): a
+    rotation or scale that mirrors the mesh makes trimesh reverse every face's corners, so each
+    texture's corner coordinates are reordered to follow their vertices."""
+    out = canonicalize(mesh, **kw)
+    old_f, new_f = np.asarray(mesh.faces), np.asarray(out.faces)
+    if not textures or np.array_equal(old_f, new_f):
+        return out, tuple(textures)
+    fixed = []
+    for t in textures:
+        old, new = old_f[t.faces], new_f[t.faces]
+        corner = np.argmax(new[:, :, None] == old[:, None, :], axis=2)  # new corner j = old corner corner[j]
+        fixed.append(dataclasses.replace(t, uv=np.take_along_axis(t.uv, corner[..., None], axis=1)))
+    return out, tuple(fixed)

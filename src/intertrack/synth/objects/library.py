@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from intertrack.synth.objects.canonical import CATEGORIES, ObjectInstance, canonicalize
+from intertrack.synth.objects.canonical import CATEGORIES, ObjectInstance, canonicalize_textured
 from intertrack.synth.objects.procedural import procedural_instance
 from intertrack.synth.objects.sweethome3d import (
     SH3D_DIR,
     CatalogEntry,
     load_entry,
     read_catalogs,
-    to_single_mesh,
+    to_textured_mesh,
 )
 
 __all__ = ["ObjectLibrary", "assign_splits", "axis_frame", "load_user_mesh"]
@@ -66,8 +66,8 @@ def load_user_mesh(path: str | Path, category: str, *, up: str = "+y", front: st
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such mesh file")
-    mesh = to_single_mesh(trimesh.load(path, process=False))
-    mesh = canonicalize(mesh, rotation=axis_frame(up, front))
+    mesh, textures = to_textured_mesh(trimesh.load(path, process=False))
+    mesh, textures = canonicalize_textured(mesh, textures, rotation=axis_frame(up, front))
     if size_m is not None:
         mesh.apply_scale(size_m / float(mesh.bounding_box.extents.max()))
     ext = mesh.bounding_box.extents
@@ -75,7 +75,7 @@ def load_user_mesh(path: str | Path, category: str, *, up: str = "+y", front: st
         log.warning("%s: extents %s m look wrong for a handled object; pass --object-size", path, np.round(ext, 3))
     digest = hashlib.sha256(path.read_bytes()).hexdigest()[:10]
     return ObjectInstance(f"user-{category}-{path.stem}-{digest}", category, mesh, source=f"user:{path}",
-                          licence="user-supplied", attribution=str(path))  # fmt: skip
+                          licence="user-supplied", attribution=str(path), textures=textures)  # fmt: skip
 
 
 class ObjectLibrary:

@@ -19,14 +19,17 @@ import re
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import trimesh
 
 from intertrack.body.cache import user_cache_dir
-from intertrack.synth.objects.canonical import ObjectInstance, canonicalize
+from intertrack.synth.objects.canonical import ObjectInstance, canonicalize_textured
+from intertrack.synth.shading import SurfaceTexture
 
-__all__ = ["CATEGORY_RULES", "SH3D_DIR", "CatalogEntry", "load_entry", "read_catalogs", "to_single_mesh"]
+__all__ = ["CATEGORY_RULES", "SH3D_DIR", "CatalogEntry", "PartAppearance", "load_entry", "part_appearance", "read_catalogs",
+           "to_single_mesh", "to_textured_mesh"]
 
 log = logging.getLogger(__name__)
 
@@ -140,15 +143,50 @@ def _extract(entry: CatalogEntry, folder: Path) -> Path:
 
 
 def to_single_mesh(loaded) -> trimesh.Trimesh:
-    if isinstance(loaded, trimesh.Scene):
-        parts = []
-        for geom in loaded.dump():
-            if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
-                parts.append(_colored(geom))
-        if not parts:
-            raise ValueError("model has no triangles")
-        return trimesh.util.concatenate(parts)
-    return _colored(loaded)
+    """The model's triangles as one mesh with per-vertex colours (textures baked in)."""
+    return to_textured_mesh(loaded)[0]
+
+
+TEXTURE_MAX_SIZE = 512
+"""Longest side of a part's texture as kept for rendering (larger catalog images are shrunk)."""
+
+
+def to_textured_mesh(loaded) -> tuple[trimesh.Trimesh, tuple[SurfaceTexture, ...]]:
+    """The model's triangles as one mesh with per-vertex colours (textures baked in, for what draws
+    vertex colours), and the textures of its textured parts, each on the faces it covers
+    (:attr:`SurfaceTexture.faces`; parts sharing an image share one texture). Parts keep their order,
+    so the faces of part k follow those of parts 0..k-1."""
+    geoms = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
+    geoms = [g for g in geoms if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if not geoms:
+        raise ValueError("model has no triangles")
+    parts, groups, offset = [], {}, 0
+    for g in geoms:
+        look = part_appearance(g)
+        out = trimesh.Trimesh(g.vertices, g.faces, process=False)
+        out.visual.vertex_colors = look.colors
+        parts.append(out)
+        if look.image is not None:
+            key = id(look.image)
+            uv = look.uv[np.asarray(g.faces)]
+            faces = np.arange(offset, offset + len(g.faces))
+            img, us, fs = groups.get(key, (look.image, [], []))
+            groups[key] = (img, [*us, uv], [*fs, faces])
+        offset += len(g.faces)
+    mesh = parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
+    textures = tuple(SurfaceTexture(np.concatenate(us).astype(np.float32), _shrink(np.asarray(img.convert("RGB"))),
+                                    faces=np.concatenate(fs)) for img, us, fs in groups.values())  # fmt: skip
+    return mesh, textures
+
+
+def _shrink(image: np.ndarray, size: int = TEXTURE_MAX_SIZE) -> np.ndarray:
+    h, w = image.shape[:2]
+    if max(h, w) <= size:
+        return image
+    from PIL import Image
+
+    k = size / max(h, w)
+    return np.asarray(Image.fromarray(image).resize((max(1, round(w * k)), max(1, round(h * k))), Image.BILINEAR))
 
 
 GREY = (160, 160, 160, 255)
@@ -162,20 +200,47 @@ def material_color(visual) -> np.ndarray | None:
     return None if main is None else np.asarray(main, np.uint8).reshape(-1)[:4]
 
 
-def _colored(m: trimesh.Trimesh) -> trimesh.Trimesh:
-    """The mesh with per-vertex colours: textures baked in, else the material's colour (most catalog
-    parts carry a material colour and no texture, which trimesh cannot bake), else grey."""
+class PartAppearance(NamedTuple):
+    """What one part of a catalog or user model is made of."""
+
+    colors: np.ndarray
+    """(V, 4) uint8 sRGBA per vertex: its vertex colours, its texture baked at the vertices, its
+    material's colour, or grey (the first of these it has)."""
+    image: object | None
+    """its texture image (PIL) when it has one with a texture coordinate per vertex, else None."""
+    uv: np.ndarray | None
+    """(V, 2) float32 texture coordinates with ``image``."""
+    see_through: bool
+    """its texture is cut out by alpha on more than 5% of the texels (leaves and the like)."""
+
+
+def part_appearance(m: trimesh.Trimesh) -> PartAppearance:
+    """The appearance of one part (see :class:`PartAppearance`): the one reading of materials that
+    the handled objects and the room's furniture share. Most catalog parts carry a material colour
+    and no texture, which trimesh cannot bake."""
+    vis, n = m.visual, len(m.vertices)
+    mat = getattr(vis, "material", None)
+    image = getattr(mat, "image", None) if mat is not None else None
+    uv = getattr(vis, "uv", None) if image is not None else None
+    if uv is None or len(uv) != n:
+        image, uv = None, None
+    see_through = False
+    if image is not None and image.mode in ("RGBA", "LA", "P"):
+        see_through = bool((np.asarray(image.convert("RGBA"))[..., 3] < 128).mean() > 0.05)
     colors = None
-    try:
-        colors = np.asarray(m.visual.to_color().vertex_colors)
-    except Exception:  # a material without a texture image cannot be baked
-        colors = None
-    if colors is None or len(colors) != len(m.vertices):
-        main = material_color(m.visual)
-        colors = np.tile(main if main is not None else GREY, (len(m.vertices), 1))
-    out = trimesh.Trimesh(m.vertices, m.faces, process=False)
-    out.visual.vertex_colors = colors
-    return out
+    if vis.kind == "vertex" and len(getattr(vis, "vertex_colors", [])) == n:
+        colors = np.asarray(vis.vertex_colors, np.uint8)
+    else:
+        try:
+            colors = np.asarray(vis.to_color().vertex_colors, np.uint8)
+        except Exception:  # a material without a texture image cannot be baked
+            colors = None
+    if colors is None or len(colors) != n:
+        main = material_color(vis)
+        colors = np.tile(main if main is not None else np.asarray(GREY, np.uint8), (n, 1))
+    if colors.shape[1] == 3:
+        colors = np.concatenate([colors, np.full((n, 1), 255, np.uint8)], 1)
+    return PartAppearance(colors, image, None if uv is None else np.asarray(uv, np.float32), see_through)
 
 
 @functools.lru_cache(maxsize=64)
@@ -190,9 +255,10 @@ def read_catalog_image(catalog: str, member: str, folder: Path = SH3D_DIR) -> np
 def load_entry(entry: CatalogEntry, folder: Path = SH3D_DIR) -> ObjectInstance:
     """Extract, load, rotate, scale to real size and centre one catalog model."""
     path = _extract(entry, folder)
-    mesh = to_single_mesh(trimesh.load(path, process=False))
+    mesh, textures = to_textured_mesh(trimesh.load(path, process=False))
     rot = np.asarray(entry.rotation, dtype=float).reshape(3, 3) if entry.rotation else None
-    mesh = canonicalize(mesh, size_m=entry.size_m, rotation=rot)
+    mesh, textures = canonicalize_textured(mesh, textures, size_m=entry.size_m, rotation=rot)
     attribution = f'"{entry.name}" by {entry.creator} (SweetHome3D catalog {entry.catalog}), {entry.licence}'
     return ObjectInstance(entry.instance_id, entry.category, mesh, source=f"sweethome3d:{entry.catalog}/{entry.model_path}",
-                          licence=entry.licence, attribution=attribution, meta={"name": entry.name})  # fmt: skip
+                          licence=entry.licence, attribution=attribution, meta={"name": entry.name},
+                          textures=textures)  # fmt: skip
