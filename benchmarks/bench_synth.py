@@ -13,7 +13,7 @@ baseline, the new look as the generator ran before the renderer fixes of 2026-12
 this process: pyrender's shader programs compiled anew for every primitive of every pass (its
 program cache never hit on OSMesa, :func:`intertrack.synth.render._cache_programs`), the GL
 context made anew every 32 frames and every view (what bounded the memory those programs took),
-PNGs at zlib level 6, the step-by-step sensor (here: the same sensor, which gives the same bytes).
+PNGs at zlib level 6.
 
 Run: ``python benchmarks/bench_synth.py [--interactions N] [--frames T]`` (appends rows to
 BENCHMARKS.md and prints a table).
@@ -33,7 +33,7 @@ import torch
 
 from intertrack.synth.generate import SynthConfig, _Context, generate_interaction
 
-from common import record, timeit
+from common import record
 
 LOOKS = {"old": {"room": False, "textures": False, "light": "random", "sensor": False}, "new": {},
          "new, baseline": {}}  # fmt: skip
@@ -121,15 +121,6 @@ def main() -> None:
         rows += [(f"synth view frame, {look} look", "render + sensor + write, per frame of a view", frame_ms, b and b[2]),
                  (f"synth interaction, {look} look, 1 view", f"{tag}: {fps1:.2f} frames/s end to end", 1000 * args.frames / fps1, b and 1000 * args.frames / b[3]),
                  (f"synth interaction, {look} look, 4 views", f"{tag}: {fps4:.2f} frames/s end to end", 1000 * views * args.frames / fps4, b and 1000 * views * args.frames / b[4])]  # fmt: skip
-    # the sensor model alone, against its step-by-step reference (same bytes), on a frame of that size
-    from intertrack.synth.sensor import SensorModel, apply_step_by_step
-
-    rng = np.random.default_rng(0)
-    frame = rng.integers(0, 256, (base.height, base.width, 3), dtype=np.uint8)
-    sensor = SensorModel.random(rng)
-    fast = timeit(lambda: sensor.apply(frame, np.random.default_rng(1)), repeat=15)
-    slow = timeit(lambda: apply_step_by_step(sensor, frame, np.random.default_rng(1)), repeat=15)
-    rows.append(("synth sensor model", f"{base.width}x{base.height} frame, apply vs apply_step_by_step", fast, slow))
     record(rows)
     print("| setting | optimisation (s) | ms per view frame | frames/s, 1 view | frames/s, 4 views |")
     print("|---|---|---|---|---|")

@@ -24,7 +24,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip
   # exactly this torch: the CPU wheel on disk (anything else pulls multi-GB CUDA builds)
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q -e ".[dev,video,ray]"
+  "$VENV/bin/python" -m pip install -q -e ".[dev,video,ray,dinov2]"
   touch "$stamp"
 fi
 # Anny builds its model data on first use (about a minute, once per machine)

@@ -3,6 +3,7 @@ cross-attention symmetry, shapes/determinism, training resume, and the `recon` c
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 from dataclasses import replace
@@ -370,3 +371,40 @@ def test_background_and_mask_augmentation_match_training():
     assert torch.all(aug.image.masked_select(~new_fg.expand_as(aug.image)) == 0)
     keep = (new_fg & fg).expand_as(aug.image)
     assert torch.equal(aug.image[keep], view.image[keep])  # pixels in both masks untouched
+
+
+@pytest.mark.skipif(importlib.util.find_spec("transformers") is None, reason="transformers not installed")
+def test_dinov2_image_encoder_trains_its_head_and_reloads(tmp_path):
+    """--image-encoder dinov2: a frozen DINOv2 from a local folder (here a tiny random one) under a
+    trained head; the backbone is shared, frozen and not saved; training writes weights that load
+    (the folder travels in the network config); a wrong folder is a clear error."""
+    from transformers import Dinov2Config, Dinov2Model
+
+    from intertrack.models.weights import load_state
+    from intertrack.recon.hdm import load_hdm
+    from intertrack.recon.hdm_train import HDMTrainConfig, train_hdm
+
+    Dinov2Model(Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
+                             image_size=56, patch_size=14)).save_pretrained(tmp_path / "dino")  # fmt: skip
+    cfg = replace(SMALL, image_encoder="dinov2", dinov2_path=str(tmp_path / "dino"), dinov2_size=56)
+    m1, m2 = HDMStage1(cfg), HDMStage2(cfg)
+    assert m2.encoders[0].backbone._backbone[0] is m2.encoders[1].backbone._backbone[0]  # one copy
+    assert not any("_backbone" in k for k in m1.state_dict())
+    v = _view(2)
+    fmap, glob = m1.encode(v)
+    assert fmap.shape == (2, 8, 16, 16) and glob.shape == (2, 32)
+    x = torch.randn(2, 50, 3)
+    m1.eps(x, torch.tensor([5, 500]), v, fmap).square().sum().backward()
+    assert m1.encoder.proj[0].weight.grad is not None
+    assert all(p.grad is None for p in m1.encoder.backbone._backbone[0].parameters())
+    ds = _dataset(tmp_path)
+    tcfg = HDMTrainConfig(data=ds, out=tmp_path / "hdm", steps=1, batch=2, points=128, image_size=32, width=8, feat_dim=8,
+                          val_every=100, val_frames=2, val_steps=2, image_encoder="dinov2", dinov2_path=tmp_path / "dino")  # fmt: skip
+    w = train_hdm(tcfg, progress=False)
+    assert load_state(w)[1]["net"]["image_encoder"] == "dinov2"
+    model, _ = load_hdm(w, 1)
+    assert model.encoder.__class__.__name__ == "DinoFeatureEncoder"
+    with pytest.raises(FileNotFoundError, match=r"config\.json"):
+        HDMStage1(replace(cfg, dinov2_path=str(tmp_path / "missing")))
+    with pytest.raises(ValueError, match="multiple of the patch size"):
+        HDMStage1(replace(cfg, dinov2_size=50))

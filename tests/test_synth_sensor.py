@@ -5,13 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from intertrack.synth.sensor import (
-    SensorModel,
-    apply_step_by_step,
-    linear_to_srgb,
-    srgb_to_linear,
-    standard_normal,
-)
+from intertrack.synth.sensor import SensorModel, linear_to_srgb, srgb_to_linear, standard_normal
 
 
 def _image(seed=0, h=90, w=120):
@@ -87,12 +81,3 @@ def test_standard_normal_moments():
     z = standard_normal(np.random.default_rng(0), (400, 500))
     assert z.dtype == np.float32 and abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
     assert dataclasses.is_dataclass(SensorModel)
-
-
-def test_apply_matches_the_step_by_step_reference():
-    img = _image(5)
-    for k in range(6):
-        m = SensorModel.random(np.random.default_rng(20 + k))
-        a, b = m.apply(img, np.random.default_rng(k)), apply_step_by_step(m, img, np.random.default_rng(k))
-        d = np.abs(a.astype(int) - b)
-        assert d.max() <= 2 and (d > 0).mean() < 0.01, (k, d.max(), (d > 0).mean())

@@ -72,6 +72,13 @@ class HDMNetConfig:
     """stage 1: width of the (non-diffused) human/object segmentation network."""
     train_points: int = 2048
     """points per cloud during training (sets the z-buffer resolution for larger clouds)."""
+    image_encoder: str = "unet"
+    """``unet`` (:class:`ImageEncoder`, trained from scratch) or ``dinov2`` (:class:`DinoFeatureEncoder`:
+    a frozen DINOv2 from ``dinov2_path`` with a trained head; needs ``pip install 'intertrack[dinov2]'``)."""
+    dinov2_path: str | None = None
+    """folder of a Hugging Face DINOv2 checkpoint for ``image_encoder="dinov2"`` (never downloaded)."""
+    dinov2_size: int = 224
+    """side the crop is resized to for DINOv2 (a multiple of its patch size; HDM's ViT sees 224)."""
 
     @property
     def cond_dim(self) -> int:
@@ -341,6 +348,47 @@ class PointSegmenter(nn.Module):
         return self.head(torch.cat([f, self.pv(f, (x - mu) / span)], 1))
 
 
+class DinoFeatureEncoder(nn.Module):
+    """The pretrained option of :class:`ImageEncoder` (as HDM conditions on a frozen ViT's patch
+    features): the masked crop, resized to ``size`` and ImageNet-normalised, through a frozen DINOv2
+    (:class:`~intertrack.models.dinov2.FrozenDinoV2`) -> its patch grid, projected to ``feat_dim``
+    together with the two masks at that grid, upsampled to S/2 and refined (trained); the global
+    vector is the mean patch token. Same outputs as :class:`ImageEncoder`."""
+
+    def __init__(self, feat_dim: int, path: str | None, size: int = 224):
+        super().__init__()
+        from intertrack.models.dinov2 import IMAGENET_MEAN, IMAGENET_STD, FrozenDinoV2
+
+        self.backbone = FrozenDinoV2(path)
+        if size % self.backbone.patch_size:
+            raise ValueError(f"dinov2_size {size} must be a multiple of the patch size {self.backbone.patch_size}")
+        self.size = size
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        c = self.backbone.hidden_size
+        self.proj = nn.Sequential(nn.Conv2d(c + 2, feat_dim * 2, 1), _norm(feat_dim * 2), nn.SiLU())
+        self.out = nn.Sequential(nn.Conv2d(feat_dim * 2, feat_dim, 3, 1, 1), _norm(feat_dim), nn.SiLU(),
+                                 nn.Conv2d(feat_dim, feat_dim, 1))  # fmt: skip
+        self.global_dim = c
+
+    def forward(self, image: Tensor, masks: Tensor) -> tuple[Tensor, Tensor]:
+        s = image.shape[-1]
+        x = F.interpolate((image + 1) / 2, size=(self.size, self.size), mode="bilinear", align_corners=False)
+        grid = self.backbone((x - self.mean) / self.std)  # (B, C, g, g)
+        m = F.interpolate(masks, size=grid.shape[-2:], mode="area") * 2 - 1
+        y = F.interpolate(self.proj(torch.cat([grid, m], 1)), size=(s // 2, s // 2), mode="bilinear", align_corners=False)
+        return self.out(y), grid.mean((-2, -1))
+
+
+def make_image_encoder(cfg: HDMNetConfig) -> nn.Module:
+    """The image encoder ``cfg.image_encoder`` names."""
+    if cfg.image_encoder == "unet":
+        return ImageEncoder(cfg.feat_dim)
+    if cfg.image_encoder == "dinov2":
+        return DinoFeatureEncoder(cfg.feat_dim, cfg.dinov2_path, cfg.dinov2_size)
+    raise ValueError(f"image_encoder must be 'unet' or 'dinov2', got {cfg.image_encoder!r}")
+
+
 class HDMStage1(nn.Module):
     """Stage 1: one cloud of human + object points. ``denoiser`` predicts eps; ``segmenter`` (not
     diffused) labels clean points human (1) / object (0); ``scale_head`` regresses the log of the
@@ -349,7 +397,7 @@ class HDMStage1(nn.Module):
     def __init__(self, cfg: HDMNetConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = ImageEncoder(cfg.feat_dim)
+        self.encoder = make_image_encoder(cfg)
         self.denoiser = PointDenoiser(cfg, cfg.cond_dim, 3)
         self.segmenter = PointSegmenter(cfg, cfg.cond_dim, cfg.seg_width)
         self.scale_head = nn.Sequential(nn.Linear(self.encoder.global_dim, 64), nn.SiLU(), nn.Linear(64, 1))
@@ -382,7 +430,7 @@ class HDMStage2(nn.Module):
     def __init__(self, cfg: HDMNetConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoders = nn.ModuleList(ImageEncoder(cfg.feat_dim) for _ in range(2))
+        self.encoders = nn.ModuleList(make_image_encoder(cfg) for _ in range(2))
         self.denoisers = nn.ModuleList(PointDenoiser(cfg, cfg.cond_dim, 3, cross=True) for _ in range(2))
 
     def encode(self, views: tuple[View, View]) -> list[Tensor]:

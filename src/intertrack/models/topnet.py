@@ -164,48 +164,25 @@ class CNNEncoder(nn.Module):
 
 
 class DinoV2Encoder(nn.Module):
-    """Frozen DINOv2 (Hugging Face ``transformers``, loaded from a local folder) -> patch-token grid
-    -> the paper's trainable compressor (conv 4x4 stride 2, GroupNorm, LeakyReLU, twice; then a 4x4
-    conv to one vector), with fewer channels (256) than the paper's 768 to stay a few MB. The CLS
-    token is not used (as the release). The backbone is kept outside the state dict: the saved
-    weights hold only the compressor, and loading needs the same DINOv2 folder again."""
+    """Frozen DINOv2 (:class:`~intertrack.models.dinov2.FrozenDinoV2`, from a local folder) ->
+    patch-token grid -> the paper's trainable compressor (conv 4x4 stride 2, GroupNorm, LeakyReLU,
+    twice; then a 4x4 conv to one vector), with fewer channels (256) than the paper's 768 to stay a
+    few MB. The CLS token is not used (as the release). The saved weights hold only the compressor."""
 
     def __init__(self, path: str | None, out_dim: int, width: int = 256):
         super().__init__()
-        if not path:
-            raise ValueError("image_encoder='dinov2' needs dinov2_path: a folder with a Hugging Face DINOv2 checkpoint "
-                             "(config.json + model.safetensors); it is never downloaded")  # fmt: skip
-        try:
-            from transformers import Dinov2Model
-        except ImportError:
-            raise ImportError("the DINOv2 image encoder needs transformers: pip install 'intertrack[dinov2]'") from None
-        from pathlib import Path
+        from intertrack.models.dinov2 import FrozenDinoV2
 
-        if not (Path(path) / "config.json").is_file():
-            raise FileNotFoundError(f"{path}: no config.json of a DINOv2 checkpoint (save one with Dinov2Model.save_pretrained)")
-        backbone = Dinov2Model.from_pretrained(path).eval()
-        for p in backbone.parameters():
-            p.requires_grad_(False)
-        self._backbone = [backbone]  # a list: not a submodule, so not in state_dict / parameters()
-        c = backbone.config.hidden_size
+        self.backbone = FrozenDinoV2(path)
+        c = self.backbone.hidden_size
         self.compress = nn.Sequential(
             nn.Conv2d(c, width, 4, 2, 1, bias=False), nn.GroupNorm(_groups(width), width), nn.LeakyReLU(0.2),
             nn.Conv2d(width, width, 4, 2, 1, bias=False), nn.GroupNorm(_groups(width), width), nn.LeakyReLU(0.2),
             nn.AdaptiveAvgPool2d(4), nn.Conv2d(width, out_dim, 4, 1, 0),
         )  # fmt: skip
 
-    def _apply(self, fn, *args, **kwargs):
-        self._backbone[0]._apply(fn, *args, **kwargs)
-        return super()._apply(fn, *args, **kwargs)
-
     def forward(self, x: Tensor) -> Tensor:
-        backbone = self._backbone[0]
-        patch = backbone.config.patch_size
-        h, w = x.shape[-2] // patch, x.shape[-1] // patch
-        with torch.no_grad():
-            tokens = backbone(pixel_values=x).last_hidden_state[:, 1:]  # drop CLS
-        grid = tokens[:, -h * w :].transpose(1, 2).reshape(x.shape[0], -1, h, w)
-        return self.compress(grid).flatten(1)
+        return self.compress(self.backbone(x)).flatten(1)
 
 
 def sinusoidal_positions(positions: Float[Tensor, "*batch"], dim: int, max_period: float) -> Float[Tensor, "*batch dim"]:

@@ -73,6 +73,11 @@ class HDMTrainConfig:
     image_size: int = 112
     width: int = 32
     feat_dim: int = 32
+    image_encoder: Literal["unet", "dinov2"] = "unet"
+    """``unet`` (trained from scratch) or ``dinov2`` (frozen, from --dinov2-path, with a trained head;
+    needs ``pip install 'intertrack[dinov2]'``; the weights then need that folder to load)."""
+    dinov2_path: Path | None = None
+    """Hugging Face DINOv2 folder (config.json + model.safetensors) for --image-encoder dinov2; never downloaded."""
     seg_weight: float = 3.0
     """stage 1: weight of the segmentation MSE (HDM: 3)."""
     scale_weight: float = 1.0
@@ -239,7 +244,9 @@ def validate_stage2(model: HDMStage2, cache: HDMCache, idx: np.ndarray, cfg: HDM
 
 def net_config(cfg: HDMTrainConfig) -> HDMNetConfig:
     """The network layout (``train_points``: the cloud size of one z-buffer, both parts in stage 2)."""
-    return HDMNetConfig(image_size=cfg.image_size, width=cfg.width, feat_dim=cfg.feat_dim, train_points=cfg.points)
+    return HDMNetConfig(image_size=cfg.image_size, width=cfg.width, feat_dim=cfg.feat_dim, train_points=cfg.points,
+                        image_encoder=cfg.image_encoder,
+                        dinov2_path=str(Path(cfg.dinov2_path).resolve()) if cfg.dinov2_path else None)  # fmt: skip
 
 
 def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:

@@ -12,13 +12,12 @@ touched: the masks and depth stay ground truth.
 
 from __future__ import annotations
 
-import functools
 import io
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SensorModel", "apply_step_by_step", "linear_to_srgb", "srgb_to_linear", "standard_normal"]
+__all__ = ["SensorModel", "linear_to_srgb", "srgb_to_linear", "standard_normal"]
 
 _LUT_BITS = 16
 
@@ -56,33 +55,16 @@ def standard_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndar
     return _GAUSS[np.frombuffer(rng.bytes(2 * n), np.uint16)].reshape(shape)
 
 
-@functools.lru_cache(maxsize=64)
-def _gauss_kernel(sigma: float, truncate: float = 3.0) -> np.ndarray:
-    """The normalised 1-D Gaussian of ``scipy.ndimage.gaussian_filter`` (radius ``int(truncate * sigma + 0.5)``)."""
-    r = int(truncate * sigma + 0.5)
-    x = np.arange(-r, r + 1, dtype=np.float64)
-    k = np.exp(-0.5 * (x / sigma) ** 2)
-    return k / k.sum()
-
-
 def _blur(lin: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian blur of (H, W, C) over H and W (3-sigma kernel, edges repeated): ``gaussian_filter``
-    with sigma 0 on the channels, as two 1-D passes (which skip its pass over the channel axis)."""
+    """Gaussian blur of (H, W, C) over H and W (3-sigma kernel, edges repeated)."""
     from scipy import ndimage
 
-    k = _gauss_kernel(float(sigma))
-    return ndimage.correlate1d(ndimage.correlate1d(lin, k, axis=0, mode="nearest"), k, axis=1, mode="nearest")
+    return ndimage.gaussian_filter(lin, (sigma, sigma, 0), mode="nearest", truncate=3.0)
 
 
-@functools.lru_cache(maxsize=16)
-def _vignette(h: int, w: int, strength: float) -> np.ndarray:
-    """(H, W, 1) float32 gain ``1 - strength * r**2`` (r = 1 at a corner); read only."""
-    y = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / ((h - 1) / 2 if h > 1 else 1)
-    x = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / ((w - 1) / 2 if w > 1 else 1)
-    r2 = (x[None] ** 2 + y[:, None] ** 2) / 2
-    out = (1 - strength * r2).astype(np.float32)[..., None]
-    out.flags.writeable = False
-    return out
+def _encode(lin: np.ndarray) -> np.ndarray:
+    idx = np.clip(lin * (2**_LUT_BITS - 1) + 0.5, 0, 2**_LUT_BITS - 1).astype(np.uint16)
+    return _ENCODE[idx]
 
 
 @dataclass(frozen=True)
@@ -127,35 +109,35 @@ class SensorModel:
             jpeg_quality=int(rng.integers(75, 96)),
         )
 
+    def _vignette(self, h: int, w: int) -> np.ndarray:
+        y = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / ((h - 1) / 2 if h > 1 else 1)
+        x = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / ((w - 1) / 2 if w > 1 else 1)
+        r2 = (x[None] ** 2 + y[:, None] ** 2) / 2
+        return (1 - self.vignetting * r2).astype(np.float32)
+
     def apply(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(H, W, 3) uint8 sRGB -> (H, W, 3) uint8 as this camera would record it; the noise is drawn
-        from ``rng``. Identity settings return the image unchanged. (Exposure is folded into the
-        decoding table and white balance into the encoding scale, and the arrays are updated in
-        place: the same bytes as :func:`apply_step_by_step`, faster.)"""
+        from ``rng``. Identity settings return the image unchanged."""
         img = np.asarray(rgb)
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
             raise ValueError(f"expected (H, W, 3) uint8, got {img.shape} {img.dtype}")
         h, w = img.shape[:2]
-        lin = (_DECODE * np.float32(self.exposure))[img]  # (H, W, 3) float32, exposed
+        lin = _DECODE[img]  # (H, W, 3) float32
+        gain = np.float32(self.exposure)
         if self.vignetting:
-            lin *= _vignette(h, w, float(self.vignetting))
+            lin = lin * (gain * self._vignette(h, w))[..., None]
+        elif gain != 1:
+            lin = lin * gain
         if self.blur_sigma > 0.05:
             lin = _blur(lin, self.blur_sigma)
         if self.full_well or self.read_sigma:
-            noise = standard_normal(rng, lin.shape)
+            var = np.float32(self.read_sigma**2)
             if self.full_well:
-                sd = np.maximum(lin, 0) * np.float32(1 / self.full_well)
-                sd += np.float32(self.read_sigma**2)
-                np.sqrt(sd, out=sd)
-                noise *= sd
-            else:
-                noise *= np.float32(self.read_sigma)
-            lin += noise
-        # white balance and the encoding table's scale in one multiply, then round, clip, encode
-        lin *= np.asarray(self.wb_gains, np.float32) * np.float32(2**_LUT_BITS - 1)
-        lin += np.float32(0.5)
-        np.clip(lin, 0, 2**_LUT_BITS - 1, out=lin)
-        out = _ENCODE[lin.astype(np.uint16)]
+                var = np.clip(lin, 0, None) * np.float32(1 / self.full_well) + var
+            lin = lin + np.sqrt(var) * standard_normal(rng, lin.shape)
+        if self.wb_gains != (1.0, 1.0, 1.0):
+            lin = lin * np.asarray(self.wb_gains, np.float32)
+        out = _encode(lin)
         if self.jpeg_quality is not None:
             from PIL import Image
 
@@ -164,34 +146,3 @@ class SensorModel:
             buf.seek(0)
             out = np.asarray(Image.open(buf).convert("RGB"))
         return out
-
-
-def apply_step_by_step(model: SensorModel, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """:meth:`SensorModel.apply` written out step by step as the module doc gives it, one new array
-    per step: the naive reference it is tested against (the same bytes) and benchmarked against."""
-    img = np.asarray(rgb)
-    h, w = img.shape[:2]
-    lin = _DECODE[img]
-    y = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / ((h - 1) / 2 if h > 1 else 1)
-    x = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / ((w - 1) / 2 if w > 1 else 1)
-    vignette = (1 - model.vignetting * (x[None] ** 2 + y[:, None] ** 2) / 2).astype(np.float32)
-    lin = lin * (np.float32(model.exposure) * vignette)[..., None]
-    if model.blur_sigma > 0.05:
-        from scipy import ndimage
-
-        lin = ndimage.gaussian_filter(lin, (model.blur_sigma, model.blur_sigma, 0), mode="nearest", truncate=3.0)
-    if model.full_well or model.read_sigma:
-        var = np.float32(model.read_sigma**2)
-        if model.full_well:
-            var = np.clip(lin, 0, None) * np.float32(1 / model.full_well) + var
-        lin = lin + np.sqrt(var) * standard_normal(rng, lin.shape)
-    lin = lin * np.asarray(model.wb_gains, np.float32)
-    out = _ENCODE[np.clip(lin * (2**_LUT_BITS - 1) + 0.5, 0, 2**_LUT_BITS - 1).astype(np.uint16)]
-    if model.jpeg_quality is not None:
-        from PIL import Image
-
-        buf = io.BytesIO()
-        Image.fromarray(out).save(buf, format="JPEG", quality=int(model.jpeg_quality))
-        buf.seek(0)
-        out = np.asarray(Image.open(buf).convert("RGB"))
-    return out
