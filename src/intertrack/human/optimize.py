@@ -32,6 +32,7 @@ from intertrack.object.optimize import MaskCrops, crop_masks
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.mesh import interpolate_barycentric, sample_surface
 from intertrack.ops.splat import silhouette_loss, soft_silhouette
+from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
@@ -88,13 +89,6 @@ def human_mask_crops(human_masks, object_masks, K, size: int) -> MaskCrops:
     return crop_masks(human_masks, object_masks, K, size)
 
 
-def _subset(points: Tensor, n: int, g: torch.Generator) -> Tensor:
-    if points.shape[1] <= n:
-        return points
-    idx = torch.stack([torch.randperm(points.shape[1], generator=g)[:n] for _ in range(points.shape[0])])
-    return torch.gather(points, 1, idx[..., None].expand(-1, -1, 3))
-
-
 def adam_body_fit(
     body: BodyModel,
     p0: BodyParams,
@@ -133,7 +127,7 @@ class HumanLosses:
     def __init__(self, body: BodyModel, points: Tensor, cfg: HumanOptConfig, *, prior: GaussianPosePrior | None = None,
                  masks: MaskCrops | None = None):  # fmt: skip
         self.body, self.cfg = body, cfg
-        target = _subset(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
+        target = random_subset_torch(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
         self.prior = prior or GaussianPosePrior.fit(body)
         self.chamfer = CachedChamfer(target, every=cfg.search_every)
         self.last_vertices: Tensor | None = None

@@ -16,12 +16,13 @@ from torch import Tensor
 
 from intertrack.body.base import BodyModel
 from intertrack.body.fitting import fit_to_vertices
-from intertrack.human.optimize import HumanOptConfig, _subset, adam_body_fit, optimize_human
+from intertrack.human.optimize import HumanOptConfig, adam_body_fit, optimize_human
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.models.corrae import CorrAE
 from intertrack.object.optimize import MaskCrops
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
@@ -50,7 +51,7 @@ def corrae_vertices(model: CorrAE, points: Tensor, *, num_points: int = 1024, re
         chunk = points[i : i + batch].float()
         acc = 0
         for _ in range(repeats):
-            acc = acc + model(_subset(chunk, num_points, g))
+            acc = acc + model(random_subset_torch(chunk, num_points, g))
         outs.append(acc / repeats)
     return torch.cat(outs)
 
@@ -142,7 +143,7 @@ def nicp_fit(
     shape is used; scale and translation are fitted."""
     t = points.shape[0]
     dt = body.dtype
-    target = _subset(points.to(dt), num_points, torch.Generator().manual_seed(seed))
+    target = random_subset_torch(points.to(dt), num_points, torch.Generator().manual_seed(seed))
     prior = prior or GaussianPosePrior.fit(body)
     R0 = _yaw_rotations(headings, dt)  # (H, 3, 3)
     h = R0.shape[0]
@@ -175,8 +176,8 @@ def optimize_latent(
     from intertrack.models.corrae import normalize_points
 
     g = torch.Generator().manual_seed(seed)
-    target = _subset(points.float(), num_points, g)
-    inp, c, s = normalize_points(_subset(points.float(), 1024, g))
+    target = random_subset_torch(points.float(), num_points, g)
+    inp, c, s = normalize_points(random_subset_torch(points.float(), 1024, g))
     model.eval()
     flags = [p_.requires_grad for p_ in model.parameters()]
     for p_ in model.parameters():  # gradients only for the codes
