@@ -408,3 +408,21 @@ def test_dinov2_image_encoder_trains_its_head_and_reloads(tmp_path):
         HDMStage1(replace(cfg, dinov2_path=str(tmp_path / "missing")))
     with pytest.raises(ValueError, match="multiple of the patch size"):
         HDMStage1(replace(cfg, dinov2_size=50))
+
+
+def test_compact_cache_gives_the_views_of_the_frames(tmp_path):
+    """Cache version 2 keeps masks as bits and recomputes their distance transforms: its views are
+    exactly those made from the frames."""
+    from intertrack.data.sequence import read_sequence
+    from intertrack.recon.hdm_data import HDMCache, build_cache, read_frame_views, views_to_torch
+
+    ds = _dataset(tmp_path)
+    cache = HDMCache(build_cache(ds, "train", tmp_path / "c.npz", image_size=32, progress=False))
+    seq = read_sequence(ds / "train" / cache.names[int(cache.seq[1])], validate=False)
+    fv = read_frame_views(seq, int(cache.frame[1]), 32)
+    for j, which in enumerate(("union", "human", "object")):
+        got, want = cache.view(np.array([1]), which), views_to_torch(fv.image[None, j], fv.masks[None, j], fv.dist[None, j], fv.K[None, j])
+        for k in ("image", "masks", "dist", "K", "centre", "radius"):
+            assert torch.equal(getattr(got, k), getattr(want, k)), (which, k)
+    with np.load(tmp_path / "c.npz") as z:
+        assert "dist" not in z.files and z["masks_bits"].dtype == np.uint8 and z["masks_bits"].shape[-1] == 32 * 32 // 8

@@ -41,7 +41,7 @@ __all__ = ["CROP_SCALES", "FrameViews", "HDMCache", "build_cache", "frame_views"
 CROP_SCALES = {"union": 1.1, "human": 1.05, "object": 1.5}
 VIEWS = ("union", "human", "object")
 MIN_OBJECT_PIXELS = 30
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: masks as bits, transforms computed per batch
 GT_POINTS = 2048  # cached surface samples per part and frame
 
 
@@ -157,7 +157,7 @@ def build_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, 
     if fresh:
         return out
     g = torch.Generator().manual_seed(0)
-    cols: dict[str, list] = {k: [] for k in ("image", "masks", "dist", "K", "human", "object", "seq", "frame")}
+    cols: dict[str, list] = {k: [] for k in ("image", "masks", "K", "human", "object", "seq", "frame")}
     names, cats = [], []
     for si, s in enumerate(tqdm(seqs, desc=f"hdm cache {split}", disable=not progress, unit="seq")):
         seq = read_sequence(s, validate=False)
@@ -166,8 +166,9 @@ def build_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, 
             v = read_frame_views(seq, i, image_size)
             if v is None:
                 continue
-            for k in ("image", "masks", "dist", "K"):
+            for k in ("image", "K"):
                 cols[k].append(getattr(v, k))
+            cols["masks"].append(np.packbits(v.masks.reshape(*v.masks.shape[:2], -1) > 0, axis=-1))
             keep.append(i)
         h, o = _gt_samples(seq, np.array(keep), GT_POINTS, g)
         depth = np.concatenate([h, o], 1)[..., 2].mean(1)
@@ -181,6 +182,7 @@ def build_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, 
         names.append(s.name)
         cats.append(seq.meta.category)
     arrays = {k: np.stack(v) for k, v in cols.items()}
+    arrays["masks_bits"] = arrays.pop("masks")  # (N, 3, 2, S*S/8): one bit per mask pixel
     with atomic_path(out) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, key=np.array(digest), names=np.array(names), categories=np.array(cats),
@@ -189,23 +191,38 @@ def build_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, 
 
 
 class HDMCache:
-    """A cache from :func:`build_cache`, in memory (numpy; batches are made by :meth:`batch`)."""
+    """A cache from :func:`build_cache`, in memory (numpy; batches are made by :meth:`view`). The
+    masks are kept one bit per pixel and their distance transforms computed per batch (cache
+    version 2: 170 KB a frame at 112 px instead of 312 KB with bytes and stored transforms; files
+    of version 1, as ``tests/data/hdm_heldout.npz``, still read)."""
 
     def __init__(self, path: str | os.PathLike):
         with np.load(path) as z:
-            self.image, self.masks, self.dist, self.K = z["image"], z["masks"], z["dist"], z["K"]
+            self.image, self.K = z["image"], z["K"]
+            self.image_size = int(z["image_size"])
+            if "masks_bits" in z:
+                self._bits, self._masks, self._dist = z["masks_bits"], None, None
+            else:  # version 1: bytes and transforms stored
+                self._bits, self._masks, self._dist = None, z["masks"], z["dist"]
             self.human, self.object = z["human"], z["object"]
             self.seq, self.frame = z["seq"], z["frame"]
             self.names = [str(n) for n in z["names"]]
             self.categories = [str(c) for c in z["categories"]]
-            self.image_size = int(z["image_size"])
 
     def __len__(self) -> int:
         return len(self.seq)
 
     def view(self, idx: np.ndarray, which: str = "union") -> View:
         j = VIEWS.index(which)
-        return views_to_torch(self.image[idx, j], self.masks[idx, j], self.dist[idx, j], self.K[idx, j])
+        if self._bits is None:
+            return views_to_torch(self.image[idx, j], self._masks[idx, j], self._dist[idx, j], self.K[idx, j])
+        s = self.image_size
+        bits = self._bits[np.atleast_1d(idx), j]  # (B, 2, S*S/8)
+        masks = np.unpackbits(bits, axis=-1, count=s * s).reshape(len(bits), 2, s, s)
+        dist = np.stack([np.stack([_distance(m[0] > 0), _distance(m[1] > 0)]) for m in masks])
+        if np.ndim(idx) == 0:
+            masks, dist = masks[0], dist[0]
+        return views_to_torch(self.image[idx, j], masks, dist, self.K[idx, j])
 
     def points(self, idx: np.ndarray, n: int | None, rng: np.random.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """GT human and object samples (B, n, 3), camera space (a random subset of n, or all)."""
