@@ -198,3 +198,32 @@ def test_a_window_longer_than_the_motion_holds_its_ends():
     assert np.allclose(sc.t_obj[:lead], sc.t_obj[0]) and not sc.moving[:lead].any()
     with pytest.raises(ValueError, match="fps"):
         make_script("carry", obj, 16, np.random.default_rng(0), fps=0.0)
+
+
+def test_release_penetration_frees_held_objects_only_where_it_helps():
+    """A held box with a 'finger' 1.5 cm inside its +X side steps off it along -X; a frame not held
+    stays; a box squeezed from both sides stays; a box on the floor is not pushed down."""
+    import trimesh
+
+    from intertrack.synth.motion.sdf import ObjectSDF
+    from intertrack.synth.motion.solve import release_penetration, signed_distance
+
+    box = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    sdf = ObjectSDF(box, num_samples=20_000, seed=0)
+    T = 5
+    R = np.tile(np.eye(3), (T, 1, 1))
+    t = np.tile([0.0, 1.0, 0.0], (T, 1))  # held 1 m up (its base at 0.8 m)
+    finger = np.array([[0.185, 1.0, 0.0], [0.185, 1.02, 0.01], [0.19, 0.98, -0.01]])  # 1-1.5 cm inside +X
+    v = np.tile(finger, (T, 1, 1))
+    moving = np.array([True, True, True, True, False])
+    out = release_penetration(v, R, t, sdf, moving, box.vertices)
+    _, sd, _ = signed_distance(torch.tensor(v, dtype=torch.float32), torch.tensor(R, dtype=torch.float32),
+                               torch.tensor(out, dtype=torch.float32), sdf)  # fmt: skip
+    assert (-sd[:4]).max() < 0.004 + 1e-3  # freed to within the tolerance
+    assert np.all(out[:4, 0] < t[:4, 0] - 0.01) and np.abs(out[:4, 1:] - t[:4, 1:]).max() < 2e-3  # along -X only
+    assert np.array_equal(out[4], t[4])  # not held: unchanged
+    squeezed = np.tile(np.concatenate([finger, finger * [-1, 1, 1]]), (T, 1, 1))  # the same from -X
+    assert np.array_equal(release_penetration(squeezed, R, t, sdf, moving, box.vertices), t)
+    on_floor = np.tile([0.0, 0.2, 0.0], (T, 1))
+    top = np.tile([[0.0, 0.385, 0.0], [0.01, 0.385, 0.0]], (T, 1, 1))  # pressing into the top, straight down
+    assert np.array_equal(release_penetration(top, R, on_floor, sdf, moving, box.vertices), on_floor)

@@ -274,7 +274,7 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
     from intertrack.synth.motion.mocap import mocap_layer
     from intertrack.synth.motion.script import make_script
     from intertrack.synth.motion.sdf import ObjectSDF
-    from intertrack.synth.motion.solve import body_part_vertices, signed_distance, solve_interaction
+    from intertrack.synth.motion.solve import body_part_vertices, release_penetration, signed_distance, solve_interaction
 
     obj = ctx.library.get(instance_id)
     T, c = cfg.frames, SOLVE_CONTEXT
@@ -291,6 +291,9 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
     with torch.no_grad():
         out = ctx.full(sol.params)
     v_world, j_world = out.vertices.numpy().astype(np.float64), out.joints.numpy().astype(np.float64)
+    # what the coarse mesh's sparse vertices let the rendered fingers sink into, the held object leaves
+    t_free = release_penetration(v_world, sol.R_obj, sol.t_obj, sdf, np.asarray(script.moving, bool), obj.mesh.vertices)
+    sol = dataclasses.replace(sol, t_obj=t_free)
     # contacts: body vertices within 2 cm of the object surface, and the object vertices near them
     d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),
                               torch.tensor(sol.t_obj, dtype=torch.float32), sdf, radius=float(np.linalg.norm(obj.extents)))  # fmt: skip

@@ -30,7 +30,8 @@ from intertrack.synth.motion.script import InteractionScript
 from intertrack.synth.motion.sdf import ObjectSDF
 from intertrack.synth.objects.canonical import ObjectInstance
 
-__all__ = ["InteractionWeights", "SolvedMotion", "body_part_vertices", "near_object", "signed_distance", "solve_interaction"]
+__all__ = ["InteractionWeights", "SolvedMotion", "body_part_vertices", "near_object", "release_penetration", "signed_distance",
+           "solve_interaction"]
 
 log = logging.getLogger(__name__)
 
@@ -396,3 +397,61 @@ def solve_interaction(
             low = torch.where(problem.contact_masks["buttocks"], low.clamp(max=0.0), low)
         p.transl = p.transl - torch.stack([torch.zeros_like(low), low, torch.zeros_like(low)], -1)
     return SolvedMotion(p, R_obj.numpy().astype(np.float64), t_obj.numpy().astype(np.float64), losses)
+
+
+def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarray, sdf: ObjectSDF, moving: np.ndarray,
+                        object_vertices: np.ndarray, *, tolerance: float = 0.004, max_shift: float = 0.03,
+                        rounds: int = 4) -> np.ndarray:  # fmt: skip
+    """The held object's translations (T, 3) moved off the rendered body where it still sinks in
+    after the optimisation (fingers and wrists round handles and box sides, which the coarse mesh's
+    sparse vertices straddle): at each frame where the object is ``moving`` (held or pushed), the
+    object steps away from the vertices of ``vertices`` (T, V, 3, the full mesh) more than
+    ``tolerance`` inside it, along their depth-weighted mean outward normal, by the deepest depth
+    (each frame at most ``max_shift`` in all); frames whose penetrations push opposite ways (a box
+    squeezed between two hands) are left as they are, an object standing on the floor moves within
+    the floor plane, and a frame keeps a shift only if its deepest point gets no deeper. A few
+    rounds, each with a light temporal smoothing of the shifts so that the object does not jitter.
+    ``object_vertices``: the object's canonical vertices (its size and lowest point). World frame,
+    Y up, floor at y = 0."""
+    T = len(t_obj)
+    shift = np.zeros((T, 3))
+    Rt = torch.tensor(R_obj, dtype=torch.float32)
+    v = torch.tensor(vertices, dtype=torch.float32)
+    ov = np.asarray(object_vertices, float)  # canonical
+    radius = float(np.linalg.norm(np.ptp(ov, 0)))
+    floor_y = np.einsum("nj,tij->tni", ov, R_obj)[..., 1].min(1)  # (T,) lowest point above t_y
+
+    def penetration(sh: np.ndarray) -> tuple[np.ndarray, Tensor]:
+        _, sd, n = signed_distance(v, Rt, torch.tensor(t_obj + sh, dtype=torch.float32), sdf, radius=radius)
+        return (-sd - tolerance).clamp_min(0).numpy(), n  # (T, V) depth beyond the tolerance, normals
+
+    depth, n = penetration(shift)
+    for _ in range(rounds):
+        step = np.zeros((T, 3))
+        for f in np.nonzero(moving & (depth.max(1) > 0))[0]:
+            w = depth[f]
+            u = (w[:, None] * n[f].numpy()).sum(0) / w.sum()
+            if np.linalg.norm(u) < 0.5:  # opposite pushes cancel: moving would not free both sides
+                continue
+            u = u / np.linalg.norm(u)
+            if floor_y[f] + t_obj[f, 1] + shift[f, 1] < 0.01:  # standing on the floor: no push downwards
+                u[1] = 0.0
+                if np.linalg.norm(u) < 1e-3:
+                    continue
+            step[f] = -u * (w.max() + 0.002)  # the object moves away from the body
+        if not step.any():
+            break
+        new = shift + step
+        # light temporal smoothing, keeping each frame's own correction at least where it was largest
+        sm = new.copy()
+        sm[1:-1] = 0.25 * new[:-2] + 0.5 * new[1:-1] + 0.25 * new[2:]
+        take = np.linalg.norm(new, axis=1) > np.linalg.norm(sm, axis=1)
+        sm[take] = new[take]
+        norm = np.linalg.norm(sm, axis=1, keepdims=True)
+        sm = sm * np.minimum(1.0, max_shift / np.maximum(norm, 1e-12))
+        # a frame keeps its new shift only if its deepest point got no deeper (a toolbox pushed off
+        # the hand must not swing into the leg)
+        new_depth, new_n = penetration(sm)
+        keep = new_depth.max(1) <= depth.max(1) + 1e-4
+        shift[keep], depth[keep], n[keep] = sm[keep], new_depth[keep], new_n[keep]
+    return t_obj + shift
