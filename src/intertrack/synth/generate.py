@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -382,9 +383,14 @@ def _object_contacts(body_v: np.ndarray, body_contact: np.ndarray, obj_v: np.nda
 _WORKER: _Context | None = None
 
 
-def _init_worker(cfg: SynthConfig) -> None:
+def _init_worker(cfg: SynthConfig, one_raster_thread: bool = False) -> None:
+    """A worker's context, one torch thread; ``one_raster_thread``: Mesa's llvmpipe rasterises on
+    one thread too (several workers share the cores: 2 workers x 4 views x 64 frames on this 2-core
+    machine, 335 s with llvmpipe's default of a thread per core, 311 s with one)."""
     global _WORKER
     torch.set_num_threads(1)
+    if one_raster_thread:
+        os.environ.setdefault("LP_NUM_THREADS", "1")  # read when the GL context is made, below
     _WORKER = _Context(cfg)
 
 
@@ -434,9 +440,10 @@ def generate_dataset(cfg: SynthConfig, *, workers: int = 1, progress: bool = Tru
     validate_config(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     jobs = [(i, cfg) for i in range(cfg.sequences)]
+    shared = engine == "ray" or workers != 1  # several workers share the cores
     try:
         for _ in map_tasks(_run, jobs, engine=engine, workers=workers, address=ray_address, init=_init_worker,
-                           init_args=(cfg,), desc="synth", unit="interaction", progress=progress,
+                           init_args=(cfg, shared), desc="synth", unit="interaction", progress=progress,
                            label=lambda job: f"interaction {job[0]}"):  # fmt: skip
             pass
     finally:
