@@ -271,11 +271,17 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
 
 def _solve(index: int, name: str, category: str, instance_id: str, family: str, cfg: SynthConfig, ctx: _Context,
            rng: np.random.Generator, gen: torch.Generator) -> _Interaction:  # fmt: skip
-    """Script, mocap layer, body shape and the interaction optimisation, and the contacts."""
+    """Script, mocap layer, body shape, the interaction optimisation, the release of what still sinks
+    into the held object (:func:`~intertrack.synth.motion.solve.release_penetration`), the contacts."""
     from intertrack.synth.motion.mocap import mocap_layer
     from intertrack.synth.motion.script import make_script
     from intertrack.synth.motion.sdf import ObjectSDF
-    from intertrack.synth.motion.solve import body_part_vertices, release_penetration, signed_distance, solve_interaction
+    from intertrack.synth.motion.solve import (
+        body_part_vertices,
+        release_penetration,
+        signed_distance,
+        solve_interaction,
+    )
 
     obj = ctx.library.get(instance_id)
     T, c = cfg.frames, SOLVE_CONTEXT
