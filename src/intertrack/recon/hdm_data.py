@@ -193,7 +193,7 @@ def build_cache(dataset: str | os.PathLike, split: str, out: str | os.PathLike, 
 class HDMCache:
     """A cache from :func:`build_cache`, in memory (numpy; batches are made by :meth:`view`). The
     masks are kept one bit per pixel and their distance transforms computed per batch (cache
-    version 2: 170 KB a frame at 112 px instead of 312 KB with bytes and stored transforms; files
+    version 2: 172 KB a frame at 112 px instead of 313 KB with bytes and stored transforms; files
     of version 1, as ``tests/data/hdm_heldout.npz``, still read)."""
 
     def __init__(self, path: str | os.PathLike):

@@ -166,7 +166,7 @@ def to_textured_mesh(loaded) -> tuple[trimesh.Trimesh, tuple[SurfaceTexture, ...
         out = trimesh.Trimesh(g.vertices, g.faces, process=False)
         out.visual.vertex_colors = look.colors
         parts.append(out)
-        if look.image is not None:
+        if look.image is not None and not look.see_through:  # cut-out textures stay baked (no alpha here)
             key = id(look.image)
             uv = look.uv[np.asarray(g.faces)]
             faces = np.arange(offset, offset + len(g.faces))
