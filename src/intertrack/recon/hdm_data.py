@@ -217,11 +217,9 @@ class HDMCache:
         if self._bits is None:
             return views_to_torch(self.image[idx, j], self._masks[idx, j], self._dist[idx, j], self.K[idx, j])
         s = self.image_size
-        bits = self._bits[np.atleast_1d(idx), j]  # (B, 2, S*S/8)
+        bits = self._bits[idx, j]  # (B, 2, S*S/8)
         masks = np.unpackbits(bits, axis=-1, count=s * s).reshape(len(bits), 2, s, s)
         dist = np.stack([np.stack([_distance(m[0] > 0), _distance(m[1] > 0)]) for m in masks])
-        if np.ndim(idx) == 0:
-            masks, dist = masks[0], dist[0]
         return views_to_torch(self.image[idx, j], masks, dist, self.K[idx, j])
 
     def points(self, idx: np.ndarray, n: int | None, rng: np.random.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:

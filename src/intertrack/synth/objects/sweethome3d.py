@@ -29,7 +29,7 @@ from intertrack.synth.objects.canonical import ObjectInstance, canonicalize_text
 from intertrack.synth.shading import SurfaceTexture
 
 __all__ = ["CATEGORY_RULES", "SH3D_DIR", "CatalogEntry", "PartAppearance", "load_entry", "part_appearance", "read_catalogs",
-           "to_single_mesh", "to_textured_mesh"]
+           "to_textured_mesh"]
 
 log = logging.getLogger(__name__)
 
@@ -140,11 +140,6 @@ def _extract(entry: CatalogEntry, folder: Path) -> Path:
             (dest / m).parent.mkdir(parents=True, exist_ok=True)
             src.replace(dest / m)
     return model
-
-
-def to_single_mesh(loaded) -> trimesh.Trimesh:
-    """The model's triangles as one mesh with per-vertex colours (textures baked in)."""
-    return to_textured_mesh(loaded)[0]
 
 
 TEXTURE_MAX_SIZE = 512
