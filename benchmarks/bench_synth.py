@@ -13,10 +13,12 @@ baseline, the new look as the generator ran before the renderer fixes of 2026-12
 this process: pyrender's shader programs compiled anew for every primitive of every pass (its
 program cache never hit on OSMesa, :func:`intertrack.synth.render._cache_programs`), the GL
 context made anew every 32 frames and every view (what bounded the memory those programs took),
-PNGs at zlib level 6.
+PNGs at zlib level 6. ``new, handheld``: the new look with every view filmed handheld
+(``--handheld-share 1``: the room rendered every frame instead of once per view), its rows against
+the new look's.
 
-Run: ``python benchmarks/bench_synth.py [--interactions N] [--frames T]`` (appends rows to
-BENCHMARKS.md and prints a table).
+Run: ``python benchmarks/bench_synth.py [--interactions N] [--frames T] [--looks new "new, handheld"]``
+(appends rows to BENCHMARKS.md and prints a table).
 """
 
 from __future__ import annotations
@@ -36,7 +38,9 @@ from intertrack.synth.generate import SynthConfig, _Context, generate_interactio
 from common import record
 
 LOOKS = {"old": {"room": False, "textures": False, "light": "random", "sensor": False}, "new": {},
-         "new, baseline": {}}  # fmt: skip
+         "new, baseline": {}, "new, handheld": {"handheld_share": 1.0}}  # fmt: skip
+BASELINES = {"new": "new, baseline", "new, handheld": "new"}
+"""Which setting's rows each setting's rows are compared with."""
 
 
 @contextlib.contextmanager
@@ -80,6 +84,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--interactions", type=int, default=1, help="interactions per setting")
     ap.add_argument("--frames", type=int, default=64)
+    ap.add_argument("--looks", nargs="+", default=list(LOOKS), choices=list(LOOKS), help="settings to run (quote each)")
     args = ap.parse_args()
     torch.set_num_threads(1)  # as in a generator worker (intertrack.synth.generate._init_worker)
     views, rows, table = 4, [], []
@@ -98,7 +103,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         base = SynthConfig(out=Path(tmp), sequences=args.interactions, frames=args.frames, categories=("box", "chair"), views=views)
         ctx = _Context(dataclasses.replace(base, room=True))  # one context (the furniture library) serves every setting
-        for look, opts in LOOKS.items():
+        for look in args.looks:
+            opts = LOOKS[look]
             cfg = dataclasses.replace(base, out=Path(tmp) / look.replace(", ", "_"), **opts)
             timings.clear()
             with _as_before(ctx) if "baseline" in look else contextlib.nullcontext():
@@ -114,9 +120,9 @@ def main() -> None:
             fps1 = args.frames / (opt + float(per_view[:, 0].mean()))
             fps4 = views * args.frames / (opt + float(per_view.sum(1).mean()))
             table.append((look, opt, frame_ms, fps1, fps4))
-    base_row = {t[0]: t for t in table}.get("new, baseline")
+    by_look = {t[0]: t for t in table}
     for look, _opt, frame_ms, fps1, fps4 in table:
-        b = base_row if look == "new" else None  # the new look's rows carry the baseline's
+        b = by_look.get(BASELINES.get(look, ""))  # rows carry their baseline's
         tag = f"{look} look, {args.frames} frames, {base.width}x{base.height}"
         rows += [(f"synth view frame, {look} look", "render + sensor + write, per frame of a view", frame_ms, b and b[2]),
                  (f"synth interaction, {look} look, 1 view", f"{tag}: {fps1:.2f} frames/s end to end", 1000 * args.frames / fps1, b and 1000 * args.frames / b[3]),

@@ -219,3 +219,28 @@ def test_find_sequences_and_caches_over_several_datasets(tmp_path):
         dataset_cache([tmp_path / "e"], "train", tmp_path / "d.npz", {})
     with pytest.raises(FileNotFoundError, match="no such folder"):
         find_sequences([a, tmp_path / "missing"], "train")
+
+
+def test_camera_poses_round_trip_fall_back_and_are_validated(tmp_path):
+    from intertrack.data.files import write_npz_atomic
+
+    root = write_seq(tmp_path / "s")
+    seq = read_sequence(root)
+    assert seq.gt_camera() is None  # neither gt/camera.npz nor a synthetic camera in sequence.json
+    d = json.loads((root / "sequence.json").read_text())
+    d.update(R_cam_from_world=np.eye(3).tolist(), camera_centre_world=[0.0, 1.0, 2.0])  # extras sit at the top level
+    (root / "sequence.json").write_text(json.dumps(d))
+    R, c = read_sequence(root).gt_camera()  # an older synthetic sequence: its one fixed camera
+    assert R.shape == (3, 3, 3) and np.array_equal(R[2], np.eye(3)) and np.array_equal(c[1], [0.0, 1.0, 2.0])
+    writer = SequenceWriter(root, read_sequence(root).meta)
+    turn = np.array([[[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]] for a in (0.0, 0.01, 0.02)])
+    writer.write_gt_camera(turn, np.arange(9.0).reshape(3, 3))
+    R, c = read_sequence(root).gt_camera()
+    np.testing.assert_array_equal(R, turn)
+    np.testing.assert_array_equal(c, np.arange(9.0).reshape(3, 3))
+    validate_sequence(root)
+    with pytest.raises(ValueError, match=r"camera poses must be R \(3,3,3\)"):
+        writer.write_gt_camera(turn[:2], np.zeros((2, 3)))
+    write_npz_atomic(root / "gt" / "camera.npz", R_cam_from_world=2 * turn, camera_centre_world=np.zeros((3, 3)))
+    with pytest.raises(FormatError, match="R_cam_from_world is not a rotation"):
+        validate_sequence(root)

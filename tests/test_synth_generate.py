@@ -26,11 +26,14 @@ def _seqs(root):
     return [read_sequence(p.parent) for p in sorted(root.glob("train/*/sequence.json"))]
 
 
-def _room_occluder(s):
-    """(H, W) bool: where the room's furniture stands in the view (room/occluder_depth.png), or None."""
+def _room_occluder(s, t: int = 0):
+    """(H, W) bool: where the room's furniture stands in frame ``t`` of the view (room/occluder_depth.png,
+    or a handheld view's room/occluder_depth_<t>.png), or None."""
     from PIL import Image
 
-    p = s.root / "room" / "occluder_depth.png"
+    p = s.root / "room" / f"occluder_depth_{t:06d}.png"
+    if not p.is_file():
+        p = s.root / "room" / "occluder_depth.png"
     if not p.is_file():
         return None
     with Image.open(p) as im:
@@ -81,7 +84,7 @@ def check_human_mask_matches_the_body(s, step: int = 3) -> None:
         ok = _in_image(uv, cam.width, cam.height)
         px = np.round(uv[ok]).astype(int)
         occluders = f.human_mask | f.object_mask
-        room = _room_occluder(s)
+        room = _room_occluder(s, t)
         if room is not None:
             occluders = occluders | room  # furniture in front hides the body
         body_or_occluder = ndimage.binary_dilation(occluders, np.ones((3, 3), bool))
@@ -205,9 +208,9 @@ def views_dataset(tmp_path_factory):
 
 
 def _to_world(s, points_cam):
-    """Camera-frame points of sequence ``s`` in the world frame (undoing its camera)."""
-    R = np.asarray(s.meta.extra["R_cam_from_world"])
-    return points_cam @ R + np.asarray(s.meta.extra["camera_centre_world"])
+    """Camera-frame points (T, N, 3) of sequence ``s`` in the world frame (undoing each frame's camera)."""
+    R, c = s.gt_camera()
+    return np.einsum("tni,tij->tnj", points_cam, R) + c[:, None]
 
 
 def test_views_render_one_interaction_from_several_cameras(views_dataset):
@@ -248,6 +251,41 @@ def test_views_resume_per_view(tmp_path, views_dataset):
         if p.is_file():
             assert (tmp_path / p.relative_to(views_dataset)).read_bytes() == p.read_bytes(), p
     assert len(json.loads((tmp_path / "index.json").read_text())["sequences"]) == 2
+
+
+def test_handheld_views_move_every_frame_and_their_gt_follows_the_camera(tmp_path, views_dataset):
+    """The interaction of views_dataset filmed handheld: the same bodies and objects in the world, seen
+    from a camera that moves a little every frame; the GT (in each frame's camera) still lands on the
+    masks, and the room, rendered every frame, moves with the camera."""
+    generate_dataset(SynthConfig(out=tmp_path, **{**VIEWS_CFG, "handheld_share": 1.0}), progress=False)
+    for s, still in zip(_seqs(tmp_path), _seqs(views_dataset), strict=True):
+        motion = s.meta.extra["camera_motion"]
+        assert motion["kind"] == "handheld" and motion["wander_deg"] > 0 and still.meta.extra["camera_motion"] == "static"
+        R, c = s.gt_camera()
+        R0, c0 = still.gt_camera()
+        turn = np.degrees(np.arccos(np.clip((np.einsum("tij,tij->t", R, R0) - 1) / 2, -1, 1)))
+        assert 0.01 < turn.max() < 6 and np.ptp(turn) > 0.01 and np.linalg.norm(c - c0, axis=1).max() < 0.15
+        np.testing.assert_allclose(R[0], s.meta.extra["R_cam_from_world"])
+        hs, h0 = s.gt_human().vertices.astype(np.float64), still.gt_human().vertices.astype(np.float64)
+        np.testing.assert_allclose(_to_world(s, hs), _to_world(still, h0), atol=1e-4)  # the same interaction
+        o, o0 = s.gt_object(), still.gt_object()
+        np.testing.assert_allclose(_to_world(s, o.vertices_cam()), _to_world(still, o0.vertices_cam()), atol=1e-4)
+        assert all((s.root / "room" / f"occluder_depth_{t:06d}.png").is_file() for t in range(len(s)))
+        check_object_projects_into_its_full_mask(s)
+        check_human_mask_matches_the_body(s, step=1)
+        # the room moves in the image: where neither the person nor the object is, frames differ more
+        # than the still camera's (whose only change there is the sensor noise and the shadows)
+        f = [s.frame(t) for t in (0, len(s) - 1)]
+        g = [still.frame(t) for t in (0, len(s) - 1)]
+        bg = ~(f[0].human_mask | f[0].object_mask | f[1].human_mask | f[1].object_mask
+               | g[0].human_mask | g[0].object_mask | g[1].human_mask | g[1].object_mask)  # fmt: skip
+        moving = np.abs(f[1].rgb.astype(float) - f[0].rgb)[bg].mean()
+        fixed = np.abs(g[1].rgb.astype(float) - g[0].rgb)[bg].mean()
+        assert moving > fixed + 0.5, (moving, fixed)
+    assert {r["camera_motion"] for r in json.loads((tmp_path / "index.json").read_text())["sequences"]} == {"handheld"}
+    assert {r["camera_motion"] for r in json.loads((views_dataset / "index.json").read_text())["sequences"]} == {"static"}
+    with pytest.raises(ValueError, match="--handheld-share needs --room"):
+        generate_dataset(SynthConfig(out=tmp_path / "bad", **{**VIEWS_CFG, "handheld_share": 0.5, "room": False}), progress=False)
 
 
 @pytest.mark.parametrize("field", ["views", "frames", "sequences"])

@@ -11,9 +11,13 @@ from intertrack.synth.camera import (
     CLOSE_DISTANCE,
     FAR_DISTANCE,
     FRONT_ARC_DEG,
+    HANDHELD_SHIFT_M,
+    HANDHELD_TREMOR_DEG,
+    HANDHELD_WANDER_DEG,
     MAX_DISTANCE,
     _overflow,
     behave_like_camera,
+    handheld_path,
     look_at,
     random_extrinsics,
 )
@@ -301,6 +305,34 @@ def test_cameras_are_behave_like_and_keep_the_interaction_in_frame():
     # a camera that cuts the person off backs away until they fit
     R0 = look_at(np.array([0.4, 1.0, 1.0]), np.array([0.4, 0.8, 0.0]))
     assert _overflow(R0, np.array([0.4, 1.0, 1.0]), pts, cam) > 0.1
+
+
+def test_a_handheld_path_wanders_smoothly_about_the_fixed_camera_and_keeps_the_interaction_in_frame():
+    rng = np.random.default_rng(0)
+    cam = behave_like_camera(320, 240)
+    body, obj = _fake_interaction(rng)
+    pts = np.concatenate([body, obj])
+    centre = np.array([0.4, 0.0, 0.0])
+    for k in range(20):
+        R, eye = random_extrinsics(np.random.default_rng(k), centre, 0.0, points=pts, camera=cam)
+        R_t, eye_t, amp = handheld_path(np.random.default_rng(100 + k), R, eye, 64, 15.0, points=pts, camera=cam)
+        assert R_t.shape == (64, 3, 3) and eye_t.shape == (64, 3)
+        np.testing.assert_allclose(np.einsum("tij,tkj->tik", R_t, R_t), np.broadcast_to(np.eye(3), (64, 3, 3)), atol=1e-12)
+        turn = np.degrees(np.arccos(np.clip((np.einsum("tij,ij->t", R_t, R) - 1) / 2, -1, 1)))  # angle to the fixed aim
+        shift = np.linalg.norm(eye_t - eye, axis=1)
+        assert 0 <= amp["wander_deg"] <= HANDHELD_WANDER_DEG[1] and amp["tremor_deg"] <= HANDHELD_TREMOR_DEG[1]
+        assert turn.max() < 4 * (amp["wander_deg"] + amp["tremor_deg"]) + 1e-9 and shift.max() < 4 * HANDHELD_SHIFT_M[1]
+        if amp["wander_deg"] > 0:
+            assert turn.std() > 0 and np.ptp(shift) > 0  # it moves ...
+            step = np.degrees(np.arccos(np.clip((np.einsum("tij,tij->t", R_t[1:], R_t[:-1]) - 1) / 2, -1, 1)))
+            assert step.max() < 0.5 * turn.max() + 0.3  # ... smoothly: no frame jumps across the range
+        limit = max(_overflow(R, eye, pts, cam), 0.03)
+        assert max(_overflow(Ri, ei, pts, cam) for Ri, ei in zip(R_t, eye_t, strict=True)) <= limit + 1e-9
+    # the same generator, the same path
+    a = handheld_path(np.random.default_rng(7), R, eye, 16, 15.0)
+    b = handheld_path(np.random.default_rng(7), R, eye, 16, 15.0)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
 
 
 def test_texture_rows_of_any_width_upload_straight(renderer):

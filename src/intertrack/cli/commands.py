@@ -248,6 +248,7 @@ def synth(
     views: int = 1,
     room: bool = True,
     occluder_share: float = 0.25,
+    handheld_share: float = 0.0,
     textures: bool = True,
     light: Literal["hdri", "random"] = "hdri",
     sensor: bool = True,
@@ -285,6 +286,9 @@ def synth(
             older colour-noise backgrounds; faster).
         occluder_share: share of views with a piece of furniture between the camera and the person
             (hidden pixels leave the visible masks, not object_full_mask).
+        handheld_share: share of views filmed handheld: the camera's aim and position wander and
+            tremble a little every frame (poses in gt/camera.npz); needs --room, which is then
+            rendered every frame (slower).
         textures: textured skin and clothing, and objects with their own textures (--no-textures: flat colours
             per body region, object textures baked into vertex colours).
         light: hdri (ambient colour and key lights from Blender's CC0 HDRI panoramas, shadow maps on
@@ -306,7 +310,7 @@ def synth(
         cats = (object_category,) if object_category else cats
     cfg = SynthConfig(out=out, sequences=sequences, frames=frames, categories=cats, split=split, width=width,
                       height=height, fps=fps, views=views, seed=seed, room=room, occluder_share=occluder_share,
-                      textures=textures, light=light, sensor=sensor, plain_background=plain_background, mocap=mocap,
+                      handheld_share=handheld_share, textures=textures, light=light, sensor=sensor, plain_background=plain_background, mocap=mocap,
                       optimisation_steps=optimisation_steps, object_mesh=object_mesh, object_category=object_category)  # fmt: skip
     validate_config(cfg)  # before anything is written
     _check_engine(engine, ray_address)

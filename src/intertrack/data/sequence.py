@@ -3,7 +3,7 @@
 ```
 <seq>/sequence.json
 <seq>/frames/000000/{rgb,human_mask,object_mask}.png  [object_full_mask.png depth.png]
-<seq>/gt/{human,object}.npz  [gt/contacts.npz]
+<seq>/gt/{human,object}.npz  [gt/contacts.npz gt/camera.npz]
 ```
 ``sequence.json`` is written last by :class:`SequenceWriter`, so a folder without it is an
 unfinished sequence.
@@ -193,6 +193,18 @@ class SequenceWriter:
         _check_finite(arrays, self.root / "gt/object.npz")
         write_npz_atomic(self.root / "gt" / "object.npz", **arrays)
 
+    def write_gt_camera(self, R_cam_from_world: np.ndarray, camera_centre_world: np.ndarray) -> None:
+        """The camera of every frame in a world frame of the writer's choosing (a synthetic
+        sequence's: the interaction's, Y up): ``R_cam_from_world`` (T, 3, 3), centre (T, 3)."""
+        t = self.meta.num_frames
+        arrays = {"R_cam_from_world": np.asarray(R_cam_from_world, np.float64),
+                  "camera_centre_world": np.asarray(camera_centre_world, np.float64)}  # fmt: skip
+        if arrays["R_cam_from_world"].shape != (t, 3, 3) or arrays["camera_centre_world"].shape != (t, 3):
+            raise ValueError(f"camera poses must be R ({t},3,3) and centres ({t},3), got "
+                             f"{arrays['R_cam_from_world'].shape} and {arrays['camera_centre_world'].shape}")  # fmt: skip
+        _check_finite(arrays, self.root / "gt/camera.npz")
+        write_npz_atomic(self.root / "gt" / "camera.npz", **arrays)
+
     def write_gt_contacts(self, **arrays: np.ndarray) -> None:
         write_npz_atomic(self.root / "gt" / "contacts.npz", **arrays)
 
@@ -284,6 +296,20 @@ class IntertrackSequence:
     def gt_contacts(self) -> dict[str, np.ndarray] | None:
         p = self.root / "gt" / "contacts.npz"
         return _load_npz(p, ()) if p.is_file() else None
+
+    def gt_camera(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(``R_cam_from_world`` (T, 3, 3), camera centres (T, 3)) of every frame from
+        ``gt/camera.npz``; for older synthetic sequences without it, their one fixed camera from
+        ``sequence.json``; None when neither is there."""
+        p, t = self.root / "gt" / "camera.npz", self.meta.num_frames
+        if p.is_file():
+            d = _load_npz(p, ("R_cam_from_world", "camera_centre_world"))
+            return d["R_cam_from_world"], d["camera_centre_world"]
+        extra = self.meta.extra
+        if "R_cam_from_world" in extra and "camera_centre_world" in extra:
+            R, c = np.asarray(extra["R_cam_from_world"], float), np.asarray(extra["camera_centre_world"], float)
+            return np.broadcast_to(R, (t, 3, 3)).copy(), np.broadcast_to(c, (t, 3)).copy()
+        return None
 
 
 def find_sequences(dataset: str | os.PathLike | Sequence[str | os.PathLike], split: str) -> list[Path]:
@@ -391,5 +417,16 @@ def validate_sequence(seq: IntertrackSequence | str | os.PathLike, *, check_imag
                 problems.append(f"{root}/gt/object.npz: R {gt.R.shape}, t {gt.t.shape}, scale {gt.scale.shape}; expected ({t},3,3), ({t},3), ({t},)")
             elif not np.allclose(np.einsum("tij,tkj->tik", gt.R, gt.R), np.eye(3), atol=1e-3):
                 problems.append(f"{root}/gt/object.npz: R is not a rotation in every frame")
+    if (root / "gt" / "camera.npz").is_file():
+        try:
+            R, c = seq.gt_camera()
+        except FormatError as e:
+            problems.append(str(e))
+        else:
+            t = m.num_frames
+            if R.shape != (t, 3, 3) or c.shape != (t, 3):
+                problems.append(f"{root}/gt/camera.npz: R_cam_from_world {R.shape}, camera_centre_world {c.shape}; expected ({t},3,3), ({t},3)")
+            elif not np.allclose(np.einsum("tij,tkj->tik", R, R), np.eye(3), atol=1e-6):
+                problems.append(f"{root}/gt/camera.npz: R_cam_from_world is not a rotation in every frame")
     if problems:
         raise FormatError(f"{root}: invalid intertrack sequence:\n  - " + "\n  - ".join(problems))

@@ -21,7 +21,7 @@ import torch
 from intertrack.data.files import atomic_path, write_json_atomic
 from intertrack.human.corrae_data import BodyPointSampler, load_procigen_bodies
 from intertrack.models.corrae import CorrAE, CorrAEConfig, normalize_points
-from intertrack.models.weights import resume_checkpoint, save_state
+from intertrack.models.weights import load_state, resume_checkpoint, save_state
 from intertrack.ops.knn import chamfer_distance
 
 __all__ = ["CorrAETrainConfig", "corrae_loss", "evaluate_corrae", "train_corrae"]
@@ -59,6 +59,10 @@ class CorrAETrainConfig:
     """steps between checkpoints (and validations)."""
     threads: int | None = None
     """torch CPU threads (default: torch's choice)."""
+    init_from: Path | None = None
+    """start from these weights (e.g. the packaged corrae_anny.safetensors) when OUT has no
+    checkpoint: a fine-tune with this run's own schedule (step 0, warm restart of the cosine) and a
+    fresh optimiser; how a later session continues the committed weights without their optimiser."""
 
 
 def corrae_loss(pred_n: torch.Tensor, points_n: torch.Tensor, target_n: torch.Tensor, v2v_weight: float) -> tuple[torch.Tensor, dict]:
@@ -110,6 +114,13 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = out / "checkpoint.pt"
     step = resume_checkpoint(ckpt, model, opt)
+    if not step and cfg.init_from is not None:
+        state, meta = load_state(cfg.init_from)
+        if meta.get("model") != "corrae" or meta.get("config") != json.loads(json.dumps(model.config.to_json())):
+            raise ValueError(f"--init-from {cfg.init_from}: not CorrAE weights of this architecture "
+                             f"(header model {meta.get('model')!r})")  # fmt: skip
+        model.load_state_dict(state)
+        log.info("starting from %s (fresh optimiser, step 0 of this run's schedule)", cfg.init_from)
     logf = open(out / "log.jsonl", "a")
     bar = tqdm(total=cfg.steps, initial=step, desc="train corrae", disable=not progress, unit="step")
     t0 = time.time()

@@ -6,16 +6,22 @@ similar or closer. Cameras here: 75 % at 2.0-3.4 m and 1.0-1.5 m high, 25 % clos
 0.9-1.4 m high), all aimed at a point 0.7-1.0 m above the floor within :data:`FRONT_ARC_DEG` of
 the person's front; a camera whose view would cut the person or the object off by more than a few
 pixels backs away (up to :data:`MAX_DISTANCE`) until the whole interaction is in frame.
+
+Handheld views (:func:`handheld_path`) move such a camera every frame the way a person holding a
+phone or a camcorder does: a slow wander of the aim and of the position plus a faint tremor.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
+from intertrack.ops.rotations import axis_angle_to_matrix
 from intertrack.structures.camera import Camera
 
-__all__ = ["BEHAVE_LIKE", "CLOSE_SHARE", "FRONT_ARC_DEG", "MAX_DISTANCE", "behave_like_camera", "fit_in_frame", "look_at",
-           "random_extrinsics", "spread_extrinsics"]  # fmt: skip
+__all__ = ["BEHAVE_LIKE", "CLOSE_SHARE", "FRONT_ARC_DEG", "HANDHELD_SHIFT_M", "HANDHELD_TREMOR_DEG", "HANDHELD_WANDER_DEG",
+           "MAX_DISTANCE", "behave_like_camera", "fit_in_frame", "handheld_path", "look_at", "random_extrinsics",
+           "spread_extrinsics"]  # fmt: skip
 
 BEHAVE_LIKE = {"fx": 979.7844, "fy": 979.840, "cx": 1018.952, "cy": 779.486, "width": 2048, "height": 1536}
 
@@ -118,3 +124,57 @@ def spread_extrinsics(rng: np.random.Generator, centre: np.ndarray, facing: floa
     step = 2 * arc / views
     rel = (first + arc + step * (view + rng.uniform(-0.25, 0.25))) % (2 * arc) - arc
     return random_extrinsics(rng, centre, facing, azimuth=float(rel), points=points, camera=camera)
+
+
+HANDHELD_WANDER_DEG = (0.4, 1.5)
+"""Range of the per-sequence amplitude (degrees, standard deviation about pitch and yaw; roll half of
+it) of a handheld camera's slow wander (0.1-0.6 Hz)."""
+HANDHELD_SHIFT_M = (0.005, 0.03)
+"""Range of the amplitude (m, standard deviation per camera axis) of its position's wander."""
+HANDHELD_TREMOR_DEG = (0.02, 0.1)
+"""Range of the amplitude (degrees) of its tremor (4-8 Hz), which 15 frames/s alias into a jitter."""
+
+
+def _wander(rng: np.random.Generator, times: np.ndarray, axes: int, band: tuple[float, float], components: int = 3) -> np.ndarray:
+    """(T, axes) smooth random signals of unit standard deviation: each a sum of ``components``
+    sinusoids with frequencies (Hz) drawn from ``band``, random phases and weights."""
+    f = rng.uniform(*band, size=(components, axes))
+    phase = rng.uniform(0.0, 2.0 * np.pi, size=(components, axes))
+    w = rng.uniform(0.5, 1.0, size=(components, axes))
+    w = w / np.sqrt((w**2).sum(0) / 2.0)  # sum of squared weights / 2 = the variance of the sum: 1
+    return np.einsum("ca,tca->ta", w, np.sin(2.0 * np.pi * f[None] * times[:, None, None] + phase[None]))
+
+
+def handheld_path(rng: np.random.Generator, R: np.ndarray, eye: np.ndarray, num_frames: int, fps: float, *,
+                  points: np.ndarray | None = None, camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray, dict]:  # fmt: skip
+    """A handheld camera's path about the fixed camera (``R`` cam-from-world, centre ``eye``):
+    ``(R_t (T, 3, 3), eye_t (T, 3), settings)``. The aim wanders (pitch and yaw, roll at half the
+    amplitude; :data:`HANDHELD_WANDER_DEG`) and trembles (:data:`HANDHELD_TREMOR_DEG`), the centre
+    wanders along the camera's axes (:data:`HANDHELD_SHIFT_M`), each amplitude drawn per sequence.
+    With ``points`` (N, 3 world: the interaction over all frames) and ``camera``, the amplitudes are
+    scaled down (by 0.7 at a time) until no frame shows less of them than the fixed camera does (up
+    to :data:`FRAME_SLACK`). ``settings``: the amplitudes used."""
+    times = np.arange(num_frames) / float(fps)
+    amp = {"wander_deg": float(rng.uniform(*HANDHELD_WANDER_DEG)), "tremor_deg": float(rng.uniform(*HANDHELD_TREMOR_DEG)),
+           "shift_m": float(rng.uniform(*HANDHELD_SHIFT_M))}  # fmt: skip
+    wander = _wander(rng, times, 3, (0.1, 0.6)) * np.array([1.0, 1.0, 0.5])  # about camera x (pitch), y (yaw), z (roll)
+    tremor = _wander(rng, times, 3, (4.0, 8.0)) * np.array([1.0, 1.0, 0.5])
+    shift = _wander(rng, times, 3, (0.1, 0.6))
+    R, eye = np.asarray(R, float), np.asarray(eye, float)
+    limit = None
+    if points is not None and camera is not None:
+        points = np.asarray(points, float)
+        limit = max(_overflow(R, eye, points, camera), FRAME_SLACK)
+    scale = 1.0
+    for _ in range(8):
+        angles = np.deg2rad(scale * (amp["wander_deg"] * wander + amp["tremor_deg"] * tremor))
+        turn = axis_angle_to_matrix(torch.from_numpy(angles)).numpy()
+        R_t = np.einsum("tij,jk->tik", turn, R)  # a turn in the camera's own frame
+        eye_t = eye + scale * amp["shift_m"] * shift @ R  # along the camera's axes, in the world
+        if limit is None or max(_overflow(Ri, ei, points, camera) for Ri, ei in zip(R_t, eye_t, strict=True)) <= limit:
+            break
+        scale *= 0.7
+    else:
+        R_t, eye_t, scale = np.broadcast_to(R, (num_frames, 3, 3)).copy(), np.broadcast_to(eye, (num_frames, 3)).copy(), 0.0
+    return R_t, eye_t, {k: v * scale for k, v in amp.items()}
+

@@ -16,6 +16,12 @@ rendered once per view and every frame is composited onto it (:mod:`intertrack.s
 view also writes ``room/occluder_depth.png`` (uint16 mm, 0 = none): the depth of the furniture,
 which hides what lies behind it (the visible masks leave those pixels; ``object_full_mask`` does
 not). ``--no-room``: the older colour-noise backgrounds.
+
+Cameras stand still, except on ``handheld_share`` of the views (:func:`~intertrack.synth.camera.handheld_path`):
+those move every frame, so their room is rendered every frame and their furniture depth is written
+per frame (``room/occluder_depth_<frame>.png``). Every sequence has ``gt/camera.npz``:
+``R_cam_from_world`` (T, 3, 3) and ``camera_centre_world`` (T, 3), the camera of each frame in the
+interaction's world (Y up); ``sequence.json`` keeps frame 0's and names the ``camera_motion``.
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ if TYPE_CHECKING:
     from intertrack.synth.motion.script import InteractionScript
     from intertrack.synth.motion.solve import SolvedMotion
     from intertrack.synth.objects.canonical import ObjectInstance
-    from intertrack.synth.render import Lighting
+    from intertrack.synth.render import RoomView
     from intertrack.synth.room import Room
     from intertrack.synth.shading import LightRig
 
@@ -82,6 +88,9 @@ class SynthConfig:
     backgrounds, faster)."""
     occluder_share: float = 0.25
     """share of views with a piece of furniture between the camera and the person (with --room)."""
+    handheld_share: float = 0.0
+    """share of views filmed handheld: the camera's aim and position wander and tremble a little every
+    frame (a person holding a phone); needs --room, which is then rendered every frame (slower)."""
     textures: bool = True
     """textured skin and clothing (MakeHuman UVs; fabrics from the furniture catalogs and procedural
     patterns), and objects drawn with their own textures (catalog and user meshes with textured
@@ -132,8 +141,11 @@ def validate_config(cfg: SynthConfig) -> None:
         raise ValueError(f"--fps must be positive, got {cfg.fps}")
     if cfg.light not in ("hdri", "random"):
         raise ValueError(f"--light must be hdri or random, got {cfg.light!r}")
-    if not 0.0 <= cfg.occluder_share <= 1.0:
-        raise ValueError(f"--occluder-share must be between 0 and 1, got {cfg.occluder_share}")
+    for name in ("occluder_share", "handheld_share"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} must be between 0 and 1, got {getattr(cfg, name)}")
+    if cfg.handheld_share > 0 and not cfg.room:
+        raise ValueError("--handheld-share needs --room: a colour-noise background cannot move with the camera")
     for c in cfg.categories:
         if c not in CATEGORIES and c != cfg.object_category:
             raise ValueError(f"unknown category {c!r}; choose from {', '.join(CATEGORIES)}")
@@ -182,7 +194,9 @@ def light_rig(rng: np.random.Generator, kind: str, R_cam_from_world: np.ndarray)
 
 
 def _to_camera(R_cw: np.ndarray, eye: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return (pts - eye) @ R_cw.T
+    """World points ``pts`` (T, ..., 3) in the camera of each frame (``R_cw`` (T, 3, 3), ``eye`` (T, 3))."""
+    d = pts - eye.reshape(len(eye), *([1] * (pts.ndim - 2)), 3)
+    return np.einsum("tij,t...j->t...i", R_cw, d)
 
 
 @dataclass
@@ -209,9 +223,9 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
     """Generate interaction ``index`` of the dataset described by ``cfg``: one optimisation, rendered
     from ``cfg.views`` cameras; returns the view sequences' folders. Finished views are kept."""
     from intertrack.synth.appearance import body_appearance, object_roughness
-    from intertrack.synth.camera import random_extrinsics, spread_extrinsics
+    from intertrack.synth.camera import handheld_path, random_extrinsics, spread_extrinsics
     from intertrack.synth.motion.script import FAMILIES
-    from intertrack.synth.render import Lighting, random_background
+    from intertrack.synth.render import random_background
     from intertrack.synth.room import build_room, place_occluder
 
     rng = np.random.default_rng([cfg.seed, index])
@@ -263,9 +277,12 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
             if orng.random() < cfg.occluder_share:
                 view_room = place_occluder(room, orng, ctx.furniture, eye, points, o_world.reshape(-1, 3),
                                            category=it.category)
-        light = Lighting.from_rig(rig, R_cw)
-        _write_view(roots[k], it, k, cfg, ctx, R_cw, eye, light=light, background=background, body=body, obj_rough=obj_rough,
-                    room=view_room, rig=rig)  # fmt: skip
+        path, handheld = (np.broadcast_to(R_cw, (cfg.frames, 3, 3)), np.broadcast_to(eye, (cfg.frames, 3))), None
+        hrng = np.random.default_rng([cfg.seed, index, k, 4])
+        if hrng.random() < cfg.handheld_share:
+            *path, handheld = handheld_path(hrng, R_cw, eye, cfg.frames, cfg.fps, points=points, camera=ctx.camera)
+        _write_view(roots[k], it, k, cfg, ctx, *path, handheld=handheld, background=background, body=body,
+                    obj_rough=obj_rough, room=view_room, rig=rig)  # fmt: skip
     return roots
 
 
@@ -312,9 +329,13 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
 
 
 def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: _Context, R_cw: np.ndarray,
-                eye: np.ndarray, *, light: Lighting, background: np.ndarray | None, body: BodyAppearance,
+                eye: np.ndarray, *, handheld: dict | None, background: np.ndarray | None, body: BodyAppearance,
                 obj_rough: float, room: Room | None, rig: LightRig) -> Path:  # fmt: skip
-    """Render the interaction from the camera (``R_cw``, ``eye``) and write it, GT in that camera, to ``root``."""
+    """Render the interaction from the camera of each frame (``R_cw`` (T, 3, 3), ``eye`` (T, 3); one
+    pose for all frames unless ``handheld`` gives the settings of its path) and write it, GT in that
+    camera, to ``root``."""
+    from intertrack.synth.render import Lighting
+
     T, obj, sol = cfg.frames, it.obj, it.sol
     sensor, srng = None, None
     if cfg.sensor:  # the camera's own settings and noise, from a generator of this view's own
@@ -324,7 +345,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
         sensor = SensorModel.random(srng)
     v_cam = _to_camera(R_cw, eye, it.v_world).astype(np.float32)
     j_cam = _to_camera(R_cw, eye, it.j_world).astype(np.float32)
-    R_obj = np.einsum("ij,tjk->tik", R_cw, sol.R_obj)
+    R_obj = np.einsum("tij,tjk->tik", R_cw, sol.R_obj)
     t_obj = _to_camera(R_cw, eye, sol.t_obj)
     canon = np.asarray(obj.mesh.vertices, dtype=np.float64)
     obj_gt = ObjectGT(canon.astype(np.float32), np.asarray(obj.mesh.faces), R_obj, t_obj, np.ones(T))
@@ -333,7 +354,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     obj_textures = obj.textures if cfg.textures and obj.textures else None  # its textured parts, else baked colours
     faces_h, faces_o = ctx.full.faces.numpy(), obj_gt.faces
     # body params in the camera frame (Anny's root is its model origin, so the rotation composes)
-    go = matrix_to_axis_angle(torch.tensor(R_cw, dtype=torch.float32) @ axis_angle_to_matrix(sol.params.global_orient))
+    go = matrix_to_axis_angle(torch.tensor(np.asarray(R_cw), dtype=torch.float32) @ axis_angle_to_matrix(sol.params.global_orient))
     transl = torch.tensor(_to_camera(R_cw, eye, sol.params.transl.numpy().astype(np.float64)), dtype=torch.float32)
     params = dataclasses.replace(sol.params, global_orient=go, transl=transl)
     meta = SequenceMeta(
@@ -341,7 +362,8 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
         object_id=it.instance_id, body_model="anny", source="procigen-video",
         extra={"split": cfg.split, "family": it.family, "seed": cfg.seed, "index": it.index, "interaction": it.name,
                "view": view, "views": cfg.views, "licence": obj.licence, "attribution": obj.attribution,
-               "R_cam_from_world": R_cw.tolist(), "camera_centre_world": eye.tolist(),
+               "R_cam_from_world": R_cw[0].tolist(), "camera_centre_world": eye[0].tolist(),
+               "camera_motion": "static" if handheld is None else {"kind": "handheld", **handheld},
                "motion_start_s": it.script.start_s, "optimisation_losses": sol.losses, "mocap": it.mocap,
                "light": {"source": rig.source, "licence": rig.licence, "shadows": bool(rig.shadows)},
                "sensor": None if sensor is None else dataclasses.asdict(sensor),
@@ -349,14 +371,20 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
                "room": None if room is None else {**room.credits, "licences": room.licences()}},
     )  # fmt: skip
     writer = SequenceWriter(root, meta)
-    room_view = None
-    if room is not None:
-        p0, n = room.floor_plane_in_camera(R_cw, eye)
-        room_view = ctx.renderer.render_room(room.parts_in_camera(R_cw, eye), lighting=light, floor_point=p0, floor_normal=n)
-        mm = np.clip(np.round(room_view.occluder_depth * 1000.0), 0, 65535).astype(np.uint16)
+
+    def room_from(t: int) -> RoomView:  # the room seen from frame t's camera, its furniture depth written
         (root / "room").mkdir(parents=True, exist_ok=True)
-        write_png_atomic(root / "room" / "occluder_depth.png", mm)
+        p0, n = room.floor_plane_in_camera(R_cw[t], eye[t])
+        view = ctx.renderer.render_room(room.parts_in_camera(R_cw[t], eye[t]), lighting=light, floor_point=p0, floor_normal=n)
+        mm = np.clip(np.round(view.occluder_depth * 1000.0), 0, 65535).astype(np.uint16)
+        write_png_atomic(root / "room" / ("occluder_depth.png" if handheld is None else f"occluder_depth_{t:06d}.png"), mm)
+        return view
+
+    room_view = None
     for t in range(T):
+        if t == 0 or handheld is not None:  # a world-fixed rig: its directions move with a moving camera
+            light = Lighting.from_rig(rig, R_cw[t])
+            room_view = room_from(t) if room is not None else None
         human = (v_cam[t], faces_h, body.colors, body.roughness) if body.texture is None else \
             (v_cam[t], faces_h, None, body.roughness, body.texture)  # the texture alone (colours would multiply it)
         f = ctx.renderer.render(human, (o_cam[t], faces_o, colors_o, obj_rough, obj_textures), lighting=light,
@@ -364,6 +392,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
         rgb = f.rgb if sensor is None else sensor.apply(f.rgb, srng)
         writer.write_frame(t, rgb, f.human_mask, f.object_mask, object_full_mask=f.object_full_mask, depth=f.depth)
     writer.write_gt_human(v_cam, faces_h, j_cam, params.to_numpy())
+    writer.write_gt_camera(R_cw, eye)
     writer.write_gt_object(obj_gt)
     parts = it.parts
     writer.write_gt_contacts(human=np.packbits(it.human_contact, axis=1), num_vertices=np.array(v_cam.shape[1]),
@@ -405,6 +434,11 @@ def _run(args: tuple[int, SynthConfig]) -> list[str]:
     return [str(p) for p in generate_interaction(index, cfg, _WORKER)]
 
 
+def _motion_kind(motion: str | dict | None) -> str | None:
+    """``static`` or ``handheld`` from a sequence's ``camera_motion`` (None: written before it existed)."""
+    return motion.get("kind") if isinstance(motion, dict) else motion
+
+
 def write_index(out: Path) -> Path:
     """Collect every finished sequence under ``out`` into ``out/index.json``."""
     rows, room_assets, lights = [], set(), set()
@@ -414,7 +448,7 @@ def write_index(out: Path) -> Path:
                      "family": m.get("family"), "interaction": m.get("interaction"), "view": m.get("view"),
                      "object_id": m["object_id"], "licence": m.get("licence"),
                      "attribution": m.get("attribution"), "num_frames": m["num_frames"],
-                     "mocap": (m.get("mocap") or {}).get("clip")})  # fmt: skip
+                     "mocap": (m.get("mocap") or {}).get("clip"), "camera_motion": _motion_kind(m.get("camera_motion"))})  # fmt: skip
         for a in (m.get("room") or {}).get("licences", []):
             room_assets.add((a["source"], a["licence"], a["attribution"]))
         light = m.get("light") or {}
