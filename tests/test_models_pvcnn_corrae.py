@@ -92,3 +92,29 @@ def test_packaged_corrae_predicts_bodies():
     torch.manual_seed(0)
     assert ev["v2v_cm"] < 0.5 * evaluate_corrae(CorrAE().eval(), pts, tgt)["v2v_cm"]
     assert view_rotations(4, torch.Generator().manual_seed(0)).shape == (4, 3, 3)
+
+
+def test_training_resumes_and_starts_from_given_weights(tmp_path):
+    """`intertrack train corrae`: a run resumes from its checkpoint to the step count asked for;
+    --init-from starts a new run from weights (what it writes after no step is those weights) and
+    refuses weights of another model."""
+    import json
+
+    from intertrack.human.corrae_train import CorrAETrainConfig, train_corrae
+
+    small = dict(batch_size=2, num_points=256, bank_size=4, val_bodies=2, checkpoint_every=1, threads=1)
+    first = train_corrae(CorrAETrainConfig(out=tmp_path / "a", steps=1, **small), progress=False)
+    more = train_corrae(CorrAETrainConfig(out=tmp_path / "a", steps=2, **small), progress=False)
+    steps = [json.loads(line)["step"] for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2] and more == first
+    start, _ = load_state(more)
+    out = train_corrae(CorrAETrainConfig(out=tmp_path / "b", steps=0, init_from=more, **small), progress=False)
+    state, meta = load_state(out)
+    assert meta["train"]["init_from"] == str(more)
+    for k, v in start.items():
+        torch.testing.assert_close(state[k], v)
+    m = CorrAE(CorrAEConfig(num_vertices=20, latent_dim=32))
+    save_state(tmp_path / "small.safetensors", m, {"model": "corrae", "config": m.config.to_json()})
+    with pytest.raises(ValueError, match="not CorrAE weights of this architecture"):
+        train_corrae(CorrAETrainConfig(out=tmp_path / "c", steps=1, init_from=tmp_path / "small.safetensors", **small),
+                     progress=False)  # fmt: skip

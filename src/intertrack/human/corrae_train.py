@@ -138,6 +138,7 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
         opt.step()
         step += 1
         bar.update(1)
+        loss = loss.detach()
         bar.set_postfix(loss=f"{float(loss):.4f}", v2v_cm=f"{math.sqrt(parts['v2v_sq']) * 100 * float(s.mean()):.1f}")
         row = {"step": step, "loss": float(loss), **parts, "lr": _lr(cfg, step - 1), "time_s": time.time() - t0}
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
