@@ -86,3 +86,30 @@ def test_mesh_errors():
         sample_surface(v, f, 0)
     with pytest.raises(ValueError, match="zero surface"):
         sample_surface(torch.zeros_like(v), f, 10)
+
+
+def test_barycentric_map_is_interpolate_barycentric_as_one_sparse_product(gen):
+    import warnings
+
+    from intertrack.ops import BarycentricMap, interpolate_barycentric
+
+    v, f = _cube()
+    s = sample_surface(v, f, 300, generator=gen)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no sparse-tensor warnings on the console
+        m = BarycentricMap(f, s.face_idx, s.bary, len(v))
+    vals = torch.randn(2, 4, len(v), 3, dtype=torch.float64, generator=gen)  # any batch shape
+    assert_close(m(vals), interpolate_barycentric(vals, f, s.face_idx, s.bary))
+    assert_close(m(v), s.points)  # and unbatched
+    # gradients: the naive gathers' and a finite-difference check
+    x = vals.clone().requires_grad_(True)
+    w = torch.randn(2, 4, 300, 3, dtype=torch.float64, generator=gen)
+    (g,) = torch.autograd.grad((m(x) * w).sum(), x)
+    (g_ref,) = torch.autograd.grad((interpolate_barycentric(x, f, s.face_idx, s.bary) * w).sum(), x)
+    assert_close(g, g_ref)
+    gradcheck(lambda t: m(t), vals[0, :1].clone().requires_grad_(True))
+    assert m(vals.float()).dtype == torch.float32  # follows the values' dtype
+    with pytest.raises(ValueError, match="values have 5 vertices"):
+        m(vals[..., :5, :])
+    with pytest.raises(ValueError, match="face_idx must be"):
+        BarycentricMap(f, s.face_idx[None], s.bary, len(v))

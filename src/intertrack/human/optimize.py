@@ -30,7 +30,7 @@ from intertrack.body.base import BodyModel
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.object.optimize import MaskCrops, crop_masks
 from intertrack.ops.knn import CachedChamfer
-from intertrack.ops.mesh import interpolate_barycentric, sample_surface
+from intertrack.ops.mesh import BarycentricMap, sample_surface
 from intertrack.ops.splat import silhouette_loss, soft_silhouette
 from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
@@ -145,7 +145,7 @@ class HumanLosses:
                 rest = body(body.rest_params(1)).vertices
             g = torch.Generator().manual_seed(cfg.seed)
             smp = sample_surface(rest, body.faces, cfg.silhouette_points, generator=g)
-            self.sil_faces, self.sil_bary = smp.face_idx[0], smp.bary[0]
+            self.sil_points = BarycentricMap(body.faces, smp.face_idx[0], smp.bary[0].to(dt), rest.shape[1])
 
     def __call__(self, params: BodyParams, step: int | None) -> dict[str, Tensor]:
         v = self.body(params).vertices
@@ -158,7 +158,7 @@ class HumanLosses:
             if step is not None and c.silhouette_frames < len(idx):
                 g = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
                 idx = idx[torch.randperm(len(idx), generator=g)[: c.silhouette_frames]].sort().values
-            surf = interpolate_barycentric(v[idx], self.body.faces, self.sil_faces, self.sil_bary)
+            surf = self.sil_points(v[idx])
             S = soft_silhouette(surf, self.K[idx], (c.silhouette_size, c.silhouette_size), radius_px=c.splat_radius)
             out["silhouette"] = silhouette_loss(S, self.m_target[idx], self.m_occluder[idx]).mean() * (224 / c.silhouette_size) ** 2
         return out

@@ -11,6 +11,7 @@ from intertrack.ops.knn import (
     safe_norm,
 )
 from intertrack.ops.mesh import (
+    BarycentricMap,
     SurfaceSamples,
     face_areas,
     face_normals,
@@ -39,6 +40,7 @@ from intertrack.ops.splat import (
 from intertrack.ops.temporal import acceleration, velocity
 
 __all__ = [
+    "BarycentricMap",
     "KNNResult",
     "Similarity",
     "SurfaceSamples",

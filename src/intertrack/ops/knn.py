@@ -22,6 +22,7 @@ __all__ = [
     "chamfer_distance",
     "chamfer_distance_naive",
     "chamfer_from_indices",
+    "kd_trees",
     "knn",
     "knn_naive",
     "nearest",
@@ -145,12 +146,20 @@ def chamfer_distance(
 
 
 @torch.no_grad()
-def nearest_indices(x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"]) -> Tensor:
-    """Index (B, N) of the nearest ``y`` of every ``x`` (KD-tree per batch item, no gradient)."""
+def nearest_indices(x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], *, trees: list | None = None) -> Tensor:
+    """Index (B, N) of the nearest ``y`` of every ``x`` (KD-tree per batch item, no gradient);
+    ``trees``: the items' trees of ``y`` built before (:func:`kd_trees`), for a ``y`` that stays fixed."""
     _check_points(x, y)
-    xn, yn = x.detach().cpu().double().numpy(), y.detach().cpu().double().numpy()
-    idx = np.stack([cKDTree(yn[i]).query(xn[i], k=1, workers=1)[1] for i in range(x.shape[0])])
+    xn = x.detach().cpu().double().numpy()
+    trees = kd_trees(y) if trees is None else trees
+    idx = np.stack([trees[i].query(xn[i], k=1, workers=1)[1] for i in range(x.shape[0])])
     return torch.from_numpy(idx).to(device=x.device, dtype=torch.long)
+
+
+def kd_trees(y: Float[Tensor, "B M D"]) -> list:
+    """One ``cKDTree`` per batch item of ``y``."""
+    yn = y.detach().cpu().double().numpy()
+    return [cKDTree(yn[i]) for i in range(yn.shape[0])]
 
 
 def chamfer_from_indices(
@@ -168,15 +177,18 @@ def chamfer_from_indices(
 class CachedChamfer:
     """Chamfer distance to a fixed ``target`` (B, M, D) for iterative fits: ``cc(x, step)``
     re-searches the nearest neighbours only when ``step % every == 0`` (or on the first call)
-    and otherwise reuses them, paying just a gather."""
+    and otherwise reuses them, paying just a gather; the target's KD-trees are built once."""
 
     def __init__(self, target: Tensor, *, every: int = 5, squared: bool = False):
         self.target, self.every, self.squared = target, max(int(every), 1), squared
         self._idx: tuple[Tensor, Tensor] | None = None
+        self._trees: list | None = None  # the target's, built at the first search
 
     def __call__(self, x: Tensor, step: int | None = None) -> Tensor:
         if self._idx is None or step is None or step % self.every == 0:
-            self._idx = (nearest_indices(x, self.target), nearest_indices(self.target, x))
+            if self._trees is None:
+                self._trees = kd_trees(self.target)
+            self._idx = (nearest_indices(x, self.target, trees=self._trees), nearest_indices(self.target, x))
         return chamfer_from_indices(x, self.target, *self._idx, squared=self.squared)
 
 

@@ -9,6 +9,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 __all__ = [
+    "BarycentricMap",
     "SurfaceSamples",
     "face_areas",
     "face_normals",
@@ -81,6 +82,34 @@ def interpolate_barycentric(
     b_idx = torch.arange(vb.shape[0], device=vb.device)[:, None, None]
     out = (vb[b_idx, corners] * bb[..., None]).sum(-2)  # (B, N, C)
     return out.reshape(*batch, n, vb.shape[-1])
+
+
+class BarycentricMap:
+    """Fixed surface points of a mesh, (face, barycentric) pairs, as one sparse (N, V) matrix of
+    weights: :func:`interpolate_barycentric` for the same points over and over (an optimisation's
+    steps) by one sparse product forward and one backward. 16,384 points of the 1,229-vertex body on
+    16 frames: 12-15 ms forward + backward against 76 ms for the gathers (one thread)."""
+
+    def __init__(self, faces: Int[Tensor, "F 3"], face_idx: Int[Tensor, " N"], bary: Float[Tensor, "N 3"], num_vertices: int):
+        if face_idx.ndim != 1 or bary.shape != (len(face_idx), 3):
+            raise ValueError(f"face_idx must be (N,) and bary (N, 3), got {tuple(face_idx.shape)} and {tuple(bary.shape)}")
+        n = len(face_idx)
+        rows = torch.arange(n, device=faces.device).repeat_interleave(3)
+        cols = faces[face_idx.to(faces.device)].reshape(-1)
+        self.num_points, self.num_vertices = n, int(num_vertices)
+        self.matrix = torch.sparse_coo_tensor(torch.stack([rows, cols]), bary.reshape(-1), (n, self.num_vertices),
+                                              check_invariants=True).coalesce()  # fmt: skip
+
+    def __call__(self, values: Float[Tensor, "*batch V C"]) -> Float[Tensor, "*batch N C"]:
+        """Values at the points; differentiable in ``values``."""
+        *batch, v, c = values.shape
+        if v != self.num_vertices:
+            raise ValueError(f"values have {v} vertices, the map {self.num_vertices}")
+        if self.matrix.dtype != values.dtype or self.matrix.device != values.device:
+            self.matrix = self.matrix.to(values.device, values.dtype)
+        cols = values.reshape(-1, v, c).permute(1, 0, 2).reshape(v, -1)  # (V, B*C)
+        out = torch.sparse.mm(self.matrix, cols).reshape(self.num_points, -1, c).permute(1, 0, 2)
+        return out.reshape(*batch, self.num_points, c)
 
 
 def sample_surface(
