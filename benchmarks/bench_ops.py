@@ -1,7 +1,9 @@
-"""Chamfer distance (KD-tree + gather) against dense torch.cdist, Anny's forward pass, and the
-soft point silhouette against its dense reference.
+"""Chamfer distance (KD-tree + gather) against dense torch.cdist, Anny's forward pass, the
+soft point silhouette against its dense reference, and fixed surface points of the body
+(:class:`~intertrack.ops.BarycentricMap`, one sparse product) against the gathers of
+:func:`~intertrack.ops.interpolate_barycentric`.
 
-Run: ``python benchmarks/bench_ops.py [--only chamfer anny silhouette] [--threads N]`` (appends
+Run: ``python benchmarks/bench_ops.py [--only chamfer anny silhouette surface] [--threads N]`` (appends
 rows to BENCHMARKS.md).
 """
 
@@ -12,7 +14,14 @@ import argparse
 import torch
 
 from intertrack.body import load_body_model
-from intertrack.ops import chamfer_distance, soft_silhouette, soft_silhouette_naive
+from intertrack.ops import (
+    BarycentricMap,
+    chamfer_distance,
+    interpolate_barycentric,
+    sample_surface,
+    soft_silhouette,
+    soft_silhouette_naive,
+)
 
 from common import record, timeit
 
@@ -85,7 +94,27 @@ def bench_silhouette(rows: list) -> None:
         rows.append(("soft silhouette fwd+bwd (ms per frame)", f"{frames} frames x {n} points, {size}x{size}, r 1.7 px{note}", ours, base))
 
 
-CASES = {"chamfer": bench_chamfer, "anny": bench_anny, "silhouette": bench_silhouette}
+def bench_surface(rows: list) -> None:
+    """The human stage's silhouette points: 16,384 fixed surface points of the tracking mesh on 16 frames."""
+    body = load_body_model("anny", topology="tracking")
+    with torch.no_grad():
+        rest = body(body.rest_params(1)).vertices
+    smp = sample_surface(rest, body.faces, 16384, generator=torch.Generator().manual_seed(0))
+    fi, bary = smp.face_idx[0], smp.bary[0]
+    m = BarycentricMap(body.faces, fi, bary, rest.shape[1])
+    v = rest.expand(16, -1, -1).clone().requires_grad_(True)
+
+    def ours():
+        m(v).square().sum().backward()
+
+    def base():
+        interpolate_barycentric(v, body.faces, fi, bary).square().sum().backward()
+
+    rows.append(("surface points fwd+bwd: BarycentricMap vs interpolate_barycentric",
+                 f"16 frames x 16,384 points of the {body.num_vertices}-vertex body", timeit(ours), timeit(base)))  # fmt: skip
+
+
+CASES = {"chamfer": bench_chamfer, "anny": bench_anny, "silhouette": bench_silhouette, "surface": bench_surface}
 
 
 def main() -> None:
