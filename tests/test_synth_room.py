@@ -283,12 +283,14 @@ def test_occluder_stands_between_the_camera_and_the_object(library):
     assert ray(low) < c["size_m"][1] < ray(high)
 
 
+def _camera_scene():
+    """A 320x240 BEHAVE-like camera, a fake interaction's points (N, 3 world) and its centre."""
+    body, obj = _fake_interaction(np.random.default_rng(0))
+    return behave_like_camera(320, 240), np.concatenate([body, obj]), np.array([0.4, 0.0, 0.0])
+
+
 def test_cameras_are_behave_like_and_keep_the_interaction_in_frame():
-    rng = np.random.default_rng(0)
-    cam = behave_like_camera(320, 240)
-    body, obj = _fake_interaction(rng)
-    pts = np.concatenate([body, obj])
-    centre = np.array([0.4, 0.0, 0.0])
+    cam, pts, centre = _camera_scene()
     dists, closes = [], 0
     for k in range(60):
         g = np.random.default_rng(k)
@@ -308,11 +310,7 @@ def test_cameras_are_behave_like_and_keep_the_interaction_in_frame():
 
 
 def test_a_handheld_path_wanders_smoothly_about_the_fixed_camera_and_keeps_the_interaction_in_frame():
-    rng = np.random.default_rng(0)
-    cam = behave_like_camera(320, 240)
-    body, obj = _fake_interaction(rng)
-    pts = np.concatenate([body, obj])
-    centre = np.array([0.4, 0.0, 0.0])
+    cam, pts, centre = _camera_scene()
     for k in range(20):
         R, eye = random_extrinsics(np.random.default_rng(k), centre, 0.0, points=pts, camera=cam)
         R_t, eye_t, amp = handheld_path(np.random.default_rng(100 + k), R, eye, 64, 15.0, points=pts, camera=cam)
