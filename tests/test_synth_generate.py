@@ -1,6 +1,7 @@
 """ProciGen-Video ground truth checked against the rendered pixels."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -328,3 +329,32 @@ def test_no_room_keeps_the_old_backgrounds(tmp_path):
     (s,) = _seqs(tmp_path)
     assert s.meta.extra["room"] is None and _room_occluder(s) is None
     check_object_projects_into_its_full_mask(s)
+
+
+def test_mediapipe_sees_the_rendered_person_facing_the_gt_bodys_way(dataset):
+    """The heading cue of ``--human.heading mediapipe`` on the renders: MediaPipe Pose finds the person
+    and its torso faces the way the GT body does (the tool environment of `intertrack prepare --setup`)."""
+    from intertrack.human.heading import (
+        body_forward,
+        heading_angles,
+        landmark_forward,
+        sequence_landmarks,
+    )
+    from intertrack.prepare.toolenv import ToolEnvMissing, find_tool_env
+
+    try:
+        find_tool_env()
+    except ToolEnvMissing as e:
+        if os.environ.get("CI"):
+            raise
+        pytest.skip(f"mediapipe tool environment not set up ({e})")
+    seen = 0
+    for s in _seqs(dataset):
+        cue = landmark_forward(sequence_landmarks(s, progress=False))
+        fg, ug = body_forward(s.gt_human().joints.astype(np.float64))
+        err = np.degrees(np.abs(heading_angles(fg, ug, cue)))
+        if np.isfinite(err).mean() < 0.8:  # at 320x240 a far person can be too small for its detector
+            continue
+        seen += 1
+        assert np.nanmedian(err) < 25, (s.root.name, np.nanmedian(err))
+    assert seen, "MediaPipe found the person in neither sequence"

@@ -128,3 +128,30 @@ def test_paper_preset_keeps_explicit_settings():
     assert apply_preset(TrackConfig(), "fast") == TrackConfig()
     with pytest.raises(ValueError, match="unknown preset"):
         apply_preset(TrackConfig(), "slow")
+
+
+def test_heading_cue_from_a_prepared_sequence_reaches_the_human_and_joint_stages(tmp_path, weights):
+    """--human.heading mediapipe with the sequence's pose/mediapipe.npz (as `intertrack prepare`
+    writes it; no MediaPipe run): the cue is stored with the human stage and the track runs through."""
+    import dataclasses
+
+    from intertrack.human.heading import landmark_forward
+    from intertrack.prepare.masks_human import LANDMARK_NAMES
+
+    seq = write_seq(tmp_path / "seq", t=3)
+    world = np.zeros((3, 33, 4), np.float32)
+    world[..., 3] = 0.9
+    for name, xyz in {"left_hip": (0.1, 0, 0), "right_hip": (-0.1, 0, 0), "left_shoulder": (0.2, -0.5, 0),
+                      "right_shoulder": (-0.2, -0.5, 0)}.items():  # fmt: skip
+        world[:, LANDMARK_NAMES.index(name), :3] = xyz
+    lm = {"image": np.zeros((3, 33, 4), np.float32), "world": world, "found": np.array([True, True, False]),
+          "R_world_to_cam": np.broadcast_to(np.eye(3), (3, 3, 3)).copy(), "t_hips_cam": np.zeros((3, 3))}  # fmt: skip
+    (seq / "pose").mkdir()
+    np.savez(seq / "pose" / "mediapipe.npz", **lm)
+    cfg = _cfg(weights, overlay=False, recording=False, protocols=("normalized",))
+    cfg = dataclasses.replace(cfg, human=dataclasses.replace(cfg.human, heading="mediapipe"))
+    run_track(seq, tmp_path / "run", cfg)
+    with np.load(tmp_path / "run" / "human" / "track.npz") as d:
+        np.testing.assert_allclose(d["heading_cue"], landmark_forward(lm), atol=1e-6)  # frame 2: NaN, no person
+        assert "heading" in json.loads(str(d["log"]))
+    assert (tmp_path / "run" / "joint" / "track.npz").is_file()

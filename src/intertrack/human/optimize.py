@@ -13,7 +13,9 @@ with linear learning-rate decay; Chamfer on a fixed random subset of each frame'
 Ours (on by default; the paper's Eq. 2 has no image term, ``silhouette_weight=0`` is it): adds
 the occlusion-aware silhouette of the body's surface (fixed surface points, splatted) against ``human_mask`` in the
 human crop, object pixels ignored (the object may hide the body there), on a few random frames
-per step: the term the object stage uses, with the parts' roles swapped.
+per step: the term the object stage uses, with the parts' roles swapped. And, with a heading cue
+(MediaPipe's torso direction, :mod:`intertrack.human.heading`), a hinge on the body's heading error
+beyond ``heading_tolerance_deg``.
 """
 
 from __future__ import annotations
@@ -23,10 +25,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from intertrack.body.base import BodyModel
+from intertrack.human.heading import heading_loss
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.object.optimize import MaskCrops, crop_masks
 from intertrack.ops.knn import CachedChamfer
@@ -80,6 +84,13 @@ class HumanOptConfig:
     points at 1.7 px the same; 8,192 at 1.0 px 0.578; 16,384 at 0.7 px 0.613."""
     splat_radius: float = 0.7
     """splat radius in pixels."""
+    heading_weight: float = 10.0
+    """weight of the heading hinge (:func:`~intertrack.human.heading.heading_loss`) when the stage has
+    a heading cue (MediaPipe's torso direction; ``--human.heading off``: none): mean over frames of
+    ``relu(cos(tolerance) - cos(angle to the cue))``."""
+    heading_tolerance_deg: float = 25.0
+    """heading error (degrees) that costs nothing: MediaPipe's own (7-10 median, 16 at most on two
+    test sequences) and the body's."""
 
 
 def human_mask_crops(human_masks, object_masks, K, size: int) -> MaskCrops:
@@ -125,8 +136,13 @@ class HumanLosses:
     stage reuses them with its contact term."""
 
     def __init__(self, body: BodyModel, points: Tensor, cfg: HumanOptConfig, *, prior: GaussianPosePrior | None = None,
-                 masks: MaskCrops | None = None):  # fmt: skip
+                 masks: MaskCrops | None = None, heading_cue: np.ndarray | None = None):  # fmt: skip
         self.body, self.cfg = body, cfg
+        self.heading_cue = None
+        if heading_cue is not None and cfg.heading_weight > 0:
+            if len(heading_cue) != points.shape[0]:
+                raise ValueError(f"heading cue has {len(heading_cue)} frames, points {points.shape[0]}")
+            self.heading_cue = torch.as_tensor(np.asarray(heading_cue), dtype=body.dtype)
         target = random_subset_torch(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
         self.prior = prior or GaussianPosePrior.fit(body)
         self.chamfer = CachedChamfer(target, every=cfg.search_every)
@@ -148,9 +164,12 @@ class HumanLosses:
             self.sil_points = BarycentricMap(body.faces, smp.face_idx[0], smp.bary[0].to(dt), rest.shape[1])
 
     def __call__(self, params: BodyParams, step: int | None) -> dict[str, Tensor]:
-        v = self.body(params).vertices
+        posed = self.body(params)
+        v = posed.vertices
         self.last_vertices = v
         out = {"chamfer": self.chamfer(v, step).mean(), "prior": self.prior(params.body_pose).mean()}
+        if self.heading_cue is not None:
+            out["heading"] = heading_loss(posed.joints, self.heading_cue, self.cfg.heading_tolerance_deg)
         out["acc"] = acceleration(v).pow(2).sum(-1).mean() if v.shape[0] >= 3 else v.new_zeros(())
         if self.masks is not None:
             c = self.cfg
@@ -166,6 +185,8 @@ class HumanLosses:
     def total(self, terms: dict[str, Tensor]) -> Tensor:
         c = self.cfg
         total = c.chamfer_weight * terms["chamfer"] + c.prior_weight * terms["prior"] + c.acc_weight * terms["acc"]
+        if "heading" in terms:
+            total = total + c.heading_weight * terms["heading"]
         return total + c.silhouette_weight * terms["silhouette"] if "silhouette" in terms else total
 
 
@@ -177,11 +198,13 @@ def optimize_human(
     *,
     prior: GaussianPosePrior | None = None,
     masks: MaskCrops | None = None,
+    heading_cue: np.ndarray | None = None,
     progress: bool = False,
 ) -> tuple[BodyParams, dict]:
     """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape);
     ``masks``: :func:`human_mask_crops` of the sequence, for the silhouette term (no masks or
-    ``silhouette_weight=0``: no term).
+    ``silhouette_weight=0``: no term); ``heading_cue`` (T, 3; NaN rows: none): the torso direction
+    of :mod:`intertrack.human.heading`, for the heading term.
 
     ``points`` (T, N, 3) are the per-frame human points; ``init`` (T) the per-frame fits. Returns the
     optimised params and a log (loss terms at the start and the end, seconds).
@@ -193,7 +216,7 @@ def optimize_human(
     t0 = time.time()
     p = init.to(dtype=body.dtype, device=body.device)
     shape = p.shape.mean(0, keepdim=True).expand(t_frames, -1).detach()
-    losses = HumanLosses(body, points, cfg, prior=prior, masks=masks)
+    losses = HumanLosses(body, points, cfg, prior=prior, masks=masks, heading_cue=heading_cue)
     history = {}
 
     def objective(params: BodyParams, step: int) -> Tensor:

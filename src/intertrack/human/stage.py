@@ -32,6 +32,13 @@ class HumanStageConfig:
     """temporal human optimisation."""
     corrae_weights: Path | None = None
     """CorrAE weights (default: the packaged corrae_anny)."""
+    heading: Literal["mediapipe", "off"] = "off"
+    """mediapipe: a heading cue from the image (:mod:`intertrack.human.heading`), MediaPipe's torso
+    direction (from the sequence's pose/mediapipe.npz, or MediaPipe run on its frames; needs the tool
+    environment of `intertrack prepare --setup`), turns bodies that face the wrong way and keeps them
+    turned (``opt.heading_weight``); off (the default, see the README for why): the points alone decide."""
+    heading_threshold_deg: float = 45.0
+    """a fitted body facing more than this many degrees away from the cue is turned to face it."""
 
 
 def corrae_weights_id(path: Path | None) -> str:
@@ -44,8 +51,9 @@ def corrae_weights_id(path: Path | None) -> str:
 def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: IntertrackSequence | None = None,
                     progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
     """Tracked body: ``vertices_tracking`` (T, V, 3), ``faces_tracking``, ``param_*`` (tracking
-    topology, camera space) and ``timings`` (JSON). ``seq`` gives the masks of the optional
-    silhouette term (``cfg.opt.silhouette_weight``)."""
+    topology, camera space), ``heading_cue`` (T, 3; NaN rows where MediaPipe gave none; with
+    ``cfg.heading``), ``timings`` and ``log`` (JSON). ``seq`` gives the masks of the optional
+    silhouette term (``cfg.opt.silhouette_weight``) and the frames of the heading cue."""
     from intertrack.body import load_body_model
     from intertrack.human.optimize import optimize_human
     from intertrack.human.prior import GaussianPosePrior
@@ -65,15 +73,31 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
 
         m_obj, m_hum, _ = seq.masks()
         masks = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
+    cue, log = None, {}
+    if cfg.heading == "mediapipe" and cfg.method != "latent":  # the latent baseline has no body to turn
+        if seq is None:
+            raise ValueError("--human.heading mediapipe needs the sequence's frames (pass seq), or --human.heading off")
+        from intertrack.human.heading import landmark_forward, sequence_landmarks
+
+        t1 = time.time()
+        cue = landmark_forward(sequence_landmarks(seq, progress=progress))
+        out["heading_cue"] = cue.astype(np.float32)
+        log["landmarks_s"] = time.time() - t1
     if cfg.method == "corrae":
         res = track_human(body, load_corrae(cfg.corrae_weights), hp, opt=cfg.opt, prior=prior, masks=masks,
-                          progress=progress)  # fmt: skip
+                          heading_cue=cue, heading_threshold_deg=cfg.heading_threshold_deg, progress=progress)  # fmt: skip
         params, verts, timings = res.params, res.vertices, res.timings
         timings["correspondence"] = timings["corrae"] + timings["fit"]
+        log.update(res.log)
     elif cfg.method == "nicp":
         init = nicp_fit(body, hp, prior=prior)
         timings = {"correspondence": time.time() - t0}
-        params, hist = optimize_human(body, hp, init, cfg.opt, prior=prior, masks=masks, progress=progress)
+        if cue is not None:
+            from intertrack.human.heading import correct_headings
+
+            init, log["heading"] = correct_headings(body, init, cue, threshold_deg=cfg.heading_threshold_deg)
+        params, hist = optimize_human(body, hp, init, cfg.opt, prior=prior, masks=masks, heading_cue=cue,
+                                      progress=progress)  # fmt: skip
         timings["optimise"] = hist["seconds"]
         with torch.no_grad():
             verts = body(params).vertices
@@ -86,6 +110,7 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     if params is not None:
         out.update(params.to_numpy("param_"))
     out["timings"] = np.array(json.dumps(timings))
+    out["log"] = np.array(json.dumps(log, default=float))
     return out
 
 

@@ -11,11 +11,13 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from intertrack.body.base import BodyModel
 from intertrack.body.fitting import fit_to_vertices
+from intertrack.human.heading import correct_headings
 from intertrack.human.optimize import HumanOptConfig, adam_body_fit, optimize_human
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.models.corrae import CorrAE
@@ -66,11 +68,14 @@ def track_human(
     shape_frames: int = 8,
     fit_iterations: int = 30,
     masks: MaskCrops | None = None,
+    heading_cue: np.ndarray | None = None,
+    heading_threshold_deg: float = 45.0,
     progress: bool = False,
 ) -> HumanResult:
     """Ours: CorrAE -> body shape fitted on ``shape_frames`` evenly spaced frames and averaged ->
-    every frame fitted with that shape (``fit_iterations`` L-BFGS iterations) -> temporal
-    optimisation."""
+    every frame fitted with that shape (``fit_iterations`` L-BFGS iterations) -> with a
+    ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
+    (:func:`~intertrack.human.heading.correct_headings`) -> temporal optimisation."""
     timings = {}
     t0 = time.time()
     corr = corrae_vertices(model, points)
@@ -81,11 +86,15 @@ def track_human(
     mean_shape = fit_to_vertices(body, corr[pick]).params.shape.mean(0)
     fit2 = fit_to_vertices(body, corr, shape=mean_shape, fit_scale=True, iterations=fit_iterations)
     timings["fit"] = time.time() - t0
-    params, hist = optimize_human(body, points, fit2.params, opt, prior=prior, masks=masks, progress=progress)
+    init, log = fit2.params, {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100)}
+    if heading_cue is not None:
+        init, log["heading"] = correct_headings(body, init, heading_cue, threshold_deg=heading_threshold_deg)
+    params, hist = optimize_human(body, points, init, opt, prior=prior, masks=masks, heading_cue=heading_cue,
+                                  progress=progress)  # fmt: skip
     timings["optimise"] = hist["seconds"]
     with torch.no_grad():
         verts = body(params).vertices
-    log = {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100), "optimisation": hist}
+    log["optimisation"] = hist
     return HumanResult(params, verts, timings, log)
 
 

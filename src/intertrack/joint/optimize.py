@@ -82,11 +82,12 @@ def optimize_joint(
     object_cfg: ObjectOptConfig | None = None,
     prior: GaussianPosePrior | None = None,
     human_masks: MaskCrops | None = None,
+    heading_cue: np.ndarray | None = None,
     progress: bool = False,
 ) -> JointResult:
     """Refine ``params`` (the tracked body, T frames) and ``obj``'s rotations with the contacts;
-    ``human_masks`` (:func:`~intertrack.human.optimize.human_mask_crops`) keep the human stage's
-    silhouette term when it has one."""
+    ``human_masks`` (:func:`~intertrack.human.optimize.human_mask_crops`) and ``heading_cue`` keep
+    the human stage's silhouette and heading terms when it has them."""
     from tqdm import tqdm
 
     cfg, hcfg, ocfg = cfg or JointOptConfig(), human_cfg or HumanOptConfig(), object_cfg or ObjectOptConfig()
@@ -108,7 +109,8 @@ def optimize_joint(
         if len(canonical) > ocfg.num_points else canonical
     pose = ObjectPose(sub, w, torch.as_tensor((obj.t - centre) / D, dtype=dt), torch.as_tensor(np.log(obj.scale), dtype=dt),
                       torch.as_tensor(obj.R, dtype=dt), recentre=False)  # fmt: skip
-    hlosses = HumanLosses(body, torch.as_tensor(human_points), hcfg, prior=prior, masks=human_masks)
+    hlosses = HumanLosses(body, torch.as_tensor(human_points), hcfg, prior=prior, masks=human_masks,
+                          heading_cue=heading_cue)  # fmt: skip
     p = params.to(dtype=body.dtype)
     go = p.global_orient.detach().clone().requires_grad_(True)
     bp = p.body_pose.detach().clone().requires_grad_(True)

@@ -53,7 +53,7 @@ def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: Points
     res = optimize_joint(body, BodyParams.from_numpy(human, "param_", dtype=body.dtype), points.human_points,
                          points.object_points, track, obj["visibility"], masks, contacts, cfg, human_cfg=human_cfg,
                          object_cfg=object_cfg, prior=GaussianPosePrior.fit(body), human_masks=human_masks,
-                         progress=progress)  # fmt: skip
+                         heading_cue=human.get("heading_cue"), progress=progress)  # fmt: skip
     before = _contact_distances(live, human["vertices_tracking"], contacts)
     after = _contact_distances(res.object.points_cam(), res.vertices, contacts)
     log = {**res.log, "contact_search_s": contact_s,
