@@ -372,7 +372,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     )  # fmt: skip
     writer = SequenceWriter(root, meta)
 
-    def room_from(t: int) -> RoomView:  # the room seen from frame t's camera, its furniture depth written
+    def room_from(t: int, light: Lighting) -> RoomView:  # the room seen from frame t's camera, its furniture depth written
         (root / "room").mkdir(parents=True, exist_ok=True)
         p0, n = room.floor_plane_in_camera(R_cw[t], eye[t])
         view = ctx.renderer.render_room(room.parts_in_camera(R_cw[t], eye[t]), lighting=light, floor_point=p0, floor_normal=n)
@@ -384,7 +384,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     for t in range(T):
         if t == 0 or handheld is not None:  # a world-fixed rig: its directions move with a moving camera
             light = Lighting.from_rig(rig, R_cw[t])
-            room_view = room_from(t) if room is not None else None
+            room_view = room_from(t, light) if room is not None else None
         human = (v_cam[t], faces_h, body.colors, body.roughness) if body.texture is None else \
             (v_cam[t], faces_h, None, body.roughness, body.texture)  # the texture alone (colours would multiply it)
         f = ctx.renderer.render(human, (o_cam[t], faces_o, colors_o, obj_rough, obj_textures), lighting=light,
