@@ -81,3 +81,24 @@ def test_standard_normal_moments():
     z = standard_normal(np.random.default_rng(0), (400, 500))
     assert z.dtype == np.float32 and abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
     assert dataclasses.is_dataclass(SensorModel)
+
+
+def test_apply_is_the_documented_chain_step_by_step():
+    """apply() against the module doc's chain written out naively in float64 (same noise draws):
+    exposure and vignetting, blur, shot and read noise, white balance, clipping, sRGB encoding."""
+    from scipy import ndimage
+
+    m = dataclasses.replace(SensorModel.random(np.random.default_rng(2)), jpeg_quality=None)
+    img = _image(5)
+    h, w = img.shape[:2]
+    got = m.apply(img, np.random.default_rng(3))
+    lin = srgb_to_linear(img / 255.0)
+    y = (np.arange(h) - (h - 1) / 2) / ((h - 1) / 2)
+    x = (np.arange(w) - (w - 1) / 2) / ((w - 1) / 2)
+    lin = lin * m.exposure * (1 - m.vignetting * (x[None] ** 2 + y[:, None] ** 2) / 2)[..., None]
+    lin = ndimage.gaussian_filter(lin, (m.blur_sigma, m.blur_sigma, 0), mode="nearest", truncate=3.0)
+    noise = standard_normal(np.random.default_rng(3), lin.shape).astype(np.float64)
+    lin = lin + np.sqrt(np.clip(lin, 0, None) / m.full_well + m.read_sigma**2) * noise
+    ref = np.round(linear_to_srgb(np.clip(lin * np.asarray(m.wb_gains), 0, 1)) * 255).astype(int)
+    diff = np.abs(got.astype(int) - ref)
+    assert diff.max() <= 1 and (diff == 0).mean() > 0.99, (diff.max(), (diff == 0).mean())

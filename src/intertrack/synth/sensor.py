@@ -12,6 +12,7 @@ touched: the masks and depth stay ground truth.
 
 from __future__ import annotations
 
+import functools
 import io
 from dataclasses import dataclass
 
@@ -62,9 +63,24 @@ def _blur(lin: np.ndarray, sigma: float) -> np.ndarray:
     return ndimage.gaussian_filter(lin, (sigma, sigma, 0), mode="nearest", truncate=3.0)
 
 
-def _encode(lin: np.ndarray) -> np.ndarray:
-    idx = np.clip(lin * (2**_LUT_BITS - 1) + 0.5, 0, 2**_LUT_BITS - 1).astype(np.uint16)
+def _encode(lin: np.ndarray, gains: tuple[float, float, float] | None = None) -> np.ndarray:
+    """Linear (H, W, 3) -> sRGB uint8 through the 16-bit LUT, after per-channel ``gains`` (folded
+    into the LUT index: one pass for the white balance and the encoding)."""
+    scale = np.float32(2**_LUT_BITS - 1) * (np.float32(1.0) if gains is None else np.asarray(gains, np.float32))
+    idx = np.clip(lin * scale + np.float32(0.5), 0, 2**_LUT_BITS - 1).astype(np.uint16)
     return _ENCODE[idx]
+
+
+@functools.lru_cache(maxsize=16)
+def _gain_map(h: int, w: int, exposure: float, vignetting: float) -> np.ndarray:
+    """(H, W, 1) float32 exposure x vignetting gain (``1 - vignetting * r**2``, r = 1 at a corner),
+    made once per camera and image size."""
+    y = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / ((h - 1) / 2 if h > 1 else 1)
+    x = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / ((w - 1) / 2 if w > 1 else 1)
+    r2 = (x[None] ** 2 + y[:, None] ** 2) / 2
+    g = np.float32(exposure) * (1 - vignetting * r2).astype(np.float32)
+    g.flags.writeable = False
+    return g[..., None]
 
 
 @dataclass(frozen=True)
@@ -109,12 +125,6 @@ class SensorModel:
             jpeg_quality=int(rng.integers(75, 96)),
         )
 
-    def _vignette(self, h: int, w: int) -> np.ndarray:
-        y = (np.arange(h, dtype=np.float32) - (h - 1) / 2) / ((h - 1) / 2 if h > 1 else 1)
-        x = (np.arange(w, dtype=np.float32) - (w - 1) / 2) / ((w - 1) / 2 if w > 1 else 1)
-        r2 = (x[None] ** 2 + y[:, None] ** 2) / 2
-        return (1 - self.vignetting * r2).astype(np.float32)
-
     def apply(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(H, W, 3) uint8 sRGB -> (H, W, 3) uint8 as this camera would record it; the noise is drawn
         from ``rng``. Identity settings return the image unchanged."""
@@ -123,11 +133,10 @@ class SensorModel:
             raise ValueError(f"expected (H, W, 3) uint8, got {img.shape} {img.dtype}")
         h, w = img.shape[:2]
         lin = _DECODE[img]  # (H, W, 3) float32
-        gain = np.float32(self.exposure)
         if self.vignetting:
-            lin = lin * (gain * self._vignette(h, w))[..., None]
-        elif gain != 1:
-            lin = lin * gain
+            lin = lin * _gain_map(h, w, float(self.exposure), float(self.vignetting))
+        elif self.exposure != 1:
+            lin = lin * np.float32(self.exposure)
         if self.blur_sigma > 0.05:
             lin = _blur(lin, self.blur_sigma)
         if self.full_well or self.read_sigma:
@@ -135,9 +144,7 @@ class SensorModel:
             if self.full_well:
                 var = np.clip(lin, 0, None) * np.float32(1 / self.full_well) + var
             lin = lin + np.sqrt(var) * standard_normal(rng, lin.shape)
-        if self.wb_gains != (1.0, 1.0, 1.0):
-            lin = lin * np.asarray(self.wb_gains, np.float32)
-        out = _encode(lin)
+        out = _encode(lin, None if self.wb_gains == (1.0, 1.0, 1.0) else self.wb_gains)  # white balance, clip, sRGB
         if self.jpeg_quality is not None:
             from PIL import Image
 
