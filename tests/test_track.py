@@ -131,7 +131,7 @@ def test_paper_preset_keeps_explicit_settings():
 
 
 def test_heading_cue_from_a_prepared_sequence_reaches_the_human_and_joint_stages(tmp_path, weights):
-    """--human.heading mediapipe with the sequence's pose/mediapipe.npz (as `intertrack prepare`
+    """--heading mediapipe with the sequence's pose/mediapipe.npz (as `intertrack prepare`
     writes it; no MediaPipe run): the cue is stored with the human stage and the track runs through."""
     import dataclasses
 

@@ -413,6 +413,10 @@ class TrackOptions:
     human_method: Literal["corrae", "nicp", "latent"] = "corrae"
     """corrae (ours), nicp (no learned correspondence) or latent (optimise CorrAE's latent codes), the
     paper's ablation."""
+    heading: Literal["off", "mediapipe"] = "off"
+    """the human stage's heading cue: mediapipe (MediaPipe's torso direction in each frame turns a body
+    fitted facing the wrong way and holds it, --human.heading-weight; from the sequence's
+    pose/mediapipe.npz or MediaPipe run on its frames) or off (the default: the README says why)."""
     rotations: Literal["topnet", "gt"] = "topnet"
     """initial object rotations: topnet, or gt (an upper bound; needs GT)."""
     visibility: Literal["points", "masks"] = "points"
@@ -450,7 +454,7 @@ class TrackOptions:
         cfg = TrackConfig(stages=tuple(x.strip() for x in self.stages.split(",") if x.strip()), recon=self.recon,
                           hdm=self.hdm, noisy=self.noisy,
                           human=HumanStageConfig(method=self.human_method, opt=self.human,
-                                                 corrae_weights=self.corrae_weights),
+                                                 corrae_weights=self.corrae_weights, heading=self.heading),
                           object=ObjectStageConfig(opt=self.object, rotations=self.rotations,
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),

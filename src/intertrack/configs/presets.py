@@ -9,7 +9,7 @@ point counts, batch sizes and learning rates: hours on a CPU, as the paper's tak
 | object silhouette size | 112 px | 224 px (release: 224) |
 | joint steps / lr human / lr object | 100 / 3e-3 / 2e-3 | 2,500 / 1e-3 / 6e-4 |
 | ours, not in the paper: human silhouette term, HDM silhouette snapping | on | off |
-| ours, not in the paper: MediaPipe heading cue (``--human.heading mediapipe``) | off | off |
+| ours, not in the paper: MediaPipe heading cue (``--heading mediapipe``) | off | off |
 
 A preset replaces only the settings a user left at their defaults: ``--preset paper --object.opt.steps 500``
 keeps the 500.

@@ -11,7 +11,7 @@ The cue (:func:`landmark_forward`): per frame the torso's forward direction in c
 cross product of its left-pointing hip + shoulder axis and its up axis (hips to shoulders), from
 ``<seq>/pose/mediapipe.npz`` (written by ``intertrack prepare``) or, for any other sequence,
 MediaPipe run on its frames (:func:`sequence_landmarks`, in the tool environment of
-:mod:`intertrack.prepare.toolenv`). The human stage uses it twice (``--human.heading mediapipe``;
+:mod:`intertrack.prepare.toolenv`). The human stage uses it twice (``--heading mediapipe``;
 off by default: see the README for what it gave on HDM's points):
 
 1. :func:`correct_headings`: frames whose fitted body faces more than ``threshold`` degrees away

@@ -86,7 +86,7 @@ class HumanOptConfig:
     """splat radius in pixels."""
     heading_weight: float = 10.0
     """weight of the heading hinge (:func:`~intertrack.human.heading.heading_loss`) when the stage has
-    a heading cue (MediaPipe's torso direction; ``--human.heading off``: none): mean over frames of
+    a heading cue (MediaPipe's torso direction; ``--heading off``: none): mean over frames of
     ``relu(cos(tolerance) - cos(angle to the cue))``."""
     heading_tolerance_deg: float = 25.0
     """heading error (degrees) that costs nothing: MediaPipe's own (7-10 median, 16 at most on two

@@ -76,7 +76,7 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     cue, log = None, {}
     if cfg.heading == "mediapipe" and cfg.method != "latent":  # the latent baseline has no body to turn
         if seq is None:
-            raise ValueError("--human.heading mediapipe needs the sequence's frames (pass seq), or --human.heading off")
+            raise ValueError("--heading mediapipe needs the sequence's frames (pass seq), or --heading off")
         from intertrack.human.heading import landmark_forward, sequence_landmarks
 
         t1 = time.time()

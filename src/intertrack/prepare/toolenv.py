@@ -90,7 +90,7 @@ def find_tool_env() -> Path:
         if (env / STAMP).is_file() and py.exists():
             return py
     env = tool_env_dir()
-    raise ToolEnvMissing(f"{env}: no mediapipe tool environment for the human masks; {_setup_hint(env)}")
+    raise ToolEnvMissing(f"{env}: no mediapipe tool environment (MediaPipe Pose: human masks and body landmarks); {_setup_hint(env)}")
 
 
 def _python_version(python: str | os.PathLike) -> tuple[int, int]:
