@@ -349,3 +349,27 @@ def test_texture_rows_of_any_width_upload_straight(renderer):
         assert np.abs(out.rgb[row, col].astype(int) - color).max() <= 3, (k, out.rgb[row, col], color)
     with Renderer(renderer.camera) as fresh:
         np.testing.assert_array_equal(fresh.render((v, f, None, 0.8, tex), TINY, lighting=Lighting.neutral()).rgb, out.rgb)
+
+
+@needs_sh3d
+def test_a_room_placed_by_a_pose_renders_as_the_room_moved_into_the_camera(library):
+    """render_room(world parts, pose=...) (a moving camera) gives what the camera-frame parts give, and
+    a second pose reuses the meshes it built."""
+    cam, pts, centre = _camera_scene()
+    room = build_room(np.random.default_rng(1), library, pts, centre, 0.0, category="box")
+    with Renderer(cam) as r:
+        for k in range(2):
+            R, eye = random_extrinsics(np.random.default_rng(10 + k), centre, 0.0, points=pts, camera=cam)
+            p0, n = room.floor_plane_in_camera(R, eye)
+            still = r.render_room(room.parts_in_camera(R, eye), lighting=Lighting.neutral(), floor_point=p0, floor_normal=n)
+            pose = np.eye(4)
+            pose[:3, :3], pose[:3, 3] = R, -R @ eye
+            moving = r.render_room(room.parts, lighting=Lighting.neutral(), floor_point=p0, floor_normal=n, pose=pose)
+            if k == 0:
+                meshes = r._room[1]
+            assert r._room[1] is meshes  # built once for these parts
+            assert np.abs(moving.rgb - still.rgb).mean() < 1.0
+            assert (moving.floor == still.floor).mean() > 0.995
+            both = (moving.occluder_depth > 0) & (still.occluder_depth > 0)
+            assert ((moving.occluder_depth > 0) == (still.occluder_depth > 0)).mean() > 0.995
+            assert np.abs(moving.occluder_depth[both] - still.occluder_depth[both]).max() < 1e-3

@@ -375,7 +375,13 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     def room_from(t: int, light: Lighting) -> RoomView:  # the room seen from frame t's camera, its furniture depth written
         (root / "room").mkdir(parents=True, exist_ok=True)
         p0, n = room.floor_plane_in_camera(R_cw[t], eye[t])
-        view = ctx.renderer.render_room(room.parts_in_camera(R_cw[t], eye[t]), lighting=light, floor_point=p0, floor_normal=n)
+        if handheld is None:  # once per view: the room in the camera frame
+            view = ctx.renderer.render_room(room.parts_in_camera(R_cw[t], eye[t]), lighting=light, floor_point=p0,
+                                            floor_normal=n)  # fmt: skip
+        else:  # every frame: the room's meshes stay on the GPU, placed by this frame's camera
+            pose = np.eye(4)
+            pose[:3, :3], pose[:3, 3] = R_cw[t], -R_cw[t] @ eye[t]
+            view = ctx.renderer.render_room(room.parts, lighting=light, floor_point=p0, floor_normal=n, pose=pose)
         mm = np.clip(np.round(view.occluder_depth * 1000.0), 0, 65535).astype(np.uint16)
         write_png_atomic(root / "room" / ("occluder_depth.png" if handheld is None else f"occluder_depth_{t:06d}.png"), mm)
         return view

@@ -279,6 +279,7 @@ class Renderer:
         # id(SurfaceTexture) -> (the texture, pyrender.Texture, {roughness: material}); most recent last
         self._textures: OrderedDict[int, tuple] = OrderedDict()
         self._keep: tuple[tuple, object] | None = None  # (the materials it holds, the keep-alive mesh)
+        self._room: tuple | None = None  # a moving camera's room: (its parts, its meshes), built once
 
     def close(self) -> None:
         self._renderer.delete()
@@ -293,6 +294,7 @@ class Renderer:
         _cache_programs(self._renderer)
         self._textures.clear()
         self._keep = None
+        self._room = None
 
     def __enter__(self) -> Renderer:
         return self
@@ -409,11 +411,12 @@ class Renderer:
                 scene.add(self._pr.DirectionalLight(color=np.asarray(k.color, float), intensity=k.intensity),
                           pose=_light_pose(k.direction))  # fmt: skip
 
-    def _scene(self, mesh, lighting: Lighting):
-        """A colour-pass scene of one ``mesh`` (a pyrender Mesh, or a list of primitives)."""
+    def _scene(self, mesh, lighting: Lighting, pose: np.ndarray | None = None):
+        """A colour-pass scene of one ``mesh`` (a pyrender Mesh, or a list of primitives), placed by
+        ``pose`` (4x4, its frame to the camera's; default: it is in the camera frame)."""
         pr = self._pr
         scene = pr.Scene(bg_color=[0, 0, 0, 0], ambient_light=lighting.ambient_rgb)
-        scene.add(mesh if isinstance(mesh, pr.Mesh) else pr.Mesh(mesh))
+        scene.add(mesh if isinstance(mesh, pr.Mesh) else pr.Mesh(mesh), pose=pose)
         keep = self._keep_alive()
         if keep is not None:
             scene.add(keep)
@@ -430,43 +433,65 @@ class Renderer:
         return scene
 
     # ---------------------------------------------------------------- the room, once per view
-    def render_room(self, parts: list[RoomPart], *, lighting: Lighting, floor_point: np.ndarray,
-                    floor_normal: np.ndarray) -> RoomView:  # fmt: skip
-        """Render the room ``parts`` (camera frame; :class:`~intertrack.synth.room.RoomPart`) once for
-        this camera: colour under ``lighting`` and without its first key light, the floor's pixels,
-        and the depth of the furniture. ``floor_point`` / ``floor_normal``: the floor plane, camera frame."""
-        pr = self._pr
-        cached = set(self._textures)
+    def _room_meshes(self, parts: list[RoomPart]) -> tuple:
+        """(colour mesh, floor silhouette, the rest's silhouette, the furniture's silhouette; None where
+        there are no such parts) of the room ``parts``."""
         prims = []
         for p in parts:
             prims += self._primitives(p.vertices, p.faces, p.colors, p.roughness, p.texture, double_sided=p.double_sided)
-        colors, mesh = [], pr.Mesh(prims)  # one mesh for both passes (a primitive binds to one mesh)
+        floor_parts = [p for p in parts if p.kind == "floor"]
+        rest = [p for p in parts if p.kind != "floor"]
+        furniture = [p for p in parts if p.kind == "furniture"]
+        return (self._pr.Mesh(prims),  # one mesh for both colour passes (a primitive binds to one mesh)
+                self._silhouette(*_concat(floor_parts)) if floor_parts else None,
+                self._silhouette(*_concat(rest), both_sides=True) if rest else None,
+                self._silhouette(*_concat(furniture), both_sides=True) if furniture else None)  # fmt: skip
+
+    def render_room(self, parts: list[RoomPart], *, lighting: Lighting, floor_point: np.ndarray,
+                    floor_normal: np.ndarray, pose: np.ndarray | None = None) -> RoomView:  # fmt: skip
+        """Render the room ``parts`` (:class:`~intertrack.synth.room.RoomPart`) for this camera: colour
+        under ``lighting`` and without its first key light, the floor's pixels, and the depth of the
+        furniture. ``floor_point`` / ``floor_normal``: the floor plane, camera frame.
+
+        Without ``pose`` the parts are in the camera frame (a still camera: rendered once per view;
+        the room's textures are not kept). With ``pose`` (4x4, world -> camera, OpenCV axes) they are
+        in the world frame, and their meshes are built and their textures uploaded once for as long
+        as the same ``parts`` list comes back, so that a camera moving every frame only re-places
+        them."""
+        pr = self._pr
+        cached = set(self._textures)
+        if pose is not None and self._room is not None and self._room[0] is parts:
+            meshes = self._room[1]
+        else:
+            meshes = self._room_meshes(parts)
+            if pose is not None:
+                self._room = (parts, meshes)
+        mesh, floor_sil, rest_sil, furniture_sil = meshes
+        colors = []
         for light in (lighting, lighting.without_first_key()):
-            scene = self._scene(mesh, light)
+            scene = self._scene(mesh, light, pose)
             color, _ = self._renderer.render(scene, flags=pr.RenderFlags.RGBA)
             colors.append(color[..., :3].astype(np.float32))
         # which pixels show the floor: the floor and everything else in one segmentation pass
         seg = self._seg_scene()
-        floor_parts = [p for p in parts if p.kind == "floor"]
-        rest = [p for p in parts if p.kind != "floor"]
         nodes = {}
-        if floor_parts:
-            nodes[seg.add(self._silhouette(*_concat(floor_parts)))] = (255, 0, 0)
-        if rest:
-            nodes[seg.add(self._silhouette(*_concat(rest), both_sides=True))] = (0, 255, 0)
+        if floor_sil is not None:
+            nodes[seg.add(floor_sil, pose=pose)] = (255, 0, 0)
+        if rest_sil is not None:
+            nodes[seg.add(rest_sil, pose=pose)] = (0, 255, 0)
         h, w = self.camera.height, self.camera.width
         floor = np.zeros((h, w), bool)
         if nodes:
             s, _ = self._renderer.render(seg, flags=pr.RenderFlags.SEG, seg_node_map=nodes)
             floor = s[..., 0] > 127
         occluder = np.zeros((h, w), np.float32)
-        furniture = [p for p in parts if p.kind == "furniture"]
-        if furniture:
+        if furniture_sil is not None:
             seg = self._seg_scene()
-            node = seg.add(self._silhouette(*_concat(furniture), both_sides=True))
+            node = seg.add(furniture_sil, pose=pose)
             _, occluder = self._renderer.render(seg, flags=pr.RenderFlags.SEG, seg_node_map={node: (255, 255, 255)})
-        for key in set(self._textures) - cached:  # the room's textures are not drawn again: do not keep them
-            del self._textures[key]
+        if pose is None:
+            for key in set(self._textures) - cached:  # the room's textures are not drawn again: do not keep them
+                del self._textures[key]
         return RoomView(colors[0], colors[1], floor, occluder.astype(np.float32), np.asarray(floor_point, float),
                         np.asarray(floor_normal, float) / np.linalg.norm(floor_normal))  # fmt: skip
 
