@@ -72,3 +72,23 @@ def test_rotation_errors():
         rotation_6d_to_matrix(torch.zeros(3, 5))
     with pytest.raises(ValueError, match="dim"):
         chordal_mean(torch.eye(3).expand(2, 3, 3), dim=-2)
+
+
+def test_wrap_angle_matches_a_naive_loop_for_numpy_and_torch():
+    import math
+
+    import numpy as np
+
+    from intertrack.ops import wrap_angle
+
+    a = np.linspace(-20, 20, 401)
+
+    def naive(x):
+        while x >= math.pi:
+            x -= 2 * math.pi
+        while x < -math.pi:
+            x += 2 * math.pi
+        return x
+
+    np.testing.assert_allclose(wrap_angle(a), [naive(x) for x in a], atol=1e-12)
+    torch.testing.assert_close(wrap_angle(torch.as_tensor(a)), torch.as_tensor([naive(x) for x in a], dtype=torch.float64))

@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from intertrack.body.joints import JOINT_NAMES
-from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle, wrap_angle
 from intertrack.structures.body import BodyParams
 
 __all__ = ["body_forward", "correct_headings", "heading_angles", "heading_loss", "landmark_forward", "sequence_landmarks"]
@@ -48,15 +48,24 @@ AGREE_DEG = 30.0
 """How far a frame's own heading error may be from its neighbourhood's median for the frame to turn."""
 
 
+def _unit(v):
+    """``v`` (..., 3; numpy or torch) scaled to unit length."""
+    if isinstance(v, Tensor):
+        return v / torch.linalg.norm(v, dim=-1, keepdim=True).clamp_min(1e-9)
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
+
+
+def _in_plane(v, up):
+    """``v`` projected onto the plane normal to the unit ``up`` and made unit (numpy or torch)."""
+    return _unit(v - (v * up).sum(-1, keepdims=True) * up)
+
+
 def _forward(lh, rh, ls, rs):
     """Unit forward (..., 3) and up (..., 3) of a torso: left axis x up, with up from hips to shoulders."""
-    lib = torch if isinstance(lh, Tensor) else np
     left = (lh - rh) + (ls - rs)
     up = (ls + rs) / 2 - (lh + rh) / 2
-    f = lib.cross(left, up, dim=-1) if lib is torch else np.cross(left, up)
-    norm = (lambda v: torch.linalg.norm(v, dim=-1, keepdim=True).clamp_min(1e-9)) if lib is torch else \
-        (lambda v: np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9))  # fmt: skip
-    return f / norm(f), up / norm(up)
+    f = torch.cross(left, up, dim=-1) if isinstance(lh, Tensor) else np.cross(left, up)
+    return _unit(f), _unit(up)
 
 
 def body_forward(joints: Tensor | np.ndarray) -> tuple[Tensor | np.ndarray, Tensor | np.ndarray]:
@@ -84,11 +93,7 @@ def landmark_forward(landmarks: dict[str, np.ndarray]) -> np.ndarray:
 def heading_angles(forward: np.ndarray, up: np.ndarray, cue: np.ndarray) -> np.ndarray:
     """Signed angles (T,) radians about ``up`` from the body's ``forward`` to the ``cue``'s (both
     projected onto the plane normal to ``up``); NaN where the cue is."""
-    def flat(v):
-        v = v - np.sum(v * up, -1, keepdims=True) * up
-        return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
-
-    a, b = flat(forward), flat(cue)
+    a, b = _in_plane(forward, up), _in_plane(cue, up)
     return np.arctan2(np.sum(np.cross(a, b) * up, -1), np.sum(a * b, -1))
 
 
@@ -102,7 +107,7 @@ def _window_median(x: np.ndarray, window: int) -> np.ndarray:
         v = v[np.isfinite(v)]
         if len(v):
             mean = np.arctan2(np.sin(v).mean(), np.cos(v).mean())
-            out[i] = mean + np.median((v - mean + np.pi) % (2 * np.pi) - np.pi)
+            out[i] = mean + np.median(wrap_angle(v - mean))
     return out
 
 
@@ -119,7 +124,7 @@ def correct_headings(body, params: BodyParams, cue: np.ndarray, *, threshold_deg
     forward, up = (v.double().numpy() for v in body_forward(out.joints))
     ang = heading_angles(forward, up, cue)
     smooth = _window_median(ang, window)
-    own = np.abs((ang - smooth + np.pi) % (2 * np.pi) - np.pi)  # NaN without a cue of its own
+    own = np.abs(wrap_angle(ang - smooth))  # NaN without a cue of its own
     agrees = ~(own > np.deg2rad(AGREE_DEG))  # a frame's own cue must not contradict its neighbours'
     turn = np.isfinite(smooth) & (np.abs(smooth) > np.deg2rad(threshold_deg)) & agrees
     logd = {"cue_frames": int(np.isfinite(ang).sum()),
@@ -148,13 +153,7 @@ def heading_loss(joints: Tensor, cue: Tensor, tolerance_deg: float) -> Tensor:
         return joints.new_zeros(())
     forward, up = body_forward(joints[ok])
     up = up.detach()
-    c = cue[ok].to(joints.dtype)
-
-    def flat(v):
-        v = v - (v * up).sum(-1, keepdim=True) * up
-        return v / torch.linalg.norm(v, dim=-1, keepdim=True).clamp_min(1e-9)
-
-    cos = (flat(forward) * flat(c)).sum(-1)
+    cos = (_in_plane(forward, up) * _in_plane(cue[ok].to(joints.dtype), up)).sum(-1)
     return torch.relu(np.cos(np.deg2rad(tolerance_deg)) - cos).mean()
 
 

@@ -27,6 +27,7 @@ from intertrack.ops.rotations import (
     matrix_to_rotation_6d,
     random_rotations,
     rotation_6d_to_matrix,
+    wrap_angle,
 )
 from intertrack.ops.splat import (
     edge_distance_map,
@@ -73,5 +74,6 @@ __all__ = [
     "soft_silhouette_naive",
     "velocity",
     "vertex_normals",
+    "wrap_angle",
     "zbuffer_owners",
 ]

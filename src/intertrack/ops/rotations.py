@@ -8,6 +8,8 @@ All functions accept any leading batch dims.
 
 from __future__ import annotations
 
+import math
+
 import roma
 import torch
 from jaxtyping import Float
@@ -21,7 +23,13 @@ __all__ = [
     "matrix_to_rotation_6d",
     "random_rotations",
     "rotation_6d_to_matrix",
+    "wrap_angle",
 ]
+
+
+def wrap_angle(a):
+    """Angles (radians; numpy or torch, any shape) wrapped into [-pi, pi)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def rotation_6d_to_matrix(d6: Float[Tensor, "... 6"]) -> Float[Tensor, "... 3 3"]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from intertrack.ops.rotations import axis_angle_to_matrix
+from intertrack.ops.rotations import axis_angle_to_matrix, wrap_angle
 from intertrack.structures.camera import Camera
 
 __all__ = ["BEHAVE_LIKE", "CLOSE_SHARE", "FRONT_ARC_DEG", "HANDHELD_SHIFT_M", "HANDHELD_TREMOR_DEG", "HANDHELD_WANDER_DEG",
@@ -120,7 +120,7 @@ def spread_extrinsics(rng: np.random.Generator, centre: np.ndarray, facing: floa
     the cameras spread evenly over the arc; distance and height are drawn as for camera 0."""
     arc = np.deg2rad(FRONT_ARC_DEG)
     d = first_eye - centre
-    first = (np.arctan2(d[0], d[2]) - facing + np.pi) % (2 * np.pi) - np.pi  # camera 0's heading from the front
+    first = wrap_angle(np.arctan2(d[0], d[2]) - facing)  # camera 0's heading from the front
     step = 2 * arc / views
     rel = (first + arc + step * (view + rng.uniform(-0.25, 0.25))) % (2 * arc) - arc
     return random_extrinsics(rng, centre, facing, azimuth=float(rel), points=points, camera=camera)

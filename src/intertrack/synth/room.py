@@ -32,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from intertrack.ops.rotations import wrap_angle
 from intertrack.synth.camera import FRONT_ARC_DEG, MAX_DISTANCE
 from intertrack.synth.objects.sweethome3d import (
     SH3D_DIR,
@@ -556,7 +557,7 @@ def _in_camera_region(rect: np.ndarray, o: np.ndarray, facing: float, pad: float
     pts = np.concatenate([rect[k] + t[:, None] * (rect[(k + 1) % 4] - rect[k]) for k in range(4)] + [rect.mean(0, keepdims=True)])
     d = pts - o
     dist = np.linalg.norm(d, axis=1)
-    rel = (np.arctan2(d[:, 0], d[:, 1]) - facing + np.pi) % (2 * np.pi) - np.pi
+    rel = wrap_angle(np.arctan2(d[:, 0], d[:, 1]) - facing)
     return bool(np.any((dist <= MAX_DISTANCE + pad) & (np.abs(rel) <= np.deg2rad(FRONT_ARC_DEG + 12))))
 
 
