@@ -144,6 +144,7 @@ def test_a_body_fitted_facing_away_is_turned_and_kept_facing_the_cue(tracking):
     temporal optimisation with the heading term ends near the truth."""
     from intertrack.human.optimize import HumanOptConfig, optimize_human
     from intertrack.human.prior import GaussianPosePrior
+    from intertrack.human.track import refine_fit
     from intertrack.ops.mesh import sample_surface
 
     a = _bodies(tracking, t=2, seed=3)  # a smooth motion (the acceleration term would fight random frames)
@@ -158,11 +159,14 @@ def test_a_body_fitted_facing_away_is_turned_and_kept_facing_the_cue(tracking):
     init = _turned(tracking, p, np.full(6, np.deg2rad(80)))
     fixed, log = correct_headings(tracking, init, cue)
     assert log["turned_frames"] == 6
-    out, _ = optimize_human(tracking, pts, fixed, HumanOptConfig(steps=30, silhouette_weight=0), heading_cue=cue,
-                            prior=GaussianPosePrior.fit(tracking, samples=500))  # fmt: skip
-    f, up = _forward_np(tracking, out)
+    # what every method does after its per-frame fit (refine_fit): the same correction, then the optimisation
+    res = refine_fit(tracking, pts, init, opt=HumanOptConfig(steps=30, silhouette_weight=0), heading_cue=cue,
+                     prior=GaussianPosePrior.fit(tracking, samples=500))  # fmt: skip
+    assert res.log["heading"] == log and set(res.log["optimisation"]) >= {"start", "end"} and res.timings["optimise"] > 0
+    f, up = _forward_np(tracking, res.params)
     assert np.degrees(np.abs(heading_angles(f, up, cue))).max() < 10
     with torch.no_grad():
-        assert (tracking(out).vertices - v).norm(dim=-1).mean() < 0.05
+        assert (tracking(res.params).vertices - v).norm(dim=-1).mean() < 0.05
+        assert torch.allclose(res.vertices, tracking(res.params).vertices)
     with pytest.raises(ValueError, match="heading cue has 5 frames"):
         optimize_human(tracking, pts, fixed, HumanOptConfig(steps=1), heading_cue=cue[:5])

@@ -20,6 +20,7 @@ from intertrack.synth.camera import (
     handheld_path,
     look_at,
     random_extrinsics,
+    world_to_camera,
 )
 from intertrack.synth.render import Lighting, Renderer, RoomView
 from intertrack.synth.room import (
@@ -307,6 +308,17 @@ def test_cameras_are_behave_like_and_keep_the_interaction_in_frame():
     # a camera that cuts the person off backs away until they fit
     R0 = look_at(np.array([0.4, 1.0, 1.0]), np.array([0.4, 0.8, 0.0]))
     assert _overflow(R0, np.array([0.4, 1.0, 1.0]), pts, cam) > 0.1
+
+
+def test_world_to_camera_puts_the_eye_at_the_origin_and_the_target_on_the_optical_axis():
+    eye, target = np.array([1.5, 1.2, 2.0]), np.array([0.2, 0.8, -0.3])
+    R = look_at(eye, target)
+    M = world_to_camera(R, eye)
+    assert M.shape == (4, 4) and np.allclose(M[3], [0, 0, 0, 1])
+    to_cam = lambda x: M[:3, :3] @ x + M[:3, 3]  # noqa: E731
+    assert np.allclose(to_cam(eye), 0, atol=1e-12)
+    assert np.allclose(to_cam(target), [0, 0, np.linalg.norm(target - eye)], atol=1e-12)
+    assert np.allclose(np.linalg.inv(M)[:3, 3], eye)  # the camera centre back in the world
 
 
 def test_a_handheld_path_wanders_smoothly_about_the_fixed_camera_and_keeps_the_interaction_in_frame():

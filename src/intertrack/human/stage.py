@@ -55,9 +55,8 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     ``cfg.heading``), ``timings`` and ``log`` (JSON). ``seq`` gives the masks of the optional
     silhouette term (``cfg.opt.silhouette_weight``) and the frames of the heading cue."""
     from intertrack.body import load_body_model
-    from intertrack.human.optimize import optimize_human
     from intertrack.human.prior import GaussianPosePrior
-    from intertrack.human.track import nicp_fit, optimize_latent, track_human
+    from intertrack.human.track import nicp_fit, optimize_latent, refine_fit, track_human
     from intertrack.models.corrae import load_corrae
 
     body = load_body_model("anny", topology="tracking")
@@ -92,15 +91,11 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     elif cfg.method == "nicp":
         init = nicp_fit(body, hp, prior=prior)
         timings = {"correspondence": time.time() - t0}
-        if cue is not None:
-            from intertrack.human.heading import correct_headings
-
-            init, log["heading"] = correct_headings(body, init, cue, threshold_deg=cfg.heading_threshold_deg)
-        params, hist = optimize_human(body, hp, init, cfg.opt, prior=prior, masks=masks, heading_cue=cue,
-                                      progress=progress)  # fmt: skip
-        timings["optimise"] = hist["seconds"]
-        with torch.no_grad():
-            verts = body(params).vertices
+        res = refine_fit(body, hp, init, opt=cfg.opt, prior=prior, masks=masks, heading_cue=cue,
+                         heading_threshold_deg=cfg.heading_threshold_deg, progress=progress)  # fmt: skip
+        params, verts = res.params, res.vertices
+        timings.update(res.timings)
+        log.update(res.log)
     else:
         verts, encode_s = optimize_latent(load_corrae(cfg.corrae_weights), hp)
         params, timings = None, {"correspondence": encode_s, "optimise": time.time() - t0 - encode_s}

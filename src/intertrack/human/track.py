@@ -28,7 +28,7 @@ from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
-__all__ = ["HumanResult", "corrae_vertices", "nicp_fit", "optimize_latent", "track_human"]
+__all__ = ["HumanResult", "corrae_vertices", "nicp_fit", "optimize_latent", "refine_fit", "track_human"]
 
 
 @dataclass
@@ -86,16 +86,38 @@ def track_human(
     mean_shape = fit_to_vertices(body, corr[pick]).params.shape.mean(0)
     fit2 = fit_to_vertices(body, corr, shape=mean_shape, fit_scale=True, iterations=fit_iterations)
     timings["fit"] = time.time() - t0
-    init, log = fit2.params, {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100)}
+    res = refine_fit(body, points, fit2.params, opt=opt, prior=prior, masks=masks, heading_cue=heading_cue,
+                     heading_threshold_deg=heading_threshold_deg, progress=progress)  # fmt: skip
+    res.timings = {**timings, **res.timings}
+    res.log = {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100), **res.log}
+    return res
+
+
+def refine_fit(
+    body: BodyModel,
+    points: Tensor,
+    init: BodyParams,
+    *,
+    opt: HumanOptConfig | None = None,
+    prior: GaussianPosePrior | None = None,
+    masks: MaskCrops | None = None,
+    heading_cue: np.ndarray | None = None,
+    heading_threshold_deg: float = 45.0,
+    progress: bool = False,
+) -> HumanResult:
+    """What follows a per-frame body fit ``init`` (ours and the ``nicp`` baseline alike): with a
+    ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
+    (:func:`~intertrack.human.heading.correct_headings`), then the temporal optimisation against
+    ``points``. Timings: ``optimise``; log: ``heading`` (with a cue) and ``optimisation``."""
+    log: dict = {}
     if heading_cue is not None:
         init, log["heading"] = correct_headings(body, init, heading_cue, threshold_deg=heading_threshold_deg)
     params, hist = optimize_human(body, points, init, opt, prior=prior, masks=masks, heading_cue=heading_cue,
                                   progress=progress)  # fmt: skip
-    timings["optimise"] = hist["seconds"]
     with torch.no_grad():
         verts = body(params).vertices
     log["optimisation"] = hist
-    return HumanResult(params, verts, timings, log)
+    return HumanResult(params, verts, {"optimise": hist["seconds"]}, log)
 
 
 def _yaw_rotations(n: int, dtype: torch.dtype) -> Tensor:

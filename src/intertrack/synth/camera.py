@@ -21,7 +21,7 @@ from intertrack.structures.camera import Camera
 
 __all__ = ["BEHAVE_LIKE", "CLOSE_SHARE", "FRONT_ARC_DEG", "HANDHELD_SHIFT_M", "HANDHELD_TREMOR_DEG", "HANDHELD_WANDER_DEG",
            "MAX_DISTANCE", "behave_like_camera", "fit_in_frame", "handheld_path", "look_at", "random_extrinsics",
-           "spread_extrinsics"]  # fmt: skip
+           "spread_extrinsics", "world_to_camera"]  # fmt: skip
 
 BEHAVE_LIKE = {"fx": 979.7844, "fy": 979.840, "cx": 1018.952, "cy": 779.486, "width": 2048, "height": 1536}
 
@@ -59,6 +59,15 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = WORLD_UP) -> n
     x = x / np.linalg.norm(x)
     y = np.cross(z, x)
     return np.stack([x, y, z])
+
+
+def world_to_camera(R_cam_from_world: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    """(4, 4) world -> camera transform of a camera at ``eye`` turned by ``R_cam_from_world``:
+    ``x_cam = R (x_world - eye)``."""
+    R = np.asarray(R_cam_from_world, float)
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, -R @ np.asarray(eye, float)
+    return M
 
 
 def _overflow(R: np.ndarray, eye: np.ndarray, points: np.ndarray, camera: Camera) -> float:

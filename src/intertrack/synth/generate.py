@@ -334,6 +334,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     """Render the interaction from the camera of each frame (``R_cw`` (T, 3, 3), ``eye`` (T, 3); one
     pose for all frames unless ``handheld`` gives the settings of its path) and write it, GT in that
     camera, to ``root``."""
+    from intertrack.synth.camera import world_to_camera
     from intertrack.synth.render import Lighting
 
     T, obj, sol = cfg.frames, it.obj, it.sol
@@ -379,9 +380,8 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
             view = ctx.renderer.render_room(room.parts_in_camera(R_cw[t], eye[t]), lighting=light, floor_point=p0,
                                             floor_normal=n)  # fmt: skip
         else:  # every frame: the room's meshes stay on the GPU, placed by this frame's camera
-            pose = np.eye(4)
-            pose[:3, :3], pose[:3, 3] = R_cw[t], -R_cw[t] @ eye[t]
-            view = ctx.renderer.render_room(room.parts, lighting=light, floor_point=p0, floor_normal=n, pose=pose)
+            view = ctx.renderer.render_room(room.parts, lighting=light, floor_point=p0, floor_normal=n,
+                                            pose=world_to_camera(R_cw[t], eye[t]))  # fmt: skip
         mm = np.clip(np.round(view.occluder_depth * 1000.0), 0, 65535).astype(np.uint16)
         write_png_atomic(root / "room" / ("occluder_depth.png" if handheld is None else f"occluder_depth_{t:06d}.png"), mm)
         return view

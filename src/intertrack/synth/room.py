@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 
 from intertrack.ops.rotations import wrap_angle
-from intertrack.synth.camera import FRONT_ARC_DEG, MAX_DISTANCE
+from intertrack.synth.camera import FRONT_ARC_DEG, MAX_DISTANCE, world_to_camera
 from intertrack.synth.objects.sweethome3d import (
     SH3D_DIR,
     CatalogEntry,
@@ -384,8 +384,9 @@ class Room:
     """(4, 2) world (x, z) corners of each piece of furniture."""
 
     def parts_in_camera(self, R_cam_from_world: np.ndarray, eye: np.ndarray) -> list[RoomPart]:
-        R, eye = np.asarray(R_cam_from_world, float), np.asarray(eye, float)
-        return [p._replace(vertices=(np.asarray(p.vertices, float) - eye) @ R.T) for p in self.parts]
+        """The parts moved into the camera frame (:func:`~intertrack.synth.camera.world_to_camera`)."""
+        M = world_to_camera(R_cam_from_world, eye)
+        return [p._replace(vertices=np.asarray(p.vertices, float) @ M[:3, :3].T + M[:3, 3]) for p in self.parts]
 
     def floor_plane_in_camera(self, R_cam_from_world: np.ndarray, eye: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(a point, the up normal) of the floor in the camera frame."""
