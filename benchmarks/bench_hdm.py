@@ -103,7 +103,7 @@ def main() -> None:
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     record([("hdm per frame", f"{name}{', ' + named if named else ''}, depth {args.depth}: F@1cm comb {runs[name]['combined']:.3f} ({runs[name]['frames']} "
-             "test frames)", runs[name]["seconds_per_frame"] * 1000, None) for name in names])  # fmt: skip
+             f"{args.split} frames of {args.dataset.name})", runs[name]["seconds_per_frame"] * 1000, None) for name in names])  # fmt: skip
 
 
 if __name__ == "__main__":

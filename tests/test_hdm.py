@@ -341,8 +341,8 @@ def test_background_and_mask_augmentation_match_training():
     """The removed background is 0 in the network's image range wherever a View is made (training's
     colour jitter always left it there), and the mask augmentation keeps image, masks and distance
     transforms consistent."""
-    from intertrack.recon.hdm_data import _distance, views_to_torch
-    from intertrack.recon.hdm_train import _augment_masks, _jitter_colour
+    from intertrack.recon.hdm_data import _distance, masks_to_view, views_to_torch
+    from intertrack.recon.hdm_train import _jitter_colour, mask_augmenter
 
     rng = np.random.default_rng(0)
     s = 32
@@ -359,8 +359,10 @@ def test_background_and_mask_augmentation_match_training():
     assert torch.all(view.image.masked_select(~fg.expand_as(view.image)) == 0)
     jittered = _jitter_colour(view, rng)
     assert torch.all(jittered.image.masked_select(~fg.expand_as(view.image)) == 0)  # as in training
-    assert _augment_masks(view, rng, 0.0) is view
-    aug = _augment_masks(view, np.random.default_rng(3), 2.0)
+    assert mask_augmenter(rng, 0.0) is None
+    same = masks_to_view(image, masks, K)  # the transforms made from the masks: the view above
+    assert all(torch.equal(getattr(same, k), getattr(view, k)) for k in ("image", "masks", "dist"))
+    aug = masks_to_view(image, masks, K, mask_augmenter(np.random.default_rng(3), 2.0))
     assert aug.masks.shape == view.masks.shape and not torch.equal(aug.masks, view.masks)
     assert not (aug.masks[:, 0] * aug.masks[:, 1]).any()  # still disjoint
     for b in range(2):

@@ -216,14 +216,15 @@ def test_release_penetration_frees_held_objects_only_where_it_helps():
     finger = np.array([[0.185, 1.0, 0.0], [0.185, 1.02, 0.01], [0.19, 0.98, -0.01]])  # 1-1.5 cm inside +X
     v = np.tile(finger, (T, 1, 1))
     moving = np.array([True, True, True, True, False])
-    out = release_penetration(v, R, t, sdf, moving, box.vertices)
-    _, sd, _ = signed_distance(torch.tensor(v, dtype=torch.float32), torch.tensor(R, dtype=torch.float32),
+    out, dist = release_penetration(v, R, t, sdf, moving, box.vertices)
+    d, sd, _ = signed_distance(torch.tensor(v, dtype=torch.float32), torch.tensor(R, dtype=torch.float32),
                                torch.tensor(out, dtype=torch.float32), sdf)  # fmt: skip
+    assert torch.allclose(dist, d, atol=1e-6)  # the distances at the returned translations, for the contacts
     assert (-sd[:4]).max() < 0.004 + 1e-3  # freed to within the tolerance
     assert np.all(out[:4, 0] < t[:4, 0] - 0.01) and np.abs(out[:4, 1:] - t[:4, 1:]).max() < 2e-3  # along -X only
     assert np.array_equal(out[4], t[4])  # not held: unchanged
     squeezed = np.tile(np.concatenate([finger, finger * [-1, 1, 1]]), (T, 1, 1))  # the same from -X
-    assert np.array_equal(release_penetration(squeezed, R, t, sdf, moving, box.vertices), t)
+    assert np.array_equal(release_penetration(squeezed, R, t, sdf, moving, box.vertices)[0], t)
     on_floor = np.tile([0.0, 0.2, 0.0], (T, 1))
     top = np.tile([[0.0, 0.385, 0.0], [0.01, 0.385, 0.0]], (T, 1, 1))  # pressing into the top, straight down
-    assert np.array_equal(release_penetration(top, R, on_floor, sdf, moving, box.vertices), on_floor)
+    assert np.array_equal(release_penetration(top, R, on_floor, sdf, moving, box.vertices)[0], on_floor)

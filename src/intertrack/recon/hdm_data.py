@@ -21,7 +21,9 @@ and radius).
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,8 +37,8 @@ from intertrack.models.hdm import View
 from intertrack.ops.crop import crop_image, crop_intrinsics, mask_box, square_box
 from intertrack.ops.mesh import sample_surface
 
-__all__ = ["CROP_SCALES", "FrameViews", "HDMCache", "build_cache", "frame_views", "read_frame_views", "unit_frame",
-           "views_to_torch"]  # fmt: skip
+__all__ = ["CROP_SCALES", "FrameViews", "HDMCache", "build_cache", "frame_views", "masks_to_view", "read_frame_views",
+           "unit_frame", "views_to_torch"]  # fmt: skip
 
 CROP_SCALES = {"union": 1.1, "human": 1.05, "object": 1.5}
 VIEWS = ("union", "human", "object")
@@ -69,6 +71,21 @@ def _distance(mask: np.ndarray) -> np.ndarray:
         return np.full(mask.shape, 255, np.uint8)
     d = distance_transform_edt(~mask) / (s / 2)
     return np.rint(np.clip(d, 0, 1) * 255).astype(np.uint8)
+
+
+def masks_to_view(image: np.ndarray, masks: np.ndarray, K: np.ndarray,
+                  augment: Callable[[np.ndarray], np.ndarray] | None = None) -> View:  # fmt: skip
+    """:func:`views_to_torch` of crops whose distance transforms are made here from ``masks`` (B, 2,
+    S, S), after ``augment`` when given: a function of the (B, 2, S, S) bool masks returning new ones
+    (training's mask augmentation), with the image re-masked by them (pixels a mask gains take the
+    removed background's value, 0)."""
+    old = np.asarray(masks) > 0
+    m = old if augment is None else augment(old)
+    dist = np.stack([np.stack([_distance(x[0]), _distance(x[1])]) for x in m])
+    view = views_to_torch(image, m.astype(np.uint8), dist, K)
+    if augment is not None:
+        view = dataclasses.replace(view, image=view.image * torch.as_tensor(old.any(1, keepdims=True)))
+    return view
 
 
 def crop_boxes(human_mask: np.ndarray, object_mask: np.ndarray) -> dict[str, tuple[float, float, float, float]]:
@@ -212,15 +229,19 @@ class HDMCache:
     def __len__(self) -> int:
         return len(self.seq)
 
-    def view(self, idx: np.ndarray, which: str = "union") -> View:
+    def view(self, idx: np.ndarray, which: str = "union", augment: Callable[[np.ndarray], np.ndarray] | None = None) -> View:
+        """The ``which`` crops of frames ``idx`` as a :class:`View`; ``augment``: see :func:`masks_to_view`
+        (the distance transforms are made once, of the augmented masks)."""
         j = VIEWS.index(which)
         if self._bits is None:
-            return views_to_torch(self.image[idx, j], self._masks[idx, j], self._dist[idx, j], self.K[idx, j])
-        s = self.image_size
-        bits = self._bits[idx, j]  # (B, 2, S*S/8)
-        masks = np.unpackbits(bits, axis=-1, count=s * s).reshape(len(bits), 2, s, s)
-        dist = np.stack([np.stack([_distance(m[0] > 0), _distance(m[1] > 0)]) for m in masks])
-        return views_to_torch(self.image[idx, j], masks, dist, self.K[idx, j])
+            if augment is None:
+                return views_to_torch(self.image[idx, j], self._masks[idx, j], self._dist[idx, j], self.K[idx, j])
+            masks = self._masks[idx, j]
+        else:
+            s = self.image_size
+            bits = self._bits[idx, j]  # (B, 2, S*S/8)
+            masks = np.unpackbits(bits, axis=-1, count=s * s).reshape(len(bits), 2, s, s)
+        return masks_to_view(self.image[idx, j], masks, self.K[idx, j], augment)
 
     def points(self, idx: np.ndarray, n: int | None, rng: np.random.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """GT human and object samples (B, n, 3), camera space (a random subset of n, or all)."""

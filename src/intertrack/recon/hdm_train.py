@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -126,29 +127,24 @@ def _jitter_colour(view: View, rng: np.random.Generator) -> View:
     return replace(view, image=img)
 
 
-def _augment_masks(view: View, rng: np.random.Generator, strength: float) -> View:
-    """``view`` with :func:`~intertrack.data.augment.augment_masks` applied to each crop's masks (at the
-    crop's resolution), their distance transforms recomputed and the image re-masked (pixels the
-    masks gain take the background's value)."""
+def mask_augmenter(rng: np.random.Generator, strength: float) -> Callable[[np.ndarray], np.ndarray] | None:
+    """The mask-realism augmentation of training (:func:`~intertrack.data.augment.augment_masks` on each
+    crop's masks, at the crop's resolution) as the ``augment`` of :meth:`HDMCache.view`; None at
+    ``strength`` 0."""
     if strength <= 0:
-        return view
+        return None
     from intertrack.data.augment import augment_masks
-    from intertrack.recon.hdm_data import _distance
 
-    masks = view.masks.numpy() > 0.5
-    new_m, new_d = np.empty(masks.shape, np.float32), np.empty(masks.shape, np.float32)
-    for b in range(len(masks)):
-        h, o = augment_masks(masks[b, 0], masks[b, 1], rng, strength=strength)
-        new_m[b] = np.stack([h, o])
-        new_d[b] = np.stack([_distance(h), _distance(o)]) / 255
-    m = torch.as_tensor(new_m)
-    image = view.image * m.amax(1, keepdim=True)  # the removed background is 0 in the network's range
-    return replace(view, image=image, masks=m, dist=torch.as_tensor(new_d))
+    def augment(masks: np.ndarray) -> np.ndarray:  # (B, 2, S, S) bool
+        return np.stack([np.stack(augment_masks(m[0], m[1], rng, strength=strength)) for m in masks])
+
+    return augment
 
 
-def stage1_batch(cache: HDMCache, idx: np.ndarray, n: int, rng: np.random.Generator):
-    """(view, x0 (B, n, 3) network coords, labels (B, n), log-scale target (B,), depth (B,))."""
-    view = cache.view(idx, "union")
+def stage1_batch(cache: HDMCache, idx: np.ndarray, n: int, rng: np.random.Generator, mask_aug: float = 0.0):
+    """(view, x0 (B, n, 3) network coords, labels (B, n), log-scale target (B,), depth (B,)); the masks
+    augmented at strength ``mask_aug`` (:func:`mask_augmenter`)."""
+    view = cache.view(idx, "union", mask_augmenter(rng, mask_aug))
     h, o = cache.points(idx, n // 2, rng)
     p = torch.cat([h, o], 1)
     d = p[..., 2].mean(1)
@@ -171,14 +167,16 @@ def stage1_loss(model: HDMStage1, view, x0, labels, log_scale, cfg: HDMTrainConf
     return loss, {"eps": l_eps.item(), "seg": l_seg.item(), "scale": l_scale.item()}
 
 
-def stage2_batch(cache: HDMCache, idx: np.ndarray, n: int, rng: np.random.Generator, jitter: float):
-    """(part views (human, object) in their own frames, shared union view, x0 per part)."""
+def stage2_batch(cache: HDMCache, idx: np.ndarray, n: int, rng: np.random.Generator, jitter: float,
+                 mask_aug: float = 0.0):  # fmt: skip
+    """(part views (human, object) in their own frames, shared union view, x0 per part); the part
+    views' masks augmented at strength ``mask_aug`` (:func:`mask_augmenter`)."""
     shared = cache.view(idx, "union")
     h, o = cache.points(idx, n, rng)
     d = torch.cat([h, o], 1)[..., 2].mean(1)[:, None, None]
     views, xs = [], []
     for which, p in (("human", h / d), ("object", o / d)):
-        v = cache.view(idx, which)
+        v = cache.view(idx, which, mask_augmenter(rng, mask_aug))
         c, r = part_frame(p)
         c = c + jitter * r[:, None] * torch.as_tensor(rng.standard_normal((len(idx), 3)), dtype=torch.float32)
         r = r * torch.exp(jitter * torch.as_tensor(rng.standard_normal(len(idx)), dtype=torch.float32))
@@ -326,12 +324,12 @@ def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:
             model.train()
             dev = cfg.device
             if cfg.stage == 1:
-                view, x0, labels, log_scale, _ = stage1_batch(train, idx, cfg.points, rng)
-                loss, parts = stage1_loss(model, _to(_jitter_colour(_augment_masks(view, rng, cfg.mask_aug), rng), dev), x0.to(dev), labels.to(dev),
+                view, x0, labels, log_scale, _ = stage1_batch(train, idx, cfg.points, rng, cfg.mask_aug)
+                loss, parts = stage1_loss(model, _to(_jitter_colour(view, rng), dev), x0.to(dev), labels.to(dev),
                                           log_scale.to(dev), cfg, g)  # fmt: skip
             else:
-                views, shared, xs = stage2_batch(train, idx, cfg.points // 2, rng, cfg.part_jitter)
-                views = tuple(_to(_jitter_colour(_augment_masks(v, rng, cfg.mask_aug), rng), dev) for v in views)
+                views, shared, xs = stage2_batch(train, idx, cfg.points // 2, rng, cfg.part_jitter, cfg.mask_aug)
+                views = tuple(_to(_jitter_colour(v, rng), dev) for v in views)
                 loss, parts = stage2_loss(model, views, _to(shared, dev), tuple(x.to(dev) for x in xs), g)
             for grp in opt.param_groups:
                 grp["lr"] = _lr(cfg, step, warm_from)

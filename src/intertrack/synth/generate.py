@@ -296,7 +296,6 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
     from intertrack.synth.motion.solve import (
         body_part_vertices,
         release_penetration,
-        signed_distance,
         solve_interaction,
     )
 
@@ -316,11 +315,9 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
         out = ctx.full(sol.params)
     v_world, j_world = out.vertices.numpy().astype(np.float64), out.joints.numpy().astype(np.float64)
     # what the coarse mesh's sparse vertices let the rendered fingers sink into, the held object leaves
-    t_free = release_penetration(v_world, sol.R_obj, sol.t_obj, sdf, np.asarray(script.moving, bool), obj.mesh.vertices)
+    t_free, d = release_penetration(v_world, sol.R_obj, sol.t_obj, sdf, np.asarray(script.moving, bool), obj.mesh.vertices)
     sol = dataclasses.replace(sol, t_obj=t_free)
-    # contacts: body vertices within 2 cm of the object surface, and the object vertices near them
-    d, _, _ = signed_distance(torch.tensor(v_world, dtype=torch.float32), torch.tensor(sol.R_obj, dtype=torch.float32),
-                              torch.tensor(sol.t_obj, dtype=torch.float32), sdf, radius=float(np.linalg.norm(obj.extents)))  # fmt: skip
+    # contacts: body vertices within 2 cm of the object surface (d: their distance at t_free), and the object vertices near them
     human_contact = (d < 0.02).numpy()
     o_world = np.einsum("nj,tij->tni", np.asarray(obj.mesh.vertices, dtype=np.float64), sol.R_obj) + sol.t_obj[:, None]
     object_contact = _object_contacts(v_world, human_contact, o_world)

@@ -401,7 +401,7 @@ def solve_interaction(
 
 def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarray, sdf: ObjectSDF, moving: np.ndarray,
                         object_vertices: np.ndarray, *, tolerance: float = 0.004, max_shift: float = 0.03,
-                        rounds: int = 4) -> np.ndarray:  # fmt: skip
+                        rounds: int = 4) -> tuple[np.ndarray, Tensor]:  # fmt: skip
     """The held object's translations (T, 3) moved off the rendered body where it still sinks in
     after the optimisation (fingers and wrists round handles and box sides, which the coarse mesh's
     sparse vertices straddle): at each frame where the object is ``moving`` (held or pushed), the
@@ -412,7 +412,9 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
     the floor plane, and a frame keeps a shift only if its deepest point gets no deeper. A few
     rounds, each with a light temporal smoothing of the shifts so that the object does not jitter.
     ``object_vertices``: the object's canonical vertices (its size and lowest point). World frame,
-    Y up, floor at y = 0."""
+    Y up, floor at y = 0. Also returns the distance (T, V) of ``vertices`` to the object at those
+    translations (:func:`signed_distance`'s first output, searched within the object's diagonal), so
+    that the caller's contacts need no query of their own."""
     T = len(t_obj)
     shift = np.zeros((T, 3))
     Rt = torch.tensor(R_obj, dtype=torch.float32)
@@ -421,11 +423,11 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
     radius = float(np.linalg.norm(np.ptp(ov, 0)))
     floor_y = np.einsum("nj,tij->tni", ov, R_obj)[..., 1].min(1)  # (T,) lowest point above t_y
 
-    def penetration(sh: np.ndarray) -> tuple[np.ndarray, Tensor]:
-        _, sd, n = signed_distance(v, Rt, torch.tensor(t_obj + sh, dtype=torch.float32), sdf, radius=radius)
-        return (-sd - tolerance).clamp_min(0).numpy(), n  # (T, V) depth beyond the tolerance, normals
+    def penetration(sh: np.ndarray) -> tuple[np.ndarray, Tensor, Tensor]:
+        d, sd, n = signed_distance(v, Rt, torch.tensor(t_obj + sh, dtype=torch.float32), sdf, radius=radius)
+        return (-sd - tolerance).clamp_min(0).numpy(), n, d  # (T, V) depth beyond the tolerance, normals, distance
 
-    depth, n = penetration(shift)
+    depth, n, dist = penetration(shift)
     for _ in range(rounds):
         step = np.zeros((T, 3))
         for f in np.nonzero(moving & (depth.max(1) > 0))[0]:
@@ -451,7 +453,8 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
         sm = sm * np.minimum(1.0, max_shift / np.maximum(norm, 1e-12))
         # a frame keeps its new shift only if its deepest point got no deeper (a toolbox pushed off
         # the hand must not swing into the leg)
-        new_depth, new_n = penetration(sm)
+        new_depth, new_n, new_d = penetration(sm)
         keep = new_depth.max(1) <= depth.max(1) + 1e-4
         shift[keep], depth[keep], n[keep] = sm[keep], new_depth[keep], new_n[keep]
-    return t_obj + shift
+        dist[torch.as_tensor(keep)] = new_d[torch.as_tensor(keep)]
+    return t_obj + shift, dist
