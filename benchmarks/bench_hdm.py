@@ -34,6 +34,8 @@ SETTINGS = {
     "stage 1 only (25)": HDMConfig(stage2=False),
     "hdm 10+5": HDMConfig(steps=10, stage2_steps=5),
     "hdm 50+20": HDMConfig(steps=50, stage2_steps=20),
+    "eta 0 (deterministic DDIM)": HDMConfig(eta=0.0),
+    "eta 0.5": HDMConfig(eta=0.5),
 }
 
 

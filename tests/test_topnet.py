@@ -250,6 +250,28 @@ def test_sequence_inputs_crops_and_visibility(tmp_path):
         sequence_inputs(seq, human, vis[:2], image_size=16)
 
 
+def test_a_frame_with_no_mask_pixel_takes_the_nearest_frames_box(tmp_path):
+    """Furniture can hide person and object in a frame: its crop is the nearest usable frame's box
+    with an empty mask (nothing to see); no usable frame at all is a clear error."""
+    from PIL import Image
+
+    root = write_seq(tmp_path / "s", t=4)
+    blank = np.zeros(np.asarray(Image.open(root / "frames/000001/human_mask.png")).shape, np.uint8)
+    for name in ("human_mask.png", "object_mask.png"):
+        Image.fromarray(blank).save(root / "frames/000001" / name)
+    seq = read_sequence(root, validate=False)
+    ref = sequence_inputs(write_seq(tmp_path / "ref", t=4), np.zeros((4, 12), np.float32), np.ones(4), image_size=16)
+    inp = sequence_inputs(seq, np.zeros((4, 12), np.float32), np.ones(4), image_size=16)
+    np.testing.assert_array_equal(inp.boxes[1], inp.boxes[0])  # frames 0 and 2 are equally near: the first
+    assert (inp.mask[1] == 0).all() and inp.rgb[1].any()
+    np.testing.assert_array_equal(inp.boxes[[0, 2, 3]], ref.boxes[[0, 2, 3]])
+    for i in (0, 2, 3):
+        for name in ("human_mask.png", "object_mask.png"):
+            Image.fromarray(blank).save(root / f"frames/{i:06d}" / name)
+    with pytest.raises(FormatError, match="in every frame"):
+        sequence_inputs(read_sequence(root, validate=False), np.zeros((4, 12), np.float32), np.ones(4), image_size=16)
+
+
 def test_sequence_without_object_masks_is_a_clear_error(tmp_path):
     root = write_seq(tmp_path / "s", t=2, synthetic=False)
     seq = read_sequence(root)
@@ -304,6 +326,20 @@ def test_train_resume_equals_uninterrupted(tiny_dataset, tmp_path):
     assert [r["step"] for r in rows] == [r["step"] for r in ref] == [0, 1, 2, 3, 4, 5]
     assert [r.get("loss") for r in rows] == [r.get("loss") for r in ref]
     assert "val_constant" in rows[0] and "chamfer_cm" in rows[2]["val"] and "deg" in rows[5]["val"]
+
+
+def test_training_on_several_datasets_caches_their_train_splits_together(tiny_dataset, tmp_path):
+    import shutil
+
+    from intertrack.models.weights import load_state
+
+    other = tmp_path / "other"
+    shutil.copytree(tiny_dataset / "train" / "a", other / "train" / "z")
+    path = train_topnet(_cfg((tiny_dataset, other), tmp_path / "run", val_data=tiny_dataset, steps=2, val_every=2),
+                        progress=False)
+    meta = load_state(path)[1]
+    assert sorted(meta["train_sequences"]) == ["a", "b", "z"] and len(meta["train"]["data"]) == 2
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["data"] == [str(tiny_dataset), str(other)]
 
 
 def test_time_reversal_flips_velocities(tiny_dataset, tmp_path):

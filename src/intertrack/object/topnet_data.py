@@ -256,16 +256,27 @@ def sequence_inputs(
     rgb = np.zeros((t, size, size, 3), np.uint8)
     mask = np.zeros((t, size, size), np.uint8)
     boxes = np.zeros((t, 4), np.float32)
-    for i in tqdm(range(t), desc=f"crops {seq.root.name}", disable=not progress, unit="frame"):
-        img, hm, om = _read_frame(seq, i)
-        try:
-            box = crop_box(om, hm)
-        except ValueError as e:
-            raise FormatError(f"{seq.frame_dir(i)}: {e}") from None
+    empty = []
+
+    def crop(i: int, img: np.ndarray, hm: np.ndarray, om: np.ndarray, box) -> None:
         boxes[i] = box
         cbox = _context_box(box, context)
         rgb[i] = np.clip(np.rint(_crop_aa(img, cbox, size)), 0, 255).astype(np.uint8)
         mask[i] = np.clip(np.rint(_crop_aa((hm | om).astype(np.float32) * 255, cbox, size)), 0, 255).astype(np.uint8)
+
+    for i in tqdm(range(t), desc=f"crops {seq.root.name}", disable=not progress, unit="frame"):
+        img, hm, om = _read_frame(seq, i)
+        try:
+            crop(i, img, hm, om, crop_box(om, hm))
+        except ValueError as e:
+            empty.append((i, e))
+    if len(empty) == t:
+        raise FormatError(f"{seq.root}: {empty[0][1]} (in every frame)")
+    # a frame where furniture hides both (no mask pixel): the box of the nearest frame with one, an empty mask
+    valid = np.setdiff1d(np.arange(t), [i for i, _ in empty])
+    for i, _ in empty:
+        j = valid[np.abs(valid - i).argmin()]
+        crop(i, *_read_frame(seq, i), tuple(boxes[j]))
     return TOPNetInputs(rgb, mask, human.astype(np.float32), np.clip(vis, 0, 1), seq.meta.category, context, boxes)
 
 

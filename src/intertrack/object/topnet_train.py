@@ -26,6 +26,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,8 +69,9 @@ CACHE_CONTEXT = 1.25
 class TopNetTrainConfig:
     """Settings of ``intertrack train topnet``."""
 
-    data: Path = Path("data/procigen-video")
-    """ProciGen-Video dataset (``intertrack synth``); its train split (``<data>/train/*/sequence.json``) is used."""
+    data: tuple[Path, ...] = (Path("data/procigen-video"),)
+    """ProciGen-Video dataset(s) (``intertrack synth``); their train splits (``<data>/train/*/sequence.json``)
+    are trained on together (e.g. the first generator's look and today's)."""
     val_data: Path | None = None
     """dataset whose val split gives the held-out curve (default: none)."""
     out: Path = Path("runs/train/topnet")
@@ -137,7 +139,10 @@ class TopNetTrainConfig:
 
 
 def _plain(cfg: TopNetTrainConfig) -> dict:
-    return {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(cfg).items()}
+    def plain(v):
+        return str(v) if isinstance(v, Path) else [plain(x) for x in v] if isinstance(v, (tuple, list)) else v
+
+    return {k: plain(v) for k, v in dataclasses.asdict(cfg).items()}
 
 
 def _lr(cfg: TopNetTrainConfig, step: int) -> float:
@@ -289,7 +294,8 @@ def train_topnet(cfg: TopNetTrainConfig, *, progress: bool = True) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", _plain(cfg))
     t_start = time.time()
-    train_cache = TopNetCache(build_cache(cfg.data, "train", out / "cache" / "train.npz", image_size=cfg.image_size,
+    data = (cfg.data,) if isinstance(cfg.data, (str, os.PathLike)) else tuple(cfg.data)
+    train_cache = TopNetCache(build_cache(data, "train", out / "cache" / "train.npz", image_size=cfg.image_size,
                                           context=CACHE_CONTEXT, progress=progress))  # fmt: skip
     val_cache = None
     if cfg.val_data is not None:
@@ -297,7 +303,7 @@ def train_topnet(cfg: TopNetTrainConfig, *, progress: bool = True) -> Path:
                                             context=CACHE_CONTEXT, progress=progress))  # fmt: skip
     starts = train_cache.window_starts(cfg.window)
     if len(starts) == 0:
-        raise ValueError(f"{cfg.data}: no sequence has {cfg.window} frames (--window)")
+        raise ValueError(f"{', '.join(map(str, data))}: no sequence has {cfg.window} frames (--window)")
     human_dim = train_cache.human.shape[-1]
     mcfg = model_config(cfg, human_dim)
     if human_dim != human_feature_dim(35) and mcfg.body_model == "anny":
