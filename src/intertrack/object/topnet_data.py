@@ -267,9 +267,11 @@ def sequence_inputs(
     for i in tqdm(range(t), desc=f"crops {seq.root.name}", disable=not progress, unit="frame"):
         img, hm, om = _read_frame(seq, i)
         try:
-            crop(i, img, hm, om, crop_box(om, hm))
+            box = crop_box(om, hm)
         except ValueError as e:
             empty.append((i, e))
+            continue
+        crop(i, img, hm, om, box)
     if len(empty) == t:
         raise FormatError(f"{seq.root}: {empty[0][1]} (in every frame)")
     # a frame where furniture hides both (no mask pixel): the box of the nearest frame with one, an empty mask
