@@ -39,6 +39,7 @@ __all__ = [
     "SequenceMeta",
     "SequenceWriter",
     "dataset_cache",
+    "datasets",
     "find_sequences",
     "read_sequence",
     "validate_sequence",
@@ -312,12 +313,17 @@ class IntertrackSequence:
         return None
 
 
+def datasets(dataset: str | os.PathLike | Sequence[str | os.PathLike]) -> tuple[Path, ...]:
+    """One dataset folder or several, as a tuple of paths (what the training commands' ``--data`` takes)."""
+    return (Path(dataset),) if isinstance(dataset, (str, os.PathLike)) else tuple(Path(d) for d in dataset)
+
+
 def find_sequences(dataset: str | os.PathLike | Sequence[str | os.PathLike], split: str) -> list[Path]:
     """Finished sequences (folders with ``sequence.json``) of ``dataset/<split>/``, sorted by name;
     several datasets: their lists one after the other."""
-    if not isinstance(dataset, (str, os.PathLike)):
-        return [s for d in dataset for s in find_sequences(d, split)]
-    root = Path(dataset)
+    if len(roots := datasets(dataset)) != 1:
+        return [s for d in roots for s in find_sequences(d, split)]
+    root = roots[0]
     if not (root / split).is_dir():
         raise FileNotFoundError(f"{root / split}: no such folder; --data must be a dataset written by `intertrack synth` "
                                 f"with a {split!r} split")  # fmt: skip
@@ -334,7 +340,7 @@ def dataset_cache(dataset: str | os.PathLike | Sequence[str | os.PathLike], spli
 
     seqs = find_sequences(dataset, split)
     if not seqs:
-        where = dataset if isinstance(dataset, (str, os.PathLike)) else ", ".join(map(str, dataset))
+        where = ", ".join(map(str, datasets(dataset)))
         raise FileNotFoundError(f"{where} ({split} split): no finished sequences (*/sequence.json)")
     key = {"split": split, "sequences": [str(s.resolve()) for s in seqs], **settings}
     digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]

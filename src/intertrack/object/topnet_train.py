@@ -26,7 +26,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,7 @@ import numpy as np
 import torch
 
 from intertrack.data.files import atomic_path, write_json_atomic
+from intertrack.data.sequence import datasets
 from intertrack.models.topnet import TOPNet, TOPNetConfig, category_index, human_feature_dim
 from intertrack.models.weights import resume_checkpoint, save_state
 from intertrack.object.rotation import predict_rotations
@@ -294,7 +294,7 @@ def train_topnet(cfg: TopNetTrainConfig, *, progress: bool = True) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", _plain(cfg))
     t_start = time.time()
-    data = (cfg.data,) if isinstance(cfg.data, (str, os.PathLike)) else tuple(cfg.data)
+    data = datasets(cfg.data)
     train_cache = TopNetCache(build_cache(data, "train", out / "cache" / "train.npz", image_size=cfg.image_size,
                                           context=CACHE_CONTEXT, progress=progress))  # fmt: skip
     val_cache = None

@@ -14,7 +14,6 @@ import copy
 import json
 import logging
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -24,6 +23,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from intertrack.data.sequence import datasets
 from intertrack.eval.protocols import Part, evaluate_sequence
 from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2, View
 from intertrack.models.weights import load_state, resume_checkpoint, save_state
@@ -259,7 +259,7 @@ def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:
     out = Path(cfg.out)
     sdir = out / f"stage{cfg.stage}"
     sdir.mkdir(parents=True, exist_ok=True)
-    data = (cfg.data,) if isinstance(cfg.data, (str, os.PathLike)) else tuple(cfg.data)
+    data = datasets(cfg.data)
     train = HDMCache(build_cache(data, "train", out / f"train{cfg.image_size}.npz", image_size=cfg.image_size,
                                  frame_stride=cfg.frame_stride, progress=progress))  # fmt: skip
     val = HDMCache(build_cache(cfg.val_data or data[0], "val", out / f"val{cfg.image_size}.npz", image_size=cfg.image_size,
