@@ -129,3 +129,16 @@ def test_errors():
         Part(bad)
     with pytest.raises(ValueError, match="T, V, 3"):
         Part(h[0])
+
+
+def test_sequence_scores_report_precision_and_recall():
+    """A prediction that is half the GT (and nothing else) has precision 1 and recall about 1/2 per
+    part, and each frame's F-score is their harmonic mean."""
+    h, o = _seq(nh=2000, no=2000)
+    sc = evaluate_sequence(Part(h[:, :1000]), Part(o[:, :1000]), Part(h), Part(o), protocol="metric",
+                           num_samples=2000, thresholds=(1e-6,))  # fmt: skip
+    for part in ("human", "object", "combined"):
+        m = sc.per_frame[part]
+        p, r, f = m["precision@1e-06"], m["recall@1e-06"], m["fscore@1e-06"]
+        assert (p == 1.0).all() and 0.4 < r.mean() < 0.6
+        assert f == pytest.approx(2 * p * r / (p + r))

@@ -4,6 +4,10 @@ object and both combined.
 - ``normalized`` (official HDM/InterTrack code): per frame, the GT human and object samples are
   centred on their joint mean and divided by twice their max radius; the prediction is mapped with
   the same GT centre and scale. F-scores at 0.005/0.01/0.02/0.05 of that size; Chamfer in those units.
+
+Every protocol reports, per part and threshold, ``fscore@t`` with its ``precision@t`` (share of the
+prediction within t of the GT) and ``recall@t`` (share of the GT within t of the prediction): a
+clean surface in the wrong place loses both; a noisy cloud gains recall by its spread.
 - ``procrustes-frame`` (CHORE): one similarity per frame aligning the combined prediction to the
   combined GT; F-scores in metres; Chamfer in cm.
 - ``procrustes-window`` (VisTracker): one similarity per window of 300 frames over all of its frames'
@@ -171,8 +175,9 @@ def evaluate_sequence(
     for part, pred, gt in [("human", ph, gh), ("object", po, go),
                            ("combined", torch.cat([ph, po], 1), torch.cat([gh, go], 1))]:  # fmt: skip
         d_pg, d_gp = nearest(pred, gt).dists, nearest(gt, pred).dists
-        f = fscore_from_distances(d_pg, d_gp, thr).fscore  # (T, K)
-        m = {f"fscore@{x:g}": f[:, k].numpy() for k, x in enumerate(thr)}
+        fs = fscore_from_distances(d_pg, d_gp, thr)  # (T, K) each
+        m = {f"{name}@{x:g}": getattr(fs, name)[:, k].numpy() for name in ("fscore", "precision", "recall")
+             for k, x in enumerate(thr)}  # fmt: skip
         m["chamfer"] = (chamfer_scale * (d_pg.mean(-1) + d_gp.mean(-1))).numpy()
         scores.per_frame[part] = m
     return scores
