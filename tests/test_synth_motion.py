@@ -206,7 +206,7 @@ def test_release_penetration_frees_held_objects_only_where_it_helps():
     import trimesh
 
     from intertrack.synth.motion.sdf import ObjectSDF
-    from intertrack.synth.motion.solve import release_penetration, signed_distance
+    from intertrack.synth.motion.solve import FAR, release_penetration, signed_distance
 
     box = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
     sdf = ObjectSDF(box, num_samples=20_000, seed=0)
@@ -220,6 +220,13 @@ def test_release_penetration_frees_held_objects_only_where_it_helps():
     d, sd, _ = signed_distance(torch.tensor(v, dtype=torch.float32), torch.tensor(R, dtype=torch.float32),
                                torch.tensor(out, dtype=torch.float32), sdf)  # fmt: skip
     assert torch.allclose(dist, d, atol=1e-6)  # the distances at the returned translations, for the contacts
+    out_all, dist_all = release_penetration(v, R, t, sdf, moving, box.vertices, contact_range=None)
+    assert np.array_equal(out_all, out) and torch.equal(dist_all, dist)  # the search bound changes nothing here
+    far = np.concatenate([v, v + np.array([0.15, 0.0, 0.0])], 1)  # and points 13-16 cm off the box are reported FAR with it
+    d_far = release_penetration(far, R, t, sdf, moving, box.vertices)[1]
+    assert torch.equal(d_far[:, 3:], torch.full_like(d_far[:, 3:], FAR))
+    d_far_all = release_penetration(far, R, t, sdf, moving, box.vertices, contact_range=None)[1][:, 3:]
+    assert ((d_far_all > 0.1) & (d_far_all < 0.2)).all()
     assert (-sd[:4]).max() < 0.004 + 1e-3  # freed to within the tolerance
     assert np.all(out[:4, 0] < t[:4, 0] - 0.01) and np.abs(out[:4, 1:] - t[:4, 1:]).max() < 2e-3  # along -X only
     assert np.array_equal(out[4], t[4])  # not held: unchanged

@@ -35,3 +35,21 @@ def test_sdf_is_differentiable():
     _, sd, _ = sdf(q)
     sd.sum().backward()
     assert q.grad[0, 0] > 0.9  # moving away along +x increases the distance
+
+
+def test_nearest_index_within_max_distance():
+    """The bounded search returns the unbounded one's nearest sample for every point near the surface
+    or inside the object (however deep), and -1 only for points outside and farther than the bound."""
+    import trimesh
+
+    sdf = ObjectSDF(trimesh.creation.box(extents=(1.0, 1.0, 1.0)), num_samples=20_000, seed=0)
+    q = torch.tensor([[0.53, 0.0, 0.1],  # 3 cm outside
+                      [0.9, 0.2, 0.0],  # 40 cm outside
+                      [0.0, 0.0, 0.0],  # 50 cm deep inside
+                      [0.3, -0.1, 0.2],  # 20 cm inside
+                      [0.0, 0.0, -2.0]])  # far away, outside the voxel grid  # fmt: skip
+    full = sdf.nearest_index(q)
+    bounded = sdf.nearest_index(q, max_distance=0.1)
+    assert torch.equal(bounded[[0, 2, 3]], full[[0, 2, 3]])
+    assert bounded[1] == -1 and bounded[4] == -1
+    assert torch.equal(sdf.nearest_index(q[None], max_distance=10.0)[0], full)  # any leading shape

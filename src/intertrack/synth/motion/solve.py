@@ -89,21 +89,26 @@ class SDFQuery(NamedTuple):
 
 
 def signed_distance(
-    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None
-) -> tuple[Tensor, Tensor, Tensor]:
+    points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None,
+    max_distance: float | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
     """Distance and signed distance (negative inside) to an object posed by ``R`` (T, 3, 3),
     ``t`` (T, 3) for world points (T, N, 3), and the outward normal (world) of the nearest surface
-    point. With ``radius``, only points within it of the object centre are searched; the others
-    get distance and signed distance ``FAR``."""
-    return signed_distance_query(points, R, t, sdf, radius=radius)[:3]
+    point. With ``radius``, only points within it of the object centre are searched; with
+    ``max_distance``, points outside the object farther than that from its surface are not kept
+    (:meth:`ObjectSDF.nearest_index`; inside points always are): the others get distance and
+    signed distance ``FAR``, so a caller that looks only at distances below ``max_distance`` gets
+    the same answer, faster."""
+    return signed_distance_query(points, R, t, sdf, radius=radius, max_distance=max_distance)[:3]
 
 
 def signed_distance_query(
     points: Tensor, R: Tensor, t: Tensor, sdf: ObjectSDF, *, radius: float | None = None,
-    reuse: SDFQuery | None = None,
+    max_distance: float | None = None, reuse: SDFQuery | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, SDFQuery]:  # fmt: skip
     """:func:`signed_distance`, also returning its query; with ``reuse`` (the query of an earlier
-    call on nearby points), the same pairs and nearest samples are used without searching."""
+    call on nearby points), the same pairs and nearest samples are used without searching (a pair
+    left out by that search's ``max_distance`` stays out)."""
     shape = points.shape[:-1]
     if reuse is None:
         mask = near_object(points, t, radius) if radius is not None else torch.ones(shape, dtype=torch.bool)
@@ -117,7 +122,10 @@ def signed_distance_query(
     if len(fi):
         local = ((points[fi, vi] - t[fi])[:, None] @ R[fi])[:, 0]  # R^T (p - t)
         if reuse is None:
-            idx = sdf.nearest_index(local)
+            idx = sdf.nearest_index(local, max_distance)
+            if max_distance is not None:
+                keep = idx >= 0
+                fi, vi, idx, local = fi[keep], vi[keep], idx[keep], local[keep]
         d, s, n = sdf(local, idx)
         dist = dist.index_put((fi, vi), d)
         sd = sd.index_put((fi, vi), s)
@@ -135,6 +143,7 @@ def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
 
 PEN_LINEAR = 50.0  # x penetration weight, per metre of each frame's deepest point (100 left gaps of 2.4 cm, 300 broke contacts)
 FOOT_SKATE = 1.0  # x ground weight, on squared sole steps (m per frame) of planted feet (10 tried: worse)
+PEN_RANGE = 0.15  # m: vertices farther than this from the object's surface have no penetration term
 PEN_VERTICES = 1229  # Anny's tracking mesh, on which the penetration weight was tuned
 
 
@@ -171,7 +180,7 @@ class _Problem:
         T = script.num_frames
         self.skin = skin  # (V,) skin offsets of the optimised mesh's vertices, or None
         self.T, self.w, self.sdf, self.dt = T, w, sdf, dt
-        self.radius = float(np.linalg.norm(obj.extents) / 2 + 0.15)
+        self.radius = float(np.linalg.norm(obj.extents) / 2 + PEN_RANGE)
         self.ref_pose = ref_pose
         self.shape0 = shape.to(dt).reshape(1, -1)
         yaw = torch.tensor(script.yaw, dtype=dt)
@@ -247,7 +256,7 @@ class _Problem:
                 plane_rows.append((rows, ids, inside))
             margin[rows[:, None], ids[None]] = margin_contact
         terms = {"contact": w.contact * c_loss, "normal": w.normal * n_loss}
-        pen = torch.relu(-sd_all - margin) * (d_all < 0.15)
+        pen = torch.relu(-sd_all - margin) * (d_all < PEN_RANGE)
         for rows, ids, inside in plane_rows:
             keep = torch.ones_like(pen, dtype=torch.bool)
             keep[rows[:, None], ids[None]] = ~inside
@@ -401,7 +410,7 @@ def solve_interaction(
 
 def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarray, sdf: ObjectSDF, moving: np.ndarray,
                         object_vertices: np.ndarray, *, tolerance: float = 0.004, max_shift: float = 0.03,
-                        rounds: int = 4) -> tuple[np.ndarray, Tensor]:  # fmt: skip
+                        rounds: int = 4, contact_range: float | None = 0.05) -> tuple[np.ndarray, Tensor]:  # fmt: skip
     """The held object's translations (T, 3) moved off the rendered body where it still sinks in
     after the optimisation (fingers and wrists round handles and box sides, which the coarse mesh's
     sparse vertices straddle): at each frame where the object is ``moving`` (held or pushed), the
@@ -413,8 +422,10 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
     rounds, each with a light temporal smoothing of the shifts so that the object does not jitter.
     ``object_vertices``: the object's canonical vertices (its size and lowest point). World frame,
     Y up, floor at y = 0. Also returns the distance (T, V) of ``vertices`` to the object at those
-    translations (:func:`signed_distance`'s first output, searched within the object's diagonal), so
-    that the caller's contacts need no query of their own."""
+    translations (:func:`signed_distance`'s first output; ``FAR`` for the vertices outside the object
+    farther than ``contact_range`` from it; None: every vertex within the object's diagonal of its
+    centre), so that the caller's contacts need no query of their own. The result does not depend
+    on ``contact_range``: only the vertices inside the object (always searched) move it."""
     T = len(t_obj)
     shift = np.zeros((T, 3))
     Rt = torch.tensor(R_obj, dtype=torch.float32)
@@ -424,7 +435,9 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
     floor_y = np.einsum("nj,tij->tni", ov, R_obj)[..., 1].min(1)  # (T,) lowest point above t_y
 
     def penetration(sh: np.ndarray) -> tuple[np.ndarray, Tensor, Tensor]:
-        d, sd, n = signed_distance(v, Rt, torch.tensor(t_obj + sh, dtype=torch.float32), sdf, radius=radius)
+        # only the vertices inside (always searched) and those near the surface matter here
+        d, sd, n = signed_distance(v, Rt, torch.tensor(t_obj + sh, dtype=torch.float32), sdf, radius=radius,
+                                   max_distance=contact_range)  # fmt: skip
         return (-sd - tolerance).clamp_min(0).numpy(), n, d  # (T, V) depth beyond the tolerance, normals, distance
 
     depth, n, dist = penetration(shift)
