@@ -4,15 +4,15 @@ object and both combined.
 - ``normalized`` (official HDM/InterTrack code): per frame, the GT human and object samples are
   centred on their joint mean and divided by twice their max radius; the prediction is mapped with
   the same GT centre and scale. F-scores at 0.005/0.01/0.02/0.05 of that size; Chamfer in those units.
-
-Every protocol reports, per part and threshold, ``fscore@t`` with its ``precision@t`` (share of the
-prediction within t of the GT) and ``recall@t`` (share of the GT within t of the prediction): a
-clean surface in the wrong place loses both; a noisy cloud gains recall by its spread.
 - ``procrustes-frame`` (CHORE): one similarity per frame aligning the combined prediction to the
   combined GT; F-scores in metres; Chamfer in cm.
 - ``procrustes-window`` (VisTracker): one similarity per window of 300 frames over all of its frames'
   combined points; 10,000 samples per part; Chamfer in cm.
 - ``metric``: no alignment; F-scores in metres, Chamfer in cm.
+
+Every protocol reports, per part and threshold, ``fscore@t`` with its ``precision@t`` (share of the
+prediction within t of the GT) and ``recall@t`` (share of the GT within t of the prediction): a
+clean surface in the wrong place loses both; a noisy cloud gains recall by its spread.
 
 Alignment uses known correspondence (Umeyama on vertices) when the prediction and the GT share a
 topology (``corresponding=True``), else similarity ICP on the sampled points.
