@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from intertrack.synth.generate import SynthConfig, _Context, _solve
-from intertrack.synth.motion.script import FAMILIES
+from intertrack.synth.generate import SynthConfig, _Context, _solve, draw_interaction
 from intertrack.synth.motion.sdf import ObjectSDF
 from intertrack.synth.motion.solve import release_penetration
 
@@ -37,12 +36,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = SynthConfig(out=Path(tmp), sequences=1, seed=args.seed, categories=tuple(args.categories))
         ctx = _Context(cfg)
-        for index, category in enumerate(args.categories):
-            rng = np.random.default_rng([cfg.seed, index])
-            gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-            ids = ctx.library.instance_ids(category, cfg.split)
-            instance_id = ids[int(rng.integers(len(ids)))]
-            family = str(rng.choice(FAMILIES.get(category, ("carry",))))
+        for index in range(len(args.categories)):
+            category, instance_id, family, rng, gen = draw_interaction(index, cfg, ctx)
             it = _solve(index, "bench", category, instance_id, family, cfg, ctx, rng, gen)
             sdf = ObjectSDF(it.obj.mesh, num_samples=40_000, seed=index)  # as _solve builds it
             # the solved translations are already released: start again from them, as _solve did from its own

@@ -53,7 +53,7 @@ if TYPE_CHECKING:
     from intertrack.synth.room import Room
     from intertrack.synth.shading import LightRig
 
-__all__ = ["SynthConfig", "generate_dataset", "generate_interaction", "light_rig", "sequence_name", "validate_config"]
+__all__ = ["SynthConfig", "draw_interaction", "generate_dataset", "generate_interaction", "light_rig", "sequence_name", "validate_config"]
 
 log = logging.getLogger(__name__)
 
@@ -219,14 +219,10 @@ class _Interaction:
     parts: dict  # body_part_vertices of the full mesh
 
 
-def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Path]:
-    """Generate interaction ``index`` of the dataset described by ``cfg``: one optimisation, rendered
-    from ``cfg.views`` cameras; returns the view sequences' folders. Finished views are kept."""
-    from intertrack.synth.appearance import body_appearance, object_roughness
-    from intertrack.synth.camera import handheld_path, random_extrinsics, spread_extrinsics
+def draw_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> tuple[str, str, str, np.random.Generator, torch.Generator]:
+    """Interaction ``index``'s category, object instance and family, and the generators the rest of it
+    draws from (numpy, then torch), as :func:`generate_interaction` draws them: the one place that does."""
     from intertrack.synth.motion.script import FAMILIES
-    from intertrack.synth.render import random_background
-    from intertrack.synth.room import build_room, place_occluder
 
     rng = np.random.default_rng([cfg.seed, index])
     gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
@@ -238,6 +234,18 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
         ids = ctx.library.instance_ids(category, cfg.split)
     instance_id = ids[int(rng.integers(len(ids)))]
     family = str(rng.choice(FAMILIES.get(category, ("carry",))))
+    return category, instance_id, family, rng, gen
+
+
+def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Path]:
+    """Generate interaction ``index`` of the dataset described by ``cfg``: one optimisation, rendered
+    from ``cfg.views`` cameras; returns the view sequences' folders. Finished views are kept."""
+    from intertrack.synth.appearance import body_appearance, object_roughness
+    from intertrack.synth.camera import handheld_path, random_extrinsics, spread_extrinsics
+    from intertrack.synth.render import random_background
+    from intertrack.synth.room import build_room, place_occluder
+
+    category, instance_id, family, rng, gen = draw_interaction(index, cfg, ctx)
     name = sequence_name(index, category, family)
     suffixes = [None] if cfg.views == 1 else list(range(cfg.views))  # one view keeps the plain name
     roots = [cfg.out / cfg.split / sequence_name(index, category, family, v) for v in suffixes]

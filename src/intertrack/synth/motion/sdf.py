@@ -60,11 +60,11 @@ class ObjectSDF:
             _, idx = self._tree.query(flat, k=1, workers=-1)
         else:
             d, idx = self._tree.query(flat, k=1, workers=-1, distance_upper_bound=max_distance)
-            far = ~np.isfinite(d)
-            deep = far & self._voxels(torch.from_numpy(flat))[0].numpy()  # deeper inside than max_distance
-            if deep.any():
+            far = np.flatnonzero(~np.isfinite(d))
+            deep = far[self._voxels(torch.from_numpy(flat[far]))[0].numpy()]  # deeper inside than max_distance
+            if len(deep):
                 idx[deep] = self._tree.query(flat[deep], k=1, workers=-1)[1]
-            idx = np.where(far & ~deep, -1, idx)
+            idx[np.setdiff1d(far, deep, assume_unique=True)] = -1
         return torch.from_numpy(idx).to(device=points.device, dtype=torch.long).reshape(points.shape[:-1])
 
     def __call__(self, points: Tensor, idx: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
