@@ -33,6 +33,40 @@ def test_devoxelize_matches_grid_sample_and_is_differentiable():
     ref = F.grid_sample(grid, pts.flip(-1)[:, :, None, None, :], mode="bilinear", align_corners=True)[..., 0, 0]
     torch.testing.assert_close(devoxelize(grid, pts), ref, atol=1e-5, rtol=1e-5)
     gradcheck(lambda gr, p: devoxelize(gr, p), grid[:1, :1, :3, :3, :3], pts[:1, :4] * 0.9)
+    # the sparse path (CPU, points without gradient) by finite differences in the grid
+    p64 = pts[:, :7].double() * 0.9
+    torch.autograd.gradcheck(lambda gr: devoxelize(gr, p64), grid[:, :2, :4, :4, :4].double().requires_grad_(True),
+                             eps=1e-6, atol=1e-5, rtol=1e-4)  # fmt: skip
+
+
+def test_devoxelize_sparse_and_gather_paths_agree_and_are_deterministic():
+    """Points without gradient take the sparse product, points with one the gathers: the same values
+    and grid gradients (to rounding); the sparse path gives the same bytes run after run, with 1 or
+    2 threads."""
+    g = torch.Generator().manual_seed(2)
+    grid = torch.randn(3, 16, 8, 8, 8, generator=g)
+    pts = torch.rand(3, 500, 3, generator=g) * 2.2 - 1.1  # some outside the cube: clamped to the border
+    out, grads = [], []
+    for need in (False, True):
+        gr, p = grid.clone().requires_grad_(True), pts.clone().requires_grad_(need)
+        y = devoxelize(gr, p)
+        (y * torch.linspace(-1, 1, y.numel()).reshape(y.shape)).sum().backward()
+        out.append(y.detach())
+        grads.append(gr.grad)
+    torch.testing.assert_close(out[0], out[1], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-5, rtol=1e-5)
+    threads = torch.get_num_threads()
+    try:
+        runs = []
+        for n in (1, 2, 2):
+            torch.set_num_threads(n)
+            gr = grid.clone().requires_grad_(True)
+            devoxelize(gr, pts).square().sum().backward()
+            runs.append((devoxelize(grid, pts), gr.grad))
+    finally:
+        torch.set_num_threads(threads)
+    for y, gg in runs[1:]:
+        assert torch.equal(y, runs[0][0]) and torch.equal(gg, runs[0][1])
 
 
 def test_encoder_is_permutation_invariant():

@@ -9,6 +9,8 @@ unit ball); points outside are clamped to the border voxels.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from jaxtyping import Float
 from torch import Tensor, nn
@@ -35,26 +37,59 @@ def voxelize(
     return (sums / counts.clamp_min(1)).reshape(b, c, resolution, resolution, resolution)
 
 
-def devoxelize(grid: Float[Tensor, "B C R R R"], points: Float[Tensor, "B N 3"]) -> Float[Tensor, "B C N"]:
-    """Trilinear interpolation of the grid at the points (same frame as :func:`voxelize`):
-    a gather of the 8 surrounding voxels (cheaper to differentiate on a CPU than grid_sample)."""
-    b, c, r = grid.shape[:3]
+def _corners(points: Tensor, r: int) -> tuple[Tensor, Tensor]:
+    """The 8 voxels around each point: flat indices into an R^3 grid (B, N, 8) and their trilinear
+    weights (B, N, 8)."""
     g = _grid_coords(points, r)
     lo = g.floor().clamp(0, r - 2)
     frac = g - lo
     lo = lo.long()
+    base = (lo[..., 0] * r + lo[..., 1]) * r + lo[..., 2]
+    fx, fy, fz = frac.unbind(-1)
+    idx, w = [], []
+    for dx in (0, 1):
+        wx = fx if dx else 1 - fx
+        for dy in (0, 1):
+            wxy = wx * (fy if dy else 1 - fy)
+            for dz in (0, 1):
+                idx.append(base + (dx * r + dy) * r + dz)
+                w.append(wxy * (fz if dz else 1 - fz))
+    return torch.stack(idx, -1), torch.stack(w, -1)
+
+
+def devoxelize(grid: Float[Tensor, "B C R R R"], points: Float[Tensor, "B N 3"]) -> Float[Tensor, "B C N"]:
+    """Trilinear interpolation of the grid at the points (same frame as :func:`voxelize`).
+
+    On a CPU, with points that need no gradient (the networks' inputs): one sparse (B N x B R^3)
+    matrix of the 8 corner weights times the channels-last grid, whose gradient is the transposed
+    product (3-8x faster than gathers forward, 2-4x forward + backward, at CorrAE's and HDM's sizes;
+    ``benchmarks/bench_pvcnn.py``). Otherwise a gather of the 8 surrounding voxels (differentiable
+    in the points too; cheaper to differentiate on a CPU than grid_sample)."""
+    if grid.device.type == "cpu" and not points.requires_grad and grid.dtype in (torch.float32, torch.float64):
+        return _devoxelize_sparse(grid, points)
+    return _devoxelize_gather(grid, points)
+
+
+def _devoxelize_sparse(grid: Tensor, points: Tensor) -> Tensor:
+    b, c, r = grid.shape[:3]
+    n = points.shape[1]
+    idx, w = _corners(points, r)
+    cols = idx + torch.arange(b, device=idx.device)[:, None, None] * r**3  # into the (B R^3, C) grid
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        rows = torch.arange(0, 8 * b * n + 1, 8, device=idx.device)
+        S = torch.sparse_csr_tensor(rows, cols.reshape(-1), w.reshape(-1).to(grid.dtype), (b * n, b * r**3))
+    flat = grid.permute(0, 2, 3, 4, 1).reshape(b * r**3, c)
+    return torch.sparse.mm(S, flat).reshape(b, n, c).transpose(1, 2)
+
+
+def _devoxelize_gather(grid: Tensor, points: Tensor) -> Tensor:
+    b, c, r = grid.shape[:3]
+    idx, w = _corners(points, r)
     flat_grid = grid.reshape(b, c, -1)
     out = 0
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                idx = ((lo[..., 0] + dx) * r + lo[..., 1] + dy) * r + lo[..., 2] + dz  # (B, N)
-                w = (
-                    (frac[..., 0] if dx else 1 - frac[..., 0])
-                    * (frac[..., 1] if dy else 1 - frac[..., 1])
-                    * (frac[..., 2] if dz else 1 - frac[..., 2])
-                )
-                out = out + torch.gather(flat_grid, 2, idx[:, None].expand(-1, c, -1)) * w[:, None]
+    for k in range(8):
+        out = out + torch.gather(flat_grid, 2, idx[:, None, :, k].expand(-1, c, -1)) * w[:, None, :, k]
     return out
 
 
