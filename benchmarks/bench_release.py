@@ -19,8 +19,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from intertrack.synth.generate import SynthConfig, _Context, _solve, draw_interaction
-from intertrack.synth.motion.sdf import ObjectSDF
+from intertrack.synth.generate import (
+    SynthConfig,
+    _Context,
+    _solve,
+    draw_interaction,
+    interaction_sdf,
+)
 from intertrack.synth.motion.solve import release_penetration
 
 from common import record
@@ -39,7 +44,7 @@ def main() -> None:
         for index in range(len(args.categories)):
             category, instance_id, family, rng, gen = draw_interaction(index, cfg, ctx)
             it = _solve(index, "bench", category, instance_id, family, cfg, ctx, rng, gen)
-            sdf = ObjectSDF(it.obj.mesh, num_samples=40_000, seed=index)  # as _solve builds it
+            sdf = interaction_sdf(it.obj.mesh, index)
             # the solved translations are already released: start again from them, as _solve did from its own
             args_ = (it.v_world, it.sol.R_obj, it.sol.t_obj, sdf, np.asarray(it.script.moving, bool), it.obj.mesh.vertices)
             out = {}

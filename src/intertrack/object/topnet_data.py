@@ -265,20 +265,20 @@ def sequence_inputs(
         mask[i] = np.clip(np.rint(_crop_aa((hm | om).astype(np.float32) * 255, cbox, size)), 0, 255).astype(np.uint8)
 
     for i in tqdm(range(t), desc=f"crops {seq.root.name}", disable=not progress, unit="frame"):
-        img, hm, om = _read_frame(seq, i)
+        frame = _read_frame(seq, i)
         try:
-            box = crop_box(om, hm)
+            box = crop_box(frame[2], frame[1])
         except ValueError as e:
-            empty.append((i, e))
+            empty.append((i, e, frame))  # kept (such frames are few) to crop below without reading again
             continue
-        crop(i, img, hm, om, box)
+        crop(i, *frame, box)
     if len(empty) == t:
         raise FormatError(f"{seq.root}: {empty[0][1]} (in every frame)")
     # a frame where furniture hides both (no mask pixel): the box of the nearest frame with one, an empty mask
-    valid = np.setdiff1d(np.arange(t), [i for i, _ in empty])
-    for i, _ in empty:
+    valid = np.setdiff1d(np.arange(t), [i for i, _, _ in empty])
+    for i, _, frame in empty:
         j = valid[np.abs(valid - i).argmin()]
-        crop(i, *_read_frame(seq, i), tuple(boxes[j]))
+        crop(i, *frame, tuple(boxes[j]))
     return TOPNetInputs(rgb, mask, human.astype(np.float32), np.clip(vis, 0, 1), seq.meta.category, context, boxes)
 
 

@@ -53,7 +53,7 @@ if TYPE_CHECKING:
     from intertrack.synth.room import Room
     from intertrack.synth.shading import LightRig
 
-__all__ = ["SynthConfig", "draw_interaction", "generate_dataset", "generate_interaction", "light_rig", "sequence_name", "validate_config"]
+__all__ = ["SynthConfig", "draw_interaction", "generate_dataset", "generate_interaction", "interaction_sdf", "light_rig", "sequence_name", "validate_config"]
 
 log = logging.getLogger(__name__)
 
@@ -294,13 +294,20 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
     return roots
 
 
+def interaction_sdf(mesh, index: int):
+    """The object's signed distance of interaction ``index`` (40,000 surface samples, seeded by the
+    index), as the interaction optimisation and the contacts use it."""
+    from intertrack.synth.motion.sdf import ObjectSDF
+
+    return ObjectSDF(mesh, num_samples=40_000, seed=index)
+
+
 def _solve(index: int, name: str, category: str, instance_id: str, family: str, cfg: SynthConfig, ctx: _Context,
            rng: np.random.Generator, gen: torch.Generator) -> _Interaction:  # fmt: skip
     """Script, mocap layer, body shape, the interaction optimisation, the release of what still sinks
     into the held object (:func:`~intertrack.synth.motion.solve.release_penetration`), the contacts."""
     from intertrack.synth.motion.mocap import mocap_layer
     from intertrack.synth.motion.script import make_script
-    from intertrack.synth.motion.sdf import ObjectSDF
     from intertrack.synth.motion.solve import (
         body_part_vertices,
         release_penetration,
@@ -312,7 +319,7 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
     padded = make_script(family, obj, T, rng, fps=cfg.fps, context=c)
     layer, mocap = mocap_layer(ctx.tracking, ctx.mocap, T + 2 * c, rng, MOCAP_JOINTS[family], gain=MOCAP_GAIN) if ctx.mocap else (None, {})
     shape = ctx.tracking.random_shape(1, generator=gen)
-    sdf = ObjectSDF(obj.mesh, num_samples=40_000, seed=index)  # one SDF serves the solver and the contacts
+    sdf = interaction_sdf(obj.mesh, index)  # one SDF serves the solver and the contacts
     sol = solve_interaction(ctx.tracking, padded, obj, shape, skin_model=ctx.full, iters=cfg.optimisation_steps, sdf=sdf,
                             pose_layer=layer)  # fmt: skip
     script = padded.window(c, T, cfg.fps)
