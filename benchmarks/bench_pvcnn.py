@@ -4,14 +4,16 @@ points need a gradient), in the same process, one thread:
 
 - ``devoxelize`` alone at CorrAE's three PVConv sizes, forward and forward + backward;
 - a CorrAE training step (batch 32, 1,024 points, forward + backward) and a CorrAE forward;
+- HDM training steps of both stages (batch 8, 2,048 points, the defaults of ``intertrack train
+  hdm``) on frames of a crop cache (``--hdm-cache OUT/train112.npz``, which that command builds);
 - HDM on two frames of a sequence (``--sequence SEQ``; the packaged weights, default DDIM steps),
   with the mean Chamfer distance between the two paths' points. They are two samples, not one:
   farthest point sampling in HDM's set abstractions picks other points when a distance changes in
   the 7th digit, and the denoising trajectory follows (each path alone gives the same bytes run
   after run); ``bench_hdm.py`` on 40 test frames scores both alike.
 
-Run: ``python benchmarks/bench_pvcnn.py [--sequence DS/test/00000_chair_push]``; appends rows to
-BENCHMARKS.md.
+Run: ``python benchmarks/bench_pvcnn.py [--hdm-cache CACHE] [--sequence DS/test/00000_chair_push]``;
+appends rows to BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -53,9 +55,47 @@ def _paired(a, b, repeat: int) -> tuple[float, float]:
     return float(np.median(ta)), float(np.median(tb))
 
 
+def _hdm_training(cache_path: Path, repeat: int) -> list[tuple]:
+    """Forward + backward of both stages' training losses on one fixed batch of the cache."""
+    from intertrack.models.hdm import HDMStage1, HDMStage2
+    from intertrack.recon.hdm_data import HDMCache
+    from intertrack.recon.hdm_train import (
+        HDMTrainConfig,
+        net_config,
+        stage1_batch,
+        stage1_loss,
+        stage2_batch,
+        stage2_loss,
+    )
+
+    cfg = HDMTrainConfig(data=(cache_path.parent,))
+    cache = HDMCache(cache_path)
+    rng = np.random.default_rng(0)
+    idx = rng.choice(len(cache), cfg.batch, replace=False)
+    torch.manual_seed(0)
+    s1, s2 = HDMStage1(net_config(cfg)), HDMStage2(net_config(cfg))
+    b1 = stage1_batch(cache, idx, cfg.points, rng)[:4]
+    b2 = stage2_batch(cache, idx, cfg.points // 2, rng, cfg.part_jitter)
+
+    def step1():
+        s1.zero_grad()
+        stage1_loss(s1, *b1, cfg, torch.Generator().manual_seed(0))[0].backward()
+
+    def step2():
+        s2.zero_grad()
+        stage2_loss(s2, *b2, torch.Generator().manual_seed(0))[0].backward()
+
+    rows = []
+    for name, body in (("HDM stage-1 training step", step1), ("HDM stage-2 training step", step2)):
+        t = _paired(lambda body=body: _with(SPARSE, body), lambda body=body: _with(GATHER, body), repeat)
+        rows.append((name, f"batch {cfg.batch}, {cfg.points} points, {cfg.image_size} px crops", *t))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequence", type=Path, default=None, help="also time HDM on two frames of this sequence")
+    ap.add_argument("--hdm-cache", type=Path, default=None, help="also time HDM training steps on this crop cache")
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -90,6 +130,8 @@ def main() -> None:
     for name, body in (("CorrAE training step", step), ("CorrAE forward", forward)):
         t = _paired(lambda body=body: _with(SPARSE, body), lambda body=body: _with(GATHER, body), args.repeat)
         rows.append((name, "batch 32, 1,024 points, 1,229 vertices", *t))
+    if args.hdm_cache is not None:
+        rows += _hdm_training(args.hdm_cache, args.repeat)
     if args.sequence is not None:
         from intertrack.data.sequence import read_sequence
         from intertrack.recon.hdm import HDMConfig, hdm_points
