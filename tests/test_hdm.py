@@ -110,6 +110,19 @@ def test_group_knn_and_interpolation_match_naive(gen):
     torch.autograd.gradcheck(lambda x: three_nn_interpolate(c.double(), p.double(), x), (f,))
 
 
+def test_nearest_k_trees_match_the_dense_search(gen):
+    """On a CPU the grouping and interpolation search with k-d trees: the same neighbours, in the
+    same order, as the dense distance matrix (random clouds: no ties)."""
+    from intertrack.ops.pointnet2 import DENSE_PAIRS, _nearest_k
+
+    assert 3000 * 200 > DENSE_PAIRS  # the tree path
+    q, p = torch.randn(2, 3000, 3, generator=gen, dtype=torch.float64), torch.randn(2, 200, 3, generator=gen, dtype=torch.float64)
+    d, idx = _nearest_k(q, p, 16)
+    dd, want = torch.cdist(q, p).topk(16, dim=-1, largest=False)
+    assert torch.equal(idx, want)
+    torch.testing.assert_close(d, dd)
+
+
 # --- conditioning ------------------------------------------------------------------------------------
 def _view(b=1, s=32, f=40.0):
     K = torch.tensor([[f, 0, (s - 1) / 2], [0, f, (s - 1) / 2], [0, 0, 1]]).expand(b, 3, 3)

@@ -63,7 +63,7 @@ def devoxelize(grid: Float[Tensor, "B C R R R"], points: Float[Tensor, "B N 3"])
     On a CPU, with points that need no gradient (the networks' inputs): one sparse (B N x B R^3)
     matrix of the 8 corner weights times the channels-last grid, whose gradient is the transposed
     product (3-8x faster than gathers forward, 2-4x forward + backward, at CorrAE's and HDM's sizes;
-    ``benchmarks/bench_pvcnn.py``). Otherwise a gather of the 8 surrounding voxels (differentiable
+    ``benchmarks/bench_pointops.py``). Otherwise a gather of the 8 surrounding voxels (differentiable
     in the points too; cheaper to differentiate on a CPU than grid_sample)."""
     if grid.device.type == "cpu" and not points.requires_grad and grid.dtype in (torch.float32, torch.float64):
         return _devoxelize_sparse(grid, points)

@@ -39,6 +39,23 @@ def farthest_point_sample(points: Float[Tensor, "B N 3"], m: int, *, start: int 
     return idx
 
 
+DENSE_PAIRS = 1 << 16
+"""Neighbour searches of at most this many query x point pairs use the dense distance matrix."""
+
+
+def _nearest_k(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """Distances and indices (B, M, k), nearest first, of the ``k`` nearest ``points`` to each of
+    ``query``: k-d trees on a CPU for large searches (:func:`intertrack.ops.knn.knn`; 2-2.4x faster
+    than the dense distance matrix at HDM's larger sizes, e.g. 16,384 points to 512 centres; slower
+    below ~65,000 pairs: ``benchmarks/bench_pointops.py``), the dense matrix otherwise."""
+    if query.device.type == "cpu" and query.shape[1] * points.shape[1] > DENSE_PAIRS:
+        from intertrack.ops.knn import knn
+
+        d, idx = knn(query, points, k)
+        return d, idx
+    return torch.cdist(query, points).topk(k, dim=-1, largest=False)
+
+
 @torch.no_grad()
 def group_knn(
     centres: Float[Tensor, "B M 3"], points: Float[Tensor, "B N 3"], k: int, *, radius: float | None = None
@@ -46,8 +63,7 @@ def group_knn(
     """The ``k`` nearest points to each centre; with ``radius``, neighbours farther than it are
     replaced by the nearest one (ball query with a kNN fallback, so every group is full)."""
     k = min(k, points.shape[1])
-    d = torch.cdist(centres, points)
-    dk, idx = d.topk(k, dim=-1, largest=False)
+    dk, idx = _nearest_k(centres, points, k)
     if radius is not None:
         idx = torch.where(dk <= radius, idx, idx[..., :1])
     return idx
@@ -59,7 +75,7 @@ def three_nn_interpolate(
     """Features at ``dst`` interpolated from the 3 nearest ``src`` points with inverse-distance weights."""
     k = min(3, src.shape[1])
     with torch.no_grad():
-        d, idx = torch.cdist(dst, src).topk(k, dim=-1, largest=False)
+        d, idx = _nearest_k(dst, src, k)
         w = 1.0 / (d + eps)
         w = w / w.sum(-1, keepdim=True)
     return (gather(feats, idx) * w[:, None]).sum(-1)
