@@ -6,7 +6,8 @@ thread:
   need a gradient), at CorrAE's three PVConv sizes, forward and forward + backward;
 - HDM's neighbour searches (``group_knn``, ``three_nn_interpolate``): k-d trees against the dense
   distance matrix + top-k they replaced (:func:`dense_group_knn`, :func:`dense_three_nn` here),
-  at HDM's sizes;
+  at HDM's sizes; its farthest point sampling: the numpy loop against the torch loop
+  (``_fps_torch``, still the path off the CPU), with a check that they pick the same points;
 - whole models, all of today's ops against all of the old ones ("before"): a CorrAE training step
   (batch 32, 1,024 points) and forward; HDM training steps of both stages (batch 8, 2,048 points,
   the defaults of ``intertrack train hdm``) on frames of a crop cache (``--hdm-cache
@@ -33,7 +34,13 @@ import torch
 import intertrack.models.hdm as hdm
 import intertrack.models.pvcnn as pvcnn
 from intertrack.models import CorrAE, CorrAEConfig
-from intertrack.ops.pointnet2 import gather, group_knn, three_nn_interpolate
+from intertrack.ops.pointnet2 import (
+    _fps_torch,
+    farthest_point_sample,
+    gather,
+    group_knn,
+    three_nn_interpolate,
+)
 
 from common import record
 
@@ -58,19 +65,29 @@ def dense_three_nn(dst, src, feats, *, eps: float = 1e-8):
     return (gather(feats, idx) * w[:, None]).sum(-1)
 
 
-TODAY = {"devoxelize": SPARSE, "group_knn": group_knn, "three_nn_interpolate": three_nn_interpolate}
-BEFORE = {"devoxelize": GATHER, "group_knn": dense_group_knn, "three_nn_interpolate": dense_three_nn}
+def torch_fps(points, m: int, *, start: int = 0):
+    """``farthest_point_sample`` before the numpy loop."""
+    return _fps_torch(points.detach(), m, start)
+
+
+TODAY = {"devoxelize": SPARSE, "group_knn": group_knn, "three_nn_interpolate": three_nn_interpolate,
+         "farthest_point_sample": farthest_point_sample}  # fmt: skip
+BEFORE = {"devoxelize": GATHER, "group_knn": dense_group_knn, "three_nn_interpolate": dense_three_nn,
+          "farthest_point_sample": torch_fps}  # fmt: skip
+HDM_OPS = ("group_knn", "three_nn_interpolate", "farthest_point_sample")
 
 
 def _with(ops: dict, body):
     """Run ``body()`` with the models using ``ops`` (TODAY or BEFORE)."""
     pvcnn.devoxelize = ops["devoxelize"]
-    hdm.group_knn, hdm.three_nn_interpolate = ops["group_knn"], ops["three_nn_interpolate"]
+    for name in HDM_OPS:
+        setattr(hdm, name, ops[name])
     try:
         return body()
     finally:
         pvcnn.devoxelize = SPARSE
-        hdm.group_knn, hdm.three_nn_interpolate = group_knn, three_nn_interpolate
+        for name in HDM_OPS:
+            setattr(hdm, name, TODAY[name])
 
 
 def _paired(a, b, repeat: int) -> tuple[float, float]:
@@ -158,6 +175,12 @@ def main() -> None:
         case = f"B {b}, {m} centres, 16 of {n:,} points (same groups: {same})"
         rows.append(("group_knn", case, *_paired(lambda cen=cen, pts=pts: group_knn(cen, pts, 16, radius=1.0),
                                                  lambda cen=cen, pts=pts: dense_group_knn(cen, pts, 16, radius=1.0), args.repeat)))  # fmt: skip
+    for b, n, m in ((4, 2048, 512), (4, 512, 128), (4, 128, 32)):
+        pts = torch.randn(b, n, 3, generator=g)
+        same = torch.equal(farthest_point_sample(pts, m), torch_fps(pts, m))
+        case = f"B {b}, {m} of {n:,} points (same points: {same})"
+        rows.append(("farthest_point_sample", case, *_paired(lambda pts=pts, m=m: farthest_point_sample(pts, m),
+                                                             lambda pts=pts, m=m: torch_fps(pts, m), args.repeat)))  # fmt: skip
     torch.manual_seed(0)
     model = CorrAE(CorrAEConfig())
     x = torch.rand(32, 1024, 3, generator=g) * 2 - 1

@@ -92,6 +92,19 @@ def test_fps_matches_naive(gen):
         farthest_point_sample(p, 61)
 
 
+def test_fps_numpy_loop_gives_the_torch_loops_indices():
+    """The CPU path (numpy) and the device path (torch, run here on the CPU) choose the same points,
+    over scales, sizes, dtypes and start points."""
+    from intertrack.ops.pointnet2 import _fps_torch
+
+    for s in range(60):
+        g = torch.Generator().manual_seed(s)
+        dtype = torch.float64 if s % 4 == 0 else torch.float32
+        p = (torch.randn(3, 50 + 7 * s, 3, generator=g) * 10.0 ** (s % 5 - 2)).to(dtype)
+        m, start = 10 + s, s % 3
+        assert torch.equal(farthest_point_sample(p, m, start=start), _fps_torch(p, m, start))
+
+
 def test_group_knn_and_interpolation_match_naive(gen):
     c, p = torch.randn(1, 5, 3, generator=gen), torch.randn(1, 40, 3, generator=gen)
     idx = group_knn(c, p, 4, radius=0.8)

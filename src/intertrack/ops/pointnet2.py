@@ -6,6 +6,7 @@ All functions take batched clouds ``(B, N, 3)`` and index tensors ``(B, M[, K])`
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor
@@ -23,10 +24,19 @@ def gather(x: Float[Tensor, "B C N"], idx: Int[Tensor, "B ..."]) -> Float[Tensor
 @torch.no_grad()
 def farthest_point_sample(points: Float[Tensor, "B N 3"], m: int, *, start: int = 0) -> Int[Tensor, "B M"]:
     """Indices of ``m`` points chosen greedily, each the farthest from those already chosen,
-    beginning with point ``start``. ``m`` must not exceed N."""
-    b, n, _ = points.shape
+    beginning with point ``start``. ``m`` must not exceed N. On a CPU the loop runs in numpy (4-5x
+    faster than torch's per-operation overhead allows at HDM's 2,048 points; the same indices,
+    squared distances summed x, y, z in the same order)."""
+    n = points.shape[1]
     if not 0 < m <= n:
         raise ValueError(f"cannot sample {m} of {n} points")
+    if points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64):
+        return torch.from_numpy(_fps_numpy(points.detach().numpy(), m, start))
+    return _fps_torch(points.detach(), m, start)
+
+
+def _fps_torch(points: Tensor, m: int, start: int) -> Tensor:
+    b, n, _ = points.shape
     idx = torch.empty(b, m, dtype=torch.long, device=points.device)
     dist = torch.full((b, n), float("inf"), dtype=points.dtype, device=points.device)
     cur = torch.full((b,), start, dtype=torch.long, device=points.device)
@@ -35,6 +45,27 @@ def farthest_point_sample(points: Float[Tensor, "B N 3"], m: int, *, start: int 
         idx[:, i] = cur
         d = (points - points[ar, cur][:, None]).square().sum(-1)
         dist = torch.minimum(dist, d)
+        cur = dist.argmax(-1)
+    return idx
+
+
+def _fps_numpy(p: np.ndarray, m: int, start: int) -> np.ndarray:
+    b, n, _ = p.shape
+    x, y, z = (np.ascontiguousarray(p[..., k]) for k in range(3))
+    idx = np.empty((b, m), np.int64)
+    dist = np.full((b, n), np.inf, p.dtype)
+    d, t = np.empty_like(dist), np.empty_like(dist)
+    cur = np.full(b, start, np.int64)
+    ar = np.arange(b)
+    for i in range(m):
+        idx[:, i] = cur
+        np.subtract(x, x[ar, cur][:, None], out=d)
+        np.multiply(d, d, out=d)
+        for c in (y, z):
+            np.subtract(c, c[ar, cur][:, None], out=t)
+            np.multiply(t, t, out=t)
+            np.add(d, t, out=d)
+        np.minimum(dist, d, out=dist)
         cur = dist.argmax(-1)
     return idx
 
