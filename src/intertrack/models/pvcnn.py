@@ -9,11 +9,11 @@ unit ball); points outside are clamped to the border voxels.
 
 from __future__ import annotations
 
-import warnings
-
 import torch
 from jaxtyping import Float
 from torch import Tensor, nn
+
+from intertrack.ops.pointnet2 import sparse_weighted_sum, use_sparse
 
 __all__ = ["PVCNNEncoder", "PVConv", "devoxelize", "voxelize"]
 
@@ -60,27 +60,16 @@ def _corners(points: Tensor, r: int) -> tuple[Tensor, Tensor]:
 def devoxelize(grid: Float[Tensor, "B C R R R"], points: Float[Tensor, "B N 3"]) -> Float[Tensor, "B C N"]:
     """Trilinear interpolation of the grid at the points (same frame as :func:`voxelize`).
 
-    On a CPU, with points that need no gradient (the networks' inputs): one sparse (B N x B R^3)
-    matrix of the 8 corner weights times the channels-last grid, whose gradient is the transposed
-    product (3-8x faster than gathers forward, 2-4x forward + backward, at CorrAE's and HDM's sizes;
+    On a CPU, with points that need no gradient (the networks' inputs): the 8 corner weights as one
+    sparse matrix times the channels-last grid (:func:`~intertrack.ops.pointnet2.sparse_weighted_sum`;
+    2-8x faster than gathers forward, 2-6x forward + backward at CorrAE's sizes,
     ``benchmarks/bench_pointops.py``). Otherwise a gather of the 8 surrounding voxels (differentiable
     in the points too; cheaper to differentiate on a CPU than grid_sample)."""
-    if grid.device.type == "cpu" and not points.requires_grad and grid.dtype in (torch.float32, torch.float64):
-        return _devoxelize_sparse(grid, points)
-    return _devoxelize_gather(grid, points)
-
-
-def _devoxelize_sparse(grid: Tensor, points: Tensor) -> Tensor:
+    if not use_sparse(grid, points):  # points with a gradient give weights with one
+        return _devoxelize_gather(grid, points)
     b, c, r = grid.shape[:3]
-    n = points.shape[1]
     idx, w = _corners(points, r)
-    cols = idx + torch.arange(b, device=idx.device)[:, None, None] * r**3  # into the (B R^3, C) grid
-    with warnings.catch_warnings():  # "sparse CSR support is in beta"
-        warnings.simplefilter("ignore", UserWarning)
-        rows = torch.arange(0, 8 * b * n + 1, 8, device=idx.device)
-        S = torch.sparse_csr_tensor(rows, cols.reshape(-1), w.reshape(-1).to(grid.dtype), (b * n, b * r**3))
-    flat = grid.permute(0, 2, 3, 4, 1).reshape(b * r**3, c)
-    return torch.sparse.mm(S, flat).reshape(b, n, c).transpose(1, 2)
+    return sparse_weighted_sum(grid.permute(0, 2, 3, 4, 1).reshape(b, r**3, c), idx, w).transpose(1, 2)
 
 
 def _devoxelize_gather(grid: Tensor, points: Tensor) -> Tensor:

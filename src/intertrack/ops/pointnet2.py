@@ -11,7 +11,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-__all__ = ["farthest_point_sample", "gather", "group_knn", "three_nn_interpolate"]
+__all__ = ["farthest_point_sample", "gather", "group_knn", "sparse_weighted_sum", "three_nn_interpolate", "use_sparse"]
 
 
 def gather(x: Float[Tensor, "B C N"], idx: Int[Tensor, "B ..."]) -> Float[Tensor, "B C ..."]:
@@ -19,6 +19,29 @@ def gather(x: Float[Tensor, "B C N"], idx: Int[Tensor, "B ..."]) -> Float[Tensor
     b, c, _ = x.shape
     flat = idx.reshape(b, 1, -1).expand(-1, c, -1)
     return torch.gather(x, 2, flat).reshape(b, c, *idx.shape[1:])
+
+
+def use_sparse(values: Tensor, weights: Tensor) -> bool:
+    """Whether :func:`sparse_weighted_sum` serves: values on a CPU in float32/64, weights (or what
+    they are made from) that need no gradient (the sparse product differentiates in the values only)."""
+    return values.device.type == "cpu" and values.dtype in (torch.float32, torch.float64) and not weights.requires_grad
+
+
+def sparse_weighted_sum(values: Float[Tensor, "B M C"], idx: Int[Tensor, "B N K"], weights: Float[Tensor, "B N K"]) -> Float[Tensor, "B N C"]:
+    """``out[b, n] = sum_k weights[b, n, k] * values[b, idx[b, n, k]]`` as one sparse (B N x B M)
+    CSR matrix times the values: one pass forward and the transposed product backward, where K
+    gathers and their scatters cost 2-8x more on a CPU (trilinear devoxelization, 3-NN
+    interpolation; ``benchmarks/bench_pointops.py``). Differentiable in ``values``."""
+    import warnings
+
+    b, m, c = values.shape
+    n, k = idx.shape[1:]
+    cols = idx + torch.arange(b, device=idx.device)[:, None, None] * m
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        rows = torch.arange(0, b * n * k + 1, k, device=idx.device)
+        S = torch.sparse_csr_tensor(rows, cols.reshape(-1), weights.reshape(-1).to(values.dtype), (b * n, b * m))
+    return torch.sparse.mm(S, values.reshape(b * m, c)).reshape(b, n, c)
 
 
 @torch.no_grad()
@@ -109,4 +132,6 @@ def three_nn_interpolate(
         d, idx = _nearest_k(dst, src, k)
         w = 1.0 / (d + eps)
         w = w / w.sum(-1, keepdim=True)
+    if use_sparse(feats, w):
+        return sparse_weighted_sum(feats.transpose(1, 2), idx, w).transpose(1, 2)
     return (gather(feats, idx) * w[:, None]).sum(-1)
