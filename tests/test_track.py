@@ -130,6 +130,31 @@ def test_paper_preset_keeps_explicit_settings():
         apply_preset(TrackConfig(), "slow")
 
 
+def test_topnet_default_follows_the_recon_source(tmp_path):
+    """With no --topnet-weights, --recon hdm uses the packaged TOPNet w/o human features and noisy-gt
+    the full one; given weights, GT rotations and unknown sources are handled."""
+    from intertrack.cli.commands import TrackOptions
+    from intertrack.models.weights import packaged_weights
+    from intertrack.object.rotation import load_topnet
+    from intertrack.pipeline import with_source_defaults
+
+    hdm = with_source_defaults(TrackConfig(recon="hdm"))
+    assert hdm.object.topnet_weights == packaged_weights("topnet_nohuman")
+    assert not load_topnet(hdm.object.topnet_weights).config.use_human
+    noisy = with_source_defaults(TrackConfig(recon="noisy-gt"))
+    assert noisy.object.topnet_weights == packaged_weights("topnet")
+    assert load_topnet(noisy.object.topnet_weights).config.use_human
+    assert with_source_defaults(hdm) == hdm  # idempotent
+    mine = TrackConfig(object=ObjectStageConfig(topnet_weights=tmp_path / "mine.safetensors"))
+    assert with_source_defaults(mine) == mine
+    gt = TrackConfig(object=ObjectStageConfig(rotations="gt"))
+    assert with_source_defaults(gt).object.topnet_weights is None
+    assert TrackOptions().config().object.topnet_weights == packaged_weights("topnet_nohuman")
+    assert TrackOptions(recon="noisy-gt", preset="paper").config().object.topnet_weights == packaged_weights("topnet")
+    with pytest.raises(ValueError, match="unknown recon source"):
+        with_source_defaults(TrackConfig(recon="mesh"))
+
+
 def test_heading_cue_from_a_prepared_sequence_reaches_the_human_and_joint_stages(tmp_path, weights):
     """--heading mediapipe with the sequence's pose/mediapipe.npz (as `intertrack prepare`
     writes it; no MediaPipe run): the cue is stored with the human stage and the track runs through."""

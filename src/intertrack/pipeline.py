@@ -32,13 +32,13 @@ from intertrack.data.files import write_json_atomic, write_npz_atomic
 from intertrack.data.sequence import read_sequence
 from intertrack.human.stage import HumanStageConfig, corrae_weights_id, run_human_stage
 from intertrack.joint.optimize import JointOptConfig
-from intertrack.models.weights import file_id
+from intertrack.models.weights import file_id, packaged_weights
 from intertrack.object.stage import ObjectStageConfig, run_object_stage, topnet_weights_id
 from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["STAGES", "TrackConfig", "run_track"]
+__all__ = ["DEFAULT_TOPNET", "STAGES", "TrackConfig", "run_track", "with_source_defaults"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,25 @@ class TrackConfig:
     """evaluation protocols of metrics.json."""
     redo: bool = False
     """recompute the listed stages even if cached."""
+
+
+DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "noisy-gt": "topnet"}
+"""The packaged TOPNet each recon source uses when no weights are given. On HDM's points the human
+stage's body is a few cm to decimetres off, and the model trained without human features turns the
+object better from it (README, "The whole tracker on HDM's points": on four validation sequences
+rotation 28.8 -> 14.2 degrees, object F@1cm 0.235 -> 0.275); on noisy-gt's near-GT bodies the full
+model is the better one (the rotation ablation with GT bodies)."""
+
+
+def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
+    """``cfg`` with the settings whose default depends on the recon source filled in where left at
+    None: the TOPNet weights (:data:`DEFAULT_TOPNET`)."""
+    if cfg.object.topnet_weights is not None or cfg.object.rotations != "topnet":
+        return cfg
+    if cfg.recon not in DEFAULT_TOPNET:
+        raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
+    weights = packaged_weights(DEFAULT_TOPNET[cfg.recon])
+    return dataclasses.replace(cfg, object=dataclasses.replace(cfg.object, topnet_weights=weights))
 
 
 def _fingerprint(*parts) -> str:
@@ -106,7 +125,7 @@ def _stage(out: Path, name: str, fp: str, run: bool, redo: bool, compute: Callab
 def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = None) -> dict:
     """Run the configured stages on ``sequence`` into the run folder ``out``; returns the metrics
     (without GT: only the timings)."""
-    cfg = cfg or TrackConfig()
+    cfg = with_source_defaults(cfg or TrackConfig())
     bad = [s for s in cfg.stages if s not in STAGES]
     if bad:
         raise ValueError(f"unknown stage(s) {', '.join(bad)}; available: {', '.join(STAGES)}")

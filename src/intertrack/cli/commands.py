@@ -19,7 +19,7 @@ from intertrack.human.corrae_train import CorrAETrainConfig
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.object.optimize import ObjectOptConfig
-from intertrack.pipeline import TrackConfig
+from intertrack.pipeline import TrackConfig, with_source_defaults
 from intertrack.recon.hdm import HDMConfig
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
@@ -437,7 +437,8 @@ class TrackOptions:
     corrae_weights: Path | None = None
     """CorrAE weights file (default: the packaged corrae_anny)."""
     topnet_weights: Path | None = None
-    """TOPNet weights file (default: the packaged topnet)."""
+    """TOPNet weights file (default: the packaged topnet_nohuman with --recon hdm, topnet with
+    --recon noisy-gt; intertrack.pipeline.DEFAULT_TOPNET says why)."""
     overlay: bool = True
     """write overlay.mp4 and overlay.png."""
     recording: bool = True
@@ -459,7 +460,7 @@ class TrackOptions:
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),
                           joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo)  # fmt: skip
-        return apply_preset(cfg, self.preset)
+        return with_source_defaults(apply_preset(cfg, self.preset))
 
 
 def track(

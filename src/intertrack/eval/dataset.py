@@ -96,8 +96,10 @@ def run_fingerprint(sequence: Path, cfg: TrackConfig) -> str:
     last, so a rewritten sequence changes it; the GT) and the weight files of the stages that run."""
     from intertrack.human.stage import corrae_weights_id
     from intertrack.object.stage import topnet_weights_id
+    from intertrack.pipeline import with_source_defaults
     from intertrack.recon.hdm import hdm_weights_ids
 
+    cfg = with_source_defaults(cfg)
     settings = _plain(dataclasses.asdict(dataclasses.replace(cfg, redo=False)))
     files = [_file_id(sequence / f) for f in ("sequence.json", "gt/human.npz", "gt/object.npz")]
     weights: list = []
