@@ -6,10 +6,14 @@ All functions take batched clouds ``(B, N, 3)`` and index tensors ``(B, M[, K])`
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor
+
+from intertrack.ops.knn import knn
 
 __all__ = ["farthest_point_sample", "gather", "group_knn", "sparse_weighted_sum", "three_nn_interpolate", "use_sparse"]
 
@@ -32,8 +36,6 @@ def sparse_weighted_sum(values: Float[Tensor, "B M C"], idx: Int[Tensor, "B N K"
     CSR matrix times the values: one pass forward and the transposed product backward, where K
     gathers and their scatters cost 2-8x more on a CPU (trilinear devoxelization, 3-NN
     interpolation; ``benchmarks/bench_pointops.py``). Differentiable in ``values``."""
-    import warnings
-
     b, m, c = values.shape
     n, k = idx.shape[1:]
     cols = idx + torch.arange(b, device=idx.device)[:, None, None] * m
@@ -103,10 +105,7 @@ def _nearest_k(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     than the dense distance matrix at HDM's larger sizes, e.g. 16,384 points to 512 centres; slower
     below ~65,000 pairs: ``benchmarks/bench_pointops.py``), the dense matrix otherwise."""
     if query.device.type == "cpu" and query.shape[1] * points.shape[1] > DENSE_PAIRS:
-        from intertrack.ops.knn import knn
-
-        d, idx = knn(query, points, k)
-        return d, idx
+        return knn(query, points, k)
     return torch.cdist(query, points).topk(k, dim=-1, largest=False)
 
 
