@@ -61,7 +61,9 @@ def _check_points(x: Tensor, y: Tensor) -> None:
 
 def _knn_idx_kdtree(x: np.ndarray, y: np.ndarray, k: int) -> np.ndarray:
     tree = cKDTree(y)
-    _, idx = tree.query(x, k=k, workers=-1)
+    # as many query threads as torch may use: a --threads / task process limit holds here too
+    # (workers=-1 started one per core in every process of a multi-process run)
+    _, idx = tree.query(x, k=k, workers=torch.get_num_threads())
     return idx.reshape(x.shape[0], k)
 
 
