@@ -130,9 +130,10 @@ def test_paper_preset_keeps_explicit_settings():
         apply_preset(TrackConfig(), "slow")
 
 
-def test_topnet_default_follows_the_recon_source(tmp_path):
+def test_topnet_and_human_steps_defaults_follow_the_recon_source(tmp_path):
     """With no --topnet-weights, --recon hdm uses the packaged TOPNet w/o human features and noisy-gt
-    the full one; given weights, GT rotations and unknown sources are handled."""
+    the full one; with no --human.steps, 1000 and 200 human steps; given values, GT rotations,
+    presets and unknown sources are handled."""
     from intertrack.cli.commands import TrackOptions
     from intertrack.models.weights import packaged_weights
     from intertrack.object.rotation import load_topnet
@@ -146,11 +147,16 @@ def test_topnet_default_follows_the_recon_source(tmp_path):
     assert load_topnet(noisy.object.topnet_weights).config.use_human
     assert with_source_defaults(hdm) == hdm  # idempotent
     mine = TrackConfig(object=ObjectStageConfig(topnet_weights=tmp_path / "mine.safetensors"))
-    assert with_source_defaults(mine) == mine
+    assert with_source_defaults(mine).object == mine.object
     gt = TrackConfig(object=ObjectStageConfig(rotations="gt"))
     assert with_source_defaults(gt).object.topnet_weights is None
     assert TrackOptions().config().object.topnet_weights == packaged_weights("topnet_nohuman")
     assert TrackOptions(recon="noisy-gt", preset="paper").config().object.topnet_weights == packaged_weights("topnet")
+    assert (hdm.human.opt.steps, noisy.human.opt.steps) == (1000, 200)
+    assert TrackOptions().config().human.opt.steps == 1000
+    assert TrackOptions(recon="noisy-gt").config().human.opt.steps == 200
+    assert TrackOptions(human=HumanOptConfig(steps=200)).config().human.opt.steps == 200  # given: kept
+    assert TrackOptions(preset="paper").config().human.opt.steps == 5000
     with pytest.raises(ValueError, match="unknown recon source"):
         with_source_defaults(TrackConfig(recon="mesh"))
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from intertrack.data.files import write_json_atomic, write_npz_atomic
 from intertrack.data.sequence import read_sequence
+from intertrack.human.optimize import DEFAULT_STEPS
 from intertrack.human.stage import HumanStageConfig, corrae_weights_id, run_human_stage
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.models.weights import file_id, packaged_weights
@@ -38,7 +39,7 @@ from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["DEFAULT_TOPNET", "STAGES", "TrackConfig", "run_track", "with_source_defaults"]
+__all__ = ["DEFAULT_HUMAN_STEPS", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "run_track", "with_source_defaults"]
 
 log = logging.getLogger(__name__)
 
@@ -79,13 +80,25 @@ rotation 28.8 -> 14.2 degrees, object F@1cm 0.235 -> 0.275); on noisy-gt's near-
 model is the better one (the rotation ablation with GT bodies)."""
 
 
+DEFAULT_HUMAN_STEPS = {"hdm": 1000, "noisy-gt": DEFAULT_STEPS}
+"""The human optimisation's Adam steps for each recon source when ``--human.steps`` is not given.
+HDM's clouds are spread and a few cm off: the temporal optimisation keeps gaining after the fast
+preset's 200 steps (four validation sequences, learned depth: human F@1cm 0.157 -> 0.180 at 1000,
+3 of 4 better; README "The whole tracker on HDM's points" has the test split), at ~4x the human
+stage's time; on noisy-gt's near-GT points 200 is enough."""
+
+
 def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     """``cfg`` with the settings whose default depends on the recon source filled in where left at
-    None: the TOPNet weights (:data:`DEFAULT_TOPNET`)."""
-    if cfg.object.topnet_weights is not None or cfg.object.rotations != "topnet":
-        return cfg
+    None: the TOPNet weights (:data:`DEFAULT_TOPNET`) and the human optimisation's steps
+    (:data:`DEFAULT_HUMAN_STEPS`)."""
     if cfg.recon not in DEFAULT_TOPNET:
         raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
+    if cfg.human.opt.steps is None:
+        opt = dataclasses.replace(cfg.human.opt, steps=DEFAULT_HUMAN_STEPS[cfg.recon])
+        cfg = dataclasses.replace(cfg, human=dataclasses.replace(cfg.human, opt=opt))
+    if cfg.object.topnet_weights is not None or cfg.object.rotations != "topnet":
+        return cfg
     weights = packaged_weights(DEFAULT_TOPNET[cfg.recon])
     return dataclasses.replace(cfg, object=dataclasses.replace(cfg.object, topnet_weights=weights))
 

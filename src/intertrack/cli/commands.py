@@ -402,8 +402,9 @@ class TrackOptions:
     stages: str = "recon,human,object,joint"
     """comma-separated stages to run: recon, human, object, joint."""
     preset: Literal["fast", "paper"] = "fast"
-    """fast (default: ~1.5 min for 64 frames on 2 cores) or paper (the paper's step counts, point counts
-    and learning rates: hours); options you set explicitly win over the preset."""
+    """fast (default: after the per-frame points, ~1.5 min for 64 frames on noisy-gt's points and ~4
+    min on HDM's, one core) or paper (the paper's step counts, point counts and learning rates:
+    hours); options you set explicitly win over the preset."""
     recon: Literal["hdm", "noisy-gt"] = "hdm"
     """per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM weights) or
     noisy-gt (a benchmark source made from the GT)."""

@@ -1,10 +1,11 @@
-"""Presets of ``intertrack track``: ``fast`` (the defaults: a 64-frame sequence in about a
-minute and a half on a 2-core CPU) and ``paper`` (the paper's and the release's step counts,
-point counts, batch sizes and learning rates: hours on a CPU, as the paper's take hours on an A40).
+"""Presets of ``intertrack track``: ``fast`` (the defaults: the human, object and joint stages of
+a 64-frame sequence in about a minute and a half on noisy-gt's points, about four minutes on HDM's,
+on one core of a 2-core CPU) and ``paper`` (the paper's and the release's step counts, point
+counts, batch sizes and learning rates: hours on a CPU, as the paper's take hours on an A40).
 
 | setting | fast | paper |
 |---|---|---|
-| human optimisation steps | 200 | 5,000 (release: main_humopt) |
+| human optimisation steps | 1,000 on HDM's points, 200 on noisy-gt's (``pipeline.DEFAULT_HUMAN_STEPS``) | 5,000 (release: main_humopt) |
 | object steps / window / canonical points / lr | 300 / 64 / 2,048 / 3e-3 | 16,000 / 64 / 8,192 / 6e-4 |
 | object silhouette size | 112 px | 224 px (release: 224) |
 | joint steps / lr human / lr object | 100 / 3e-3 / 2e-3 | 2,500 / 1e-3 / 6e-4 |

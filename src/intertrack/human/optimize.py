@@ -40,17 +40,22 @@ from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
-__all__ = ["HumanLosses", "HumanOptConfig", "adam_body_fit", "human_mask_crops", "optimize_human"]
+__all__ = ["DEFAULT_STEPS", "HumanLosses", "HumanOptConfig", "adam_body_fit", "human_mask_crops", "optimize_human"]
 
 log = logging.getLogger(__name__)
+
+DEFAULT_STEPS = 200
+"""Adam steps of :func:`optimize_human` when ``HumanOptConfig.steps`` is None (the fast preset's on
+noisy-gt's points)."""
 
 
 @dataclass(frozen=True)
 class HumanOptConfig:
     """Temporal human optimisation."""
 
-    steps: int = 200
-    """Adam steps (all frames at once)."""
+    steps: int | None = None
+    """Adam steps (all frames at once); None: 1000 on HDM's points, 200 on noisy-gt's
+    (intertrack.pipeline.DEFAULT_HUMAN_STEPS; 200 when the optimisation is called on its own)."""
     lr: float = 0.01
     """initial learning rate (decays linearly to 10%)."""
     chamfer_weight: float = 100.0
@@ -225,7 +230,7 @@ def optimize_human(
             history["start"] = {k: float(v.detach()) for k, v in t.items()}
         return losses.total(t)
 
-    out = adam_body_fit(body, p, shape, objective, steps=cfg.steps, lr=cfg.lr, progress=progress, desc="human optimisation")
+    out = adam_body_fit(body, p, shape, objective, steps=DEFAULT_STEPS if cfg.steps is None else cfg.steps, lr=cfg.lr, progress=progress, desc="human optimisation")
     with torch.no_grad():
         history["end"] = {k: float(v) for k, v in losses(out, None).items()}
     history["seconds"] = time.time() - t0
