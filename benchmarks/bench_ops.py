@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import math
 
 import torch
 
@@ -80,8 +81,9 @@ def bench_anny(rows: list) -> None:
                      timeit(fb_shared, repeat=3), timeit(functools.partial(fb_shared, shape=shared.contiguous()), repeat=3)))  # fmt: skip
 
 
-def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0):
-    """A cloud of ``n`` points per frame filling about half of a ``size`` image, radius 1.7 px."""
+def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0, radius: float | None = 1.7):
+    """A cloud of ``n`` points per frame filling about half of a ``size`` image, radius 1.7 px
+    (None: ``fn`` has its radius bound)."""
     g = torch.Generator().manual_seed(seed)
     p = torch.randn(frames, n, 3, generator=g) * torch.tensor([0.25, 0.35, 0.1]) + torch.tensor([0.0, 0.0, 2.5])
     p.requires_grad_(True)
@@ -89,7 +91,7 @@ def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0):
     target = torch.rand(frames, size, size, generator=g) > 0.5
 
     def run():
-        s = fn(p, K, (size, size), radius_px=1.7)
+        s = fn(p, K, (size, size)) if radius is None else fn(p, K, (size, size), radius_px=radius)
         ((s - target.float()) ** 2).sum().backward()
 
     return run
@@ -103,6 +105,38 @@ def bench_silhouette(rows: list) -> None:
         base = timeit(silhouette_fwd_bwd(soft_silhouette_naive, 1, n, size), repeat=3) if size <= 128 else None
         note = "; baseline soft_silhouette_naive, 1 frame" if base else ""
         rows.append(("soft silhouette fwd+bwd (ms per frame)", f"{frames} frames x {n} points, {size}x{size}, r 1.7 px{note}", ours, base))
+    # the hand-written backward vs autograd through the footprint's ops (the implementation before
+    # 2026-12-15, kept below), at the object stage's and the human stage's sizes
+    for frames, n, size, r in ((16, 2048, 112, 1.7), (16, 16384, 112, 0.7)):
+        args = (frames, n, size)
+        ours = timeit(silhouette_fwd_bwd(functools.partial(soft_silhouette, radius_px=r), *args, radius=None))
+        base = timeit(silhouette_fwd_bwd(functools.partial(_autograd_silhouette, radius_px=r), *args, radius=None))
+        rows.append(("soft silhouette fwd+bwd: fused backward vs autograd", f"{frames} frames x {n} points, {size}x{size}, r {r} px",
+                     ours, base))  # fmt: skip
+
+
+def _autograd_silhouette(points, K, size, radius_px):
+    """soft_silhouette as it was before 2026-12-15: the footprint laid out (B, N, F, F), autograd
+    through its ops."""
+    from intertrack.ops import splat
+
+    (h, w), r = size, radius_px
+    pts, Kb, vb, batch = splat._prepare(points, K, None)
+    u, v, front = splat._project(pts, Kb)
+    off = splat._axis_offsets(r, pts.device)
+    far = math.ceil(r) + 2
+    px = torch.floor(u.detach()).clamp(-far, w + far).long()[..., None] + off
+    py = torch.floor(v.detach()).clamp(-far, h + far).long()[..., None] + off
+    scale = (1.0 - 1e-6) / (r * r)
+    ax = (1.0 - 1e-6) - scale * (px.to(u.dtype) - u[..., None]) ** 2
+    cy = scale * (py.to(v.dtype) - v[..., None]) ** 2
+    ax = torch.where((px >= 0) & (px < w), ax, torch.full_like(ax, -2.0))
+    cy = torch.where((py >= 0) & (py < h) & (front & vb)[..., None], cy, torch.full_like(cy, 2.0))
+    b = torch.arange(pts.shape[0])[:, None, None]
+    flat = ((b * h + py.clamp(0, h - 1)) * w)[..., :, None] + px.clamp(0, w - 1)[..., None, :]
+    logs = torch.log1p(torch.clamp_max(cy[..., :, None] - ax[..., None, :], 0.0))
+    acc = pts.new_zeros(pts.shape[0] * h * w).index_add(0, flat.reshape(-1), logs.reshape(-1))
+    return (-torch.expm1(acc)).reshape(*batch, h, w)
 
 
 def bench_surface(rows: list) -> None:
