@@ -10,7 +10,6 @@ rows to BENCHMARKS.md).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import math
 
@@ -70,15 +69,6 @@ def bench_anny(rows: list) -> None:
             m(q).vertices.square().sum().backward()
 
         rows.append(("anny forward+backward", f"batch 64, {topo} ({m.num_vertices} v), grad pose+shape", timeit(fb, repeat=3), None))
-        # a sequence's one shape (expanded, as the optimisations pass it: the rest model once) vs
-        # the same values as 64 separate rows (the rest model per frame, as before 2026-12-15)
-        shared = q.shape.detach()[:1].expand(64, -1)
-
-        def fb_shared(m=m, q=q, shape=shared):
-            m(dataclasses.replace(q, shape=shape)).vertices.square().sum().backward()
-
-        rows.append(("anny forward+backward, one shape for the batch vs a row per frame", f"batch 64, {topo}, grad pose",
-                     timeit(fb_shared, repeat=3), timeit(functools.partial(fb_shared, shape=shared.contiguous()), repeat=3)))  # fmt: skip
 
 
 def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0, radius: float | None = 1.7):

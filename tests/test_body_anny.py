@@ -76,27 +76,6 @@ def test_gradients_flow_to_all_params(tracking):
         assert torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
 
 
-def test_one_shape_for_the_batch_matches_a_row_per_frame():
-    """An expanded (stride-0) shape takes the shared rest-model path: the same vertices, joints
-    and gradients (pose and shape) as the same values given as separate rows (float64: in float32
-    the two paths round differently, ~1e-4 relative on small gradient entries)."""
-    import dataclasses
-
-    tracking = load_body_model("anny", topology="tracking", dtype=torch.float64)
-    p = tracking.random_params(5, generator=torch.Generator().manual_seed(3))
-    base = p.shape[:1].detach()
-    outs = []
-    for shape in (base.clone().requires_grad_(True), base.clone().requires_grad_(True)):
-        pose = p.body_pose.detach().clone().requires_grad_(True)
-        rows = shape.expand(5, -1)
-        q = dataclasses.replace(p, body_pose=pose, shape=rows if not outs else rows.contiguous())
-        out = tracking(q)
-        (out.vertices.square().sum() + out.joints.sum()).backward()
-        outs.append((out.vertices, out.joints, pose.grad, shape.grad))
-    for a, b in zip(*outs, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
-
-
 def test_random_params_are_seeded_and_plausible(tracking):
     a = tracking.random_params(64, generator=torch.Generator().manual_seed(5), orientation="identity")
     b = tracking.random_params(64, generator=torch.Generator().manual_seed(5), orientation="identity")

@@ -152,11 +152,6 @@ class AnnyBody(BodyModel):
         delta = torch.zeros(b, self._num_bones, 4, 4, dtype=C.dtype, device=C.device)
         delta = delta + torch.nn.functional.pad(rots, (0, 1, 0, 1))
         delta[..., 3, 3] = 1.0
-        if shape.shape[0] == 1 or shape.stride(0) == 0:
-            # one shape for the whole batch (a sequence's fixed shape): anny computes the
-            # shape-dependent rest model (blendshapes, bone frames by Procrustes) once and
-            # broadcasts it, instead of once per frame (1.36x on 64 frames forward + backward)
-            return self.anny(delta, shape[:1])
         return self.anny(delta, shape.expand(b, -1))
 
     def _canonical(self, root_R: Tensor, pose_R: Tensor, shape: Tensor) -> tuple[Tensor, Tensor]:
