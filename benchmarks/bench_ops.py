@@ -10,7 +10,6 @@ rows to BENCHMARKS.md).
 from __future__ import annotations
 
 import argparse
-import functools
 import math
 
 import torch
@@ -71,9 +70,8 @@ def bench_anny(rows: list) -> None:
         rows.append(("anny forward+backward", f"batch 64, {topo} ({m.num_vertices} v), grad pose+shape", timeit(fb, repeat=3), None))
 
 
-def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0, radius: float | None = 1.7):
-    """A cloud of ``n`` points per frame filling about half of a ``size`` image, radius 1.7 px
-    (None: ``fn`` has its radius bound)."""
+def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0, radius: float = 1.7):
+    """A cloud of ``n`` points per frame filling about half of a ``size`` image, splatted at ``radius`` px."""
     g = torch.Generator().manual_seed(seed)
     p = torch.randn(frames, n, 3, generator=g) * torch.tensor([0.25, 0.35, 0.1]) + torch.tensor([0.0, 0.0, 2.5])
     p.requires_grad_(True)
@@ -81,7 +79,7 @@ def silhouette_fwd_bwd(fn, frames: int, n: int, size: int, seed: int = 0, radius
     target = torch.rand(frames, size, size, generator=g) > 0.5
 
     def run():
-        s = fn(p, K, (size, size)) if radius is None else fn(p, K, (size, size), radius_px=radius)
+        s = fn(p, K, (size, size), radius_px=radius)
         ((s - target.float()) ** 2).sum().backward()
 
     return run
@@ -98,9 +96,8 @@ def bench_silhouette(rows: list) -> None:
     # the hand-written backward vs autograd through the footprint's ops (the implementation before
     # 2026-12-15, kept below), at the object stage's and the human stage's sizes
     for frames, n, size, r in ((16, 2048, 112, 1.7), (16, 16384, 112, 0.7)):
-        args = (frames, n, size)
-        ours = timeit(silhouette_fwd_bwd(functools.partial(soft_silhouette, radius_px=r), *args, radius=None))
-        base = timeit(silhouette_fwd_bwd(functools.partial(_autograd_silhouette, radius_px=r), *args, radius=None))
+        ours = timeit(silhouette_fwd_bwd(soft_silhouette, frames, n, size, radius=r))
+        base = timeit(silhouette_fwd_bwd(_autograd_silhouette, frames, n, size, radius=r))
         rows.append(("soft silhouette fwd+bwd: fused backward vs autograd", f"{frames} frames x {n} points, {size}x{size}, r {r} px",
                      ours, base))  # fmt: skip
 
@@ -117,8 +114,8 @@ def _autograd_silhouette(points, K, size, radius_px):
     far = math.ceil(r) + 2
     px = torch.floor(u.detach()).clamp(-far, w + far).long()[..., None] + off
     py = torch.floor(v.detach()).clamp(-far, h + far).long()[..., None] + off
-    scale = (1.0 - 1e-6) / (r * r)
-    ax = (1.0 - 1e-6) - scale * (px.to(u.dtype) - u[..., None]) ** 2
+    scale = (1.0 - splat._ALPHA_EPS) / (r * r)
+    ax = (1.0 - splat._ALPHA_EPS) - scale * (px.to(u.dtype) - u[..., None]) ** 2
     cy = scale * (py.to(v.dtype) - v[..., None]) ** 2
     ax = torch.where((px >= 0) & (px < w), ax, torch.full_like(ax, -2.0))
     cy = torch.where((py >= 0) & (py < h) & (front & vb)[..., None], cy, torch.full_like(cy, 2.0))
