@@ -1,9 +1,17 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 
-from intertrack.eval import Part, evaluate_sequence, fscore, rotation_error
+from intertrack.eval import (
+    PROTOCOLS,
+    Part,
+    evaluate_protocols,
+    evaluate_sequence,
+    fscore,
+    rotation_error,
+)
 from intertrack.ops import axis_angle_to_matrix, random_rotations
 
 
@@ -142,3 +150,52 @@ def test_sequence_scores_report_precision_and_recall():
         p, r, f = m["precision@1e-06"], m["recall@1e-06"], m["fscore@1e-06"]
         assert (p == 1.0).all() and 0.4 < r.mean() < 0.6
         assert f == pytest.approx(2 * p * r / (p + r))
+
+
+def _dense_protocol_scores(ph, po, gh, go, protocol, thr):
+    """The scores of the samples (T, n, 3) of one protocol from dense distance matrices, the
+    combined part as the union, normalized by scaling every point set: the naive reference."""
+    if protocol == "normalized":
+        allp = torch.cat([gh, go], 1)
+        c = allp.mean(1, keepdim=True)
+        s = 2 * (allp - c).norm(dim=-1).amax(1)[:, None, None]
+        ph, po, gh, go = ((x - c) / s for x in (ph, po, gh, go))
+    out = {}
+    for part, p, g in [("human", ph, gh), ("object", po, go), ("combined", torch.cat([ph, po], 1), torch.cat([gh, go], 1))]:
+        d = torch.cdist(p, g)
+        d_pg, d_gp = d.amin(2), d.amin(1)
+        out[part] = {"precision": (d_pg < thr).double().mean(1), "recall": (d_gp < thr).double().mean(1),
+                     "chamfer": d_pg.mean(1) + d_gp.mean(1)}  # fmt: skip
+    return out
+
+
+def test_evaluate_protocols_equals_each_protocol_alone_and_a_dense_reference():
+    """All four protocols at once (samples drawn once, metric's search shared with normalized, the
+    combined part from the parts' searches) score as each does on its own, and as dense distances
+    of the same samples do."""
+    h, o = _seq(t=4, nh=700, no=500)
+    g = torch.Generator().manual_seed(3)
+    ph = h + 0.01 * torch.randn(h.shape, generator=g, dtype=torch.float64)
+    po = o + torch.tensor([0.02, 0.0, 0.0], dtype=torch.float64) + 0.01 * torch.randn(o.shape, generator=g, dtype=torch.float64)
+    pred_h, pred_o = Part(ph[:, :600]), Part(po[:, :450])  # fewer points than the samples: drawn with replacement
+    together = evaluate_protocols(pred_h, pred_o, Part(h), Part(o), num_samples=800)
+    assert tuple(together) == PROTOCOLS
+    for protocol in PROTOCOLS:
+        alone = evaluate_sequence(pred_h, pred_o, Part(h), Part(o), protocol=protocol, num_samples=800)
+        for part in ("human", "object", "combined"):
+            for k, v in alone.per_frame[part].items():
+                np.testing.assert_allclose(together[protocol].per_frame[part][k], v, rtol=1e-12, atol=1e-15)
+    # the dense reference on the same samples (drawn as evaluate_protocols draws them)
+    gen = torch.Generator().manual_seed(0)
+    gh, go, sh, so = (p.samples(800, gen) for p in (Part(h), Part(o), pred_h, pred_o))
+    for protocol in ("normalized", "metric"):
+        ref = _dense_protocol_scores(sh, so, gh, go, protocol, 0.01)
+        scale = 1.0 if protocol == "normalized" else 100.0
+        for part in ("human", "object", "combined"):
+            m = together[protocol].per_frame[part]
+            np.testing.assert_allclose(m["precision@0.01"], ref[part]["precision"].numpy())
+            np.testing.assert_allclose(m["recall@0.01"], ref[part]["recall"].numpy())
+            np.testing.assert_allclose(m["chamfer"], scale * ref[part]["chamfer"].numpy(), rtol=1e-10)
+    assert 0.05 < together["metric"].mean["combined"]["fscore@0.01"] < 0.95  # neither trivial nor perfect
+    with pytest.raises(ValueError, match="unknown protocol"):
+        evaluate_protocols(pred_h, pred_o, Part(h), Part(o), protocols=("metric", "icp"))

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from intertrack.ops import chamfer_distance, chamfer_distance_naive, knn, knn_naive, nearest
+from intertrack.ops.knn import kd_trees, nearest_indices_pair
 
 from conftest import assert_close, gradcheck
 
@@ -88,3 +89,25 @@ def test_cached_chamfer_matches_and_reuses_indices():
     xg = x.clone().requires_grad_(True)
     CachedChamfer(y)(xg).sum().backward()
     assert torch.isfinite(xg.grad).all() and xg.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.5, 5.0])
+def test_nearest_indices_pair_matches_a_search_of_the_union(offset, gen):
+    """The nearest point in y1 and in cat([y1, y2]) (y2 searched only where it could be nearer)
+    equal dense searches, for y2 overlapping y1, beside it and far away, with outliers in x."""
+    x = torch.randn(3, 300, 3, generator=gen, dtype=torch.float64)
+    x[:, :5] += 4.0  # points far from both sets fall in the last bucket with a wide bound
+    y1 = torch.randn(3, 200, 3, generator=gen, dtype=torch.float64)
+    y2 = torch.randn(3, 150, 3, generator=gen, dtype=torch.float64) * 0.5 + offset
+    own, union = nearest_indices_pair(x, y1, y2)
+    assert own.shape == union.shape == (3, 300) and own.dtype == torch.long
+    assert torch.equal(own, knn_naive(x, y1).idx[..., 0])
+    assert torch.equal(union, knn_naive(x, torch.cat([y1, y2], 1)).idx[..., 0])
+    if offset == 0.0:
+        assert (union >= 200).any() and (union < 200).any()  # both sets win somewhere
+    if offset == 5.0:
+        assert torch.equal(union[:, 5:], own[:, 5:])  # only the outliers near y2 go to it
+    for buckets in (1, 1000):  # one bound for all; more buckets than points
+        assert torch.equal(nearest_indices_pair(x, y1, y2, buckets=buckets)[1], union)
+    trees = kd_trees(y1), kd_trees(y2)
+    assert torch.equal(nearest_indices_pair(x, y1, y2, trees1=trees[0], trees2=trees[1])[1], union)

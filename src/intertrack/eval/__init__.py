@@ -1,7 +1,13 @@
 """Metrics and evaluation protocols."""
 
 from intertrack.eval.metrics import FScore, chamfer, fscore, fscore_from_distances, rotation_error
-from intertrack.eval.protocols import PROTOCOLS, Part, SequenceScores, evaluate_sequence
+from intertrack.eval.protocols import (
+    PROTOCOLS,
+    Part,
+    SequenceScores,
+    evaluate_protocols,
+    evaluate_sequence,
+)
 
 __all__ = [
     "PROTOCOLS",
@@ -9,6 +15,7 @@ __all__ = [
     "Part",
     "SequenceScores",
     "chamfer",
+    "evaluate_protocols",
     "evaluate_sequence",
     "fscore",
     "fscore_from_distances",

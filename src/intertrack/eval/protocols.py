@@ -29,10 +29,10 @@ from torch import Tensor
 
 from intertrack.eval.metrics import fscore_from_distances
 from intertrack.ops.align import Similarity, apply_similarity, icp_similarity, similarity_align
-from intertrack.ops.knn import nearest
+from intertrack.ops.knn import kd_trees, nearest_indices_pair, safe_norm
 from intertrack.ops.mesh import sample_surface
 
-__all__ = ["PROTOCOLS", "Part", "SequenceScores", "evaluate_sequence"]
+__all__ = ["PROTOCOLS", "Part", "SequenceScores", "evaluate_protocols", "evaluate_sequence", "part_distances"]
 
 PROTOCOLS = ("normalized", "procrustes-frame", "procrustes-window", "metric")
 PARTS = ("human", "object", "combined")
@@ -102,6 +102,36 @@ def _normalize_frames(gt_h: Tensor, gt_o: Tensor) -> tuple[Tensor, Tensor]:
     return c, 2 * r
 
 
+def part_distances(ph: Tensor, po: Tensor, gh: Tensor, go: Tensor) -> dict[str, tuple[Tensor, Tensor]]:
+    """Nearest-neighbour distances prediction -> GT and GT -> prediction, (T, N) each, of the human
+    (``ph`` to ``gh``), the object and both combined (the points of both parts against both parts',
+    in the order human then object): the same as searching each pair of sets, but the combined
+    distances come from the parts' trees with :func:`~intertrack.ops.knn.nearest_indices_pair` (the
+    other part is searched only where it could be nearer), not from two searches of twice the size."""
+    trees = {"ph": kd_trees(ph), "po": kd_trees(po), "gh": kd_trees(gh), "go": kd_trees(go)}
+    sets = {"ph": ph, "po": po, "gh": gh, "go": go}
+
+    def pair(x: Tensor, own: str, other: str) -> tuple[Tensor, Tensor]:
+        return nearest_indices_pair(x, sets[own], sets[other], trees1=trees[own], trees2=trees[other])
+
+    def dist(x: Tensor, y: Tensor, idx: Tensor) -> Tensor:
+        return safe_norm(x - y[torch.arange(x.shape[0])[:, None], idx])
+
+    def swap(idx: Tensor, n_own: int, n_other: int) -> Tensor:
+        """An index into cat([own, other]) as an index into cat([other, own])."""
+        return torch.where(idx < n_own, idx + n_other, idx - n_own)
+
+    (ph_g, ph_all), (po_g, po_all) = pair(ph, "gh", "go"), pair(po, "go", "gh")
+    (gh_p, gh_all), (go_p, go_all) = pair(gh, "ph", "po"), pair(go, "po", "ph")
+    gt_c, pred_c = torch.cat([gh, go], 1), torch.cat([ph, po], 1)
+    return {
+        "human": (dist(ph, gh, ph_g), dist(gh, ph, gh_p)),
+        "object": (dist(po, go, po_g), dist(go, po, go_p)),
+        "combined": (torch.cat([dist(ph, gt_c, ph_all), dist(po, gt_c, swap(po_all, go.shape[1], gh.shape[1]))], 1),
+                     torch.cat([dist(gh, pred_c, gh_all), dist(go, pred_c, swap(go_all, po.shape[1], ph.shape[1]))], 1)),
+    }  # fmt: skip
+
+
 ICP_POINTS = 2048  # ICP estimates the similarity on a random subset of at most this many points per side (the scores use all samples)
 
 
@@ -133,8 +163,32 @@ def evaluate_sequence(
     ``corresponding=True`` says the predicted vertices correspond one to one with the GT vertices
     of each part (same topology), so Procrustes can use them directly.
     """
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    return evaluate_protocols(pred_human, pred_object, gt_human, gt_object, protocols=(protocol,),
+                              thresholds=None if thresholds is None else {protocol: thresholds},
+                              num_samples=num_samples, window=window, corresponding=corresponding, seed=seed)[protocol]  # fmt: skip
+
+
+def evaluate_protocols(
+    pred_human: Part,
+    pred_object: Part,
+    gt_human: Part,
+    gt_object: Part,
+    *,
+    protocols: Sequence[str] = PROTOCOLS,
+    thresholds: dict[str, Sequence[float]] | None = None,
+    num_samples: int | None = None,
+    window: int = 300,
+    corresponding: bool = False,
+    seed: int = 0,
+) -> dict[str, SequenceScores]:
+    """:func:`evaluate_sequence` under several ``protocols`` at once, each scored exactly as on its
+    own (the same samples and seeds), with the shared work done once: the samples of the protocols
+    that draw as many points, and the nearest-neighbour search of ``metric`` and ``normalized``
+    (one similarity of the whole frame apart: the same neighbours, distances divided by the frame's
+    scale). ``thresholds``: per protocol (default :data:`DEFAULT_THRESHOLDS`)."""
+    for protocol in protocols:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     t = gt_human.vertices.shape[0]
     for name, part in [("pred_human", pred_human), ("pred_object", pred_object), ("gt_object", gt_object)]:
         if part.vertices.shape[0] != t:
@@ -143,41 +197,51 @@ def evaluate_sequence(
         pred_human.vertices.shape != gt_human.vertices.shape or pred_object.vertices.shape != gt_object.vertices.shape
     ):
         raise ValueError("corresponding=True needs predicted and GT vertices of the same shapes")
-    thr = tuple(thresholds) if thresholds is not None else DEFAULT_THRESHOLDS[protocol]
-    n = num_samples or (10_000 if protocol == "procrustes-window" else 8192)
-    g = torch.Generator().manual_seed(seed)
-    gh, go = gt_human.samples(n, g), gt_object.samples(n, g)
-    ph, po = pred_human.samples(n, g), pred_object.samples(n, g)
-
-    chamfer_scale = 100.0  # metres -> cm
-    units = "metres (F-score thresholds), cm (Chamfer)"
-    if protocol == "normalized":
-        c, s = _normalize_frames(gh, go)
-        gh, go, ph, po = ((x - c) / s[:, None, None] for x in (gh, go, ph, po))
-        chamfer_scale, units = 1.0, "normalised: per-frame GT centre, 2x GT max radius"
-    elif protocol in ("procrustes-frame", "procrustes-window"):
-        step = 1 if protocol == "procrustes-frame" else window
-        ph, po = ph.clone(), po.clone()
-        for s0 in range(0, t, step):
-            sl = slice(s0, min(s0 + step, t))
-            pred_c = torch.cat([ph[sl], po[sl]], dim=1).reshape(-1, 3)
-            gt_c = torch.cat([gh[sl], go[sl]], dim=1).reshape(-1, 3)
-            corr = None
-            if corresponding:
-                corr = (
-                    torch.cat([pred_human.vertices[sl], pred_object.vertices[sl]], 1).reshape(-1, 3),
-                    torch.cat([gt_human.vertices[sl], gt_object.vertices[sl]], 1).reshape(-1, 3),
-                )
-            sim = _align(pred_c, gt_c, corr, g)
-            ph[sl], po[sl] = apply_similarity(sim, ph[sl]), apply_similarity(sim, po[sl])
-
-    scores = SequenceScores(protocol, thr, units)
-    for part, pred, gt in [("human", ph, gh), ("object", po, go),
-                           ("combined", torch.cat([ph, po], 1), torch.cat([gh, go], 1))]:  # fmt: skip
-        d_pg, d_gp = nearest(pred, gt).dists, nearest(gt, pred).dists
-        fs = fscore_from_distances(d_pg, d_gp, thr)  # (T, K) each
-        m = {f"{name}@{x:g}": getattr(fs, name)[:, k].numpy() for name in ("fscore", "precision", "recall")
-             for k, x in enumerate(thr)}  # fmt: skip
-        m["chamfer"] = (chamfer_scale * (d_pg.mean(-1) + d_gp.mean(-1))).numpy()
-        scores.per_frame[part] = m
-    return scores
+    samples: dict[int, tuple] = {}  # n -> (gh, go, ph, po, generator state after drawing them)
+    unaligned: dict[int, dict] = {}  # n -> part distances of the untransformed samples (metric, normalized)
+    out = {}
+    for protocol in protocols:
+        thr = tuple((thresholds or {}).get(protocol, DEFAULT_THRESHOLDS[protocol]))
+        n = num_samples or (10_000 if protocol == "procrustes-window" else 8192)
+        if n not in samples:
+            g = torch.Generator().manual_seed(seed)
+            drawn = tuple(p.samples(n, g) for p in (gt_human, gt_object, pred_human, pred_object))
+            samples[n] = (*drawn, g.get_state())
+        gh, go, ph, po, state = samples[n]
+        g = torch.Generator()
+        g.set_state(state)
+        chamfer_scale = 100.0  # metres -> cm
+        units = "metres (F-score thresholds), cm (Chamfer)"
+        if protocol in ("normalized", "metric"):
+            if n not in unaligned:
+                unaligned[n] = part_distances(ph, po, gh, go)
+            dists = unaligned[n]
+            if protocol == "normalized":
+                _, scale = _normalize_frames(gh, go)
+                dists = {k: (a / scale[:, None], b / scale[:, None]) for k, (a, b) in dists.items()}
+                chamfer_scale, units = 1.0, "normalised: per-frame GT centre, 2x GT max radius"
+        else:
+            step = 1 if protocol == "procrustes-frame" else window
+            ph_a, po_a = ph.clone(), po.clone()
+            for s0 in range(0, t, step):
+                sl = slice(s0, min(s0 + step, t))
+                pred_c = torch.cat([ph_a[sl], po_a[sl]], dim=1).reshape(-1, 3)
+                gt_c = torch.cat([gh[sl], go[sl]], dim=1).reshape(-1, 3)
+                corr = None
+                if corresponding:
+                    corr = (
+                        torch.cat([pred_human.vertices[sl], pred_object.vertices[sl]], 1).reshape(-1, 3),
+                        torch.cat([gt_human.vertices[sl], gt_object.vertices[sl]], 1).reshape(-1, 3),
+                    )
+                sim = _align(pred_c, gt_c, corr, g)
+                ph_a[sl], po_a[sl] = apply_similarity(sim, ph_a[sl]), apply_similarity(sim, po_a[sl])
+            dists = part_distances(ph_a, po_a, gh, go)
+        scores = SequenceScores(protocol, thr, units)
+        for part, (d_pg, d_gp) in dists.items():
+            fs = fscore_from_distances(d_pg, d_gp, thr)  # (T, K) each
+            m = {f"{name}@{x:g}": getattr(fs, name)[:, k].numpy() for name in ("fscore", "precision", "recall")
+                 for k, x in enumerate(thr)}  # fmt: skip
+            m["chamfer"] = (chamfer_scale * (d_pg.mean(-1) + d_gp.mean(-1))).numpy()
+            scores.per_frame[part] = m
+        out[protocol] = scores
+    return out

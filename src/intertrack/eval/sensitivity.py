@@ -16,7 +16,7 @@ import torch
 import trimesh
 
 from intertrack.body import load_body_model
-from intertrack.eval.protocols import PROTOCOLS, Part, evaluate_sequence
+from intertrack.eval.protocols import PROTOCOLS, Part, evaluate_protocols
 from intertrack.ops.mesh import sample_surface
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -95,8 +95,7 @@ def metric_sensitivity(
     cases = [(s, j) for s in noise_levels for j in (False, True)]
     for sigma, jitter in tqdm(cases, desc="scoring", unit="case"):
         ph, po = noisy_prediction(human, obj, sigma, num_points, frame_jitter=jitter, seed=seed + 1)
-        for protocol in PROTOCOLS:
-            sc = evaluate_sequence(ph, po, human, obj, protocol=protocol, seed=seed)
+        for protocol, sc in evaluate_protocols(ph, po, human, obj, protocols=PROTOCOLS, seed=seed).items():
             m = sc.mean
             rows.append({"noise_m": sigma, "frame_jitter": jitter, "protocol": protocol,
                          **{f"{p}_fscore@0.01": m[p]["fscore@0.01"] for p in ("human", "object", "combined")},

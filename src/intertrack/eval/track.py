@@ -11,7 +11,7 @@ import torch
 
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.eval.metrics import rotation_error
-from intertrack.eval.protocols import PROTOCOLS, Part, evaluate_sequence
+from intertrack.eval.protocols import PROTOCOLS, Part, evaluate_protocols
 from intertrack.ops.rotations import geodesic_distance
 
 __all__ = ["evaluate_track", "rotation_errors"]
@@ -57,10 +57,8 @@ def evaluate_track(
         runs["input_points"] = (Part(input_human), Part(input_object))
     out: dict = {}
     for name, (ph, po) in runs.items():
-        out[name] = {}
-        for protocol in protocols:
-            sc = evaluate_sequence(ph, po, gt_h, gt_o, protocol=protocol, num_samples=num_samples, seed=seed)
-            out[name][protocol] = sc.mean
+        scores = evaluate_protocols(ph, po, gt_h, gt_o, protocols=protocols, num_samples=num_samples, seed=seed)
+        out[name] = {protocol: sc.mean for protocol, sc in scores.items()}
     if rotations:
         out["rotation"] = {k: rotation_errors(R, go.R, go.canonical_vertices) for k, R in rotations.items()}
     return out

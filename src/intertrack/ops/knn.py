@@ -27,6 +27,7 @@ __all__ = [
     "knn_naive",
     "nearest",
     "nearest_indices",
+    "nearest_indices_pair",
     "safe_norm",
 ]
 
@@ -156,6 +157,44 @@ def nearest_indices(x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], *, tre
     trees = kd_trees(y) if trees is None else trees
     idx = np.stack([trees[i].query(xn[i], k=1, workers=1)[1] for i in range(x.shape[0])])
     return torch.from_numpy(idx).to(device=x.device, dtype=torch.long)
+
+
+@torch.no_grad()
+def nearest_indices_pair(
+    x: Float[Tensor, "B N D"],
+    y1: Float[Tensor, "B M1 D"],
+    y2: Float[Tensor, "B M2 D"],
+    *,
+    trees1: list | None = None,
+    trees2: list | None = None,
+    buckets: int = 8,
+) -> tuple[Tensor, Tensor]:
+    """Index (B, N) of the nearest ``y1`` of every ``x``, and index (B, N) of its nearest point in
+    the union ``cat([y1, y2], 1)``, the second for a fraction of a search of the union: ``y2`` is
+    searched only within each point's distance to ``y1`` (a point of ``y2`` farther than that
+    cannot win), with one KD-tree query per bucket of points sorted by that distance, bounded by the
+    bucket's largest; a far ``y2`` (another part of the scene) is pruned near the root. Exact: the
+    same nearest points as :func:`nearest_indices` on the union, ties aside. ``trees1`` /
+    ``trees2``: :func:`kd_trees` of ``y1`` / ``y2`` built before."""
+    _check_points(x, y1)
+    _check_points(x, y2)
+    xn = x.detach().cpu().double().numpy()
+    workers = torch.get_num_threads()
+    m1 = y1.shape[1]
+    own, union = [], []
+    for i, (t1, t2) in enumerate(zip(kd_trees(y1) if trees1 is None else trees1, kd_trees(y2) if trees2 is None else trees2, strict=True)):
+        d1, i1 = t1.query(xn[i], k=1, workers=workers)
+        best = i1.copy()
+        for part in np.array_split(np.argsort(d1, kind="stable"), max(1, min(buckets, len(d1)))):
+            if len(part) == 0:
+                continue
+            d2, i2 = t2.query(xn[i][part], k=1, distance_upper_bound=float(d1[part].max()), workers=workers)
+            win = d2 < d1[part]  # misses come back as inf
+            best[part[win]] = m1 + i2[win]
+        own.append(i1)
+        union.append(best)
+    dev = x.device
+    return torch.from_numpy(np.stack(own)).to(dev, torch.long), torch.from_numpy(np.stack(union)).to(dev, torch.long)
 
 
 def kd_trees(y: Float[Tensor, "B M D"]) -> list:
