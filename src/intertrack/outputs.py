@@ -73,7 +73,8 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
                 rotations["object_stage"] = obj["R"]
         metrics.update(evaluate_track(seq, Part(result.human_vertices, result.human_faces), obj_part,
                                       input_human=points.human_points, input_object=points.object_points,
-                                      rotations=rotations, num_samples=eval_samples, protocols=protocols))  # fmt: skip
+                                      rotations=rotations, num_samples=eval_samples, protocols=protocols,
+                                      progress=True))  # fmt: skip
         metrics["evaluation_seconds"] = round(time.time() - t0, 2)
     write_json_atomic(out / "metrics.json", metrics)
     if overlay:

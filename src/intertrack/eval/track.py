@@ -40,12 +40,15 @@ def evaluate_track(
     protocols: Sequence[str] = PROTOCOLS,
     num_samples: int | None = None,
     seed: int = 0,
+    progress: bool = False,
 ) -> dict:
     """``human`` / ``obj``: the tracked parts (camera space; ``obj`` None for a human-only run:
     object and combined scores then use the input object points). ``input_*`` (T, N, 3): the
     per-frame points the track started from. ``rotations``: named (T, 3, 3) rotation tracks
     (e.g. ``{"tracked": R, "topnet": R_init}``) scored against the GT rotations; ``num_samples``
-    per part (default: each protocol's)."""
+    per part (default: each protocol's); ``progress``: a bar over the scored point sets."""
+    from tqdm import tqdm
+
     gh, go = seq.gt_human(), seq.gt_object()
     if gh is None or go is None:
         raise ValueError(f"{seq.root}: no gt/human.npz and gt/object.npz to evaluate against")
@@ -56,7 +59,7 @@ def evaluate_track(
     if input_human is not None and input_object is not None:
         runs["input_points"] = (Part(input_human), Part(input_object))
     out: dict = {}
-    for name, (ph, po) in runs.items():
+    for name, (ph, po) in tqdm(runs.items(), desc="evaluation", unit="set", disable=not progress):
         scores = evaluate_protocols(ph, po, gt_h, gt_o, protocols=protocols, num_samples=num_samples, seed=seed)
         out[name] = {protocol: sc.mean for protocol, sc in scores.items()}
     if rotations:
