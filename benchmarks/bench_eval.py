@@ -26,14 +26,13 @@ import torch
 
 import intertrack.eval.track as eval_track
 from intertrack.data.sequence import IntertrackSequence
-from intertrack.eval.metrics import fscore_from_distances
 from intertrack.eval.protocols import (
     DEFAULT_THRESHOLDS,
     Part,
     SequenceScores,
-    _align,
     _normalize_frames,
-    apply_similarity,
+    align_windows,
+    frame_scores,
 )
 from intertrack.ops.knn import nearest
 from intertrack.recon.points import PointsSeq
@@ -47,7 +46,6 @@ def baseline_protocols(pred_human, pred_object, gt_human, gt_object, *, protocol
     """The previous implementation (no correspondences, as `intertrack track` calls it): every
     protocol on its own, the combined part searched as the union of the parts."""
     out = {}
-    t = gt_human.vertices.shape[0]
     for protocol in protocols:
         thr = DEFAULT_THRESHOLDS[protocol]
         n = num_samples or (10_000 if protocol == "procrustes-window" else 8192)
@@ -60,23 +58,11 @@ def baseline_protocols(pred_human, pred_object, gt_human, gt_object, *, protocol
             gh, go, ph, po = ((x - c) / s[:, None, None] for x in (gh, go, ph, po))
             chamfer_scale = 1.0
         elif protocol in ("procrustes-frame", "procrustes-window"):
-            step = 1 if protocol == "procrustes-frame" else window
-            ph, po = ph.clone(), po.clone()
-            for s0 in range(0, t, step):
-                sl = slice(s0, min(s0 + step, t))
-                pred_c = torch.cat([ph[sl], po[sl]], dim=1).reshape(-1, 3)
-                gt_c = torch.cat([gh[sl], go[sl]], dim=1).reshape(-1, 3)
-                sim = _align(pred_c, gt_c, None, g)
-                ph[sl], po[sl] = apply_similarity(sim, ph[sl]), apply_similarity(sim, po[sl])
+            ph, po = align_windows(ph, po, gh, go, 1 if protocol == "procrustes-frame" else window, g)
         scores = SequenceScores(protocol, thr, "")
         for part, pred, gt in [("human", ph, gh), ("object", po, go),
                                ("combined", torch.cat([ph, po], 1), torch.cat([gh, go], 1))]:  # fmt: skip
-            d_pg, d_gp = nearest(pred, gt).dists, nearest(gt, pred).dists
-            fs = fscore_from_distances(d_pg, d_gp, thr)
-            m = {f"{name}@{x:g}": getattr(fs, name)[:, k].numpy() for name in ("fscore", "precision", "recall")
-                 for k, x in enumerate(thr)}  # fmt: skip
-            m["chamfer"] = (chamfer_scale * (d_pg.mean(-1) + d_gp.mean(-1))).numpy()
-            scores.per_frame[part] = m
+            scores.per_frame[part] = frame_scores(nearest(pred, gt).dists, nearest(gt, pred).dists, thr, chamfer_scale)
         out[protocol] = scores
     return out
 

@@ -32,7 +32,7 @@ from intertrack.ops.align import Similarity, apply_similarity, icp_similarity, s
 from intertrack.ops.knn import kd_trees, nearest_indices_pair, safe_norm
 from intertrack.ops.mesh import sample_surface
 
-__all__ = ["PROTOCOLS", "Part", "SequenceScores", "evaluate_protocols", "evaluate_sequence", "part_distances"]
+__all__ = ["PROTOCOLS", "Part", "SequenceScores", "align_windows", "evaluate_protocols", "evaluate_sequence", "frame_scores", "part_distances"]
 
 PROTOCOLS = ("normalized", "procrustes-frame", "procrustes-window", "metric")
 PARTS = ("human", "object", "combined")
@@ -145,6 +145,25 @@ def _align(pred: Tensor, gt: Tensor, corr: tuple[Tensor, Tensor] | None, g: torc
     return icp_similarity(pred, gt)
 
 
+def align_windows(ph: Tensor, po: Tensor, gh: Tensor, go: Tensor, window: int, generator: torch.Generator,
+                  corresponding: tuple | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """The predicted samples ``ph``, ``po`` (T, N, 3) moved by one similarity per ``window`` frames,
+    fitted on the combined prediction against the combined GT (``gh``, ``go``): Umeyama on
+    ``corresponding`` ((pred human, pred object), (GT human, GT object)) vertices (T, V, 3) when
+    given, else ICP on the samples (``generator`` draws its subsets)."""
+    ph, po = ph.clone(), po.clone()
+    for s0 in range(0, ph.shape[0], window):
+        sl = slice(s0, min(s0 + window, ph.shape[0]))
+        pred_c = torch.cat([ph[sl], po[sl]], dim=1).reshape(-1, 3)
+        gt_c = torch.cat([gh[sl], go[sl]], dim=1).reshape(-1, 3)
+        corr = None
+        if corresponding is not None:
+            corr = tuple(torch.cat([h[sl], o[sl]], 1).reshape(-1, 3) for h, o in corresponding)
+        sim = _align(pred_c, gt_c, corr, generator)
+        ph[sl], po[sl] = apply_similarity(sim, ph[sl]), apply_similarity(sim, po[sl])
+    return ph, po
+
+
 def evaluate_sequence(
     pred_human: Part,
     pred_object: Part,
@@ -221,27 +240,20 @@ def evaluate_protocols(
                 dists = {k: (a / scale[:, None], b / scale[:, None]) for k, (a, b) in dists.items()}
                 chamfer_scale, units = 1.0, "normalised: per-frame GT centre, 2x GT max radius"
         else:
+            corr = ((pred_human.vertices, pred_object.vertices), (gt_human.vertices, gt_object.vertices)) if corresponding else None
             step = 1 if protocol == "procrustes-frame" else window
-            ph_a, po_a = ph.clone(), po.clone()
-            for s0 in range(0, t, step):
-                sl = slice(s0, min(s0 + step, t))
-                pred_c = torch.cat([ph_a[sl], po_a[sl]], dim=1).reshape(-1, 3)
-                gt_c = torch.cat([gh[sl], go[sl]], dim=1).reshape(-1, 3)
-                corr = None
-                if corresponding:
-                    corr = (
-                        torch.cat([pred_human.vertices[sl], pred_object.vertices[sl]], 1).reshape(-1, 3),
-                        torch.cat([gt_human.vertices[sl], gt_object.vertices[sl]], 1).reshape(-1, 3),
-                    )
-                sim = _align(pred_c, gt_c, corr, g)
-                ph_a[sl], po_a[sl] = apply_similarity(sim, ph_a[sl]), apply_similarity(sim, po_a[sl])
-            dists = part_distances(ph_a, po_a, gh, go)
+            dists = part_distances(*align_windows(ph, po, gh, go, step, g, corr), gh, go)
         scores = SequenceScores(protocol, thr, units)
-        for part, (d_pg, d_gp) in dists.items():
-            fs = fscore_from_distances(d_pg, d_gp, thr)  # (T, K) each
-            m = {f"{name}@{x:g}": getattr(fs, name)[:, k].numpy() for name in ("fscore", "precision", "recall")
-                 for k, x in enumerate(thr)}  # fmt: skip
-            m["chamfer"] = (chamfer_scale * (d_pg.mean(-1) + d_gp.mean(-1))).numpy()
-            scores.per_frame[part] = m
+        scores.per_frame = {part: frame_scores(d_pg, d_gp, thr, chamfer_scale) for part, (d_pg, d_gp) in dists.items()}
         out[protocol] = scores
     return out
+
+
+def frame_scores(d_pg: Tensor, d_gp: Tensor, thresholds: Sequence[float], chamfer_scale: float = 1.0) -> dict[str, np.ndarray]:
+    """Per-frame ``fscore@t`` / ``precision@t`` / ``recall@t`` and ``chamfer`` (x ``chamfer_scale``)
+    from the nearest-neighbour distances prediction -> GT ``d_pg`` (T, N) and GT -> prediction ``d_gp``."""
+    fs = fscore_from_distances(d_pg, d_gp, tuple(thresholds))  # (T, K) each
+    m = {f"{name}@{x:g}": getattr(fs, name)[:, k].numpy() for name in ("fscore", "precision", "recall")
+         for k, x in enumerate(thresholds)}  # fmt: skip
+    m["chamfer"] = (chamfer_scale * (d_pg.mean(-1) + d_gp.mean(-1))).numpy()
+    return m
