@@ -152,3 +152,9 @@ def test_training_resumes_and_starts_from_given_weights(tmp_path):
     with pytest.raises(ValueError, match="not CorrAE weights of this architecture"):
         train_corrae(CorrAETrainConfig(out=tmp_path / "c", steps=1, init_from=tmp_path / "small.safetensors", **small),
                      progress=False)  # fmt: skip
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="no CUDA device"):
+            train_corrae(CorrAETrainConfig(out=tmp_path / "d", steps=1, device="cuda", **small), progress=False)
+    else:  # a GPU machine: the same run there
+        assert load_state(train_corrae(CorrAETrainConfig(out=tmp_path / "d", steps=1, device="cuda", **small),
+                                       progress=False))[1]["train"]["device"] == "cuda"  # fmt: skip

@@ -59,6 +59,9 @@ class CorrAETrainConfig:
     """steps between checkpoints (and validations)."""
     threads: int | None = None
     """torch CPU threads (default: torch's choice)."""
+    device: str = "cpu"
+    """torch device of the model and each batch (``cuda``: the same script on a GPU; the bodies and
+    every batch are still drawn on the CPU from the same seeds, so a run sees the same data there)."""
     init_from: Path | None = None
     """start from these weights (e.g. the packaged corrae_anny.safetensors) when OUT has no
     checkpoint: a fine-tune with this run's own schedule (step 0, warm restart of the cosine) and a
@@ -73,13 +76,16 @@ def corrae_loss(pred_n: torch.Tensor, points_n: torch.Tensor, target_n: torch.Te
 
 @torch.no_grad()
 def evaluate_corrae(model: CorrAE, points: torch.Tensor, target: torch.Tensor, batch: int = 64) -> dict[str, float]:
-    """Mean / 95th-percentile per-vertex error (cm, in the units of ``target``) and Chamfer to the input (cm)."""
+    """Mean / 95th-percentile per-vertex error (cm, in the units of ``target``) and Chamfer to the
+    input (cm); the batches go to the model's device."""
     model.eval()
+    dev = next(model.parameters()).device
     errs, cds = [], []
     for i in range(0, points.shape[0], batch):
-        pred = model(points[i : i + batch])
-        errs.append((pred - target[i : i + batch]).norm(dim=-1).mean(-1))
-        cds.append(chamfer_distance(pred, points[i : i + batch]))
+        pts, tgt = points[i : i + batch].to(dev), target[i : i + batch].to(dev)
+        pred = model(pts)
+        errs.append((pred - tgt).norm(dim=-1).mean(-1).cpu())
+        cds.append(chamfer_distance(pred, pts).cpu())
     e = torch.cat(errs) * 100
     return {"v2v_cm": float(e.mean()), "v2v_cm_p95": float(e.quantile(0.95)), "chamfer_cm": float(torch.cat(cds).mean() * 100)}
 
@@ -98,6 +104,8 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    if cfg.device != "cpu" and not torch.cuda.is_available():
+        raise RuntimeError(f"--device {cfg.device}: no CUDA device here; use --device cpu")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", _plain(cfg))
@@ -110,7 +118,7 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
     bank_pts, bank_tgt = sampler.bank(cfg.bank_size, torch.Generator().manual_seed(cfg.seed), progress=progress)
 
     torch.manual_seed(cfg.seed)
-    model = CorrAE(CorrAEConfig(num_vertices=sampler.tracking.num_vertices))
+    model = CorrAE(CorrAEConfig(num_vertices=sampler.tracking.num_vertices)).to(cfg.device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = out / "checkpoint.pt"
     step = resume_checkpoint(ckpt, model, opt)
@@ -127,7 +135,7 @@ def train_corrae(cfg: CorrAETrainConfig, *, progress: bool = True) -> Path:
     while step < cfg.steps:
         model.train()
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        pts, tgt = sampler.from_bank(bank_pts, bank_tgt, cfg.batch_size, g)
+        pts, tgt = (x.to(cfg.device) for x in sampler.from_bank(bank_pts, bank_tgt, cfg.batch_size, g))
         pts_n, c, s = normalize_points(pts)
         tgt_n = (tgt - c) / s
         for group in opt.param_groups:
