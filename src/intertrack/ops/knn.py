@@ -181,8 +181,10 @@ def nearest_indices_pair(
     xn = x.detach().cpu().double().numpy()
     workers = torch.get_num_threads()
     m1 = y1.shape[1]
+    trees1 = kd_trees(y1) if trees1 is None else trees1
+    trees2 = kd_trees(y2) if trees2 is None else trees2
     own, union = [], []
-    for i, (t1, t2) in enumerate(zip(kd_trees(y1) if trees1 is None else trees1, kd_trees(y2) if trees2 is None else trees2, strict=True)):
+    for i, (t1, t2) in enumerate(zip(trees1, trees2, strict=True)):
         d1, i1 = t1.query(xn[i], k=1, workers=workers)
         best = i1.copy()
         for part in np.array_split(np.argsort(d1, kind="stable"), max(1, min(buckets, len(d1)))):
