@@ -113,7 +113,7 @@ def main() -> None:
         worst = max((abs(a[k] - b[k]) for k in a if not math.isnan(a[k])), default=0.0)
         if worst > 1e-9:
             raise SystemExit(f"{run}: metrics differ from the baseline's (largest difference {worst:g})")
-        frames = len(TrackResult.load(run / "result.npz"))
+        frames = json.loads((run / "metrics.json").read_text())["num_frames"]
         rows.append(("evaluate_track", f"{run.name}: {frames} frames, 4 protocols x (track, input points)",
                      t_new * 1e3, t_old * 1e3))  # fmt: skip
         print(f"{run}: {t_new:.1f} s (baseline {t_old:.1f} s), the same metrics (largest difference {worst:.1e})")

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from intertrack.eval.metrics import fscore_from_distances
 from intertrack.ops.align import Similarity, apply_similarity, icp_similarity, similarity_align
-from intertrack.ops.knn import kd_trees, nearest_indices_pair, safe_norm
+from intertrack.ops.knn import distances_at, kd_trees, nearest_indices_pair
 from intertrack.ops.mesh import sample_surface
 
 __all__ = ["PROTOCOLS", "Part", "SequenceScores", "align_windows", "evaluate_protocols", "evaluate_sequence", "frame_scores", "part_distances"]
@@ -114,9 +114,6 @@ def part_distances(ph: Tensor, po: Tensor, gh: Tensor, go: Tensor) -> dict[str, 
     def pair(x: Tensor, own: str, other: str) -> tuple[Tensor, Tensor]:
         return nearest_indices_pair(x, sets[own], sets[other], trees1=trees[own], trees2=trees[other])
 
-    def dist(x: Tensor, y: Tensor, idx: Tensor) -> Tensor:
-        return safe_norm(x - y[torch.arange(x.shape[0])[:, None], idx])
-
     def swap(idx: Tensor, n_own: int, n_other: int) -> Tensor:
         """An index into cat([own, other]) as an index into cat([other, own])."""
         return torch.where(idx < n_own, idx + n_other, idx - n_own)
@@ -125,10 +122,10 @@ def part_distances(ph: Tensor, po: Tensor, gh: Tensor, go: Tensor) -> dict[str, 
     (gh_p, gh_all), (go_p, go_all) = pair(gh, "ph", "po"), pair(go, "po", "ph")
     gt_c, pred_c = torch.cat([gh, go], 1), torch.cat([ph, po], 1)
     return {
-        "human": (dist(ph, gh, ph_g), dist(gh, ph, gh_p)),
-        "object": (dist(po, go, po_g), dist(go, po, go_p)),
-        "combined": (torch.cat([dist(ph, gt_c, ph_all), dist(po, gt_c, swap(po_all, go.shape[1], gh.shape[1]))], 1),
-                     torch.cat([dist(gh, pred_c, gh_all), dist(go, pred_c, swap(go_all, po.shape[1], ph.shape[1]))], 1)),
+        "human": (distances_at(ph, gh, ph_g), distances_at(gh, ph, gh_p)),
+        "object": (distances_at(po, go, po_g), distances_at(go, po, go_p)),
+        "combined": (torch.cat([distances_at(ph, gt_c, ph_all), distances_at(po, gt_c, swap(po_all, go.shape[1], gh.shape[1]))], 1),
+                     torch.cat([distances_at(gh, pred_c, gh_all), distances_at(go, pred_c, swap(go_all, po.shape[1], ph.shape[1]))], 1)),
     }  # fmt: skip
 
 

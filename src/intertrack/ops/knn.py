@@ -22,6 +22,7 @@ __all__ = [
     "chamfer_distance",
     "chamfer_distance_naive",
     "chamfer_from_indices",
+    "distances_at",
     "kd_trees",
     "knn",
     "knn_naive",
@@ -211,10 +212,13 @@ def chamfer_from_indices(
     """Chamfer distance with given correspondences (``idx_xy`` (B, N) into ``y``, ``idx_yx``
     (B, M) into ``x``), e.g. from :func:`nearest_indices` computed a few steps earlier: iterative
     fits re-search neighbours only every few steps (as ICP does) and pay just a gather in between."""
-    b = torch.arange(x.shape[0], device=x.device)[:, None]
-    d_xy = safe_norm(x - y[b, idx_xy])
-    d_yx = safe_norm(y - x[b, idx_yx])
-    return _chamfer_from(d_xy, d_yx, squared)
+    return _chamfer_from(distances_at(x, y, idx_xy), distances_at(y, x, idx_yx), squared)
+
+
+def distances_at(x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], idx: Tensor) -> Float[Tensor, "B N"]:
+    """Distance (B, N) from every ``x`` to ``y[b, idx[b, n]]`` (indices found before, e.g. by
+    :func:`nearest_indices`); differentiable in both point sets."""
+    return safe_norm(x - y[torch.arange(x.shape[0], device=x.device)[:, None], idx])
 
 
 class CachedChamfer:
