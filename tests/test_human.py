@@ -65,6 +65,24 @@ def test_temporal_optimisation_recovers_perturbed_bodies(tracking, prior):
         optimize_human(tracking, pts[:3], init, HumanOptConfig(steps=1), prior=prior)
 
 
+def test_scale_prior_keeps_the_body_near_its_shapes_size(tracking, prior):
+    """Points of a body 12% too small: the free scale follows them, the prior on log(scale)
+    (``scale_weight``) holds it nearer 1; the term is the mean of log(scale)^2 and absent at 0."""
+    from intertrack.human.optimize import HumanLosses
+
+    p, v = _smooth_motion(tracking, t=6)
+    centre = v.mean(1, keepdim=True)
+    pts = sample_surface(centre + 0.88 * (v - centre), tracking.faces, 1024, generator=torch.Generator().manual_seed(0)).points
+    free, _ = optimize_human(tracking, pts, p, HumanOptConfig(steps=60, silhouette_weight=0.0), prior=prior)
+    held, hist = optimize_human(tracking, pts, p, HumanOptConfig(steps=60, silhouette_weight=0.0, scale_weight=100.0), prior=prior)
+    assert free.scale.mean() < 0.93, free.scale
+    assert held.scale.mean() > free.scale.mean() + 0.02, (held.scale, free.scale)
+    assert "scale" in hist["end"] and "scale" not in HumanLosses(tracking, pts, HumanOptConfig())(p, 0)
+    half = BodyParams(p.global_orient, p.body_pose, p.shape, p.transl, torch.full((6,), 0.5))
+    terms = HumanLosses(tracking, pts, HumanOptConfig(scale_weight=1.0), prior=prior)(half, 0)
+    torch.testing.assert_close(terms["scale"], torch.tensor(0.6931471805599453**2, dtype=terms["scale"].dtype))
+
+
 def test_nicp_baseline_fits_without_correspondence(tracking, prior):
     _, v = _smooth_motion(tracking, t=2)
     pts = sample_surface(v, tracking.faces, 2048, generator=torch.Generator().manual_seed(0)).points

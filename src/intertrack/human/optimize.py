@@ -89,6 +89,9 @@ class HumanOptConfig:
     points at 1.7 px the same; 8,192 at 1.0 px 0.578; 16,384 at 0.7 px 0.613."""
     splat_radius: float = 0.7
     """splat radius in pixels."""
+    scale_weight: float = 0.0
+    """weight of a prior on the per-frame body scale, the mean of ``log(scale)^2`` (0: none, the
+    paper's free scale; a body model's size is its shape's, and GT bodies have scale 1)."""
     heading_weight: float = 10.0
     """weight of the heading hinge (:func:`~intertrack.human.heading.heading_loss`) when the stage has
     a heading cue (MediaPipe's torso direction; ``--heading off``: none): mean over frames of
@@ -176,6 +179,8 @@ class HumanLosses:
         if self.heading_cue is not None:
             out["heading"] = heading_loss(posed.joints, self.heading_cue, self.cfg.heading_tolerance_deg)
         out["acc"] = acceleration(v).pow(2).sum(-1).mean() if v.shape[0] >= 3 else v.new_zeros(())
+        if self.cfg.scale_weight > 0:
+            out["scale"] = params.scale.log().pow(2).mean()
         if self.masks is not None:
             c = self.cfg
             idx = torch.arange(v.shape[0])
@@ -192,6 +197,8 @@ class HumanLosses:
         total = c.chamfer_weight * terms["chamfer"] + c.prior_weight * terms["prior"] + c.acc_weight * terms["acc"]
         if "heading" in terms:
             total = total + c.heading_weight * terms["heading"]
+        if "scale" in terms:
+            total = total + c.scale_weight * terms["scale"]
         return total + c.silhouette_weight * terms["silhouette"] if "silhouette" in terms else total
 
 
