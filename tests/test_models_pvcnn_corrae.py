@@ -131,6 +131,9 @@ def test_packaged_corrae_predicts_bodies():
 
     v1 = evaluate_corrae(load_corrae(str(packaged_weights("corrae_anny_v1"))), pts, tgt)
     assert ev["v2v_cm"] < v1["v2v_cm"] - 0.5, (ev, v1)
+    # and its continuation, committed beside it until the tracker's tables are rerun with it, does better still
+    v3 = evaluate_corrae(load_corrae(str(packaged_weights("corrae_anny_v3"))), pts, tgt)
+    assert v3["v2v_cm"] < ev["v2v_cm"] - 0.25, (v3, ev)
 
 
 def test_training_resumes_and_starts_from_given_weights(tmp_path):
