@@ -48,7 +48,7 @@ def main() -> None:
     t_start = time.time()
     for seq in seqs:
         for m in methods:
-            cfg = TrackConfig(stages=("recon", "human"), noisy=NoisyGTConfig(severity=args.severity),
+            cfg = TrackConfig(stages=("recon", "human"), recon="noisy-gt", noisy=NoisyGTConfig(severity=args.severity),
                               human=HumanStageConfig(method=m), overlay=False, recording=False,
                               protocols=("normalized", "metric"))  # fmt: skip
             run = args.out / seq.name / m

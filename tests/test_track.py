@@ -130,10 +130,10 @@ def test_paper_preset_keeps_explicit_settings():
         apply_preset(TrackConfig(), "slow")
 
 
-def test_topnet_and_human_steps_defaults_follow_the_recon_source(tmp_path):
+def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     """With no --topnet-weights, --recon hdm uses the packaged TOPNet w/o human features and noisy-gt
-    the full one; with no --human.steps, 1000 and 200 human steps; given values, GT rotations,
-    presets and unknown sources are handled."""
+    the full one; with no --human.steps, 1000 and 200 human steps; with no --human.scale-weight, a
+    scale prior of 100 and none; given values, GT rotations, presets and unknown sources are handled."""
     from intertrack.cli.commands import TrackOptions
     from intertrack.models.weights import packaged_weights
     from intertrack.object.rotation import load_topnet
@@ -157,6 +157,10 @@ def test_topnet_and_human_steps_defaults_follow_the_recon_source(tmp_path):
     assert TrackOptions(recon="noisy-gt").config().human.opt.steps == 200
     assert TrackOptions(human=HumanOptConfig(steps=200)).config().human.opt.steps == 200  # given: kept
     assert TrackOptions(preset="paper").config().human.opt.steps == 5000
+    assert (hdm.human.opt.scale_weight, noisy.human.opt.scale_weight) == (100.0, 0.0)
+    assert TrackOptions(human=HumanOptConfig(scale_weight=0.0)).config().human.opt.scale_weight == 0.0  # given: kept
+    assert TrackOptions(preset="paper").config().human.opt.scale_weight == 0.0  # the paper's free scale
+    assert TrackOptions(recon="noisy-gt", human=HumanOptConfig(scale_weight=30.0)).config().human.opt.scale_weight == 30.0
     with pytest.raises(ValueError, match="unknown recon source"):
         with_source_defaults(TrackConfig(recon="mesh"))
 

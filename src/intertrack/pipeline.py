@@ -88,14 +88,28 @@ preset's 200 steps (four validation sequences, learned depth: human F@1cm 0.157 
 stage's time; on noisy-gt's near-GT points 200 is enough."""
 
 
+DEFAULT_SCALE_WEIGHT = {"hdm": 100.0, "noisy-gt": 0.0}
+"""The weight of the human optimisation's prior on the per-frame body scale when
+``--human.scale-weight`` is not given. HDM's human clouds are too small (0.81 of the GT's radius,
+README "HDM's human clouds are too small"); a free scale follows them and the silhouette then draws
+the smaller body towards the camera. Holding the scale near 1 leaves the body's size to its shape.
+The whole tracker on the ten test sequences, normalized F@1cm human / combined, without -> with
+(README "The whole tracker on HDM's points"): learned depth 0.200 / 0.240 -> 0.211 / 0.245, GT depth
+0.276 / 0.355 -> 0.292 / 0.362 (human better on 9 and 8 of 10), the object unchanged; chosen on four
+val sequences first (human stage, learned depth: 0.188 -> 0.195). noisy-gt's clouds have the GT's
+size on average: there the free scale absorbs its per-frame scale jitter."""
+
+
 def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     """``cfg`` with the settings whose default depends on the recon source filled in where left at
-    None: the TOPNet weights (:data:`DEFAULT_TOPNET`) and the human optimisation's steps
-    (:data:`DEFAULT_HUMAN_STEPS`)."""
+    None: the TOPNet weights (:data:`DEFAULT_TOPNET`), the human optimisation's steps
+    (:data:`DEFAULT_HUMAN_STEPS`) and its scale prior (:data:`DEFAULT_SCALE_WEIGHT`)."""
     if cfg.recon not in DEFAULT_TOPNET:
         raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
-    if cfg.human.opt.steps is None:
-        opt = dataclasses.replace(cfg.human.opt, steps=DEFAULT_HUMAN_STEPS[cfg.recon])
+    fill = {k: table[cfg.recon] for k, table in (("steps", DEFAULT_HUMAN_STEPS), ("scale_weight", DEFAULT_SCALE_WEIGHT))
+            if getattr(cfg.human.opt, k) is None}  # fmt: skip
+    if fill:
+        opt = dataclasses.replace(cfg.human.opt, **fill)
         cfg = dataclasses.replace(cfg, human=dataclasses.replace(cfg.human, opt=opt))
     if cfg.object.topnet_weights is not None or cfg.object.rotations != "topnet":
         return cfg

@@ -89,9 +89,11 @@ class HumanOptConfig:
     points at 1.7 px the same; 8,192 at 1.0 px 0.578; 16,384 at 0.7 px 0.613."""
     splat_radius: float = 0.7
     """splat radius in pixels."""
-    scale_weight: float = 0.0
+    scale_weight: float | None = None
     """weight of a prior on the per-frame body scale, the mean of ``log(scale)^2`` (0: none, the
-    paper's free scale; a body model's size is its shape's, and GT bodies have scale 1)."""
+    paper's free scale; a body model's size is its shape's, and GT bodies have scale 1). None: 100
+    on HDM's points, 0 on noisy-gt's (intertrack.pipeline.DEFAULT_SCALE_WEIGHT says why; 0 when the
+    optimisation is called on its own)."""
     heading_weight: float = 10.0
     """weight of the heading hinge (:func:`~intertrack.human.heading.heading_loss`) when the stage has
     a heading cue (MediaPipe's torso direction; ``--heading off``: none): mean over frames of
@@ -179,7 +181,7 @@ class HumanLosses:
         if self.heading_cue is not None:
             out["heading"] = heading_loss(posed.joints, self.heading_cue, self.cfg.heading_tolerance_deg)
         out["acc"] = acceleration(v).pow(2).sum(-1).mean() if v.shape[0] >= 3 else v.new_zeros(())
-        if self.cfg.scale_weight > 0:
+        if self.cfg.scale_weight:
             out["scale"] = params.scale.log().pow(2).mean()
         if self.masks is not None:
             c = self.cfg
