@@ -17,8 +17,13 @@ PNGs at zlib level 6. ``new, handheld``: the new look with every view filmed han
 (``--handheld-share 1``: the room rendered every frame instead of once per view), its rows against
 the new look's.
 
-Run: ``python benchmarks/bench_synth.py [--interactions N] [--frames T] [--looks new "new, handheld"]``
-(appends rows to BENCHMARKS.md and prints a table).
+``--floor-shadows`` times only a frame's floor shadows (``Renderer._room_with_shadows``: the shadow
+pass, its blur, the contact blob and the composite, on a 480x360 frame of an upright 1.7 m person
+and a box on a floor, 2.5-4 m away) against the same work over the whole frame as before
+2026-12-18 (scipy's blur of the full frame and the full-frame composite; the same bytes).
+
+Run: ``python benchmarks/bench_synth.py [--interactions N] [--frames T] [--looks new "new, handheld"]
+[--floor-shadows]`` (appends rows to BENCHMARKS.md and prints a table).
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ import torch
 
 from intertrack.synth.generate import SynthConfig, _Context, generate_interaction
 
-from common import record
+from common import record, timeit
 
 LOOKS = {"old": {"room": False, "textures": False, "light": "random", "sensor": False}, "new": {},
          "new, baseline": {}, "new, handheld": {"handheld_share": 1.0}}  # fmt: skip
@@ -78,6 +83,46 @@ def _as_before(ctx: _Context):
         r.reset()
 
 
+def _box(ext, centre):
+    import trimesh
+
+    m = trimesh.creation.box(extents=ext)
+    return np.asarray(m.vertices) + np.asarray(centre), np.asarray(m.faces)
+
+
+def bench_floor_shadows() -> None:
+    """Rows for one frame's floor shadows, on the support box against the whole frame."""
+    from scipy import ndimage
+
+    import intertrack.synth.render as render
+    from intertrack.structures import Camera
+    from intertrack.synth.room import RoomPart
+
+    r = render.Renderer(Camera.from_fov(480, 360, 60))
+    floor_v = np.array([[-6.0, 1.0, 0.2], [6.0, 1.0, 0.2], [6.0, 1.0, 12.0], [-6.0, 1.0, 12.0]])
+    floor = RoomPart(floor_v, np.array([[0, 1, 2], [0, 2, 3]]), np.tile([180, 180, 180, 255], (4, 1)).astype(np.uint8), 0.8, None, "floor")
+    rows = []
+    for dist in (2.5, 4.0):
+        light = render.Lighting(np.array([-0.5, 1.0, 0.6]) / np.linalg.norm([-0.5, 1.0, 0.6]), 2.5, 0.3)
+        view = r.render_room([floor], lighting=light, floor_point=np.array([0.0, 1.0, 0.0]), floor_normal=np.array([0.0, -1.0, 0.0]))
+        meshes = (_box((0.5, 1.7, 0.3), (0.0, 0.15, dist)), _box((0.4, 0.3, 0.3), (0.3, 0.85, dist - 0.3)))
+        new = timeit(lambda: r._room_with_shadows(view, light, *meshes), repeat=21, warmup=3)  # noqa: B023
+        out_new = r._room_with_shadows(view, light, *meshes)
+        shaded = int((np.abs(out_new - view.rgb).max(-1) > 1).sum())
+        if not shaded:
+            raise RuntimeError("no floor pixel was shaded: the benchmark's scene is wrong")
+        blur, box = render.gaussian_blur_support, render._support_box
+        render.gaussian_blur_support = lambda img, sigma, truncate=4.0: ndimage.gaussian_filter(img, sigma, truncate=truncate)
+        render._support_box = lambda img, pad: (0, img.shape[0], 0, img.shape[1]) if img.any() else None
+        try:
+            old = timeit(lambda: r._room_with_shadows(view, light, *meshes), repeat=21, warmup=3)  # noqa: B023
+            same = np.array_equal(out_new, r._room_with_shadows(view, light, *meshes))
+        finally:
+            render.gaussian_blur_support, render._support_box = blur, box
+        rows.append(("synth floor shadows", f"480x360, person at {dist} m, {shaded} px shaded: on the shadows' box vs the whole frame (same bytes: {same})", new, old))
+    record(rows)
+
+
 def main() -> None:
     import intertrack.synth.generate as generate
 
@@ -85,8 +130,12 @@ def main() -> None:
     ap.add_argument("--interactions", type=int, default=1, help="interactions per setting")
     ap.add_argument("--frames", type=int, default=64)
     ap.add_argument("--looks", nargs="+", default=list(LOOKS), choices=list(LOOKS), help="settings to run (quote each)")
+    ap.add_argument("--floor-shadows", action="store_true", help="time only the floor shadows of a frame (see the module doc)")
     args = ap.parse_args()
     torch.set_num_threads(1)  # as in a generator worker (intertrack.synth.generate._init_worker)
+    if args.floor_shadows:
+        bench_floor_shadows()
+        return
     views, rows, table = 4, [], []
     timings: dict[str, list[float]] = {}
     solve, write_view = generate._solve, generate._write_view

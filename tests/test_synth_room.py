@@ -22,7 +22,7 @@ from intertrack.synth.camera import (
     random_extrinsics,
     world_to_camera,
 )
-from intertrack.synth.render import Lighting, Renderer, RoomView
+from intertrack.synth.render import Lighting, Renderer, RoomView, gaussian_blur_support
 from intertrack.synth.room import (
     MARGIN,
     SH3D_DIR,
@@ -206,6 +206,25 @@ def test_floor_shadow_darkens_the_floor_never_the_person(renderer):
     assert abs(f.rgb[v, u].mean() - view.rgb_unlit[v, u].mean()) < abs(f.rgb[v, u].mean() - view.rgb[v, u].mean())
     # far from the box the floor is untouched
     assert np.array_equal(f.rgb[-3, 3], g.rgb[-3, 3])
+
+
+@pytest.mark.parametrize("sigma", [0.6, 2.3, 7.0])
+def test_gaussian_blur_support_is_the_full_frame_filter_to_the_bit(sigma):
+    """The floor shadows' blur on the box around the non-zero pixels: the same bytes as scipy's
+    filter of the whole frame, for blobs in the middle, at the image's edges and corners, scattered
+    pixels and an empty frame."""
+    rng = np.random.default_rng(int(sigma * 10))
+    h, w = 90, 120
+    cases = []
+    for y0, y1, x0, x1 in [(40, 50, 50, 70), (0, 8, 30, 40), (80, 90, 110, 120), (0, 90, 0, 5), (45, 46, 60, 61)]:
+        img = np.zeros((h, w), np.float32)
+        img[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0))
+        cases.append(img)
+    scattered = np.zeros((h, w), np.float32)
+    scattered[rng.integers(0, h, 6), rng.integers(0, w, 6)] = 1.0
+    cases += [scattered, np.zeros((h, w), np.float32)]
+    for img in cases:
+        np.testing.assert_array_equal(gaussian_blur_support(img, sigma), ndimage.gaussian_filter(img, sigma))
 
 
 def _fake_interaction(rng):

@@ -558,8 +558,6 @@ class Renderer:
         """The room's colour with this frame's floor shadows: the meshes projected along the first key
         light onto the floor plane (where that light is blocked, the floor shows ``rgb_unlit``) and an
         ambient-occlusion blob under what is near the floor (darker)."""
-        from scipy import ndimage
-
         n, p0 = room.floor_normal, room.floor_point
         pts = np.concatenate([np.asarray(m[0], np.float64) for m in meshes])
         offsets = np.cumsum([0, *[len(m[0]) for m in meshes[:-1]]])
@@ -579,7 +577,7 @@ class Renderer:
             hit = (s[..., 0] > 127) & room.floor
             # penumbra grows with the distance to the caster: one blur at a typical contact width
             sigma = max(0.6, 0.025 * px_per_m)
-            shadow = ndimage.gaussian_filter(hit.astype(np.float32), sigma) * room.floor
+            shadow = gaussian_blur_support(hit.astype(np.float32), sigma) * room.floor
         # ambient occlusion: the parts within 12 cm of the floor, straight down, soft
         ao = np.zeros((h, w), np.float32)
         near = height < 0.12
@@ -592,11 +590,44 @@ class Renderer:
             inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
             wgt = (1.0 - height[near][ok] / 0.12)[inside]
             np.add.at(ao, (v[inside], u[inside]), wgt.astype(np.float32))
-            ao = ndimage.gaussian_filter(ao, max(1.0, 0.05 * px_per_m))
+            ao = gaussian_blur_support(ao, max(1.0, 0.05 * px_per_m))
             ao = np.clip(ao / max(ao.max(), 1e-6), 0, 1) * room.floor
+        # compose only inside the box of the shadowed pixels (outside it the result is ``lit`` exactly)
         lit, unlit = room.rgb, room.rgb_unlit
-        out = lit + shadow[..., None] * (unlit - lit)
-        return out * (1.0 - 0.35 * ao[..., None])
+        out = np.array(lit, dtype=np.result_type(lit, unlit, np.float32), copy=True)
+        box = _support_box(np.maximum(shadow, ao), 0)
+        if box is not None:
+            sl = (slice(box[0], box[1]), slice(box[2], box[3]))
+            lb, sb = lit[sl], shadow[sl][..., None]
+            out[sl] = (lb + sb * (unlit[sl] - lb)) * (1.0 - 0.35 * ao[sl][..., None])
+        return out
+
+
+def _support_box(img: np.ndarray, pad: int) -> tuple[int, int, int, int] | None:
+    """(y0, y1, x0, x1): the box of the non-zero pixels of ``img`` (H, W) grown by ``pad`` and clipped
+    to the image, or None when it has none."""
+    rows = np.flatnonzero(img.any(axis=1))
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero(img[rows[0] : rows[-1] + 1].any(axis=0))
+    h, w = img.shape
+    return max(int(rows[0]) - pad, 0), min(int(rows[-1]) + pad + 1, h), max(int(cols[0]) - pad, 0), min(int(cols[-1]) + pad + 1, w)
+
+
+def gaussian_blur_support(img: np.ndarray, sigma: float, truncate: float = 4.0) -> np.ndarray:
+    """``scipy.ndimage.gaussian_filter(img, sigma, truncate=truncate)`` of a (H, W) image that is
+    zero outside a small region (a floor shadow), computed on that region grown by twice the
+    kernel's radius: the same values to the bit (the kernel never reaches the region's edge, and
+    where the region meets the image's border that border reflects as before), at the region's
+    cost instead of the frame's."""
+    from scipy import ndimage
+
+    box = _support_box(img, 2 * int(truncate * float(sigma) + 0.5) + 1)
+    out = np.zeros_like(img)
+    if box is not None:
+        y0, y1, x0, x1 = box
+        out[y0:y1, x0:x1] = ndimage.gaussian_filter(img[y0:y1, x0:x1], sigma, truncate=truncate)
+    return out
 
 
 def _concat(parts: list) -> tuple[np.ndarray, np.ndarray]:
