@@ -16,6 +16,7 @@ __all__ = [
     "FormatError",
     "atomic_path",
     "read_mask",
+    "read_npz",
     "read_rgb",
     "write_json_atomic",
     "write_npz_atomic",
@@ -100,3 +101,21 @@ def read_mask(path: Path, *, strict: bool = True) -> np.ndarray:
             vals = np.unique(a[bad])[:5].tolist()
             raise FormatError(f"{path}: mask is not binary (values {vals} besides 0/255); save masks as uint8 0/255 PNG")
     return a > 127
+
+
+def read_npz(path: str | os.PathLike, required: tuple[str, ...] = (), *, missing_hint: str = "") -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file (no pickles); a missing or unreadable file, or a missing one
+    of the ``required`` arrays, raises :class:`FormatError` naming the file (``missing_hint``, e.g.
+    "run `intertrack track` to make it", follows "missing" in the message)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise FormatError(f"{path}: missing" + (f" ({missing_hint})" if missing_hint else "")) from None
+    except (OSError, ValueError) as e:
+        raise FormatError(f"{path}: unreadable ({e})") from None
+    missing = [k for k in required if k not in d]
+    if missing:
+        raise FormatError(f"{path}: missing array(s) {', '.join(missing)}")
+    return d

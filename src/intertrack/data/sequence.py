@@ -25,6 +25,7 @@ from PIL import Image
 from intertrack.data.files import (
     FormatError,
     read_mask,
+    read_npz,
     read_rgb,
     write_json_atomic,
     write_npz_atomic,
@@ -118,16 +119,7 @@ def _check_finite(d: dict, where: Path) -> None:
 
 
 def _load_npz(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise FormatError(f"{path}: missing") from None
-    except (OSError, ValueError) as e:
-        raise FormatError(f"{path}: unreadable ({e})") from None
-    missing = [k for k in required if k not in d]
-    if missing:
-        raise FormatError(f"{path}: missing array(s) {', '.join(missing)}")
+    d = read_npz(path, required)
     _check_finite(d, path)
     return d
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from intertrack.data.files import FormatError, write_npz_atomic
+from intertrack.data.files import FormatError, read_npz, write_npz_atomic
 
 __all__ = ["HUMAN_KEYS", "OBJECT_POSE_KEYS", "TrackResult"]
 
@@ -186,14 +186,7 @@ class TrackResult:
         """Read ``RUN/result.npz``; a missing file, missing array or bad shape raises
         :class:`FormatError` naming the file and the key."""
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                d = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise FormatError(f"{path}: missing (run `intertrack track` to make it)") from None
-        except (OSError, ValueError) as e:
-            raise FormatError(f"{path}: unreadable ({e})") from None
-        return cls.from_arrays(d, str(path))
+        return cls.from_arrays(read_npz(path, missing_hint="run `intertrack track` to make it"), str(path))
 
 
 def _check_faces(faces, num_vertices: int, name: str, bad) -> None:
