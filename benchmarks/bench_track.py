@@ -89,15 +89,19 @@ def main() -> None:
     ap.add_argument("--recon", choices=("noisy-gt", "hdm"), default="noisy-gt", help="per-frame points to track")
     ap.add_argument("--hdm-depth", choices=("learned", "gt"), default="learned",
                     help="HDM's metric depth: its learned head, or the GT's (the paper's BEHAVE setting: GT centre and scale)")
+    ap.add_argument("--person-height", default=None,
+                    help="a known person height for every sequence: gt (each GT body's) or metres (README, 'A known height')")
     args = ap.parse_args()
+    height = None if args.person_height is None else (args.person_height if args.person_height == "gt" else float(args.person_height))
     index = json.loads((args.dataset / "index.json").read_text())
     seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split][: args.sequences]
     if not seqs:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
     rows = []
     t_start = time.time()
-    base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth))
+    base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth), person_height=height)
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
+    run_name += "" if height is None else f"-height-{height}"
     for seq in seqs:
         run = args.out / seq.name / run_name
         m = _run(seq, run, base, args.reuse)
@@ -122,6 +126,7 @@ def main() -> None:
         return float(np.mean([key(r) for r in rows]))
 
     source = args.recon + (" (GT depth)" if args.recon == "hdm" and args.hdm_depth == "gt" else "")
+    source += "" if height is None else f", person height {height}"
     lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {source} points (F@1cm, normalized protocol)", "",
              "| sequence | object input | object track | combined input | combined track | human input | human track |"
              + (" object template | combined template |" if not args.no_template else ""),

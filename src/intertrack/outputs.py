@@ -57,6 +57,9 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
     result.save(out / "result.npz")
     metrics: dict = {"sequence": str(seq.root), "num_frames": len(seq), "recon": points.source,
                      "stage_seconds": _stage_seconds(out)}  # fmt: skip
+    if "scene_scale" in human:
+        metrics["person_height"] = {"height_m": float(human["person_height"]), "scene_scale": float(human["scene_scale"]),
+                                    "image_size_ratio": float(human["image_size_ratio"])}  # fmt: skip
     if joint is not None:
         jl = json.loads(str(joint["log"]))
         metrics["contacts"] = {k: jl.get(k) for k in ("pairs", "frames_with_contact", "contact_distance_cm_before",

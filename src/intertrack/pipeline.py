@@ -31,7 +31,13 @@ import numpy as np
 from intertrack.data.files import write_json_atomic, write_npz_atomic
 from intertrack.data.sequence import read_sequence
 from intertrack.human.optimize import DEFAULT_STEPS
-from intertrack.human.stage import HumanStageConfig, corrae_weights_id, run_human_stage
+from intertrack.human.stage import (
+    HumanStageConfig,
+    anny_height,
+    corrae_weights_id,
+    rescale_to_height,
+    run_human_stage,
+)
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.models.weights import file_id, packaged_weights
 from intertrack.object.stage import ObjectStageConfig, run_object_stage, topnet_weights_id
@@ -70,6 +76,13 @@ class TrackConfig:
     """evaluation protocols of metrics.json."""
     redo: bool = False
     """recompute the listed stages even if cached."""
+    person_height: float | Literal["gt"] | None = None
+    """the person's standing height in metres, if you know it (``gt``: the GT body's, for benchmarks):
+    after the human stage the whole scene (body and per-frame points) is scaled about the camera so
+    that the tracked body stands this tall, which every projection allows; the object and joint
+    stages and the result then have that scale. A reconstruction from one image otherwise takes its
+    depth from a size prior (HDM's learned depth, about 5% off per sequence). The human stage's own
+    cache is kept: another height reruns the object and joint stages only."""
 
 
 DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "noisy-gt": "topnet"}
@@ -115,6 +128,14 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
         return cfg
     weights = packaged_weights(DEFAULT_TOPNET[cfg.recon])
     return dataclasses.replace(cfg, object=dataclasses.replace(cfg.object, topnet_weights=weights))
+
+
+def gt_person_height(seq) -> float:
+    """The standing height (metres) of a sequence's GT body (``--person-height gt``)."""
+    gt = seq.gt_human()
+    if gt is None or "shape" not in gt.params or gt.body_model != "anny":
+        raise ValueError(f"{seq.root}: --person-height gt needs Anny GT body parameters (gt/human.npz); give the height in metres")
+    return anny_height(gt.params["shape"], gt.params.get("scale", np.ones(1)))
 
 
 def _fingerprint(*parts) -> str:
@@ -183,22 +204,31 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     human, fresh = _stage(out, "human", fp, "human" in cfg.stages, redo["human"] or fresh,
                           lambda: run_human_stage(cfg.human, points, seq=seq))  # fmt: skip
     obj = joint = None
+    scene = points  # the points the later stages see: rescaled with the body for a known height
+    height = gt_person_height(seq) if cfg.person_height == "gt" else cfg.person_height
+    if human is not None and height is not None:
+        human, k = rescale_to_height(human, height, K=seq.meta.K, human_masks=seq.masks()[1])
+        scene = points.scaled(k)
+        log.info("person height %.3f m: scene scaled by %.4f about the camera (body / mask image size %.3f)", height, k,
+                 float(human["image_size_ratio"]))  # fmt: skip
     if human is not None:
         tn = topnet_weights_id(cfg.object.topnet_weights) if cfg.object.rotations == "topnet" else None
         tmpl = cfg.object.template
-        fp = _fingerprint(fp, asd(cfg.object), tn, file_id(tmpl) if tmpl and Path(tmpl).is_file() else tmpl)
+        known = () if height is None else (("person_height", height),)  # absent when unset: older caches hold
+        fp = _fingerprint(fp, asd(cfg.object), tn, file_id(tmpl) if tmpl and Path(tmpl).is_file() else tmpl, *known)
         obj, fresh = _stage(out, "object", fp, "object" in cfg.stages, redo["object"] or fresh,
-                            lambda: run_object_stage(cfg.object, seq, points, human))  # fmt: skip
+                            lambda: run_object_stage(cfg.object, seq, scene, human))  # fmt: skip
     if obj is not None:
         from intertrack.joint.stage import run_joint_stage
 
         fp = _fingerprint(fp, asd(cfg.joint))
         joint, _ = _stage(out, "joint", fp, "joint" in cfg.stages, redo["joint"] or fresh,
-                          lambda: run_joint_stage(cfg.joint, seq, points, human, obj, human_cfg=cfg.human.opt,
+                          lambda: run_joint_stage(cfg.joint, seq, scene, human, obj, human_cfg=cfg.human.opt,
                                                   object_cfg=cfg.object.opt))  # fmt: skip
     if human is None:
         return {}
     from intertrack.outputs import write_outputs
 
+    # the input columns of metrics.json score the recon as it is (HDM per frame, without the height)
     return write_outputs(seq, out, points, human, obj, joint, overlay=cfg.overlay, recording=cfg.recording,
                          eval_samples=cfg.eval_samples, protocols=cfg.protocols)  # fmt: skip

@@ -103,6 +103,15 @@ class BodyModel(nn.Module, abc.ABC):
             scale=torch.ones(batch_size, dtype=self.dtype, device=self.device),
         )
 
+    def standing_height(self, shape: Tensor, scale: Tensor | float = 1.0) -> Tensor:
+        """Heights (metres, (B,)) of bodies of shapes ``shape`` (B, S) standing in the zero pose: the
+        vertical extent of the mesh (soles to the top of the head), times ``scale`` ((B,) or one)."""
+        p = self.rest_params(shape.shape[0])
+        p.shape = shape.to(self.dtype)
+        with torch.no_grad():
+            y = self(p).vertices[..., 1]
+        return (y.amax(1) - y.amin(1)) * torch.as_tensor(scale, dtype=self.dtype)
+
     def rest_joints(self) -> Tensor:
         with torch.no_grad():
             return self(self.rest_params(1)).joints[0]

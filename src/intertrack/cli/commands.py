@@ -446,6 +446,11 @@ class TrackOptions:
     """write result.rrd."""
     redo: bool = False
     """recompute the listed stages even when cached."""
+    person_height: float | Literal["gt"] | None = None
+    """the person's standing height in metres, if you know it (gt: the GT body's, for benchmarks):
+    the scene is scaled about the camera so that the tracked body stands this tall (projections
+    unchanged), replacing the size prior that sets the depth of a reconstruction from one image
+    (README, "A known height"); reruns the object and joint stages only."""
 
     def config(self) -> TrackConfig:
         """The TrackConfig these options describe, with the preset applied."""
@@ -460,7 +465,8 @@ class TrackOptions:
                           object=ObjectStageConfig(opt=self.object, rotations=self.rotations,
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),
-                          joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo)  # fmt: skip
+                          joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo,
+                          person_height=self.person_height)  # fmt: skip
         return with_source_defaults(apply_preset(cfg, self.preset))
 
 

@@ -16,7 +16,8 @@ from intertrack.human.optimize import HumanOptConfig
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
-__all__ = ["HumanMethod", "HumanStageConfig", "corrae_weights_id", "full_mesh", "run_human_stage"]
+__all__ = ["HumanMethod", "HumanStageConfig", "anny_height", "corrae_weights_id", "full_mesh", "image_size_ratio",
+           "rescale_to_height", "run_human_stage", "tracked_height"]
 
 HumanMethod = Literal["corrae", "nicp", "latent"]
 
@@ -120,3 +121,63 @@ def full_mesh(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     with torch.no_grad():
         v = torch.cat([full(params[i : i + 64]).vertices for i in range(0, params.batch_size, 64)])
     return v.float().numpy(), full.faces.numpy()
+
+
+def anny_height(shape: np.ndarray, scale: np.ndarray) -> float:
+    """The standing height (metres) of an Anny body with per-frame ``shape`` (T, S; one shape, the
+    first row is used) and ``scale`` (T,): the zero-pose height (full topology) times the mean scale."""
+    from intertrack.body import load_body_model
+
+    s = torch.as_tensor(np.asarray(shape, np.float32).reshape(-1, np.shape(shape)[-1])[:1])
+    return float(load_body_model("anny").standing_height(s)[0]) * float(np.mean(scale))
+
+
+def tracked_height(arrays: dict[str, np.ndarray]) -> float:
+    """The tracked person's standing height (metres, :func:`anny_height` of the human stage's result)."""
+    if "param_shape" not in arrays:
+        raise ValueError("the human stage's result has no body parameters (--human.method latent): no height to set")
+    return anny_height(arrays["param_shape"], arrays["param_scale"])
+
+
+def image_size_ratio(vertices: np.ndarray, K: np.ndarray, human_masks: np.ndarray, min_pixels: int = 50) -> float:
+    """How large the tracked body looks against the person mask: the median over frames (those with
+    at least ``min_pixels`` mask pixels) of sqrt(area of the bounding box of the projected
+    ``vertices`` (T, V, 3) / area of the mask's bounding box); 1 where none has enough pixels."""
+    K = np.asarray(K, np.float64)
+    ratios = []
+    for v, m in zip(np.asarray(vertices, np.float64), human_masks, strict=True):
+        rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+        if m.sum() < min_pixels or (v[:, 2] <= 1e-6).any():
+            continue
+        uv = (v @ K.T)[:, :2] / v[:, 2:]
+        body = np.ptp(uv[:, 0]) * np.ptp(uv[:, 1])
+        mask = (cols[-1] - cols[0] + 1) * (rows[-1] - rows[0] + 1)
+        ratios.append(np.sqrt(body / mask))
+    return float(np.median(ratios)) if ratios else 1.0
+
+
+def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K: np.ndarray | None = None,
+                      human_masks: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], float]:  # fmt: skip
+    """The human stage's ``arrays`` with the scene scaled by k about the camera centre (vertices,
+    translations and per-frame scales times k: every projection unchanged), to the depth at which a
+    person ``person_height`` metres tall, in the tracked pose, looks as large as the person mask:
+    k = ``person_height`` / :func:`tracked_height` x :func:`image_size_ratio` of the full body against
+    ``human_masks`` (T, H, W) through ``K`` (left out without them: the body then stands exactly that
+    tall). The body keeps its shape's proportions, so it stands ratio x ``person_height`` tall. A known
+    height replaces the size prior that fixes the depth of a reconstruction from one image (README,
+    "A known height"). Returns (arrays with ``scene_scale``, ``person_height`` and
+    ``image_size_ratio`` added, k)."""
+    if not 0.3 < person_height < 3.0:
+        raise ValueError(f"person height must be in metres, between 0.3 and 3, got {person_height}")
+    k = person_height / tracked_height(arrays)
+    ratio = 1.0
+    if human_masks is not None:
+        if K is None:
+            raise ValueError("rescale_to_height: human_masks need K")
+        ratio = image_size_ratio(full_mesh(arrays)[0], K, human_masks)
+    k *= ratio
+    out = dict(arrays)
+    for key in ("vertices_tracking", "param_transl", "param_scale"):
+        out[key] = (np.asarray(arrays[key]) * k).astype(np.asarray(arrays[key]).dtype)
+    out["scene_scale"], out["person_height"], out["image_size_ratio"] = np.array(k), np.array(float(person_height)), np.array(ratio)
+    return out, k

@@ -38,6 +38,14 @@ class PointsSeq:
     def __len__(self) -> int:
         return self.human_points.shape[0]
 
+    def scaled(self, k: float) -> PointsSeq:
+        """Both point sets scaled by ``k`` about the camera centre (their projections unchanged), with
+        ``info["scene_scale"]`` = ``k`` (times any earlier one)."""
+        if not k > 0:
+            raise ValueError(f"scale must be > 0, got {k}")
+        info = {**self.info, "scene_scale": float(k) * float(self.info.get("scene_scale", 1.0))}
+        return PointsSeq(self.human_points * np.float32(k), self.object_points * np.float32(k), self.source, info)
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The arrays of ``points.npz``."""
         return {"human_points": self.human_points, "object_points": self.object_points,
