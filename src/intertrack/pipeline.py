@@ -78,11 +78,12 @@ class TrackConfig:
     """recompute the listed stages even if cached."""
     person_height: float | Literal["gt"] | None = None
     """the person's standing height in metres, if you know it (``gt``: the GT body's, for benchmarks):
-    after the human stage the whole scene (body and per-frame points) is scaled about the camera so
-    that the tracked body stands this tall, which every projection allows; the object and joint
-    stages and the result then have that scale. A reconstruction from one image otherwise takes its
-    depth from a size prior (HDM's learned depth, about 5% off per sequence). The human stage's own
-    cache is kept: another height reruns the object and joint stages only."""
+    after the human stage the whole scene (body and per-frame points) is scaled about the camera to
+    the depth at which a person this tall, in the tracked pose, is as large as the person mask
+    (:func:`intertrack.human.stage.rescale_to_height`), which every projection allows; the object and
+    joint stages and the result then have that scale. A reconstruction from one image otherwise takes
+    its depth from a size prior (HDM's learned depth, about 5% off per sequence). The human stage's
+    own cache is kept: another height reruns the object and joint stages only."""
 
 
 DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "noisy-gt": "topnet"}
@@ -205,8 +206,9 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
                           lambda: run_human_stage(cfg.human, points, seq=seq))  # fmt: skip
     obj = joint = None
     scene = points  # the points the later stages see: rescaled with the body for a known height
-    height = gt_person_height(seq) if cfg.person_height == "gt" else cfg.person_height
-    if human is not None and height is not None:
+    height = None
+    if human is not None and cfg.person_height is not None:
+        height = gt_person_height(seq) if cfg.person_height == "gt" else float(cfg.person_height)
         human, k = rescale_to_height(human, height, K=seq.meta.K, human_masks=seq.masks()[1])
         scene = points.scaled(k)
         log.info("person height %.3f m: scene scaled by %.4f about the camera (body / mask image size %.3f)", height, k,

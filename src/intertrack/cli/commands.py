@@ -448,9 +448,10 @@ class TrackOptions:
     """recompute the listed stages even when cached."""
     person_height: float | Literal["gt"] | None = None
     """the person's standing height in metres, if you know it (gt: the GT body's, for benchmarks):
-    the scene is scaled about the camera so that the tracked body stands this tall (projections
-    unchanged), replacing the size prior that sets the depth of a reconstruction from one image
-    (README, "A known height"); reruns the object and joint stages only."""
+    the scene is scaled about the camera to the depth at which a person this tall, in the tracked
+    pose, is as large as the person mask (projections unchanged), replacing the size prior that sets
+    the depth of a reconstruction from one image (README, "A known height"); reruns the object and
+    joint stages only."""
 
     def config(self) -> TrackConfig:
         """The TrackConfig these options describe, with the preset applied."""
