@@ -146,9 +146,9 @@ def image_size_ratio(vertices: np.ndarray, K: np.ndarray, human_masks: np.ndarra
     K = np.asarray(K, np.float64)
     ratios = []
     for v, m in zip(np.asarray(vertices, np.float64), human_masks, strict=True):
-        rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
         if m.sum() < min_pixels or (v[:, 2] <= 1e-6).any():
             continue
+        rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
         uv = (v @ K.T)[:, :2] / v[:, 2:]
         body = np.ptp(uv[:, 0]) * np.ptp(uv[:, 1])
         mask = (cols[-1] - cols[0] + 1) * (rows[-1] - rows[0] + 1)
