@@ -36,6 +36,10 @@ SETTINGS = {
     "hdm 50+20": HDMConfig(steps=50, stage2_steps=20),
     "eta 0 (deterministic DDIM)": HDMConfig(eta=0.0),
     "eta 0.5": HDMConfig(eta=0.5),
+    "one sample of 2048": HDMConfig(stage1_points=2048),
+    "2 samples of 2048": HDMConfig(samples=2, stage1_points=2048),
+    "2 samples of 4096": HDMConfig(samples=2),
+    "3 samples of 2048": HDMConfig(samples=3, stage1_points=2048),
 }
 
 
@@ -64,6 +68,7 @@ def main() -> None:
     ap.add_argument("--frame-stride", type=int, default=16)
     ap.add_argument("--depth", choices=("learned", "gt"), default="learned")
     ap.add_argument("--settings", default=",".join(SETTINGS), help="comma-separated names of SETTINGS to run")
+    ap.add_argument("--seed", type=int, default=0, help="HDM's sampling seed (reruns with others show the scatter)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_hdm"))
     ap.add_argument("--weights-stage1", type=Path, default=None, help="stage-1 weights to score (default: the packaged ones)")
     ap.add_argument("--weights-stage2", type=Path, default=None, help="stage-2 weights to score (default: the packaged ones)")
@@ -84,7 +89,7 @@ def main() -> None:
                 p = noisy_gt_points(seq, NoisyGTConfig(), progress=False)
                 p = replace(p, human_points=p.human_points[frames], object_points=p.object_points[frames])
             else:
-                p = hdm_points(seq, replace(SETTINGS[name], depth=args.depth, **weights), frames=frames, progress=False)
+                p = hdm_points(seq, replace(SETTINGS[name], depth=args.depth, seed=args.seed, **weights), frames=frames, progress=False)
             secs += time.perf_counter() - t0
             nframes += len(frames)
             per_seq.append(_score(p, seq, frames))

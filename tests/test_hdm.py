@@ -270,6 +270,59 @@ def test_hdm_points_determinism_and_errors(tmp_path, small_weights):
         HDMConfig(stage2_start=1000)
 
 
+def test_several_samples_per_frame_match_separate_runs_and_pool_per_frame(gen):
+    from intertrack.recon.hdm_sample import pool_samples, refine_stage2, repeat_view, sample_stage1
+
+    torch.manual_seed(0)
+    m1, m2 = HDMStage1(SMALL), HDMStage2(SMALL)
+    v = _view(2)
+    v.image.normal_(generator=gen)
+    v.masks.bernoulli_(0.5, generator=gen)
+    rep = repeat_view(v, 3)
+    assert torch.equal(rep.image[3:], v.image[1:].expand(3, -1, -1, -1)) and rep.K.shape == (6, 3, 3)
+    # K samples in one call (each image encoded once) = the frames repeated K times, one sample each
+    a = sample_stage1(m1, v, 40, 3, samples=3, generator=torch.Generator().manual_seed(5))
+    b = sample_stage1(m1, rep, 40, 3, generator=torch.Generator().manual_seed(5))
+    assert a[0].shape == (6, 40, 3) and a[1].shape == (6, 40) and a[2].shape == (2,)
+    torch.testing.assert_close(a[0], b[0])
+    torch.testing.assert_close(a[1], b[1])
+    torch.testing.assert_close(a[2], b[2][::3])
+    parts = (rep.to_camera(a[0][:, :20]), rep.to_camera(a[0][:, 20:]))
+    r2a = refine_stage2(m2, (v, v), v, parts, start=99, steps=2, samples=3, generator=torch.Generator().manual_seed(6))
+    r2b = refine_stage2(m2, (rep, rep), rep, parts, start=99, steps=2, generator=torch.Generator().manual_seed(6))
+    for x, y in zip(r2a, r2b, strict=True):
+        assert x.shape == (6, 20, 3)
+        torch.testing.assert_close(x, y)
+    # pooling keeps each frame's own points: all of them when K x M = n
+    pts = torch.arange(6 * 4 * 3, dtype=torch.float32).reshape(6, 4, 3)
+    pooled = pool_samples(pts, 3, 12, torch.Generator().manual_seed(0))
+    assert pooled.shape == (2, 12, 3)
+    for f in range(2):
+        mine = pts[3 * f : 3 * f + 3].reshape(-1, 3)
+        assert torch.equal(pooled[f][pooled[f][:, 0].argsort()], mine[mine[:, 0].argsort()])
+    assert pool_samples(pts, 3, 5).shape == (2, 5, 3)
+    with pytest.raises(ValueError, match="whole number"):
+        pool_samples(pts, 4, 8)
+    with pytest.raises(ValueError, match="samples"):
+        sample_stage1(m1, v, 40, 3, samples=0)
+
+
+def test_hdm_points_pools_samples(tmp_path, small_weights):
+    from intertrack.data.sequence import read_sequence
+    from intertrack.recon.hdm import HDMConfig, hdm_points
+
+    seq = read_sequence(write_seq(tmp_path / "s", t=3, synthetic=False))
+    cfg = HDMConfig(steps=2, stage2_steps=2, stage1_points=128, num_points=64, samples=3, weights_stage1=small_weights[0],
+                    weights_stage2=small_weights[1])  # fmt: skip
+    a, b = hdm_points(seq, cfg, progress=False), hdm_points(seq, cfg, progress=False)
+    assert a.human_points.shape == (3, 64, 3) and a.object_points.shape == (3, 64, 3)
+    np.testing.assert_array_equal(a.object_points, b.object_points)
+    one = hdm_points(seq, replace(cfg, samples=1), progress=False)
+    assert not np.array_equal(a.human_points, one.human_points)
+    with pytest.raises(ValueError, match="samples"):
+        HDMConfig(samples=0)
+
+
 def test_snap_to_silhouette_matches_a_naive_reference():
     from intertrack.recon.hdm import snap_to_silhouette
 

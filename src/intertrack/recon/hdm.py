@@ -7,6 +7,18 @@ points with DDIM and labels it, stage 2 refines the two parts from stage 1 (nois
 learned depth (or the GT depth, ``depth="gt"``, as HDM's BEHAVE numbers are computed). Frames without
 any mask pixel copy the nearest frame that has some (listed in ``info["empty_frames"]``).
 
+Pooled samples (``samples``, ours, not in HDM; off by default): each frame draws ``samples``
+independent stage-1 clouds of ``stage1_points`` (2,048 works best here, as in training), refines each with stage 2 to
+``num_points / samples`` points per part and pools them. The same number of points drawn from
+several samples covers more of the surface than one sample's (three full samples on 48 val frames,
+GT depth: recall at 1 cm 0.39 -> 0.45 for the same precision); the diversity is stage 1's (three
+stage-2 runs from one stage-1 cloud gain +0.003 combined). On those frames with the learned depth (two
+seeds) two samples of 2,048 gave combined F@1cm +0.006 and object +0.014 for 1.55x the time;
+three did no better, one stage-2 run from pooled stage-1 clouds worse. On the test split's 40
+frames +0.010 combined per frame, but the whole tracker on all 64 frames of the ten sequences
+gained only +0.003 (learned depth) and lost 0.008 with a known height (README), so the default
+stays one sample of 4,096.
+
 Silhouette snapping (``snap``, ours, not in HDM): a point of either part whose projection falls
 outside both masks, but within ``snap_max`` of them (a fraction of the masks' box), moves in the
 image plane, at its depth, to the nearest mask pixel. The networks' clouds spread past the
@@ -30,7 +42,13 @@ from intertrack.data.sequence import IntertrackSequence
 from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2
 from intertrack.models.weights import load_state, packaged_weights, weights_id
 from intertrack.recon.hdm_data import VIEWS, read_frame_views, views_to_torch
-from intertrack.recon.hdm_sample import refine_stage2, sample_stage1, split_parts
+from intertrack.recon.hdm_sample import (
+    pool_samples,
+    refine_stage2,
+    repeat_view,
+    sample_stage1,
+    split_parts,
+)
 from intertrack.recon.points import PointsSeq
 
 __all__ = ["HDMConfig", "hdm_points", "hdm_weights_ids", "load_hdm", "snap_to_silhouette"]
@@ -50,8 +68,12 @@ class HDMConfig:
     """stage-2 DDIM steps, from step ``stage2_start`` down."""
     stage2_start: int = 499
     """diffusion step stage 2 starts from (HDM: 499)."""
+    samples: int = 1
+    """independent samples per frame, pooled: each is a stage-1 cloud of ``stage1_points`` refined by
+    stage 2 to ``num_points / samples`` points per part (see the module docstring; ``2`` with
+    ``stage1_points=2048`` scores higher per frame, not in the tracker)."""
     stage1_points: int = 4096
-    """points of the stage-1 cloud (human + object; the packaged model was trained with 2,048)."""
+    """points of each stage-1 cloud (human + object; the packaged model was trained with 2,048)."""
     num_points: int = 8192
     """points per part in the output (stage 2 samples this many per part)."""
     depth: Literal["learned", "gt"] = "learned"
@@ -72,7 +94,7 @@ class HDMConfig:
     """farthest a point is snapped, as a fraction of the larger side of the masks' bounding box."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "stage2_steps", "batch"):
+        for name in ("steps", "stage2_steps", "batch", "samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"hdm.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.stage2_start < 1000:
@@ -183,11 +205,14 @@ def hdm_points(seq: IntertrackSequence, cfg: HDMConfig | None = None, *, frames:
         kind = {w: views_to_torch(*(np.stack([getattr(v, k)[j] for v in fv]) for k in ("image", "masks", "dist", "K")))
                 for j, w in enumerate(VIEWS)}  # fmt: skip
         union = kind["union"]
-        x, logits, log_scale = sample_stage1(s1, union, cfg.stage1_points, cfg.steps, eta=cfg.eta, generator=g)
-        ph, po = split_parts(union.to_camera(x), logits, n, g)
+        k = cfg.samples
+        x, logits, log_scale = sample_stage1(s1, union, cfg.stage1_points, cfg.steps, eta=cfg.eta, samples=k, generator=g)
+        ph, po = split_parts(repeat_view(union, k).to_camera(x), logits, -(-n // k), g)
         if s2 is not None:
             ph, po = refine_stage2(s2, (kind["human"], kind["object"]), union, (ph, po), start=cfg.stage2_start,
-                                   steps=cfg.stage2_steps, eta=cfg.eta, generator=g)  # fmt: skip
+                                   steps=cfg.stage2_steps, eta=cfg.eta, samples=k, generator=g)  # fmt: skip
+        if k > 1:
+            ph, po = pool_samples(ph, k, n, g), pool_samples(po, k, n, g)
         d = torch.as_tensor(gt_depth[idx], dtype=torch.float32) if gt_depth is not None else log_scale.exp() / union.radius
         hum[idx] = (ph * d[:, None, None]).numpy()
         obj[idx] = (po * d[:, None, None]).numpy()
