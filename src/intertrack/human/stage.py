@@ -13,6 +13,7 @@ import torch
 
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.human.optimize import HumanOptConfig
+from intertrack.ops.crop import mask_box
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
@@ -146,13 +147,12 @@ def image_size_ratio(vertices: np.ndarray, K: np.ndarray, human_masks: np.ndarra
     K = np.asarray(K, np.float64)
     ratios = []
     for v, m in zip(np.asarray(vertices, np.float64), human_masks, strict=True):
-        if m.sum() < min_pixels or (v[:, 2] <= 1e-6).any():
+        box = mask_box(m, min_pixels=min_pixels)
+        if box is None or (v[:, 2] <= 1e-6).any():
             continue
-        rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
         uv = (v @ K.T)[:, :2] / v[:, 2:]
         body = np.ptp(uv[:, 0]) * np.ptp(uv[:, 1])
-        mask = (cols[-1] - cols[0] + 1) * (rows[-1] - rows[0] + 1)
-        ratios.append(np.sqrt(body / mask))
+        ratios.append(np.sqrt(body / ((box[2] - box[0]) * (box[3] - box[1]))))
     return float(np.median(ratios)) if ratios else 1.0
 
 
