@@ -40,6 +40,7 @@ SETTINGS = {
     "2 samples of 2048": HDMConfig(samples=2, stage1_points=2048),
     "2 samples of 4096": HDMConfig(samples=2),
     "3 samples of 2048": HDMConfig(samples=3, stage1_points=2048),
+    "no silhouette guidance": HDMConfig(guide=False),
 }
 
 

@@ -256,10 +256,11 @@ def test_hdm_points_determinism_and_errors(tmp_path, small_weights):
     assert not np.array_equal(a.human_points, c.human_points)
     assert hdm_points(seq, replace(cfg, stage2=False), progress=False).source == "hdm-stage1"
     assert len(a.info["depth_m"]) == 3 and all(d > 0 for d in a.info["depth_m"])  # metric depth from the scale head
-    raw = hdm_points(seq, replace(cfg, snap=False), progress=False)
-    assert 0 < a.info["snapped_fraction"] < 1 and raw.info["snapped_fraction"] == 0.0  # untrained nets spill over
-    moved = np.any(a.human_points != raw.human_points, axis=-1)
-    np.testing.assert_allclose(a.human_points[..., 2], raw.human_points[..., 2])  # depths kept
+    # snapping after sampling (without the in-step guidance, which already pulls most points in)
+    snapped, raw = (hdm_points(seq, replace(cfg, guide=False, snap=s), progress=False) for s in (True, False))
+    assert 0 < snapped.info["snapped_fraction"] < 1 and raw.info["snapped_fraction"] == 0.0  # untrained nets spill over
+    moved = np.any(snapped.human_points != raw.human_points, axis=-1)
+    np.testing.assert_allclose(snapped.human_points[..., 2], raw.human_points[..., 2])  # depths kept
     assert 0 < moved.mean() < 1
     with pytest.raises(ValueError, match="stage-2"):
         load_hdm(small_weights[0], 2)
@@ -319,6 +320,8 @@ def test_hdm_points_pools_samples(tmp_path, small_weights):
     np.testing.assert_array_equal(a.object_points, b.object_points)
     one = hdm_points(seq, replace(cfg, samples=1), progress=False)
     assert not np.array_equal(a.human_points, one.human_points)
+    unguided = hdm_points(seq, replace(cfg, guide=False), progress=False)
+    assert unguided.human_points.shape == a.human_points.shape and not np.array_equal(a.human_points, unguided.human_points)
     with pytest.raises(ValueError, match="samples"):
         HDMConfig(samples=0)
 
@@ -354,6 +357,66 @@ def test_snap_to_silhouette_matches_a_naive_reference():
         from intertrack.recon.hdm import HDMConfig
 
         HDMConfig(snap_max=-1)
+
+
+def test_eps_from_x0_inverts_predict_x0():
+    s = NoiseSchedule()
+    xt, x0 = torch.randn(3, 5, 3, dtype=torch.float64), torch.randn(3, 5, 3, dtype=torch.float64)
+    t = torch.tensor([0, 250, 999])
+    eps = s.eps_from_x0(xt, t, x0)
+    torch.testing.assert_close(s.predict_x0(xt, t, eps), x0)
+    torch.testing.assert_close(s.q_sample(x0, t, eps), xt)
+
+
+def test_cover_silhouette_matches_a_naive_reference():
+    from intertrack.recon.hdm_sample import cover_silhouette
+
+    K = np.array([[80.0, 0, 20], [0, 80.0, 16], [0, 0, 1]])
+    mask = np.zeros((32, 40), bool)
+    mask[6:26, 8:30] = True
+    rng = np.random.default_rng(1)
+    uv = rng.uniform([12, 10], [24, 20], (60, 2))  # the points cover the middle of the mask only
+    z = rng.uniform(1, 2, 60)
+    pts = np.stack([(uv[:, 0] - 20) * z / 80, (uv[:, 1] - 16) * z / 80, z], 1)
+    pts = np.concatenate([pts, [[0.0, 0.0, -1.0]]])  # behind the camera: never moves
+    out = cover_silhouette(pts, K, mask, radius_px=1.0)
+    pull = {}
+    for y, x in np.argwhere(mask):
+        d = np.hypot(uv[:, 0] - x, uv[:, 1] - y)
+        if d.min() > 1.0:
+            pull.setdefault(int(d.argmin()), []).append((x, y))
+    assert 5 < len(pull) < 60
+    for i in range(60):
+        q = K @ out[i]
+        got = q[:2] / q[2]
+        want = np.mean(pull[i], 0) if i in pull else uv[i]
+        np.testing.assert_allclose(got, want, atol=1e-9)
+        assert out[i, 2] == pts[i, 2]
+    np.testing.assert_array_equal(out[60], pts[60])
+    np.testing.assert_array_equal(cover_silhouette(pts, K, np.zeros_like(mask)), pts)
+
+
+def test_silhouette_guidance_snaps_the_clean_estimate_in_the_crop(gen):
+    from intertrack.recon.hdm_sample import guide_x0, sample_stage1, snap_to_silhouette
+
+    v = _view(2)
+    v.masks[0, 0, 8:20, 10:22] = 1  # frame 0: a human square
+    v.masks[1, 1, 4:28, 4:12] = 1  # frame 1: an object bar
+    x0 = torch.randn(2, 300, 3, generator=gen) * 2
+    out = guide_x0(x0, v, 0.25)
+    cam, got = v.to_camera(x0), v.to_camera(out)
+    for b in range(2):
+        ref, _ = snap_to_silhouette(cam[b].double().numpy(), v.K[b].double().numpy(), v.masks[b].amax(0).numpy() > 0.5, 0.25)
+        np.testing.assert_allclose(got[b].numpy(), ref, atol=1e-5)
+    assert not torch.allclose(out, x0)
+    torch.testing.assert_close(got[..., 2], cam[..., 2])  # depths kept
+    # guided sampling ends on its last guided estimate: no point is left just outside the masks
+    m1 = HDMStage1(SMALL)
+    x, _, _ = sample_stage1(m1, v, 200, 3, guide=0.25, generator=torch.Generator().manual_seed(1))
+    again = guide_x0(x, v, 0.25)
+    torch.testing.assert_close(again, x)
+    plain, _, _ = sample_stage1(m1, v, 200, 3, generator=torch.Generator().manual_seed(1))
+    assert not torch.allclose(guide_x0(plain, v, 0.25), plain)
 
 
 def test_recon_command_without_gt(tmp_path, small_weights):

@@ -41,6 +41,11 @@ class NoiseSchedule:
         ab = self._ab(t, x_t)
         return (x_t - (1 - ab).sqrt() * eps) / ab.sqrt()
 
+    def eps_from_x0(self, x_t: Tensor, t: Tensor, x0: Tensor) -> Tensor:
+        """The noise that takes ``x0`` to ``x_t`` at steps ``t`` (the inverse of :meth:`predict_x0`)."""
+        ab = self._ab(t, x_t)
+        return (x_t - ab.sqrt() * x0) / (1 - ab).sqrt()
+
     def ddim_step(
         self, x_t: Tensor, eps: Tensor, t: Tensor, t_prev: Tensor, *, eta: float = 1.0, noise: Tensor | None = None
     ) -> Tensor:

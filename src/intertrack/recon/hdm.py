@@ -25,6 +25,18 @@ image plane, at its depth, to the nearest mask pixel. The networks' clouds sprea
 silhouette by a few pixels (on two test sequences 14-22% of their points, against 2-7% of GT
 surface points, most within 3-5% of the box); points further out are left alone, since they may
 be parts hidden behind something that is in neither mask.
+
+Silhouette guidance (``guide``, ours, not in HDM; on by default): in every DDIM step of both stages
+the network's clean-cloud estimate is corrected in the crop before the step is taken towards it:
+points projecting just outside both masks snap onto them (as above, within ``snap_max``), then
+every mask pixel with no projected point within a pixel pulls the point nearest to it, which moves,
+at its depth, to the mean of the pixels pulling it (stage 1: the union of the masks; stage 2: each
+part's own mask). The denoiser sees the corrected cloud at the next step and places the moved points
+in depth. Without it the clouds leave ~10% of the silhouette uncovered (mask pixels more than
+2 px from any projected point; GT surface samples: 0%), the drawn-in limbs. On 48 val frames
+(learned depth, two seeds) it raises F@1cm combined 0.257 -> 0.272 (human +0.013, object +0.019) for
++0.15 s per frame; stage-1 coverage gives most of it, coverage without the in-step snapping only
+0.263, and two cover passes per step no more than one.
 """
 
 from __future__ import annotations
@@ -47,6 +59,7 @@ from intertrack.recon.hdm_sample import (
     refine_stage2,
     repeat_view,
     sample_stage1,
+    snap_to_silhouette,
     split_parts,
 )
 from intertrack.recon.points import PointsSeq
@@ -91,7 +104,10 @@ class HDMConfig:
     snap: bool = True
     """move points projecting just outside both masks onto them (see the module docstring)."""
     snap_max: float = 0.1
-    """farthest a point is snapped, as a fraction of the larger side of the masks' bounding box."""
+    """farthest a point is snapped, as a fraction of the larger side of the masks' bounding box (after
+    sampling with ``snap``, and in every denoising step with ``guide``)."""
+    guide: bool = True
+    """silhouette guidance in every denoising step of both stages (see the module docstring)."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "stage2_steps", "batch", "samples"):
@@ -109,9 +125,10 @@ def _weights(path: Path | None, name: str) -> Path:
     return Path(path) if path else packaged_weights(name)
 
 
-INFERENCE_VERSION = 3
+INFERENCE_VERSION = 4
 """Bumped when inference changes its output for the same weights and settings (2: the removed
-background at 0, as in training; 3: silhouette snapping), so that cached recon stages are recomputed."""
+background at 0, as in training; 3: silhouette snapping; 4: silhouette guidance), so that cached
+recon stages are recomputed."""
 
 
 def hdm_weights_ids(cfg: HDMConfig) -> list[str]:
@@ -131,33 +148,6 @@ def load_hdm(path: Path | None, stage: int) -> tuple[torch.nn.Module, dict]:
     model = (HDMStage1 if stage == 1 else HDMStage2)(HDMNetConfig.from_dict(meta["net"]))
     model.load_state_dict(state)
     return model.eval(), meta
-
-
-def snap_to_silhouette(points: np.ndarray, K: np.ndarray, mask: np.ndarray, max_frac: float) -> tuple[np.ndarray, float]:
-    """``points`` (N, 3, camera space) whose projection with ``K`` falls outside ``mask`` (H, W, bool)
-    but within ``max_frac`` x the larger side of its bounding box move, at their depth, to the
-    nearest mask pixel; points outside the image or further away stay. Returns (points, fraction moved)."""
-    from scipy.ndimage import distance_transform_edt
-
-    ys, xs = np.nonzero(mask)
-    if len(ys) == 0 or len(points) == 0:
-        return points, 0.0
-    limit = max_frac * max(np.ptp(xs) + 1, np.ptp(ys) + 1)
-    dist, (iy, ix) = distance_transform_edt(~mask, return_indices=True)
-    z = points[:, 2]
-    front = z > 1e-6
-    uv = np.full((len(points), 2), -1.0)
-    uv[front] = (points[front] @ np.asarray(K, dtype=np.float64).T)[:, :2] / z[front, None]
-    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-    h, w = mask.shape
-    move = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    move[move] = (dist[v[move], u[move]] > 0) & (dist[v[move], u[move]] <= limit)
-    out = np.array(points, dtype=np.float64, copy=True)
-    if move.any():
-        nu, nv = ix[v[move], u[move]], iy[v[move], u[move]]
-        out[move, 0] = (nu - K[0][2]) * z[move] / K[0][0]
-        out[move, 1] = (nv - K[1][2]) * z[move] / K[1][1]
-    return out.astype(points.dtype), float(move.mean())
 
 
 def _frame_inputs(seq: IntertrackSequence, frames: list[int], size: int) -> tuple[list, list[int]]:
@@ -205,12 +195,14 @@ def hdm_points(seq: IntertrackSequence, cfg: HDMConfig | None = None, *, frames:
         kind = {w: views_to_torch(*(np.stack([getattr(v, k)[j] for v in fv]) for k in ("image", "masks", "dist", "K")))
                 for j, w in enumerate(VIEWS)}  # fmt: skip
         union = kind["union"]
-        k = cfg.samples
-        x, logits, log_scale = sample_stage1(s1, union, cfg.stage1_points, cfg.steps, eta=cfg.eta, samples=k, generator=g)
+        k, guide = cfg.samples, cfg.snap_max if cfg.guide else 0.0
+        x, logits, log_scale = sample_stage1(s1, union, cfg.stage1_points, cfg.steps, eta=cfg.eta, samples=k,
+                                            guide=guide, cover=cfg.guide, generator=g)
         ph, po = split_parts(repeat_view(union, k).to_camera(x), logits, -(-n // k), g)
         if s2 is not None:
             ph, po = refine_stage2(s2, (kind["human"], kind["object"]), union, (ph, po), start=cfg.stage2_start,
-                                   steps=cfg.stage2_steps, eta=cfg.eta, samples=k, generator=g)  # fmt: skip
+                                   steps=cfg.stage2_steps, eta=cfg.eta, samples=k, guide=guide,
+                                   cover=cfg.guide, generator=g)  # fmt: skip
         if k > 1:
             ph, po = pool_samples(ph, k, n, g), pool_samples(po, k, n, g)
         d = torch.as_tensor(gt_depth[idx], dtype=torch.float32) if gt_depth is not None else log_scale.exp() / union.radius
