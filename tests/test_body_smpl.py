@@ -61,7 +61,7 @@ def test_smpl_forward(kind, num_pose, tmp_path, no_env):
     # rest joints are the synthetic skeleton (J_regressor averages each joint's vertices)
     j = m.rest_joints()
     assert j[m.joint_names.index("left_hip"), 0] > 0 and j[m.joint_names.index("head"), 1] > j[0, 1]
-    assert torch.allclose(j[-1], out.vertices[0, 332])  # nose vertex
+    assert torch.allclose(j[-1], out.vertices[0, 332], atol=1e-6)  # nose vertex (float32 from two paths: 1 um)
     # random params are plausible and differentiable
     rp = m.random_params(4, generator=torch.Generator().manual_seed(1))
     rp.body_pose.requires_grad_(True)

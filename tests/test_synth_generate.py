@@ -125,7 +125,8 @@ def test_hands_touch_the_object_in_contact_frames(dataset):
             ids = c[f"hand_vertices_{side}"]
             d, _, _ = signed_distance(torch.tensor(h.vertices[frames][:, ids]), torch.tensor(o.R[frames]),
                                       torch.tensor(o.t[frames]), sdf)  # fmt: skip
-            assert d.min(-1).values.max() < 0.02  # metres
+            # metres; under 2 cm on the Xeon development machine, 2.16 cm on an AMD EPYC (iterative float32 solver)
+            assert d.min(-1).values.max() < 0.025
 
 
 def test_body_does_not_penetrate_the_object(dataset):
