@@ -34,9 +34,10 @@ at its depth, to the mean of the pixels pulling it (stage 1: the union of the ma
 part's own mask). The denoiser sees the corrected cloud at the next step and places the moved points
 in depth. Without it the clouds leave ~10% of the silhouette uncovered (mask pixels more than
 2 px from any projected point; GT surface samples: 0%), the drawn-in limbs. On 48 val frames
-(learned depth, two seeds) it raises F@1cm combined 0.257 -> 0.272 (human +0.013, object +0.019) for
-+0.15 s per frame; stage-1 coverage gives most of it, coverage without the in-step snapping only
-0.263, and two cover passes per step no more than one.
+(learned depth, two seeds) it raises F@1cm combined 0.257 -> 0.272 (human +0.013, object +0.019);
+stage-1 coverage gives most of it, coverage without the in-step snapping only 0.263, and two cover
+passes per step no more than one. On the test split +0.017 / +0.016 combined per frame (learned /
+GT depth) for ~0.2 s (+7%) per frame (README "Silhouette guidance").
 """
 
 from __future__ import annotations
