@@ -397,7 +397,12 @@ def test_cover_silhouette_matches_a_naive_reference():
 
 
 def test_silhouette_guidance_snaps_the_clean_estimate_in_the_crop(gen):
-    from intertrack.recon.hdm_sample import guide_x0, sample_stage1, snap_to_silhouette
+    from intertrack.recon.hdm_sample import (
+        guide_x0,
+        refine_stage2,
+        sample_stage1,
+        snap_to_silhouette,
+    )
 
     v = _view(2)
     v.masks[0, 0, 8:20, 10:22] = 1  # frame 0: a human square
@@ -417,6 +422,28 @@ def test_silhouette_guidance_snaps_the_clean_estimate_in_the_crop(gen):
     torch.testing.assert_close(again, x)
     plain, _, _ = sample_stage1(m1, v, 200, 3, generator=torch.Generator().manual_seed(1))
     assert not torch.allclose(guide_x0(plain, v, 0.25), plain)
+    # covering: channel c covers mask c only (frame 0 has no object pixels: nothing to cover there)
+    snapped = guide_x0(x0, v, 0.25)
+    torch.testing.assert_close(guide_x0(x0, v, 0.25, cover=1)[0], snapped[0])
+    assert not torch.allclose(guide_x0(x0, v, 0.25, cover=0)[0], snapped[0])
+
+    def bare(x):  # fraction of mask pixels (union) with no projected point within 1 px
+        from scipy.spatial import cKDTree
+
+        cam = v.to_camera(x)
+        uv = (cam @ v.K.transpose(1, 2))[..., :2] / cam[..., 2:]
+        fr = []
+        for b in range(2):
+            ys, xs = np.nonzero(v.masks[b].amax(0).numpy() > 0.5)
+            fr.append((cKDTree(uv[b].numpy()).query(np.stack([xs, ys], 1))[0] > 1).mean())
+        return np.mean(fr)
+
+    covered, _, _ = sample_stage1(m1, v, 200, 3, guide=0.25, cover=True, generator=torch.Generator().manual_seed(1))
+    assert bare(covered) < bare(x) - 0.05  # one pull per step: fewer bare pixels, not none
+    m2 = HDMStage2(SMALL)
+    parts = (v.to_camera(covered[:, :100]), v.to_camera(covered[:, 100:]))
+    r = refine_stage2(m2, (v, v), v, parts, start=99, steps=2, guide=0.25, cover=True, generator=torch.Generator().manual_seed(2))
+    assert r[0].shape == (2, 100, 3) and all(torch.isfinite(p).all() for p in r)
 
 
 def test_recon_command_without_gt(tmp_path, small_weights):
