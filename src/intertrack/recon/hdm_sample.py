@@ -59,11 +59,11 @@ def cover_silhouette(points: np.ndarray, K: np.ndarray, mask: np.ndarray, radius
     from scipy.spatial import cKDTree
 
     ys, xs = np.nonzero(mask)
-    front = np.nonzero(points[:, 2] > 1e-6)[0]
+    uv, front = _project(points, K)
+    front = np.nonzero(front)[0]
     if len(ys) == 0 or len(front) == 0:
         return points
-    z = points[front, 2]
-    uv = (points[front] @ np.asarray(K, dtype=np.float64).T)[:, :2] / z[:, None]
+    uv = uv[front]
     pix = np.stack([xs, ys], 1).astype(np.float64)
     d, j = cKDTree(uv).query(pix)
     far = d > radius_px
@@ -73,11 +73,9 @@ def cover_silhouette(points: np.ndarray, K: np.ndarray, mask: np.ndarray, radius
     np.add.at(pull, j[far], pix[far])
     np.add.at(count, j[far], 1)
     moved = count > 0
-    uv[moved] = pull[moved] / count[moved, None]
     out = np.array(points, dtype=np.float64, copy=True)
     idx = front[moved]
-    out[idx, 0] = (uv[moved, 0] - K[0][2]) * z[moved] / K[0][0]
-    out[idx, 1] = (uv[moved, 1] - K[1][2]) * z[moved] / K[1][1]
+    out[idx, :2] = _unproject_xy(pull[moved] / count[moved, None], points[idx, 2], K)
     return out.astype(points.dtype)
 
 
@@ -94,8 +92,9 @@ def sample_stage1(model: HDMStage1, view: View, num_points: int, steps: int, *, 
                   guide: float = 0.0, cover: bool = False,
                   generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
     """DDIM from pure noise, ``samples`` clouds per frame; ``guide > 0`` snaps and ``cover`` covers
-    (the union of the masks) in every step (:func:`guide_x0`). Returns network coordinates (B x samples, N, 3), human logits (B x samples, N),
-    both frame-major, and the predicted log metric half-size of the crop (B,)."""
+    (the union of the masks) in every step (:func:`guide_x0`). Returns network coordinates
+    (B x samples, N, 3), human logits (B x samples, N), both frame-major, and the predicted log
+    metric half-size of the crop (B,)."""
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
     fmap, glob = model.encode(view)
@@ -163,7 +162,8 @@ def refine_stage2(model: HDMStage2, views: tuple[View, View], shared: View, part
     """Stage 2 from stage-1 parts (unit-depth camera frame, (B x samples, N, 3) each, frame-major;
     ``views`` and ``shared`` have B frames): each part is put in its own frame, noised to step
     ``start`` and denoised with ``steps`` DDIM steps; ``guide > 0`` snaps and ``cover`` covers (each
-    part its own mask) in every step, in each part's crop (:func:`guide_x0`). Returns both parts in the same camera frame."""
+    part its own mask) in every step, in each part's crop (:func:`guide_x0`). Returns both parts in
+    the same camera frame."""
     fmaps = [f.repeat_interleave(samples, 0) for f in model.encode(views)]
     views, shared = tuple(repeat_view(v, samples) for v in views), repeat_view(shared, samples)
     b, dev = shared.K.shape[0], shared.K.device
@@ -195,17 +195,27 @@ def snap_to_silhouette(points: np.ndarray, K: np.ndarray, mask: np.ndarray, max_
         return points, 0.0
     limit = max_frac * max(np.ptp(xs) + 1, np.ptp(ys) + 1)
     dist, (iy, ix) = distance_transform_edt(~mask, return_indices=True)
-    z = points[:, 2]
-    front = z > 1e-6
-    uv = np.full((len(points), 2), -1.0)
-    uv[front] = (points[front] @ np.asarray(K, dtype=np.float64).T)[:, :2] / z[front, None]
+    uv, front = _project(points, K)
     u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
     h, w = mask.shape
     move = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     move[move] = (dist[v[move], u[move]] > 0) & (dist[v[move], u[move]] <= limit)
     out = np.array(points, dtype=np.float64, copy=True)
     if move.any():
-        nu, nv = ix[v[move], u[move]], iy[v[move], u[move]]
-        out[move, 0] = (nu - K[0][2]) * z[move] / K[0][0]
-        out[move, 1] = (nv - K[1][2]) * z[move] / K[1][1]
+        nearest = np.stack([ix[v[move], u[move]], iy[v[move], u[move]]], 1)
+        out[move, :2] = _unproject_xy(nearest, points[move, 2], K)
     return out.astype(points.dtype), float(move.mean())
+
+
+def _project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) of camera-space ``points`` (-1 for points not in front of the camera)
+    and which are in front (z > 1e-6)."""
+    front = points[:, 2] > 1e-6
+    uv = np.full((len(points), 2), -1.0)
+    uv[front] = (points[front] @ np.asarray(K, dtype=np.float64).T)[:, :2] / points[front, 2:3]
+    return uv, front
+
+
+def _unproject_xy(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera x, y (M, 2) of the pixels ``uv`` (M, 2) at depths ``z`` (M,)."""
+    return np.stack([(uv[:, 0] - K[0][2]) * z / K[0][0], (uv[:, 1] - K[1][2]) * z / K[1][1]], 1)
