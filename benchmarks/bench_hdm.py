@@ -29,7 +29,9 @@ from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from common import record
 
 SETTINGS = {
-    "hdm 25+10 (default)": HDMConfig(),
+    "hdm 25+15 (default)": HDMConfig(),
+    "hdm 25+10 (default before 2026-12-22)": HDMConfig(stage2_steps=10),
+    "hdm 25+20": HDMConfig(stage2_steps=20),
     "no silhouette snapping": HDMConfig(snap=False),
     "stage 1 only (25)": HDMConfig(stage2=False),
     "hdm 10+5": HDMConfig(steps=10, stage2_steps=5),

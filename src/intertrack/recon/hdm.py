@@ -78,8 +78,9 @@ class HDMConfig:
     """stage-1 DDIM steps (from pure noise)."""
     stage2: bool = True
     """refine the two parts with stage 2 (False: the stage-1-only ablation)."""
-    stage2_steps: int = 10
-    """stage-2 DDIM steps, from step ``stage2_start`` down."""
+    stage2_steps: int = 15
+    """stage-2 DDIM steps, from step ``stage2_start`` down (15 since 2026-12-22: +0.01 F@1cm over 10 for
+    +0.6 s a frame; README "15 stage-2 steps")."""
     stage2_start: int = 499
     """diffusion step stage 2 starts from (HDM: 499)."""
     samples: int = 1
