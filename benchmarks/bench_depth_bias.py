@@ -16,13 +16,12 @@ BENCHMARKS.md.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from intertrack.data import read_sequence
+from intertrack.data.sequence import find_sequences, read_sequence
 from intertrack.eval import Part
 from intertrack.eval.track import evaluate_track
 from intertrack.recon.points import PointsSeq
@@ -44,8 +43,7 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, required=True, help="bench_track.py's --out with hdm and hdm-gtdepth runs")
     ap.add_argument("--split", default="test")
     args = ap.parse_args()
-    index = json.loads((args.dataset / "index.json").read_text())
-    seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split]
+    seqs = find_sequences(args.dataset, args.split)
     rows: dict[str, list[list[float]]] = {}
     t0 = time.perf_counter()
     for path in seqs:
