@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from intertrack.data.sequence import find_sequences
 from intertrack.human.stage import HumanStageConfig
 from intertrack.pipeline import TrackConfig, run_track
 from intertrack.recon.noisy_gt import NoisyGTConfig
@@ -39,8 +40,7 @@ def main() -> None:
     ap.add_argument("--severity", type=float, default=1.0)
     ap.add_argument("--out", type=Path, default=Path("runs/bench_human"))
     args = ap.parse_args()
-    index = json.loads((args.dataset / "index.json").read_text())
-    seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split][: args.sequences]
+    seqs = find_sequences(args.dataset, args.split)[: args.sequences]
     if not seqs:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
     methods = [m.strip() for m in args.methods.split(",")]

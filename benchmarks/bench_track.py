@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from intertrack.configs import apply_preset
-from intertrack.data.sequence import read_sequence
+from intertrack.data.sequence import find_sequences, read_sequence
 from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
 from intertrack.object.stage import ObjectStageConfig
@@ -93,8 +93,7 @@ def main() -> None:
                     help="a known person height for every sequence: gt (each GT body's) or metres (README, 'A known height')")
     args = ap.parse_args()
     height = None if args.person_height is None else (args.person_height if args.person_height == "gt" else float(args.person_height))
-    index = json.loads((args.dataset / "index.json").read_text())
-    seqs = [args.dataset / s["path"] for s in index["sequences"] if s.get("split") == args.split][: args.sequences]
+    seqs = find_sequences(args.dataset, args.split)[: args.sequences]
     if not seqs:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
     rows = []

@@ -359,3 +359,18 @@ def test_mediapipe_sees_the_rendered_person_facing_the_gt_bodys_way(dataset):
         seen += 1
         assert np.nanmedian(err) < 25, (s.root.name, np.nanmedian(err))
     assert seen, "MediaPipe found the person in neither sequence"
+
+
+def test_corrae_training_reads_every_frames_gt_body(dataset):
+    """CorrAE's ProciGen source lists the split's finished sequences and stacks their GT bodies."""
+    from intertrack.human.corrae_data import load_procigen_bodies
+
+    bodies = load_procigen_bodies(dataset, "train")
+    seqs = _seqs(dataset)
+    first = np.load(seqs[0].root / "gt" / "human.npz")
+    assert bodies.batch_size == sum(s.meta.num_frames for s in seqs)
+    assert np.allclose(bodies.to_numpy("param_")["param_transl"][: seqs[0].meta.num_frames], first["param_transl"])
+    with pytest.raises(ValueError, match="no train sequences with body model 'smpl'"):
+        load_procigen_bodies(dataset, "train", body_model="smpl")
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        load_procigen_bodies(dataset, "val")

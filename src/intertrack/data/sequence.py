@@ -42,6 +42,7 @@ __all__ = [
     "dataset_cache",
     "datasets",
     "find_sequences",
+    "finished_sequences",
     "read_sequence",
     "validate_sequence",
 ]
@@ -319,7 +320,13 @@ def find_sequences(dataset: str | os.PathLike | Sequence[str | os.PathLike], spl
     if not (root / split).is_dir():
         raise FileNotFoundError(f"{root / split}: no such folder; --data must be a dataset written by `intertrack synth` "
                                 f"with a {split!r} split")  # fmt: skip
-    return sorted(p.parent for p in (root / split).glob("*/sequence.json"))
+    return finished_sequences(root / split)
+
+
+def finished_sequences(folder: str | os.PathLike) -> list[Path]:
+    """The finished sequences (subfolders with ``sequence.json``; it is written last) of ``folder``,
+    sorted by name."""
+    return sorted(p.parent for p in Path(folder).glob("*/sequence.json"))
 
 
 def dataset_cache(dataset: str | os.PathLike | Sequence[str | os.PathLike], split: str, out: str | os.PathLike,

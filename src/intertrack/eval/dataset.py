@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from intertrack.data.files import atomic_path, write_json_atomic
+from intertrack.data.sequence import finished_sequences
 from intertrack.pipeline import TrackConfig
 
 __all__ = ["METRIC_COLUMNS", "SequenceJob", "absolute_paths", "dataset_sequences", "metrics_row", "run_fingerprint", "summarize",
@@ -61,7 +62,7 @@ def dataset_sequences(dataset: str | os.PathLike, split: str = "test", limit: in
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: no such dataset folder")
     base = root / split if (root / split).is_dir() else root
-    seqs = sorted(p.parent for p in base.glob("*/sequence.json"))
+    seqs = finished_sequences(base)
     if not seqs:
         where = f"{root / split} or {root}" if base == root else str(base)
         raise FileNotFoundError(f"no finished sequences (*/sequence.json) in {where}")

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from intertrack.body import BodyParams, load_body_model
+from intertrack.data.sequence import find_sequences
 from intertrack.ops.mesh import sample_surface
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle, random_rotations
 from intertrack.recon.corruption import PointCorruption, corrupt_points
@@ -53,19 +54,15 @@ TRAIN_CORRUPTION = PointCorruption(noise=0.0, noise_max=0.02, holes=2, hole_prob
 
 
 def load_procigen_bodies(dataset: str | Path, split: str = "train", body_model: str = "anny") -> BodyParams:
-    """GT body parameters of every frame of a ProciGen-Video dataset split (``index.json``)."""
+    """GT body parameters of every frame of the finished sequences of a ProciGen-Video dataset split
+    (:func:`intertrack.data.sequence.find_sequences`)."""
     root = Path(dataset)
-    index_path = root / "index.json"
-    if not index_path.exists():
-        raise FileNotFoundError(f"{index_path} not found: is {root} a dataset written by `intertrack synth`?")
-    index = json.loads(index_path.read_text())
-    paths = [s["path"] for s in index.get("sequences", []) if s.get("split") == split]
     items = []
-    for rel in paths:
-        meta = json.loads((root / rel / "sequence.json").read_text())
+    for seq in find_sequences(root, split):
+        meta = json.loads((seq / "sequence.json").read_text())
         if meta.get("body_model") != body_model:
             continue
-        with np.load(root / rel / "gt" / "human.npz") as d:
+        with np.load(seq / "gt" / "human.npz") as d:
             items.append(BodyParams.from_numpy(d, "param_"))
     if not items:
         raise ValueError(f"{root}: no {split} sequences with body model {body_model!r}")
