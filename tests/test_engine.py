@@ -2,6 +2,7 @@
 Ray instance for the module): complete results, the initialiser once per process, errors naming
 the failing item without losing the finished tasks, the missing-Ray error."""
 
+import contextlib
 import logging
 import os
 import sys
@@ -211,3 +212,80 @@ def test_a_failed_task_is_one_line_on_the_command_line(tmp_path, monkeypatch, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "intertrack: error: synth interaction 4: WorkerDied: a worker process died"
     assert not any("Traceback" in line for line in err)
+
+
+def _sleep_and_record(item: tuple) -> int:
+    """Write this process's pid to ``path``, sleep, and (given ``started``) return only once that
+    many tasks have written theirs."""
+    path, seconds, *started = item
+    with open(path, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    time.sleep(seconds)
+    while started and len(Path(path).read_text().split()) < started[0]:
+        time.sleep(0.05)
+    return os.getpid()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with contextlib.suppress(OSError):  # a zombie (exited, not yet reaped) counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    return True
+
+
+def _pids_written(path: Path, n: int, timeout: float = 60.0) -> list[int]:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        pids = [int(x) for x in path.read_text().split()] if path.is_file() else []
+        if len(pids) >= n:
+            return pids
+        time.sleep(0.1)
+    raise AssertionError(f"the tasks did not start in {timeout} s")
+
+
+def _gone(pids: list[int], timeout: float) -> bool:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if not any(_alive(p) for p in pids):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_stopping_early_terminates_the_running_tasks(tmp_path):
+    """A caller that stops reading after the first result (or is interrupted): the task still running
+    beside it (a minute long) is terminated, not waited for."""
+    log = tmp_path / "pids.txt"
+    t0 = time.time()
+    results = map_tasks(_sleep_and_record, [(str(log), 0.0, 2)] + [(str(log), 60.0)] * 3, workers=2, progress=False)
+    next(results)
+    results.close()  # what a break out of the caller's loop, or an exception in it, does
+    pids = [int(x) for x in log.read_text().split()]
+    assert len(pids) == 2 and _gone(pids, 10), "a running task survived the caller's stop"
+    assert time.time() - t0 < 45
+
+
+def test_a_killed_callers_pool_processes_exit(tmp_path):
+    """The caller killed (SIGKILL: no cleanup at all) while its two workers run minute-long tasks: they
+    notice and exit within seconds instead of running on, and starting the next tasks, orphaned."""
+    import signal
+    import subprocess
+
+    log = tmp_path / "pids.txt"
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from test_engine import _sleep_and_record; "
+            "from intertrack.engine import map_tasks; "
+            "list(map_tasks(_sleep_and_record, [(sys.argv[2], 60.0)] * 4, workers=2, progress=False))")  # fmt: skip
+    caller = subprocess.Popen([sys.executable, "-c", code, str(Path(__file__).parent), str(log)])
+    try:
+        pids = _pids_written(log, 2)
+        assert all(_alive(p) for p in pids)
+        caller.send_signal(signal.SIGKILL)
+        caller.wait(10)
+        assert _gone(pids, 10), "the pool processes outlived their caller"
+        time.sleep(1)
+        assert len(log.read_text().split()) == 2  # and started no further task
+    finally:
+        caller.kill()

@@ -16,6 +16,9 @@ tasks already running and yields their results, then raises :class:`TaskError` n
 item (its ``__cause__`` is the task's exception when it could be sent back, with the remote traceback).
 ``on_error="return"`` yields ``(index, TaskError)`` for each failing item and goes on. Callers are
 expected to be resumable (skip finished outputs), so a failure never costs the finished tasks.
+Stopping: when the caller stops early (Ctrl-C, an exception, a ``break`` out of the loop) the local
+pool's running tasks are terminated (a resumable caller redoes them); when the caller is killed its
+pool processes notice within a second and exit (they do not run on, orphaned, to the end).
 
 Output: unless the root logger is at DEBUG (``intertrack --verbose``) or ``quiet=False``, a task's
 prints and progress bars are dropped and its log records below WARNING are not kept; its warnings
@@ -208,6 +211,21 @@ def _execute(spec: _Spec, item: Any) -> tuple[str, Any, Records]:
         return "err", f, records
 
 
+def _exit_with_parent(parent: int, period: float = 0.5) -> None:
+    """A pool process's initialiser: a daemon thread ends this process when the process that
+    started it is gone (killed, say: its workers would otherwise run their tasks to the end, and
+    start the next ones, with nobody to collect them)."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _ray_execute(spec: _Spec, item: Any) -> tuple[str, Any, Records]:
     return _execute(spec, item)
 
@@ -282,7 +300,8 @@ class _Pool:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                                   initargs=(os.getpid(),))  # fmt: skip
 
     def submit(self, item: Any, name: str) -> Any:
         return self.pool.submit(_execute, self.spec, item)
@@ -308,7 +327,14 @@ class _Pool:
         return out
 
     def close(self, abort: bool, running: list) -> None:
+        # aborted (Ctrl-C, or the caller stopped reading): end the running tasks too; shutdown alone
+        # lets them run to the end and makes this process wait for them at exit
+        procs = list((getattr(self.pool, "_processes", None) or {}).values()) if abort else []
         self.pool.shutdown(wait=not abort, cancel_futures=True)
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.join(5)
 
 
 class _Ray:
