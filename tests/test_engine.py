@@ -236,23 +236,28 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def _pids_written(path: Path, n: int, timeout: float = 60.0) -> list[int]:
+def _wait_until(cond, timeout: float):
+    """Poll ``cond()`` every 0.1 s; its first truthy value, or None after ``timeout`` seconds."""
     t0 = time.time()
     while time.time() - t0 < timeout:
-        pids = [int(x) for x in path.read_text().split()] if path.is_file() else []
-        if len(pids) >= n:
-            return pids
+        if value := cond():
+            return value
         time.sleep(0.1)
-    raise AssertionError(f"the tasks did not start in {timeout} s")
+    return None
+
+
+def _pids_written(path: Path, n: int, timeout: float = 60.0) -> list[int]:
+    def written():
+        pids = [int(x) for x in path.read_text().split()] if path.is_file() else []
+        return pids if len(pids) >= n else None
+
+    if (pids := _wait_until(written, timeout)) is None:
+        raise AssertionError(f"the tasks did not start in {timeout} s")
+    return pids
 
 
 def _gone(pids: list[int], timeout: float) -> bool:
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if not any(_alive(p) for p in pids):
-            return True
-        time.sleep(0.1)
-    return False
+    return bool(_wait_until(lambda: not any(_alive(p) for p in pids), timeout))
 
 
 def test_stopping_early_terminates_the_running_tasks(tmp_path):

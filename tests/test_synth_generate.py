@@ -367,9 +367,10 @@ def test_corrae_training_reads_every_frames_gt_body(dataset):
 
     bodies = load_procigen_bodies(dataset, "train")
     seqs = _seqs(dataset)
-    first = np.load(seqs[0].root / "gt" / "human.npz")
+    with np.load(seqs[0].root / "gt" / "human.npz") as first:
+        transl = first["param_transl"]
     assert bodies.batch_size == sum(s.meta.num_frames for s in seqs)
-    assert np.allclose(bodies.to_numpy("param_")["param_transl"][: seqs[0].meta.num_frames], first["param_transl"])
+    assert np.allclose(bodies.to_numpy("param_")["param_transl"][: seqs[0].meta.num_frames], transl)
     with pytest.raises(ValueError, match="no train sequences with body model 'smpl'"):
         load_procigen_bodies(dataset, "train", body_model="smpl")
     with pytest.raises(FileNotFoundError, match="no such folder"):

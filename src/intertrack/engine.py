@@ -329,6 +329,10 @@ class _Pool:
     def close(self, abort: bool, running: list) -> None:
         # aborted (Ctrl-C, or the caller stopped reading): end the running tasks too; shutdown alone
         # lets them run to the end and makes this process wait for them at exit
+        if abort and hasattr(self.pool, "terminate_workers"):  # Python >= 3.14
+            self.pool.terminate_workers()
+            return
+        # before 3.14 the executor has no public way to its processes: its private map, if still there
         procs = list((getattr(self.pool, "_processes", None) or {}).values()) if abort else []
         self.pool.shutdown(wait=not abort, cancel_futures=True)
         for proc in procs:

@@ -115,7 +115,7 @@ def setup_tool_env(python: str | os.PathLike | None = None, *, force: bool = Fal
     env = tool_env_dir(ver)
     py = _env_python(env)
     if (env / STAMP).is_file() and py.exists() and not force:
-        log.info("mediapipe tool environment ready: %s", env)
+        log.debug("mediapipe tool environment ready: %s", env)
         return py
     t0 = time.perf_counter()
     env.parent.mkdir(parents=True, exist_ok=True)
