@@ -40,7 +40,9 @@ def _fail_on_3(x: int) -> int:
 def _die_on_1(x: int) -> int:
     if x == 1:
         os._exit(3)  # a worker killed mid-task (out of memory, a crash in native code)
-    time.sleep(0.05)
+    # long enough that the pool notices the death while the task beside item 1 still runs (with 0.05 s
+    # a loaded machine noticed it only two tasks later, and item 3 failed with it)
+    time.sleep(0.5)
     return x
 
 
