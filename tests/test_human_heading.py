@@ -12,8 +12,8 @@ from intertrack.human.heading import (
     heading_angles,
     heading_loss,
     landmark_forward,
-    sequence_landmarks,
 )
+from intertrack.human.landmarks import sequence_landmarks
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 

@@ -7,6 +7,8 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from intertrack.data.files import write_json_atomic
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.eval.protocols import PROTOCOLS
@@ -32,12 +34,13 @@ def build_result(human: dict, obj: dict | None, joint: dict | None):
             kw.update(object_template_vertices=obj["canonical"], object_faces=obj["template_faces"])
         else:
             kw["object_points_canonical"] = obj["canonical"]
-    return TrackResult(human_vertices=verts, human_faces=faces, params=params, **kw)
+    extra = {f"human_{k}": np.asarray(human[k], np.float32) for k in ("confidence_landmarks", "confidence_mask") if k in human}
+    return TrackResult(human_vertices=verts, human_faces=faces, params=params, extra=extra, **kw)
 
 
 def _stage_seconds(out: Path) -> dict[str, float]:
     res = {}
-    for s in ("recon", "human", "object", "joint"):
+    for s in ("recon", "pose", "human", "object", "joint"):
         meta = out / s / "stage.json"
         if meta.is_file():
             sec = json.loads(meta.read_text()).get("seconds")

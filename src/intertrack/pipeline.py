@@ -2,6 +2,7 @@
 
     RUN/config.yaml           resolved settings
     RUN/recon/points.npz      per-frame human/object points (PointsSeq)
+    RUN/pose/landmarks.npz    MediaPipe Pose's body landmarks of every frame (with --landmarks mediapipe or --heading mediapipe)
     RUN/human/track.npz       tracked body (tracking topology): params, vertices, timings
     RUN/object/track.npz      visibility, TOPNet rotations, canonical shape, per-frame R, t, scale
     RUN/joint/track.npz       contact pairs, refined body params and object rotations
@@ -49,7 +50,7 @@ __all__ = ["DEFAULT_HUMAN_STEPS", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "ru
 
 log = logging.getLogger(__name__)
 
-STAGES = ("recon", "human", "object", "joint")
+STAGES = ("recon", "pose", "human", "object", "joint")
 
 
 @dataclass
@@ -89,7 +90,7 @@ class TrackConfig:
 DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "noisy-gt": "topnet"}
 """The packaged TOPNet each recon source uses when no weights are given. On HDM's points the human
 stage's body is a few cm to decimetres off, and the model trained without human features turns the
-object better from it (README, "The whole tracker on HDM's points": on four validation sequences
+object better from it (docs/tracking.md: on four validation sequences
 rotation 28.8 -> 14.2 degrees, object F@1cm 0.235 -> 0.275); on noisy-gt's near-GT bodies the full
 model is the better one (the rotation ablation with GT bodies)."""
 
@@ -98,20 +99,35 @@ DEFAULT_HUMAN_STEPS = {"hdm": 1000, "noisy-gt": DEFAULT_STEPS}
 """The human optimisation's Adam steps for each recon source when ``--human.steps`` is not given.
 HDM's clouds are spread and a few cm off: the temporal optimisation keeps gaining after the fast
 preset's 200 steps (four validation sequences, learned depth: human F@1cm 0.157 -> 0.180 at 1000,
-3 of 4 better; README "The whole tracker on HDM's points" has the test split), at ~4x the human
+3 of 4 better; docs/results.md has the test split), at ~4x the human
 stage's time; on noisy-gt's near-GT points 200 is enough."""
 
 
 DEFAULT_SCALE_WEIGHT = {"hdm": 100.0, "noisy-gt": 0.0}
 """The weight of the human optimisation's prior on the per-frame body scale when
 ``--human.scale-weight`` is not given. HDM's human clouds are too small (0.81 of the GT's radius,
-README "HDM's human clouds are too small"); a free scale follows them and the silhouette then draws
+docs/per-frame-models.md); a free scale follows them and the silhouette then draws
 the smaller body towards the camera. Holding the scale near 1 leaves the body's size to its shape.
 The whole tracker on the ten test sequences, normalized F@1cm human / combined, without -> with
-(README "The whole tracker on HDM's points"): learned depth 0.200 / 0.240 -> 0.211 / 0.245, GT depth
+(docs/results.md): learned depth 0.200 / 0.240 -> 0.211 / 0.245, GT depth
 0.276 / 0.355 -> 0.292 / 0.362 (human better on 9 and 8 of 10), the object unchanged; chosen on four
 val sequences first (human stage, learned depth: 0.188 -> 0.195). noisy-gt's clouds have the GT's
 size on average: there the free scale absorbs its per-frame scale jitter."""
+
+
+DEFAULT_REPROJECTION_WEIGHT = {"hdm": 3e3, "noisy-gt": 300.0}
+"""The weight of the landmarks' reprojection term (``--human.reprojection-weight``) per recon source
+when left at None: the image wins over a learned cloud and defers to a near-GT one
+(docs/body-from-landmarks.md has the sweep)."""
+
+DEFAULT_CHAMFER_TRIM = {"hdm": 0.2, "noisy-gt": 0.0}
+"""The Chamfer term's trimmed fraction (``--human.chamfer-trim``) per recon source when left at None
+and the stage has landmarks: HDM's clouds have points in the wrong place; noisy-gt's hardly any."""
+
+LANDMARK_HUMAN_STEPS = 200
+"""The human optimisation's steps with the image landmarks (``--landmarks mediapipe``) when
+``--human.steps`` is not given: the landmarks start every detected frame near its pose, and the
+stage stays near a minute for 64 frames; without them :data:`DEFAULT_HUMAN_STEPS`."""
 
 
 def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
@@ -120,8 +136,12 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     (:data:`DEFAULT_HUMAN_STEPS`) and its scale prior (:data:`DEFAULT_SCALE_WEIGHT`)."""
     if cfg.recon not in DEFAULT_TOPNET:
         raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
-    fill = {k: table[cfg.recon] for k, table in (("steps", DEFAULT_HUMAN_STEPS), ("scale_weight", DEFAULT_SCALE_WEIGHT))
-            if getattr(cfg.human.opt, k) is None}  # fmt: skip
+    landmarks = cfg.human.landmarks != "off"
+    steps = {k: LANDMARK_HUMAN_STEPS for k in DEFAULT_HUMAN_STEPS} if landmarks else DEFAULT_HUMAN_STEPS
+    tables = [("steps", steps), ("scale_weight", DEFAULT_SCALE_WEIGHT), ("reprojection_weight", DEFAULT_REPROJECTION_WEIGHT)]
+    if landmarks:
+        tables.append(("chamfer_trim", DEFAULT_CHAMFER_TRIM))
+    fill = {k: table[cfg.recon] for k, table in tables if getattr(cfg.human.opt, k) is None}
     if fill:
         opt = dataclasses.replace(cfg.human.opt, **fill)
         cfg = dataclasses.replace(cfg, human=dataclasses.replace(cfg.human, opt=opt))
@@ -200,10 +220,20 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     if len(points) != len(seq):
         raise ValueError(f"{out / 'recon/points.npz'} has {len(points)} frames, the sequence {len(seq)}")
 
+    landmarks = None
+    if cfg.human.method != "latent" and (cfg.human.landmarks == "mediapipe" or cfg.human.heading == "mediapipe"):
+        from intertrack.human.landmarks import sequence_landmarks
+
+        src = seq.root / "pose" / "mediapipe.npz"
+        pose_fp = _fingerprint(str(Path(sequence).resolve()), file_id(src) if src.is_file() else "mediapipe")
+        landmarks, pose_fresh = _stage(out, "pose", pose_fp, "pose" in cfg.stages or "human" in cfg.stages,
+                                       redo["pose"], lambda: sequence_landmarks(seq), file="landmarks.npz")  # fmt: skip
+        fresh = fresh or pose_fresh
+        fp = _fingerprint(fp, pose_fp)
     weights = corrae_weights_id(cfg.human.corrae_weights) if cfg.human.method != "nicp" else None
     fp = _fingerprint(fp, asd(cfg.human), weights)
     human, fresh = _stage(out, "human", fp, "human" in cfg.stages, redo["human"] or fresh,
-                          lambda: run_human_stage(cfg.human, points, seq=seq))  # fmt: skip
+                          lambda: run_human_stage(cfg.human, points, seq=seq, landmarks=landmarks))  # fmt: skip
     obj = joint = None
     scene = points  # the points the later stages see: rescaled with the body for a known height
     height = None

@@ -224,3 +224,31 @@ class AnnyBody(BodyModel):
         np.savez(tmp, **tmap.to_numpy())
         tmp.replace(path)
         return tmap
+
+    def keypoint_weights(self) -> dict[str, Tensor]:
+        """Anny's bundled COCO-WholeBody-style keypoint regressor (23 keypoints, weights over the full
+        mesh's vertices) on this topology: for the tracking mesh, composed with the barycentric map
+        that gives the full mesh from it (cached on disk beside the topology maps)."""
+        if getattr(self, "_keypoints", None) is not None:
+            return self._keypoints
+        path = Path(anny_cache_dir()) / f"intertrack_keypoints_{self.topology}.npz"
+        if not path.exists():
+            import anny
+
+            full = self if self.topology == "full" else AnnyBody("full")
+            reg = anny.KeypointsRegressor.coco(full.anny)
+            w_full = reg.regression_weights.double()  # (K, V_full)
+            if self.topology == "full":
+                w = w_full
+            else:  # full = map(this): full[i] = sum_c bary[i, c] * this[faces[face_idx[i], c]]
+                tmap = self.topology_map("full")
+                cols = tmap.faces_src[tmap.face_idx]  # (V_full, 3)
+                w = torch.zeros(w_full.shape[0], self.num_vertices, dtype=torch.float64)
+                for c in range(3):
+                    w.index_add_(1, cols[:, c], w_full * tmap.bary[:, c].double()[None])
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, labels=np.array(reg.labels), weights=w.numpy())
+            tmp.replace(path)
+        with np.load(path) as d:
+            self._keypoints = {str(n): torch.as_tensor(w) for n, w in zip(d["labels"], d["weights"], strict=True)}
+        return self._keypoints

@@ -112,6 +112,13 @@ class BodyModel(nn.Module, abc.ABC):
             y = self(p).vertices[..., 1]
         return (y.amax(1) - y.amin(1)) * torch.as_tensor(scale, dtype=self.dtype)
 
+    def keypoint_weights(self) -> dict[str, Tensor] | None:
+        """Named surface keypoints (COCO-WholeBody-style: ``nose``, ``left_eye``, ``left_ear``,
+        ``left_shoulder`` ... ``left_big_toe``, ``left_heel``) as weights (V,) over this topology's
+        vertices (each sums to 1), or None where the model has no keypoint regressor (the landmark
+        map then uses the shared joints, :mod:`intertrack.body.landmarks`)."""
+        return None
+
     def rest_joints(self) -> Tensor:
         with torch.no_grad():
             return self(self.rest_params(1)).joints[0]

@@ -399,8 +399,8 @@ def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) ->
 class TrackOptions:
     """The tracker's settings, shared by ``intertrack track`` and ``intertrack track-dataset``."""
 
-    stages: str = "recon,human,object,joint"
-    """comma-separated stages to run: recon, human, object, joint."""
+    stages: str = "recon,pose,human,object,joint"
+    """comma-separated stages to run: recon, pose (the body landmarks; also runs with human), human, object, joint."""
     preset: Literal["fast", "paper"] = "fast"
     """fast (default: after the per-frame points, ~1.5 min for 64 frames on noisy-gt's points and ~4
     min on HDM's, one core) or paper (the paper's step counts, point counts and learning rates:
@@ -417,7 +417,12 @@ class TrackOptions:
     heading: Literal["off", "mediapipe"] = "off"
     """the human stage's heading cue: mediapipe (MediaPipe's torso direction in each frame turns a body
     fitted facing the wrong way and holds it, --human.heading-weight; from the sequence's
-    pose/mediapipe.npz or MediaPipe run on its frames) or off (the default: the README says why)."""
+    pose/mediapipe.npz or MediaPipe run on its frames) or off (the default: docs/tracking.md says why)."""
+    landmarks: Literal["mediapipe", "off"] = "mediapipe"
+    """the human stage's image evidence: mediapipe (the default: MediaPipe Pose's body landmarks of
+    every frame, RUN/pose/, start each detected frame's body and hold it with a robust 2-D
+    reprojection term; the per-frame cloud becomes a trimmed Chamfer term and sets the depth) or off
+    (the points alone: the paper's human stage, as --preset paper)."""
     rotations: Literal["topnet", "gt"] = "topnet"
     """initial object rotations: topnet, or gt (an upper bound; needs GT)."""
     visibility: Literal["points", "masks"] = "points"
@@ -450,7 +455,7 @@ class TrackOptions:
     """the person's standing height in metres, if you know it (gt: the GT body's, for benchmarks):
     the scene is scaled about the camera to the depth at which a person this tall, in the tracked
     pose, is as large as the person mask (projections unchanged), replacing the size prior that sets
-    the depth of a reconstruction from one image (README, "A known height"); reruns the object and
+    the depth of a reconstruction from one image (docs/tracking.md, "A known height"); reruns the object and
     joint stages only."""
 
     def config(self) -> TrackConfig:
@@ -462,7 +467,8 @@ class TrackOptions:
         cfg = TrackConfig(stages=tuple(x.strip() for x in self.stages.split(",") if x.strip()), recon=self.recon,
                           hdm=self.hdm, noisy=self.noisy,
                           human=HumanStageConfig(method=self.human_method, opt=self.human,
-                                                 corrae_weights=self.corrae_weights, heading=self.heading),
+                                                 corrae_weights=self.corrae_weights, heading=self.heading,
+                                                 landmarks=self.landmarks),
                           object=ObjectStageConfig(opt=self.object, rotations=self.rotations,
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),

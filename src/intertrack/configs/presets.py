@@ -12,6 +12,7 @@ counts, batch sizes and learning rates: hours on a CPU, as the paper's take hour
 | ours, not in the paper: human silhouette term, HDM silhouette snapping | on | off |
 | ours, not in the paper: human scale prior (``pipeline.DEFAULT_SCALE_WEIGHT``) | 100 on HDM's points, 0 on noisy-gt's | 0 |
 | ours, not in the paper: MediaPipe heading cue (``--heading mediapipe``) | off | off |
+| ours, not in the paper: MediaPipe body landmarks (``--landmarks``) | mediapipe | off |
 
 A preset replaces only the settings a user left at their defaults: ``--preset paper --object.opt.steps 500``
 keeps the 500.
@@ -27,6 +28,7 @@ __all__ = ["PRESETS", "apply_preset"]
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "fast": {},
     "paper": {
+        "human": {"landmarks": "off"},
         "human.opt": {"steps": 5000, "silhouette_weight": 0.0, "scale_weight": 0.0},
         "hdm": {"snap": False},
         "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,

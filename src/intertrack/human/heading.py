@@ -1,7 +1,7 @@
 """Which way the person faces, from the image: MediaPipe Pose's body landmarks as a heading cue.
 
 Per-frame points leave a body's heading open where they are poor: HDM's human cloud on a test
-sequence put the fitted body 80 degrees off (README, "The whole tracker on HDM's points"), and no
+sequence put the fitted body 80 degrees off (docs/tracking.md), and no
 Chamfer or silhouette term turns it back (a silhouette seen from the front and from the back is the
 same). MediaPipe's 3-D landmarks of the same frames, placed in the camera by PnP
 (:func:`intertrack.prepare.masks_human.pnp_hips`), face the right way: on two ProciGen-Video test
@@ -10,9 +10,9 @@ sequences their torso heading was 7-10 degrees from the GT body's (median; 16 at
 The cue (:func:`landmark_forward`): per frame the torso's forward direction in camera space, the
 cross product of its left-pointing hip + shoulder axis and its up axis (hips to shoulders), from
 ``<seq>/pose/mediapipe.npz`` (written by ``intertrack prepare``) or, for any other sequence,
-MediaPipe run on its frames (:func:`sequence_landmarks`, in the tool environment of
+MediaPipe run on its frames (:func:`intertrack.human.landmarks.sequence_landmarks`, in the tool environment of
 :mod:`intertrack.prepare.toolenv`). The human stage uses it twice (``--heading mediapipe``;
-off by default: see the README for what it gave on HDM's points):
+off by default: see docs/tracking.md for what it gave on HDM's points):
 
 1. :func:`correct_headings`: frames whose fitted body faces more than ``threshold`` degrees away
    from the cue (a median over neighbouring frames that the frame's own cue agrees with, so that
@@ -32,10 +32,11 @@ import torch
 from torch import Tensor
 
 from intertrack.body.joints import JOINT_NAMES
+from intertrack.body.landmarks import MEDIAPIPE_NAMES
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle, wrap_angle
 from intertrack.structures.body import BodyParams
 
-__all__ = ["body_forward", "correct_headings", "heading_angles", "heading_loss", "landmark_forward", "sequence_landmarks"]
+__all__ = ["body_forward", "correct_headings", "heading_angles", "heading_loss", "landmark_forward"]
 
 log = logging.getLogger(__name__)
 
@@ -78,11 +79,9 @@ def landmark_forward(landmarks: dict[str, np.ndarray]) -> np.ndarray:
     """Camera-space torso forward (T, 3) from MediaPipe's landmarks (``world`` (T, 33, 4) and the
     PnP rotation ``R_world_to_cam`` (T, 3, 3), as in ``pose/mediapipe.npz``); NaN rows where the
     person was not found, a torso landmark is not visible or PnP failed."""
-    from intertrack.prepare.masks_human import LANDMARK_NAMES
-
     world = np.asarray(landmarks["world"], np.float64)
     R = np.asarray(landmarks["R_world_to_cam"], np.float64)
-    idx = [LANDMARK_NAMES.index(n) for n in TORSO_JOINTS]
+    idx = [MEDIAPIPE_NAMES.index(n) for n in TORSO_JOINTS]
     f, _ = _forward(*(world[:, i, :3] for i in idx))
     out = np.einsum("tij,tj->ti", R, f)
     ok = np.isfinite(out).all(1) & (world[:, idx, 3] > MIN_VISIBILITY).all(1) & np.asarray(landmarks["found"], bool)
@@ -155,32 +154,3 @@ def heading_loss(joints: Tensor, cue: Tensor, tolerance_deg: float) -> Tensor:
     up = up.detach()
     cos = (_in_plane(forward, up) * _in_plane(cue[ok].to(joints.dtype), up)).sum(-1)
     return torch.relu(np.cos(np.deg2rad(tolerance_deg)) - cos).mean()
-
-
-def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
-    """MediaPipe's landmarks of every frame of ``seq``: its ``pose/mediapipe.npz`` (``intertrack
-    prepare`` writes one) or MediaPipe Pose run on its frames now (the tool environment; ``intertrack
-    prepare --setup`` makes it). Keys as in that file: ``image``, ``world`` (T, 33, 4), ``found``
-    (T,), ``R_world_to_cam`` (T, 3, 3), ``t_hips_cam`` (T, 3)."""
-    from tqdm import tqdm
-
-    from intertrack.prepare.masks_human import landmarks_to_pixels, pnp_hips
-    from intertrack.prepare.toolenv import PoseWorker
-
-    path = seq.root / "pose" / "mediapipe.npz"
-    if path.is_file():
-        with np.load(path) as d:
-            return {k: d[k] for k in ("image", "world", "found", "R_world_to_cam", "t_hips_cam")}
-    t, (w, h), K = len(seq), (seq.meta.width, seq.meta.height), seq.camera.K
-    out = {"image": np.full((t, 33, 4), np.nan, np.float32), "world": np.full((t, 33, 4), np.nan, np.float32),
-           "found": np.zeros(t, bool), "R_world_to_cam": np.full((t, 3, 3), np.nan), "t_hips_cam": np.full((t, 3), np.nan)}  # fmt: skip
-    with PoseWorker() as worker:
-        worker.submit(seq.frame(0).rgb)
-        for i in tqdm(range(t), desc="body landmarks", disable=not progress, unit="frame"):
-            if i + 1 < t:  # the next frame goes in while this one is read back
-                worker.submit(seq.frame(i + 1).rgb)
-            pose = worker.result()
-            out["image"][i], out["world"][i], out["found"][i] = landmarks_to_pixels(pose, w, h), pose.world, pose.found
-            out["R_world_to_cam"][i], out["t_hips_cam"][i] = pnp_hips(out["image"][i], out["world"][i], K)
-    log.info("MediaPipe found the person in %d of %d frames", int(out["found"].sum()), t)
-    return out

@@ -30,7 +30,15 @@ import torch
 from torch import Tensor
 
 from intertrack.body.base import BodyModel
+from intertrack.body.landmarks import LandmarkMap
 from intertrack.human.heading import heading_loss
+from intertrack.human.landmarks import (
+    LandmarkEvidence,
+    limb_pairs,
+    pose3d_loss,
+    reprojection_loss,
+    reprojection_per_frame,
+)
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.object.optimize import MaskCrops, crop_masks
 from intertrack.ops.knn import CachedChamfer
@@ -40,7 +48,8 @@ from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
 
-__all__ = ["DEFAULT_STEPS", "HumanLosses", "HumanOptConfig", "adam_body_fit", "human_mask_crops", "optimize_human"]
+__all__ = ["DEFAULT_REPROJECTION", "DEFAULT_STEPS", "HumanLosses", "HumanOptConfig", "LandmarkTerms", "adam_body_fit",
+           "human_mask_crops", "optimize_human", "silhouette_iou", "surface_sampler"]
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +110,73 @@ class HumanOptConfig:
     heading_tolerance_deg: float = 25.0
     """heading error (degrees) that costs nothing: MediaPipe's own (7-10 median, 16 at most on two
     test sequences) and the body's."""
+    reprojection_weight: float | None = None
+    """weight of the landmarks' robust 2-D reprojection term (:func:`~intertrack.human.landmarks.reprojection_loss`)
+    when the stage has landmarks (``--landmarks mediapipe``). None: 3e3 on HDM's points, 300 on
+    noisy-gt's (intertrack.pipeline.DEFAULT_REPROJECTION_WEIGHT says why; 1e3 when the optimisation is
+    called on its own)."""
+    reprojection_sigma: float = 0.1
+    """Geman-McClure scale of the reprojection term, as a fraction of the person's extent in the image."""
+    pose3d_weight: float = 0.0
+    """weight of the world landmarks' skeleton-shape term (:func:`~intertrack.human.landmarks.pose3d_loss`, m^2)
+    when the stage has landmarks; 0 (off): at 100 it changed nothing measurable on HDM's points (MediaPipe's
+    3-D skeleton is an estimate of an average person's)."""
+    chamfer_trim: float | None = None
+    """fraction of the largest point distances of each Chamfer direction left out (trimmed ICP), so that
+    cloud points in the wrong place do not drag the body. None: 0.2 on HDM's points with landmarks, else
+    0, the paper's plain Chamfer (intertrack.pipeline.DEFAULT_CHAMFER_TRIM)."""
+
+
+DEFAULT_REPROJECTION = 1000.0
+"""``HumanOptConfig.reprojection_weight`` left at None outside the pipeline (which sets it per recon source)."""
+
+
+class LandmarkTerms:
+    """The image landmarks' terms of the human optimisation for bodies of every frame: the robust
+    2-D reprojection (:func:`~intertrack.human.landmarks.reprojection_loss`) and the skeleton shape
+    of the world landmarks (:func:`~intertrack.human.landmarks.pose3d_loss`)."""
+
+    def __init__(self, lmap: LandmarkMap, evidence: LandmarkEvidence, K: np.ndarray, sigma: float, dtype: torch.dtype):
+        self.lmap, self.evidence, self.sigma = lmap, evidence, sigma
+        self.t = evidence.torch(dtype)
+        self.K = torch.as_tensor(np.asarray(K, np.float64), dtype=dtype)
+        self.hips = (lmap.names.index("left_hip"), lmap.names.index("right_hip"))
+        self.pairs = limb_pairs(lmap)
+
+    def per_frame(self, vertices: Tensor, joints: Tensor) -> Tensor:
+        """The reprojection error (T,) of each frame (0 without landmarks)."""
+        e = self.t
+        return reprojection_per_frame(self.lmap.body_points(vertices, joints), self.K, e["uv"], e["conf"], e["size_px"],
+                                      self.sigma, self.pairs)  # fmt: skip
+
+    def __call__(self, vertices: Tensor, joints: Tensor) -> dict[str, Tensor]:
+        pts = self.lmap.body_points(vertices, joints)
+        e = self.t
+        return {"reprojection": reprojection_loss(pts, self.K, e["uv"], e["conf"], e["size_px"], self.sigma, self.pairs),
+                "pose3d": pose3d_loss(pts, e["world_cam"], e["conf3d"], self.hips)}
+
+
+def surface_sampler(body: BodyModel, n: int, seed: int) -> BarycentricMap:
+    """``n`` fixed surface points of ``body`` (faces and barycentrics drawn by area on the rest pose)."""
+    with torch.no_grad():
+        rest = body(body.rest_params(1)).vertices
+    smp = sample_surface(rest, body.faces, n, generator=torch.Generator().manual_seed(seed))
+    return BarycentricMap(body.faces, smp.face_idx[0], smp.bary[0].to(body.dtype), rest.shape[1])
+
+
+@torch.no_grad()
+def silhouette_iou(body: BodyModel, vertices: Tensor, masks: MaskCrops, cfg: HumanOptConfig) -> np.ndarray:
+    """Per frame (T,) the IoU of the body's silhouette (``vertices`` (T, V, 3), splatted as in the
+    silhouette term, > 0.5) with the person mask in the crops of :func:`human_mask_crops`, the pixels
+    the object may hide left out; NaN where both are empty."""
+    surf = surface_sampler(body, cfg.silhouette_points, cfg.seed)(vertices.to(body.dtype))
+    size = masks.object.shape[-1]
+    S = soft_silhouette(surf, torch.as_tensor(masks.K, dtype=body.dtype), (size, size), radius_px=cfg.splat_radius) > 0.5
+    target, occl = (torch.as_tensor(m) > 0.5 for m in (masks.object, masks.human))
+    keep = ~occl
+    inter = (S & target & keep).flatten(1).sum(1).double()
+    union = ((S | target) & keep).flatten(1).sum(1).double()
+    return torch.where(union > 0, inter / union.clamp_min(1), torch.full_like(inter, float("nan"))).numpy()
 
 
 def human_mask_crops(human_masks, object_masks, K, size: int) -> MaskCrops:
@@ -146,8 +222,13 @@ class HumanLosses:
     stage reuses them with its contact term."""
 
     def __init__(self, body: BodyModel, points: Tensor, cfg: HumanOptConfig, *, prior: GaussianPosePrior | None = None,
-                 masks: MaskCrops | None = None, heading_cue: np.ndarray | None = None):  # fmt: skip
+                 masks: MaskCrops | None = None, heading_cue: np.ndarray | None = None,
+                 landmarks: LandmarkTerms | None = None):  # fmt: skip
         self.body, self.cfg = body, cfg
+        self.reprojection_weight = DEFAULT_REPROJECTION if cfg.reprojection_weight is None else cfg.reprojection_weight
+        self.landmarks = landmarks if landmarks is not None and (self.reprojection_weight > 0 or cfg.pose3d_weight > 0) else None
+        if self.landmarks is not None and len(self.landmarks.evidence) != points.shape[0]:
+            raise ValueError(f"landmarks have {len(self.landmarks.evidence)} frames, points {points.shape[0]}")
         self.heading_cue = None
         if heading_cue is not None and cfg.heading_weight > 0:
             if len(heading_cue) != points.shape[0]:
@@ -155,7 +236,8 @@ class HumanLosses:
             self.heading_cue = torch.as_tensor(np.asarray(heading_cue), dtype=body.dtype)
         target = random_subset_torch(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
         self.prior = prior or GaussianPosePrior.fit(body)
-        self.chamfer = CachedChamfer(target, every=cfg.search_every)
+        trim = cfg.chamfer_trim or 0.0
+        self.chamfer = CachedChamfer(target, every=cfg.search_every, trim=trim)
         self.last_vertices: Tensor | None = None
         self.masks = masks if cfg.silhouette_weight > 0 else None
         if self.masks is not None:
@@ -167,11 +249,7 @@ class HumanLosses:
             # MaskCrops of the human crop: `object` holds the human masks, `human` the occluding object's
             self.m_target, self.m_occluder = (torch.as_tensor(m, dtype=dt) for m in (masks.object, masks.human))
             self.K = torch.as_tensor(masks.K, dtype=dt)
-            with torch.no_grad():
-                rest = body(body.rest_params(1)).vertices
-            g = torch.Generator().manual_seed(cfg.seed)
-            smp = sample_surface(rest, body.faces, cfg.silhouette_points, generator=g)
-            self.sil_points = BarycentricMap(body.faces, smp.face_idx[0], smp.bary[0].to(dt), rest.shape[1])
+            self.sil_points = surface_sampler(body, cfg.silhouette_points, cfg.seed)
 
     def __call__(self, params: BodyParams, step: int | None) -> dict[str, Tensor]:
         posed = self.body(params)
@@ -181,6 +259,8 @@ class HumanLosses:
         if self.heading_cue is not None:
             out["heading"] = heading_loss(posed.joints, self.heading_cue, self.cfg.heading_tolerance_deg)
         out["acc"] = acceleration(v).pow(2).sum(-1).mean() if v.shape[0] >= 3 else v.new_zeros(())
+        if self.landmarks is not None:
+            out.update(self.landmarks(v, posed.joints))
         if self.cfg.scale_weight:
             out["scale"] = params.scale.log().pow(2).mean()
         if self.masks is not None:
@@ -201,6 +281,8 @@ class HumanLosses:
             total = total + c.heading_weight * terms["heading"]
         if "scale" in terms:
             total = total + c.scale_weight * terms["scale"]
+        if "reprojection" in terms:
+            total = total + self.reprojection_weight * terms["reprojection"] + c.pose3d_weight * terms["pose3d"]
         return total + c.silhouette_weight * terms["silhouette"] if "silhouette" in terms else total
 
 
@@ -213,12 +295,14 @@ def optimize_human(
     prior: GaussianPosePrior | None = None,
     masks: MaskCrops | None = None,
     heading_cue: np.ndarray | None = None,
+    landmarks: LandmarkTerms | None = None,
     progress: bool = False,
 ) -> tuple[BodyParams, dict]:
     """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape);
     ``masks``: :func:`human_mask_crops` of the sequence, for the silhouette term (no masks or
     ``silhouette_weight=0``: no term); ``heading_cue`` (T, 3; NaN rows: none): the torso direction
-    of :mod:`intertrack.human.heading`, for the heading term.
+    of :mod:`intertrack.human.heading`, for the heading term; ``landmarks``: the image landmarks'
+    terms (:class:`LandmarkTerms`).
 
     ``points`` (T, N, 3) are the per-frame human points; ``init`` (T) the per-frame fits. Returns the
     optimised params and a log (loss terms at the start and the end, seconds).
@@ -230,7 +314,7 @@ def optimize_human(
     t0 = time.time()
     p = init.to(dtype=body.dtype, device=body.device)
     shape = p.shape.mean(0, keepdim=True).expand(t_frames, -1).detach()
-    losses = HumanLosses(body, points, cfg, prior=prior, masks=masks, heading_cue=heading_cue)
+    losses = HumanLosses(body, points, cfg, prior=prior, masks=masks, heading_cue=heading_cue, landmarks=landmarks)
     history = {}
 
     def objective(params: BodyParams, step: int) -> Tensor:

@@ -38,9 +38,19 @@ class HumanStageConfig:
     """mediapipe: a heading cue from the image (:mod:`intertrack.human.heading`), MediaPipe's torso
     direction (from the sequence's pose/mediapipe.npz, or MediaPipe run on its frames; needs the tool
     environment of `intertrack prepare --setup`), turns bodies that face the wrong way and keeps them
-    turned (``opt.heading_weight``); off (the default, see the README for why): the points alone decide."""
+    turned (``opt.heading_weight``); off (the default, docs/tracking.md says why): the points alone decide."""
     heading_threshold_deg: float = 45.0
     """a fitted body facing more than this many degrees away from the cue is turned to face it."""
+    landmarks: Literal["mediapipe", "off"] = "mediapipe"
+    """mediapipe: the image's body landmarks (RUN/pose/, from the sequence's pose/mediapipe.npz or
+    MediaPipe run on its frames; :mod:`intertrack.human.landmarks`) start every detected frame's body
+    and hold it in the optimisation (2-D reprojection, the world landmarks' skeleton), the per-frame
+    cloud a trimmed Chamfer term beside them; off: the points alone (the paper's human stage)."""
+    min_visibility: float = 0.5
+    """MediaPipe visibility below which a landmark is not used."""
+    mask_margin: float = 0.03
+    """a landmark farther than this fraction of the person's extent outside the person mask is not used
+    (MediaPipe guesses the joints an object hides and reports them visible)."""
 
 
 def corrae_weights_id(path: Path | None) -> str:
@@ -51,11 +61,16 @@ def corrae_weights_id(path: Path | None) -> str:
 
 
 def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: IntertrackSequence | None = None,
-                    progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
+                    landmarks: dict[str, np.ndarray] | None = None, progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
     """Tracked body: ``vertices_tracking`` (T, V, 3), ``faces_tracking``, ``param_*`` (tracking
     topology, camera space), ``heading_cue`` (T, 3; NaN rows where MediaPipe gave none; with
-    ``cfg.heading``), ``timings`` and ``log`` (JSON). ``seq`` gives the masks of the optional
-    silhouette term (``cfg.opt.silhouette_weight``) and the frames of the heading cue."""
+    ``cfg.heading``), with ``cfg.landmarks`` the evidence ``lm_*`` (:class:`~intertrack.human.landmarks.LandmarkEvidence`'s
+    fields, for the joint stage), per frame ``confidence_landmarks`` (T,) (the mean confidence of the
+    mapped landmarks, 0 without a detection) and ``confidence_mask`` (T,) (IoU of the body's silhouette
+    with the person mask, object pixels left out; 0 where both are empty), ``timings`` and ``log``
+    (JSON). ``seq`` gives the masks of the silhouette term (``cfg.opt.silhouette_weight``) and the
+    frames of the image cues; ``landmarks``: MediaPipe's arrays (the pipeline's RUN/pose/; None: read
+    or computed from ``seq``)."""
     from intertrack.body import load_body_model
     from intertrack.human.prior import GaussianPosePrior
     from intertrack.human.track import nicp_fit, optimize_latent, refine_fit, track_human
@@ -75,18 +90,40 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
         m_obj, m_hum, _ = seq.masks()
         masks = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
     cue, log = None, {}
-    if cfg.heading == "mediapipe" and cfg.method != "latent":  # the latent baseline has no body to turn
+    image_cues = cfg.method != "latent"  # the latent baseline has no body to turn or place
+    if image_cues and (cfg.heading == "mediapipe" or cfg.landmarks == "mediapipe") and landmarks is None:
         if seq is None:
-            raise ValueError("--heading mediapipe needs the sequence's frames (pass seq), or --heading off")
-        from intertrack.human.heading import landmark_forward, sequence_landmarks
+            raise ValueError("--heading / --landmarks mediapipe need the sequence's frames (pass seq), or set them off")
+        from intertrack.human.landmarks import sequence_landmarks
 
         t1 = time.time()
-        cue = landmark_forward(sequence_landmarks(seq, progress=progress))
-        out["heading_cue"] = cue.astype(np.float32)
+        landmarks = sequence_landmarks(seq, progress=progress)
         log["landmarks_s"] = time.time() - t1
+    if image_cues and cfg.heading == "mediapipe":
+        from intertrack.human.heading import landmark_forward
+
+        cue = landmark_forward(landmarks)
+        out["heading_cue"] = cue.astype(np.float32)
+    terms = None
+    if image_cues and cfg.landmarks == "mediapipe":
+        if seq is None:
+            raise ValueError("--landmarks mediapipe needs the sequence's intrinsics (pass seq)")
+        from intertrack.body.landmarks import landmark_map
+        from intertrack.human.landmarks import landmark_evidence
+        from intertrack.human.optimize import LandmarkTerms
+
+        lmap = landmark_map(body)
+        ev = landmark_evidence(landmarks, lmap, min_visibility=cfg.min_visibility, human_masks=seq.masks()[1],
+                               mask_margin=cfg.mask_margin)  # fmt: skip
+        terms = LandmarkTerms(lmap, ev, seq.camera.K, cfg.opt.reprojection_sigma, body.dtype)
+        out.update({f"lm_{k}": np.asarray(getattr(ev, k)) for k in ("uv", "conf", "world_cam", "size_px", "reliable", "t_hips_cam")})
+        out["confidence_landmarks"] = ev.conf.mean(1).astype(np.float32)
+        log["landmark_map"] = dict(zip(lmap.names, lmap.kinds, strict=True))
+        log["depth_source"] = "cloud"
     if cfg.method == "corrae":
         res = track_human(body, load_corrae(cfg.corrae_weights), hp, opt=cfg.opt, prior=prior, masks=masks,
-                          heading_cue=cue, heading_threshold_deg=cfg.heading_threshold_deg, progress=progress)  # fmt: skip
+                          heading_cue=cue, heading_threshold_deg=cfg.heading_threshold_deg, landmarks=terms,
+                          progress=progress)  # fmt: skip
         params, verts, timings = res.params, res.vertices, res.timings
         timings["correspondence"] = timings["corrae"] + timings["fit"]
         log.update(res.log)
@@ -94,13 +131,21 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
         init = nicp_fit(body, hp, prior=prior)
         timings = {"correspondence": time.time() - t0}
         res = refine_fit(body, hp, init, opt=cfg.opt, prior=prior, masks=masks, heading_cue=cue,
-                         heading_threshold_deg=cfg.heading_threshold_deg, progress=progress)  # fmt: skip
+                         heading_threshold_deg=cfg.heading_threshold_deg, landmarks=terms, progress=progress)  # fmt: skip
         params, verts = res.params, res.vertices
         timings.update(res.timings)
         log.update(res.log)
     else:
         verts, encode_s = optimize_latent(load_corrae(cfg.corrae_weights), hp)
         params, timings = None, {"correspondence": encode_s, "optimise": time.time() - t0 - encode_s}
+    if params is not None and seq is not None:
+        from intertrack.human.optimize import human_mask_crops, silhouette_iou
+
+        crops = masks
+        if crops is None:
+            m_obj, m_hum, _ = seq.masks()
+            crops = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
+        out["confidence_mask"] = np.nan_to_num(silhouette_iou(body, verts, crops, cfg.opt)).astype(np.float32)
     timings["total"] = time.time() - t0
     out["vertices_tracking"] = verts.detach().float().numpy()
     out["faces_tracking"] = body.faces.numpy()
@@ -164,7 +209,7 @@ def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K:
     k = ``person_height`` / :func:`tracked_height` x :func:`image_size_ratio` of the full body against
     ``human_masks`` (T, H, W) through ``K`` (left out without them: the body then stands exactly that
     tall). The body keeps its shape's proportions, so it stands ratio x ``person_height`` tall. A known
-    height replaces the size prior that fixes the depth of a reconstruction from one image (README,
+    height replaces the size prior that fixes the depth of a reconstruction from one image (docs/tracking.md,
     "A known height"). Returns (arrays with ``scene_scale``, ``person_height`` and
     ``image_size_ratio`` added, k)."""
     if not 0.3 < person_height < 3.0:

@@ -18,7 +18,14 @@ from torch import Tensor
 from intertrack.body.base import BodyModel
 from intertrack.body.fitting import fit_to_vertices
 from intertrack.human.heading import correct_headings
-from intertrack.human.optimize import HumanOptConfig, adam_body_fit, optimize_human
+from intertrack.human.landmarks import init_from_landmarks
+from intertrack.human.optimize import (
+    DEFAULT_REPROJECTION,
+    HumanOptConfig,
+    LandmarkTerms,
+    adam_body_fit,
+    optimize_human,
+)
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.models.corrae import CorrAE
 from intertrack.object.optimize import MaskCrops
@@ -70,12 +77,14 @@ def track_human(
     masks: MaskCrops | None = None,
     heading_cue: np.ndarray | None = None,
     heading_threshold_deg: float = 45.0,
+    landmarks: LandmarkTerms | None = None,
     progress: bool = False,
 ) -> HumanResult:
     """Ours: CorrAE -> body shape fitted on ``shape_frames`` evenly spaced frames and averaged ->
     every frame fitted with that shape (``fit_iterations`` L-BFGS iterations) -> with a
     ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
-    (:func:`~intertrack.human.heading.correct_headings`) -> temporal optimisation."""
+    (:func:`~intertrack.human.heading.correct_headings`) -> with ``landmarks``, the detected frames
+    started from the image landmarks instead (:func:`refine_fit`) -> temporal optimisation."""
     timings = {}
     t0 = time.time()
     corr = corrae_vertices(model, points)
@@ -87,7 +96,7 @@ def track_human(
     fit2 = fit_to_vertices(body, corr, shape=mean_shape, fit_scale=True, iterations=fit_iterations)
     timings["fit"] = time.time() - t0
     res = refine_fit(body, points, fit2.params, opt=opt, prior=prior, masks=masks, heading_cue=heading_cue,
-                     heading_threshold_deg=heading_threshold_deg, progress=progress)  # fmt: skip
+                     heading_threshold_deg=heading_threshold_deg, landmarks=landmarks, progress=progress)  # fmt: skip
     res.timings = {**timings, **res.timings}
     res.log = {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100), **res.log}
     return res
@@ -103,21 +112,61 @@ def refine_fit(
     masks: MaskCrops | None = None,
     heading_cue: np.ndarray | None = None,
     heading_threshold_deg: float = 45.0,
+    landmarks: LandmarkTerms | None = None,
     progress: bool = False,
 ) -> HumanResult:
     """What follows a per-frame body fit ``init`` (ours and the ``nicp`` baseline alike): with a
     ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
-    (:func:`~intertrack.human.heading.correct_headings`), then the temporal optimisation against
-    ``points``. Timings: ``optimise``; log: ``heading`` (with a cue) and ``optimisation``."""
+    (:func:`~intertrack.human.heading.correct_headings`); with ``landmarks``, every frame with a
+    reliable detection started from them instead (:func:`~intertrack.human.landmarks.init_from_landmarks`,
+    at the depth of its points' centroid, with ``init``'s mean shape); then the temporal optimisation
+    against ``points`` (and the landmarks). Timings: ``landmark_init``, ``optimise``; log: ``heading``
+    (with a cue), ``landmarks`` and ``optimisation``."""
     log: dict = {}
+    timings: dict = {}
+    if landmarks is not None:
+        t0 = time.time()
+        prior = prior or GaussianPosePrior.fit(body)
+        depth = points.double().mean(1)[:, 2].numpy()
+        from_lm, log["landmarks"] = init_from_landmarks(body, landmarks.lmap, landmarks.evidence, landmarks.K.numpy(),
+                                                        init.shape.mean(0), depth, init, prior)  # fmt: skip
+        init, log["landmarks"]["init_from_landmarks_frames"] = _pick_per_frame(body, init, from_lm, points, landmarks,
+                                                                               opt or HumanOptConfig())  # fmt: skip
+        timings["landmark_init"] = time.time() - t0
     if heading_cue is not None:
         init, log["heading"] = correct_headings(body, init, heading_cue, threshold_deg=heading_threshold_deg)
     params, hist = optimize_human(body, points, init, opt, prior=prior, masks=masks, heading_cue=heading_cue,
-                                  progress=progress)  # fmt: skip
+                                  landmarks=landmarks, progress=progress)  # fmt: skip
     with torch.no_grad():
         verts = body(params).vertices
     log["optimisation"] = hist
-    return HumanResult(params, verts, {"optimise": hist["seconds"]}, log)
+    return HumanResult(params, verts, {**timings, "optimise": hist["seconds"]}, log)
+
+
+@torch.no_grad()
+def _pick_per_frame(body: BodyModel, a: BodyParams, b: BodyParams, points: Tensor, landmarks: LandmarkTerms,
+                    cfg: HumanOptConfig) -> tuple[BodyParams, int]:  # fmt: skip
+    """Per frame the one of two initialisations ``a`` (from the cloud) and ``b`` (from the landmarks)
+    that the evidence prefers: the lower of ``chamfer_weight`` x Chamfer to the frame's points plus
+    ``reprojection_weight`` x reprojection error (:meth:`LandmarkTerms.per_frame`). Returns the
+    params and how many frames took ``b``."""
+    from intertrack.ops.knn import chamfer_distance
+
+    target = random_subset_torch(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
+    weight = DEFAULT_REPROJECTION if cfg.reprojection_weight is None else cfg.reprojection_weight
+    cost = []
+    for p in (a, b):
+        p = p.to(dtype=body.dtype)
+        p.shape = a.shape.mean(0, keepdim=True).expand_as(a.shape).to(body.dtype)
+        out = body(p)
+        cost.append(cfg.chamfer_weight * chamfer_distance(out.vertices, target)
+                    + weight * landmarks.per_frame(out.vertices, out.joints))  # fmt: skip
+    take = (cost[1] < cost[0])
+    k = take[:, None]
+    pick = BodyParams(torch.where(k, b.global_orient, a.global_orient), torch.where(k[..., None], b.body_pose, a.body_pose),
+                      a.shape.mean(0, keepdim=True).expand_as(a.shape).clone(), torch.where(k, b.transl, a.transl),
+                      torch.where(take, b.scale, a.scale))  # fmt: skip
+    return pick, int(take.sum())
 
 
 def _yaw_rotations(n: int, dtype: torch.dtype) -> Tensor:

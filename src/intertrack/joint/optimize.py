@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from intertrack.body.base import BodyModel
-from intertrack.human.optimize import HumanLosses, HumanOptConfig
+from intertrack.human.optimize import HumanLosses, HumanOptConfig, LandmarkTerms
 from intertrack.human.prior import GaussianPosePrior
 from intertrack.joint.contacts import Contacts
 from intertrack.object.optimize import (
@@ -83,11 +83,12 @@ def optimize_joint(
     prior: GaussianPosePrior | None = None,
     human_masks: MaskCrops | None = None,
     heading_cue: np.ndarray | None = None,
+    landmarks: LandmarkTerms | None = None,
     progress: bool = False,
 ) -> JointResult:
     """Refine ``params`` (the tracked body, T frames) and ``obj``'s rotations with the contacts;
-    ``human_masks`` (:func:`~intertrack.human.optimize.human_mask_crops`) and ``heading_cue`` keep
-    the human stage's silhouette and heading terms when it has them."""
+    ``human_masks`` (:func:`~intertrack.human.optimize.human_mask_crops`), ``heading_cue`` and
+    ``landmarks`` keep the human stage's silhouette, heading and image-landmark terms when it has them."""
     from tqdm import tqdm
 
     cfg, hcfg, ocfg = cfg or JointOptConfig(), human_cfg or HumanOptConfig(), object_cfg or ObjectOptConfig()
@@ -110,7 +111,7 @@ def optimize_joint(
     pose = ObjectPose(sub, w, torch.as_tensor((obj.t - centre) / D, dtype=dt), torch.as_tensor(np.log(obj.scale), dtype=dt),
                       torch.as_tensor(obj.R, dtype=dt), recentre=False)  # fmt: skip
     hlosses = HumanLosses(body, torch.as_tensor(human_points), hcfg, prior=prior, masks=human_masks,
-                          heading_cue=heading_cue)  # fmt: skip
+                          heading_cue=heading_cue, landmarks=landmarks)  # fmt: skip
     p = params.to(dtype=body.dtype)
     go = p.global_orient.detach().clone().requires_grad_(True)
     bp = p.body_pose.detach().clone().requires_grad_(True)

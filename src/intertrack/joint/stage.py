@@ -26,6 +26,18 @@ def _contact_distances(object_live: np.ndarray, body_vertices: np.ndarray, conta
                           - body_vertices[contacts.frame, contacts.human_vertex], axis=-1)  # fmt: skip
 
 
+def landmark_terms(human: dict[str, np.ndarray], body, seq, cfg: HumanOptConfig | None):
+    """The human stage's image-landmark terms again (from its ``lm_*`` arrays), or None without them."""
+    if "lm_uv" not in human or cfg is None:
+        return None
+    from intertrack.body.landmarks import landmark_map
+    from intertrack.human.landmarks import LandmarkEvidence
+    from intertrack.human.optimize import LandmarkTerms
+
+    ev = LandmarkEvidence(*(np.asarray(human[f"lm_{k}"]) for k in ("uv", "conf", "world_cam", "size_px", "reliable", "t_hips_cam")))
+    return LandmarkTerms(landmark_map(body), ev, seq.camera.K, cfg.reprojection_sigma, body.dtype)
+
+
 def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: PointsSeq, human: dict[str, np.ndarray],
                     obj: dict[str, np.ndarray], *, human_cfg: HumanOptConfig, object_cfg: ObjectOptConfig,
                     progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
@@ -53,7 +65,8 @@ def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: Points
     res = optimize_joint(body, BodyParams.from_numpy(human, "param_", dtype=body.dtype), points.human_points,
                          points.object_points, track, obj["visibility"], masks, contacts, cfg, human_cfg=human_cfg,
                          object_cfg=object_cfg, prior=GaussianPosePrior.fit(body), human_masks=human_masks,
-                         heading_cue=human.get("heading_cue"), progress=progress)  # fmt: skip
+                         heading_cue=human.get("heading_cue"), landmarks=landmark_terms(human, body, seq, human_cfg),
+                         progress=progress)  # fmt: skip
     before = _contact_distances(live, human["vertices_tracking"], contacts)
     after = _contact_distances(res.object.points_cam(), res.vertices, contacts)
     log = {**res.log, "contact_search_s": contact_s,

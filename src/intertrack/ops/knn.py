@@ -132,10 +132,20 @@ def knn_naive(
     return KNNResult(vals, idx)
 
 
-def _chamfer_from(d_xy: Tensor, d_yx: Tensor, squared: bool) -> Tensor:
+def _trimmed(d: Tensor, trim: float) -> Tensor:
+    """The ``1 - trim`` fraction of smallest distances along the last dim (all of them at ``trim`` 0)."""
+    if trim <= 0:
+        return d
+    if not 0 <= trim < 1:
+        raise ValueError(f"trim must be in [0, 1), got {trim}")
+    k = max(1, int(np.ceil((1 - trim) * d.shape[-1])))
+    return d.topk(k, dim=-1, largest=False).values
+
+
+def _chamfer_from(d_xy: Tensor, d_yx: Tensor, squared: bool, trim: float = 0.0) -> Tensor:
     if squared:
         d_xy, d_yx = d_xy * d_xy, d_yx * d_yx
-    return d_xy.mean(-1) + d_yx.mean(-1)
+    return _trimmed(d_xy, trim).mean(-1) + _trimmed(d_yx, trim).mean(-1)
 
 
 def chamfer_distance(
@@ -207,12 +217,15 @@ def kd_trees(y: Float[Tensor, "B M D"]) -> list:
 
 
 def chamfer_from_indices(
-    x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], idx_xy: Tensor, idx_yx: Tensor, *, squared: bool = False
+    x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], idx_xy: Tensor, idx_yx: Tensor, *, squared: bool = False,
+    trim: float = 0.0,
 ) -> Float[Tensor, " B"]:
     """Chamfer distance with given correspondences (``idx_xy`` (B, N) into ``y``, ``idx_yx``
     (B, M) into ``x``), e.g. from :func:`nearest_indices` computed a few steps earlier: iterative
-    fits re-search neighbours only every few steps (as ICP does) and pay just a gather in between."""
-    return _chamfer_from(distances_at(x, y, idx_xy), distances_at(y, x, idx_yx), squared)
+    fits re-search neighbours only every few steps (as ICP does) and pay just a gather in between.
+    ``trim``: the fraction of largest distances of each direction left out (trimmed ICP: points that
+    sit in the wrong place do not drag the fit; 0 = the plain Chamfer)."""
+    return _chamfer_from(distances_at(x, y, idx_xy), distances_at(y, x, idx_yx), squared, trim)
 
 
 def distances_at(x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], idx: Tensor) -> Float[Tensor, "B N"]:
@@ -226,8 +239,8 @@ class CachedChamfer:
     re-searches the nearest neighbours only when ``step % every == 0`` (or on the first call)
     and otherwise reuses them, paying just a gather; the target's KD-trees are built once."""
 
-    def __init__(self, target: Tensor, *, every: int = 5, squared: bool = False):
-        self.target, self.every, self.squared = target, max(int(every), 1), squared
+    def __init__(self, target: Tensor, *, every: int = 5, squared: bool = False, trim: float = 0.0):
+        self.target, self.every, self.squared, self.trim = target, max(int(every), 1), squared, trim
         self._idx: tuple[Tensor, Tensor] | None = None
         self._trees: list | None = None  # the target's, built at the first search
 
@@ -236,7 +249,7 @@ class CachedChamfer:
             if self._trees is None:
                 self._trees = kd_trees(self.target)
             self._idx = (nearest_indices(x, self.target, trees=self._trees), nearest_indices(self.target, x))
-        return chamfer_from_indices(x, self.target, *self._idx, squared=self.squared)
+        return chamfer_from_indices(x, self.target, *self._idx, squared=self.squared, trim=self.trim)
 
 
 def chamfer_distance_naive(

@@ -19,17 +19,13 @@ from typing import Protocol
 
 import numpy as np
 
+from intertrack.body.landmarks import MEDIAPIPE_NAMES
 from intertrack.prepare.toolenv import PoseFrame
 
 __all__ = ["LANDMARK_NAMES", "HumanSegmenter", "landmarks_to_pixels", "pnp_hips"]
 
-LANDMARK_NAMES = (
-    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye", "right_eye_outer",
-    "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder", "right_shoulder", "left_elbow",
-    "right_elbow", "left_wrist", "right_wrist", "left_pinky", "right_pinky", "left_index", "right_index",
-    "left_thumb", "right_thumb", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
-    "left_heel", "right_heel", "left_foot_index", "right_foot_index",
-)  # fmt: skip
+LANDMARK_NAMES = MEDIAPIPE_NAMES
+"""MediaPipe Pose's 33 landmarks in its order (:data:`intertrack.body.landmarks.MEDIAPIPE_NAMES`)."""
 
 
 class HumanSegmenter(Protocol):

@@ -8,7 +8,11 @@ This module is the one place that knows the keys::
     R (T, 3, 3)  t (T, 3)  scale (T,)  [visibility (T,)]
 
 with the object in camera space ``scale[i] * p @ R[i].T + t[i]``. A human-only result has none of
-the object keys. Other arrays are kept in :attr:`TrackResult.extra` and written back unchanged.
+the object keys. Other arrays are kept in :attr:`TrackResult.extra` and written back unchanged;
+the tracker adds, with the image landmarks, the per-frame confidences of the body
+``human_confidence_landmarks`` (T,) (the mean confidence of MediaPipe's mapped landmarks, 0 without
+a detection) and ``human_confidence_mask`` (T,) (IoU of the body's silhouette with the person mask,
+object pixels left out; 0 where neither has pixels).
 """
 
 from __future__ import annotations
