@@ -9,8 +9,8 @@ points: the depth only scales a unit-depth cloud; that row checks the runs are o
     python benchmarks/bench_track.py --dataset DS --recon hdm --hdm-depth gt --no-template --out RUNS
     python benchmarks/bench_depth_bias.py --dataset DS --runs RUNS
 
-Reads ``RUNS/<seq>/hdm`` (learned depth) and ``RUNS/<seq>/hdm-gtdepth``; appends rows to
-BENCHMARKS.md.
+Reads ``RUNS/<seq>/hdm`` (learned depth) and ``RUNS/<seq>/hdm-gtdepth``; writes its rows
+into docs/results.md (benchmarks/common.py: record).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Body fitting to exact vertices (CorrAE's output format): accuracy and speed on 64 random Anny
 bodies (tracking mesh, any orientation, random shape and translation), with the shape unknown
-and with the shape given. Run: ``python benchmarks/bench_fit.py`` (appends rows to BENCHMARKS.md)."""
+and with the shape given. Run: ``python benchmarks/bench_fit.py`` (writes its rows into docs/results.md)."""
 
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ frame of every sequence (the F-scores are per-frame means over those). ``--depth
 places the points with the learned depth, as `intertrack track` does; ``--depth gt`` uses the GT depth, as
 HDM's BEHAVE numbers do (the normalized protocol then scores shape and layout alone). The metric
 protocol's Chamfer (cm) shows what the learned depth costs. Writes ``runs/bench_hdm/results.{json,md}``
-and appends the seconds per frame to BENCHMARKS.md.
+and writes the seconds per frame into docs/results.md (one row per setting, depth and seed).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from common import record
 
 SETTINGS = {
     "hdm 25+15 (default)": HDMConfig(),
-    "hdm 25+10 (default before 2026-12-22)": HDMConfig(stage2_steps=10),
+    "hdm 25+10": HDMConfig(stage2_steps=10),
     "hdm 25+20": HDMConfig(stage2_steps=20),
     "no silhouette snapping": HDMConfig(snap=False),
     "stage 1 only (25)": HDMConfig(stage2=False),
@@ -112,7 +112,7 @@ def main() -> None:
     (args.out / "results.json").write_text(json.dumps(runs, indent=1))
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    record([("hdm per frame", f"{name}{', ' + named if named else ''}, depth {args.depth}: F@1cm comb {runs[name]['combined']:.3f} ({runs[name]['frames']} "
+    record([("hdm per frame", f"{name}{f', seed {args.seed}' if args.seed else ''}{', ' + named if named else ''}, depth {args.depth}: F@1cm comb {runs[name]['combined']:.3f} ({runs[name]['frames']} "
              f"{args.split} frames of {args.dataset.name})", runs[name]["seconds_per_frame"] * 1000, None) for name in names])  # fmt: skip
 
 

@@ -8,7 +8,7 @@ plus the per-frame input points. Human F@1cm (normalized protocol), Chamfer (nor
 metric cm) and seconds per frame to get correspondence, all measured in this one run.
 
 Run: ``python benchmarks/bench_human.py --dataset DS [--sequences N]`` (DS from
-``intertrack synth --split test``). Appends rows to BENCHMARKS.md, writes
+``intertrack synth --split test``). Writes its row into docs/results.md and
 ``runs/bench_human/results.{json,md}``; the last line printed is the speed ratio NICP / ours.
 """
 
@@ -84,7 +84,7 @@ def main() -> None:
     if "nicp" in methods and "corrae" in methods:
         ours, nicp = mean("corrae", "corr_s_per_frame"), mean("nicp", "corr_s_per_frame")
         record([("human correspondence per frame: CorrAE+fit vs NICP-style fit",
-                 f"{len(seqs)} test seqs, F@1cm ours {mean('corrae', 'fscore@0.01'):.3f} / NICP {mean('nicp', 'fscore@0.01'):.3f}",
+                 f"{len(seqs)} test seqs: F@1cm ours {mean('corrae', 'fscore@0.01'):.3f} / NICP {mean('nicp', 'fscore@0.01'):.3f}",
                  ours * 1000, nicp * 1000)])  # fmt: skip
         print(f"speed ratio NICP-style / CorrAE correspondence: {nicp / ours:.1f}x ({nicp:.3f} s vs {ours:.3f} s per frame)")
 

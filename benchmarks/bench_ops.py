@@ -3,8 +3,8 @@ soft point silhouette against its dense reference, and fixed surface points of t
 (:class:`~intertrack.ops.BarycentricMap`, one sparse product) against the gathers of
 :func:`~intertrack.ops.interpolate_barycentric`.
 
-Run: ``python benchmarks/bench_ops.py [--only chamfer anny silhouette surface] [--threads N]`` (appends
-rows to BENCHMARKS.md).
+Run: ``python benchmarks/bench_ops.py [--only chamfer anny silhouette surface] [--threads N]`` (writes
+its rows into docs/results.md).
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ CASES = {"chamfer": bench_chamfer, "anny": bench_anny, "silhouette": bench_silho
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description="Ops benchmarks; appends rows to BENCHMARKS.md.")
+    ap = argparse.ArgumentParser(description="Ops benchmarks; writes their rows into docs/results.md.")
     ap.add_argument("--only", nargs="+", choices=sorted(CASES), help="run only these cases (default: all)")
     ap.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice; recorded in the row)")
     args = ap.parse_args()

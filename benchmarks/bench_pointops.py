@@ -19,7 +19,7 @@ thread:
   run after run); ``bench_hdm.py`` on 40 test frames scores them alike.
 
 Run: ``python benchmarks/bench_pointops.py [--hdm-cache CACHE] [--sequence DS/test/00000_chair_push]``;
-appends rows to BENCHMARKS.md.
+writes its rows into docs/results.md.
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ def main() -> None:
             x = grid.clone().requires_grad_(True)
             fn(x, pts).sum().backward()
 
-        case = f"B 32, C {c}, R {r}, 1,024 points (max |diff| {diff:.1e})"
+        case = f"B 32, C {c}, R {r}, 1,024 points: max |diff| {diff:.1e}"
         rows.append(("devoxelize forward", case, *_paired(lambda grid=grid, pts=pts: SPARSE(grid, pts),
                                                           lambda grid=grid, pts=pts: GATHER(grid, pts), args.repeat)))  # fmt: skip
         rows.append(("devoxelize forward + backward", case,
@@ -221,9 +221,9 @@ def main() -> None:
             return "/".join(f"{float(chamfer_distance(torch.from_numpy(getattr(a, k)), torch.from_numpy(getattr(b, k))).mean()) * 1000:.1f}"
                             for k in ("human_points", "object_points"))  # fmt: skip
 
-        case = (f"{args.sequence.name}, 2 frames, {cfg.steps} + {cfg.stage2_steps} DDIM steps (Chamfer human/object "
-                f"today vs before {cd(out['today'], out['before'])} mm; before at two seeds "
-                f"{cd(other_seed, out['before'])} mm)")  # fmt: skip
+        case = (f"{args.sequence.name}, 2 frames: {cfg.steps} + {cfg.stage2_steps} DDIM steps, Chamfer human/object "
+                f"new vs old ops {cd(out['today'], out['before'])} mm; old ops at two seeds "
+                f"{cd(other_seed, out['before'])} mm")  # fmt: skip
         rows.append(("HDM per-frame recon", case, secs["today"] * 1000, secs["before"] * 1000))
     record(rows)
 

@@ -5,8 +5,8 @@ farther than 5 cm from it are not searched) against the unbounded search (``cont
 every vertex within the object's diagonal), on the same solved interactions in one process. The
 two must give the same translations and the same contacts (checked here, bit for bit).
 
-Run: ``python benchmarks/bench_release.py [--categories chair table box toolbox]`` (appends rows to
-BENCHMARKS.md).
+Run: ``python benchmarks/bench_release.py [--categories chair table box toolbox]`` (writes its rows
+into docs/results.md).
 """
 
 from __future__ import annotations

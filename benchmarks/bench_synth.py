@@ -23,7 +23,7 @@ and a box on a floor, 2.5-4 m away) against the same work over the whole frame a
 2026-12-18 (scipy's blur of the full frame and the full-frame composite; the same bytes).
 
 Run: ``python benchmarks/bench_synth.py [--interactions N] [--frames T] [--looks new "new, handheld"]
-[--floor-shadows]`` (appends rows to BENCHMARKS.md and prints a table).
+[--floor-shadows]`` (writes its rows into docs/results.md and prints a table).
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def bench_floor_shadows() -> None:
             same = np.array_equal(out_new, r._room_with_shadows(view, light, *meshes))
         finally:
             render.gaussian_blur_support, render._support_box = blur, box
-        rows.append(("synth floor shadows", f"480x360, person at {dist} m, {shaded} px shaded: on the shadows' box vs the whole frame (same bytes: {same})", new, old))
+        rows.append(("synth floor shadows", f"480x360, person at {dist} m: {shaded} px shaded, on the shadows' box vs the whole frame (same bytes: {same})", new, old))
     record(rows)
 
 

@@ -4,8 +4,8 @@ stride 1, SO(3) averaging), as the model card's test tables.
 
 Run: ``python benchmarks/bench_topnet.py --dataset DS [DS2 ...] --weights A.safetensors [B ...]`` with
 DS from ``intertrack synth --out DS --split test --sequences 10 --seed 1`` (default weights: the three
-packaged files). Writes ``runs/bench_topnet/results.{json,md}`` and appends the milliseconds per
-frame of each model to BENCHMARKS.md.
+packaged files). Writes ``runs/bench_topnet/results.{json,md}`` and writes the milliseconds per
+frame of each model into docs/results.md.
 """
 
 from __future__ import annotations

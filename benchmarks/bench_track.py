@@ -10,7 +10,7 @@
 
 Run: ``python benchmarks/bench_track.py --dataset DS [--sequences N]`` with DS from
 ``intertrack synth --out DS --split test --sequences 10 --seed 1``. Writes
-``runs/bench_track/results.{json,md}`` and appends the per-stage timings to BENCHMARKS.md.
+``runs/bench_track/results.{json,md}`` and writes the per-stage timings into docs/results.md.
 ``--recon hdm`` tracks HDM's per-frame points instead (runs in ``<out>/<seq>/hdm``; the "input" columns
 are then HDM per frame: the paper's main comparison). ``--preset-sequence NAME`` also runs ``--preset paper`` on that sequence and reports the time ratio.
 """
@@ -90,7 +90,7 @@ def main() -> None:
     ap.add_argument("--hdm-depth", choices=("learned", "gt"), default="learned",
                     help="HDM's metric depth: its learned head, or the GT's (the paper's BEHAVE setting: GT centre and scale)")
     ap.add_argument("--person-height", default=None,
-                    help="a known person height for every sequence: gt (each GT body's) or metres (README, 'A known height')")
+                    help="a known person height for every sequence: gt (each GT body's) or metres (docs/tracking.md, 'A known height')")
     args = ap.parse_args()
     height = None if args.person_height is None else (args.person_height if args.person_height == "gt" else float(args.person_height))
     seqs = find_sequences(args.dataset, args.split)[: args.sequences]

@@ -16,7 +16,7 @@ stage-2 runs from one stage-1 cloud gain +0.003 combined). On those frames with 
 seeds) two samples of 2,048 gave combined F@1cm +0.006 and object +0.014 for 1.55x the time;
 three did no better, one stage-2 run from pooled stage-1 clouds worse. On the test split's 40
 frames +0.010 combined per frame, but the whole tracker on all 64 frames of the ten sequences
-gained only +0.003 (learned depth) and lost 0.008 with a known height (README), so the default
+gained only +0.003 (learned depth) and lost 0.008 with a known height (docs/per-frame-models.md), so the default
 stays one sample of 4,096.
 
 Silhouette snapping (``snap``, ours, not in HDM): a point of either part whose projection falls
@@ -37,7 +37,7 @@ in depth. Without it the clouds leave ~10% of the silhouette uncovered (mask pix
 (learned depth, two seeds) it raises F@1cm combined 0.257 -> 0.272 (human +0.013, object +0.019);
 stage-1 coverage gives most of it, coverage without the in-step snapping only 0.263, and two cover
 passes per step no more than one. On the test split +0.017 / +0.016 combined per frame (learned /
-GT depth) for ~0.2 s (+7%) per frame (README "Silhouette guidance").
+GT depth) for ~0.2 s (+7%) per frame (docs/per-frame-models.md).
 """
 
 from __future__ import annotations
@@ -79,8 +79,8 @@ class HDMConfig:
     stage2: bool = True
     """refine the two parts with stage 2 (False: the stage-1-only ablation)."""
     stage2_steps: int = 15
-    """stage-2 DDIM steps, from step ``stage2_start`` down (15 since 2026-12-22: +0.01 F@1cm over 10 for
-    +0.6 s a frame; README "15 stage-2 steps")."""
+    """stage-2 DDIM steps, from step ``stage2_start`` down (15: +0.01 F@1cm over 10 for +0.6 s a frame;
+    docs/per-frame-models.md)."""
     stage2_start: int = 499
     """diffusion step stage 2 starts from (HDM: 499)."""
     samples: int = 1
