@@ -100,7 +100,7 @@ def test_visibility_from_masks():
     noisy = vis.copy()
     noisy[8, 8] = True  # visible pixel outside the full mask: label noise, not counted
     assert visibility_from_masks(noisy, full) == pytest.approx(0.5)
-    assert visibility_from_masks(vis, np.zeros_like(full)) == 1.0  # object out of view
+    assert visibility_from_masks(vis, np.zeros_like(full)) == 0.0  # object out of view: nothing of it is seen
     assert visibility_from_masks(vis.astype(np.uint8) * 255, full.astype(np.uint8) * 255) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="object_full_mask"):
         visibility_from_masks(vis, full[:5])
@@ -128,3 +128,30 @@ def test_visibility_from_sequence_masks(tmp_path):
     assert visibility_from_sequence_masks(real) is None
     with pytest.raises(ValueError, match="seq"):
         visibility_from_sequence_masks("not a sequence")
+
+
+def test_training_and_tracking_share_one_mask_visibility_as_the_object_leaves_the_frame(tmp_path):
+    """The object (a 10 x 10 px square) slides out of the right edge while the person covers some
+    of it: fully in view and half hidden (50 of 100 px), half out of the frame with 20 of its 50
+    in-frame px hidden (0.6: the share of what is in the frame), and out of the frame (empty masks:
+    0, no evidence of the object). TOPNet's training inputs (gt_visibility) and the tracker's
+    --visibility masks (visibility_from_masks, visibility_from_sequence_masks) give those values."""
+    from intertrack.object.topnet_data import gt_visibility
+
+    meta = SequenceMeta(fps=15, width=40, height=30, K=K.tolist(), num_frames=3, category="box",
+                        object_id="proc-box-0", body_model="anny", source="test")  # fmt: skip
+    w = SequenceWriter(tmp_path / "exit", meta)
+    for i, (x0, hidden_cols) in enumerate([(20, slice(20, 25)), (35, slice(35, 37)), (45, slice(0, 0))]):
+        full = np.zeros((30, 40), bool)
+        full[10:20, x0:x0 + 10] = True  # numpy clips the columns past the frame's edge
+        hm = np.zeros((30, 40), bool)
+        hm[5:25, 0:3] = True  # the person: somewhere in every frame
+        hm[10:20, hidden_cols] = True
+        w.write_frame(i, np.zeros((30, 40, 3), np.uint8), hm, full & ~hm, object_full_mask=full,
+                      depth=np.ones((30, 40), np.float32))  # fmt: skip
+    seq = read_sequence(w.finish())
+    expected = np.array([50 / 100, 30 / 50, 0.0], np.float32)
+    np.testing.assert_allclose(gt_visibility(seq), expected, rtol=1e-6)
+    np.testing.assert_allclose(visibility_from_sequence_masks(seq), expected, rtol=1e-6)
+    obj, _, full = seq.masks()  # what the object stage reads for --visibility masks
+    assert [visibility_from_masks(o, f) for o, f in zip(obj, full, strict=True)] == pytest.approx(expected.tolist())

@@ -13,8 +13,8 @@ those into network images (identity at test time; jittered crops, colours and ma
   space and their velocities (central difference x fps over the whole sequence; the first and last
   frame copy their neighbour), ``[x, y, z, vx, vy, vz]`` per joint, then the global orientation
   and the body-pose rotations as 6D.
-- **Visibility**: visible / unoccluded object pixels (:func:`gt_visibility`, synthetic data) in
-  training; the tracker's estimate at test time.
+- **Visibility**: visible / unoccluded object pixels in training (:func:`gt_visibility`, synthetic
+  data; the definition of the tracker's ``--visibility masks``); the tracker's estimate at test time.
 - **Cache** (:func:`build_cache`): every frame of a dataset split as uint8 crops + masks and float16
   features in one ``.npz``, so that epochs never decode PNGs again.
 """
@@ -41,6 +41,7 @@ from intertrack.data.sequence import (
     read_sequence,
 )
 from intertrack.models.topnet import IMAGENET_MEAN, IMAGENET_STD
+from intertrack.object.visibility import visibility_from_masks
 from intertrack.ops.crop import crop_image, mask_box, square_box
 from intertrack.ops.rotations import (
     axis_angle_to_matrix,
@@ -206,8 +207,9 @@ def _read_frame(seq: IntertrackSequence, i: int) -> tuple[np.ndarray, np.ndarray
 
 
 def gt_visibility(seq: IntertrackSequence) -> np.ndarray:
-    """(T,) visible / unoccluded object pixels from ``object_mask.png`` and ``object_full_mask.png``
-    (synthetic sequences); 0 where the object is outside the frame."""
+    """(T,) float32 :func:`~intertrack.object.visibility.visibility_from_masks` of every frame's
+    ``object_mask.png`` and ``object_full_mask.png`` (synthetic sequences): visible over unoccluded
+    object pixels, 0 where the object is outside the frame (the tracker's ``--visibility masks``)."""
     vis = np.zeros(len(seq), dtype=np.float32)
     for i in range(len(seq)):
         d = seq.frame_dir(i)
@@ -215,8 +217,7 @@ def gt_visibility(seq: IntertrackSequence) -> np.ndarray:
         if not full_path.is_file():
             raise FormatError(f"{full_path}: missing; GT visibility needs the unoccluded object masks of synthetic "
                               "data; for other sequences pass the estimated visibility")  # fmt: skip
-        full = read_mask(full_path).sum()
-        vis[i] = min(read_mask(d / "object_mask.png").sum() / full, 1.0) if full > 0 else 0.0
+        vis[i] = visibility_from_masks(read_mask(d / "object_mask.png"), read_mask(full_path))
     return vis
 
 

@@ -4,7 +4,9 @@ From points (the paper's test-time ratio, official ``trainer.py sample()``): ren
 points alone with a hard z-buffer (one point per pixel, radius ~1 px) into a ``size x size`` crop
 around the human+object points, count the object points that own at least one pixel, render
 human + object together and count the object points that still own one; the ratio is the second
-count over the first. From masks (synthetic data): visible object pixels over unoccluded ones.
+count over the first. From masks (synthetic data): visible object pixels over unoccluded ones
+(:func:`visibility_from_masks`: the one definition TOPNet's training data and ``--visibility masks``
+share; 0 when the object has left the frame).
 
 Degenerate cases (documented choices):
 
@@ -179,9 +181,19 @@ def visibility_from_points(
 def visibility_from_masks(
     object_mask: Bool[np.ndarray, "H W"], object_full_mask: Bool[np.ndarray, "H W"]
 ) -> float:
-    """Visible over unoccluded object pixels, ``|visible & full| / |full|`` in [0, 1] (visible
-    pixels outside the full mask, i.e. label noise, are not counted). An empty full mask (object
-    out of view) gives 1.0, as the points version does when nothing is visible alone."""
+    """Visible over unoccluded object pixels, ``|visible & full| / |full|`` in [0, 1]: the share
+    of the object's in-frame pixels that nothing hides (visible pixels outside the full mask, i.e.
+    label noise, are not counted). The one mask definition: TOPNet's training inputs
+    (:func:`intertrack.object.topnet_data.gt_visibility`) and the tracker's ``--visibility masks``
+    both use it.
+
+    An empty full mask (the object has left the frame) gives 0.0: no pixel of the object is seen,
+    so the frame carries no evidence of it. That is what the ratio is used for: the object stage's
+    data terms skip frames at or below ``visibility_gate`` (a frame without the object has no mask
+    to fit, and HDM's points there are copied from the nearest frame with mask pixels), its
+    canonical shape starts from the most visible frame (never one without the object), and TOPNet
+    learns how far to trust a frame's crop from it. 1.0 ("the person hides nothing") would feed
+    those frames to the data terms and could pick one for the canonical shape."""
     vis = np.asarray(object_mask)
     full = np.asarray(object_full_mask)
     if vis.ndim != 2:
@@ -190,7 +202,7 @@ def visibility_from_masks(
         raise ValueError(f"object_full_mask must have object_mask's shape {vis.shape}, got {full.shape}")
     vis, full = vis > 0, full > 0
     n = int(full.sum())
-    return 1.0 if n == 0 else float((vis & full).sum()) / n
+    return 0.0 if n == 0 else float((vis & full).sum()) / n
 
 
 def visibility_from_sequence_masks(seq: object, *, progress: bool = False) -> Float[np.ndarray, " T"] | None:

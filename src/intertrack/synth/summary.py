@@ -16,6 +16,7 @@ __all__ = ["summarize_dataset"]
 
 
 def _sequence_stats(path: Path) -> dict:
+    from intertrack.object.visibility import visibility_from_masks
     from intertrack.synth.motion.sdf import ObjectSDF
     from intertrack.synth.motion.solve import signed_distance
 
@@ -24,9 +25,8 @@ def _sequence_stats(path: Path) -> dict:
     c = s.gt_contacts() or {}
     for t in range(len(s)):
         f = s.frame(t)
-        full = f.object_full_mask.sum()
-        if full > 0:
-            vis.append(f.object_mask.sum() / full)
+        if f.object_full_mask.any():  # the mean over the frames with the object in view
+            vis.append(visibility_from_masks(f.object_mask, f.object_full_mask))
     if "human" in c:
         contact = np.unpackbits(c["human"], axis=1)[:, : int(c["num_vertices"])].astype(bool)
         contact_frames = int(contact.any(1).sum())
@@ -48,7 +48,8 @@ def _sequence_stats(path: Path) -> dict:
 
 
 def summarize_dataset(root: str | Path) -> dict:
-    """Per-category counts, distinct instances, mean object visibility (visible / full mask),
+    """Per-category counts, distinct instances, mean object visibility
+    (:func:`intertrack.object.visibility.visibility_from_masks` over the frames with the object in view),
     share of frames with contact, and GT checks (penetration depth, hand-object gap)."""
     root = Path(root)
     rows = [_sequence_stats(p.parent) for p in sorted(root.glob("*/*/sequence.json"))]
