@@ -109,3 +109,77 @@ def test_track_and_train_commands(tmp_path, capsys):
     seq = write_seq(tmp_path / "s")
     assert main(["track", str(seq), "--out", str(tmp_path / "run"), "--stages", "recon,objekt"]) == 2
     assert "unknown stage" in capsys.readouterr().err
+
+
+# --- a track command with run_track replaced ------------------------------------------------------
+
+
+@pytest.fixture
+def fake_track(monkeypatch):
+    """`intertrack track` with run_track replaced: the sequence and TrackConfig it was given."""
+    import intertrack.pipeline
+
+    seen = {}
+
+    def run_track(sequence, out, cfg):
+        seen.update(sequence=sequence, out=out, cfg=cfg)
+        return {}
+
+    monkeypatch.setattr(intertrack.pipeline, "run_track", run_track)
+    return seen
+
+
+# --- errors: the user's print one line, bugs a traceback and a request to report them -----------
+
+
+def test_user_errors_print_one_line(tmp_path, fake_track, monkeypatch, capsys):
+    import intertrack.pipeline
+    from intertrack.errors import UserError
+
+    for exc in (UserError("--rotations gt needs gt/object.npz"), FileNotFoundError("SEQ/x.png: missing")):
+        def run_track(sequence, out, cfg, exc=exc):
+            raise exc
+
+        monkeypatch.setattr(intertrack.pipeline, "run_track", run_track)
+        assert main(["track", "SEQ", "--out", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"intertrack: error: {exc}"]
+    assert main(["track-dataset", "DS", "--out", str(tmp_path / "r"), "--sequences", "0"]) == 2  # the CLI's own check
+    assert capsys.readouterr().err.strip() == "intertrack: error: --sequences must be at least 1, got 0"
+    assert main(["synth", "--out", str(tmp_path / "ds"), "--fps", "0"]) == 2  # a library check the CLI wraps
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--fps must be positive" in err[0] and not (tmp_path / "ds").exists()
+
+
+def test_internal_errors_print_a_traceback_and_a_request_to_report_them(tmp_path, monkeypatch, capsys):
+    import intertrack.pipeline
+
+    for exc in (KeyError("human_vertices"), ValueError("operands could not be broadcast")):
+        def run_track(sequence, out, cfg, exc=exc):
+            raise exc
+
+        monkeypatch.setattr(intertrack.pipeline, "run_track", run_track)
+        assert main(["track", "SEQ", "--out", str(tmp_path / "run")]) == 1
+        err = capsys.readouterr().err
+        assert "Traceback (most recent call last)" in err and f"{type(exc).__name__}: " in err
+        assert "in run_track" in err  # where it was raised
+        assert err.strip().splitlines()[-1].startswith("intertrack: internal error:") and "please report it" in err
+        with pytest.raises(type(exc)):  # --debug: every exception through, as it was raised
+            main(["track", "SEQ", "--out", str(tmp_path / "run"), "--debug"])
+
+
+def test_a_failed_task_is_the_users_error_when_its_own_error_is():
+    from intertrack.cli.common import is_user_error
+    from intertrack.data import FormatError
+    from intertrack.engine import TaskError
+
+    def failed(cause):
+        e = TaskError("synth 00003_chair", 3, None, type(cause).__name__, str(cause))
+        e.__cause__ = cause
+        return e
+
+    assert is_user_error(FormatError("x.obj: no triangles")) and is_user_error(FileNotFoundError("x"))
+    assert is_user_error(failed(FormatError("x.obj: no triangles")))
+    assert not is_user_error(failed(IndexError("index 7 is out of bounds")))
+    assert not is_user_error(TaskError("synth 00003_chair", 3, None, "WorkerDied", "killed"))  # no cause
+    assert not is_user_error(ValueError("a bug")) and not is_user_error(KeyError("a bug"))

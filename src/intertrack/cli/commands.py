@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from intertrack.cli.common import save_config
+from intertrack.cli.common import save_config, user_input
 from intertrack.cli.hdm import recon, train_hdm
 from intertrack.cli.prepare import prepare
 from intertrack.cli.topnet import train_topnet
@@ -312,7 +312,8 @@ def synth(
                       height=height, fps=fps, views=views, seed=seed, room=room, occluder_share=occluder_share,
                       handheld_share=handheld_share, textures=textures, light=light, sensor=sensor, plain_background=plain_background, mocap=mocap,
                       optimisation_steps=optimisation_steps, object_mesh=object_mesh, object_category=object_category)  # fmt: skip
-    validate_config(cfg)  # before anything is written
+    with user_input():
+        validate_config(cfg)  # before anything is written
     _check_engine(engine, ray_address)
     n_workers = _workers(workers, engine)
     save_config(out, "synth", **dataclasses.asdict(cfg), workers=n_workers, engine=engine, ray_address=ray_address)
@@ -459,10 +460,13 @@ class TrackOptions:
     joint stages only."""
 
     def config(self) -> TrackConfig:
-        """The TrackConfig these options describe, with the preset applied."""
+        """The TrackConfig these options describe, with the preset applied. Unknown stages are a
+        :class:`~intertrack.errors.UserError`."""
         from intertrack.configs import apply_preset
+        from intertrack.errors import UserError
         from intertrack.human.stage import HumanStageConfig
         from intertrack.object.stage import ObjectStageConfig
+        from intertrack.pipeline import STAGES
 
         cfg = TrackConfig(stages=tuple(x.strip() for x in self.stages.split(",") if x.strip()), recon=self.recon,
                           hdm=self.hdm, noisy=self.noisy,
@@ -474,6 +478,9 @@ class TrackOptions:
                                                    visibility=self.visibility, template=self.object_template),
                           joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo,
                           person_height=self.person_height)  # fmt: skip
+        bad = [s for s in cfg.stages if s not in STAGES]
+        if bad:
+            raise UserError(f"--stages: unknown stage(s) {', '.join(bad)}; available: {', '.join(STAGES)}")
         return with_source_defaults(apply_preset(cfg, self.preset))
 
 
@@ -533,8 +540,11 @@ def track_dataset(
         workers: sequences tracked at once (default: 1 with --engine local, every CPU Ray has with
             --engine ray; 0: one per CPU).
     """
+    from intertrack.errors import UserError
     from intertrack.eval.dataset import track_dataset as run
 
+    if sequences is not None and sequences < 1:
+        raise UserError(f"--sequences must be at least 1, got {sequences}")
     _check_engine(engine, ray_address)
     cfg, workers = opts.config(), _workers(workers, engine)
     save_config(out, "track-dataset", dataset=dataset, split=split, sequences=sequences, engine=engine,
@@ -552,13 +562,14 @@ def track_dataset(
 def _check_engine(engine: str, ray_address: str | None) -> None:
     """A one-line CLI error for an unusable engine (Ray not installed, an address without Ray)."""
     from intertrack.engine import check_engine
+    from intertrack.errors import UserError
 
     if ray_address and engine != "ray":
-        raise ValueError("--ray-address needs --engine ray")
+        raise UserError("--ray-address needs --engine ray")
     try:
         check_engine(engine)
     except ImportError as e:
-        raise ValueError(str(e)) from e
+        raise UserError(str(e)) from e
 
 
 def _workers(workers: int | None, engine: str) -> int:

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import yaml
 
-__all__ = ["USER_ERRORS", "save_config", "setup_logging"]
+__all__ = ["is_user_error", "save_config", "setup_logging", "user_input"]
 
 
 def setup_logging(verbose: bool = False) -> None:
@@ -43,13 +45,29 @@ def save_config(out_dir: Path, command: str, /, **values) -> Path:
     return path
 
 
-def _user_errors() -> tuple[type[BaseException], ...]:
-    from intertrack.body.smpl_model import BodyModelFileNotFound
-    from intertrack.data.files import FormatError
+def is_user_error(e: BaseException) -> bool:
+    """Whether the command line prints ``e`` as one line (the user's to fix) rather than as a bug:
+    a :class:`~intertrack.errors.UserError` (bad values, missing inputs; ``FormatError``: bad or
+    missing data files), a ``FileNotFoundError`` (a missing input path; the body model files and the
+    mediapipe tool environment are kinds of it) and a failed task of ``synth`` / ``track-dataset``
+    whose own error is one of these."""
     from intertrack.engine import TaskError
+    from intertrack.errors import UserError
 
-    # TaskError: a failed task of synth / track-dataset, printed as one line naming it
-    return (FormatError, BodyModelFileNotFound, FileNotFoundError, ValueError, KeyError, TaskError)
+    if isinstance(e, TaskError):
+        return e.__cause__ is not None and is_user_error(e.__cause__)
+    return isinstance(e, (UserError, FileNotFoundError))
 
 
-USER_ERRORS = _user_errors
+@contextlib.contextmanager
+def user_input() -> Iterator[None]:
+    """Around the checks of what the user gave (options, a config built from them): a ``ValueError``
+    raised inside is a :class:`~intertrack.errors.UserError` with the same message."""
+    from intertrack.errors import UserError
+
+    try:
+        yield
+    except UserError:
+        raise
+    except ValueError as e:
+        raise UserError(str(e)) from e

@@ -1,4 +1,12 @@
-"""``intertrack``: one console script, one subcommand per job (``intertrack --help``)."""
+"""``intertrack``: one console script, one subcommand per job (``intertrack --help``).
+
+Errors: what the user can fix (:func:`intertrack.cli.common.is_user_error`: bad or missing input
+files, bad values, missing inputs) prints one line, ``intertrack: error: ...``, exit code 2; the
+parser's own errors (an unknown option, a value of the wrong type or one that an option's config
+rejects, e.g. ``--hdm.steps 0``) print tyro's message, exit code 2; anything else is a bug and prints
+its traceback and a request to report it, exit code 1. ``--debug`` (anywhere on the line) lets every
+exception through with its traceback.
+"""
 
 from __future__ import annotations
 
@@ -6,12 +14,17 @@ import sys
 
 __all__ = ["entrypoint", "main"]
 
+REPORT = ("intertrack: internal error: this is a bug in intertrack, not a problem with your input; please report it "
+          "with the command line, the traceback above and the output of `intertrack info`")  # fmt: skip
+
 
 def main(argv: list[str] | None = None) -> int:
+    import traceback
+
     import tyro
 
     from intertrack.cli.commands import COMMANDS
-    from intertrack.cli.common import USER_ERRORS, setup_logging
+    from intertrack.cli.common import is_user_error, setup_logging
 
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args
@@ -27,17 +40,26 @@ def main(argv: list[str] | None = None) -> int:
             description="Template-free human-object tracking from one RGB video. Add --debug for tracebacks.",
             args=args,
         )
-    except USER_ERRORS() as e:
+    except KeyboardInterrupt:
+        print("intertrack: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # the output went to a pager or `head` that closed early
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes it
+        return 1
+    except Exception as e:
         if debug:
             if getattr(e, "remote_traceback", ""):  # a failed task: where it failed, in its worker
                 print(e.remote_traceback, file=sys.stderr)
             raise
-        msg = str(e).strip() or type(e).__name__
-        print(f"intertrack: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("intertrack: interrupted", file=sys.stderr)
-        return 130
+        if is_user_error(e):
+            msg = str(e).strip() or type(e).__name__
+            print(f"intertrack: error: {msg}", file=sys.stderr)
+            return 2
+        traceback.print_exception(e, file=sys.stderr)
+        print(REPORT, file=sys.stderr)
+        return 1
     return 0
 
 

@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 import tyro
 
 from intertrack.cli.common import save_config
+from intertrack.errors import UserError
 
 __all__ = ["prepare"]
 
@@ -72,11 +73,11 @@ def prepare(
         if video is None:
             return
     if video is None or out is None:
-        raise ValueError("give VIDEO and --out SEQ (or --setup to create the mediapipe tool environment)")
+        raise UserError("give VIDEO and --out SEQ (or --setup to create the mediapipe tool environment)")
     try:
         cols, rows = (int(v) for v in board.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--board {board!r}: expected COLUMNSxROWS of inner corners, e.g. 9x6") from None
+        raise UserError(f"--board {board!r}: expected COLUMNSxROWS of inner corners, e.g. 9x6") from None
     from intertrack.prepare.run import PrepareConfig, prepare_video
 
     save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, K=K, calib=calib,

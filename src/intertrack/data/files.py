@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from intertrack.errors import UserError
+
 __all__ = [
     "FormatError",
     "atomic_path",
@@ -31,8 +33,9 @@ def _umask() -> int:
     return m
 
 
-class FormatError(ValueError):
-    """A data file is missing or malformed; the message names the file and the fix."""
+class FormatError(UserError):
+    """A data file is missing or malformed; the message names the file and the fix (a
+    :class:`~intertrack.errors.UserError`: one line from the command line)."""
 
 
 @contextlib.contextmanager

@@ -17,6 +17,7 @@ from PIL import Image
 
 from intertrack.data.files import FormatError, read_mask, read_rgb
 from intertrack.data.sequence import SequenceMeta
+from intertrack.errors import UserError
 from intertrack.structures.camera import Camera, validate_intrinsics
 from intertrack.structures.sequence import Frame
 
@@ -45,7 +46,7 @@ def parse_intrinsics(K: object) -> np.ndarray:
         try:
             fx, fy, cx, cy = (float(x) for x in K.split(","))
         except ValueError:
-            raise ValueError(f"intrinsics {K!r}: expected a file or 'fx,fy,cx,cy'") from None
+            raise UserError(f"intrinsics {K!r}: expected a file or 'fx,fy,cx,cy'") from None
         return validate_intrinsics([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
     return validate_intrinsics(K)
 
@@ -111,7 +112,7 @@ class VideoSequence:
             log.warning("no intrinsics given: assuming a %.0f degree horizontal field of view", fov_x_deg)
             Kmat = Camera.from_fov(w, h, fov_x_deg).K
         else:
-            raise ValueError("give the camera intrinsics (K=... / --K) or a field of view guess (fov_x_deg=... / --fov)")
+            raise UserError("give the camera intrinsics (K=... / --K) or a field of view guess (fov_x_deg=... / --fov)")
         self.camera = Camera(Kmat, w, h)
         self.meta = SequenceMeta(fps=float(fps), width=w, height=h, K=Kmat.tolist(), num_frames=n,
                                  category=category, object_id="unknown", body_model="none", source=f"video:{self.video}")  # fmt: skip

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from intertrack.data.sequence import IntertrackSequence
+from intertrack.errors import UserError
 from intertrack.eval.metrics import rotation_error
 from intertrack.eval.protocols import PROTOCOLS, Part, evaluate_protocols
 from intertrack.ops.rotations import geodesic_distance
@@ -51,7 +52,7 @@ def evaluate_track(
 
     gh, go = seq.gt_human(), seq.gt_object()
     if gh is None or go is None:
-        raise ValueError(f"{seq.root}: no gt/human.npz and gt/object.npz to evaluate against")
+        raise UserError(f"{seq.root}: no gt/human.npz and gt/object.npz to evaluate against")
     gt_h, gt_o = Part(gh.vertices, gh.faces), Part(go.vertices_cam(), go.faces)
     runs = {}
     if obj is not None or input_object is not None:

@@ -11,7 +11,9 @@ from typing import Literal
 
 import numpy as np
 
+from intertrack.data.files import FormatError
 from intertrack.data.sequence import IntertrackSequence
+from intertrack.errors import UserError
 from intertrack.object.optimize import ObjectOptConfig, ObjectTrack, crop_masks, optimize_object
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
@@ -58,15 +60,15 @@ def load_template(path: Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises many types for unreadable files
-        raise ValueError(f"object template {path}: cannot be read as a mesh ({type(e).__name__}: {e})") from None
+        raise FormatError(f"object template {path}: cannot be read as a mesh ({type(e).__name__}: {e})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ValueError(f"object template {path}: no triangles (give an OBJ/PLY/GLB mesh in metres)")
+        raise FormatError(f"object template {path}: no triangles (give an OBJ/PLY/GLB mesh in metres)")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if not np.isfinite(v).all():
-        raise ValueError(f"object template {path}: vertices contain NaN or inf")
+        raise FormatError(f"object template {path}: vertices contain NaN or inf")
     extent = float(np.ptp(v, axis=0).max())
     if not 0.01 < extent < 10:
-        raise ValueError(f"object template {path}: {extent:.3g} units across; the template must be in metres")
+        raise FormatError(f"object template {path}: {extent:.3g} units across; the template must be in metres")
     return v.astype(np.float32), np.asarray(mesh.faces, dtype=np.int64)
 
 
@@ -81,8 +83,8 @@ def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: Po
     t0 = time.time()
     m_obj, m_hum, m_full = seq.masks()
     if not m_obj.any():
-        raise ValueError(f"{seq.root}: object_mask.png is empty in every frame; the object stage needs object masks "
-                         "(make them with `intertrack prepare`, or run --stages recon,human)")  # fmt: skip
+        raise UserError(f"{seq.root}: object_mask.png is empty in every frame; the object stage needs object masks "
+                        "(make them with `intertrack prepare`, or run --stages recon,human)")  # fmt: skip
     template = None
     if cfg.template is not None:
         tv, tf = load_template(cfg.template)
@@ -93,7 +95,7 @@ def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: Po
         vis_masks = np.array([visibility_from_masks(o, f) for o, f in zip(m_obj, m_full, strict=True)], dtype=np.float32)
     if cfg.visibility == "masks":
         if vis_masks is None:
-            raise ValueError(f"{seq.root}: --visibility masks needs object_full_mask.png in every frame (synthetic data)")
+            raise UserError(f"{seq.root}: --visibility masks needs object_full_mask.png in every frame (synthetic data)")
         vis = vis_masks
     else:
         vis = vis_pts
@@ -102,7 +104,7 @@ def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: Po
     if cfg.rotations == "gt":
         gt = seq.gt_object()
         if gt is None:
-            raise ValueError(f"{seq.root}: --rotations gt needs gt/object.npz")
+            raise UserError(f"{seq.root}: --rotations gt needs gt/object.npz")
         R_init = gt.R.astype(np.float64)
     else:
         from intertrack.object.rotation import estimate_rotations

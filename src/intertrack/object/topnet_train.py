@@ -36,6 +36,7 @@ import torch
 
 from intertrack.data.files import atomic_path, write_json_atomic
 from intertrack.data.sequence import datasets
+from intertrack.errors import UserError
 from intertrack.models.topnet import TOPNet, TOPNetConfig, category_index, human_feature_dim
 from intertrack.models.weights import resume_checkpoint, save_state
 from intertrack.object.rotation import predict_rotations
@@ -303,7 +304,7 @@ def train_topnet(cfg: TopNetTrainConfig, *, progress: bool = True) -> Path:
                                             context=CACHE_CONTEXT, progress=progress))  # fmt: skip
     starts = train_cache.window_starts(cfg.window)
     if len(starts) == 0:
-        raise ValueError(f"{', '.join(map(str, data))}: no sequence has {cfg.window} frames (--window)")
+        raise UserError(f"{', '.join(map(str, data))}: no sequence has {cfg.window} frames (--window)")
     human_dim = train_cache.human.shape[-1]
     mcfg = model_config(cfg, human_dim)
     if human_dim != human_feature_dim(35) and mcfg.body_model == "anny":

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from intertrack.data.files import FormatError
+from intertrack.errors import UserError
 
 __all__ = ["Hint", "parse_box", "parse_hints"]
 
@@ -36,21 +37,21 @@ def parse_box(text: str, width: int, height: int, *, what: str = "--box") -> tup
     try:
         x, y, w, h = (float(v) for v in text.replace(" ", "").split(","))
     except ValueError:
-        raise ValueError(f"{what} {text!r}: expected x,y,w,h in pixels (left, top, width, height)") from None
+        raise UserError(f"{what} {text!r}: expected x,y,w,h in pixels (left, top, width, height)") from None
     if w <= 0 or h <= 0:
-        raise ValueError(f"{what} {text}: width and height must be positive")
+        raise UserError(f"{what} {text}: width and height must be positive")
     x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
     inside = max(0.0, x1 - x0) * max(0.0, y1 - y0)
     if inside < 0.5 * w * h:
-        raise ValueError(f"{what} {text}: the box lies {'outside' if inside == 0 else 'mostly outside'} the "
-                         f"{width}x{height} frame; give x,y,w,h in pixels of the full-size video frame "
-                         f"(x + w <= {width}, y + h <= {height})")  # fmt: skip
+        raise UserError(f"{what} {text}: the box lies {'outside' if inside == 0 else 'mostly outside'} the "
+                        f"{width}x{height} frame; give x,y,w,h in pixels of the full-size video frame "
+                        f"(x + w <= {width}, y + h <= {height})")  # fmt: skip
     if inside < w * h:
         log.warning("%s %s reaches past the %dx%d frame: clipped", what, text, width, height)
     bx, by = round(x0), round(y0)
     bw, bh = round(x1) - bx, round(y1) - by
     if bw < 4 or bh < 4:
-        raise ValueError(f"{what} {text}: the box is under 4 pixels wide or high; draw it around the whole object")
+        raise UserError(f"{what} {text}: the box is under 4 pixels wide or high; draw it around the whole object")
     return bx, by, bw, bh
 
 
@@ -59,7 +60,7 @@ def parse_hints(width: int, height: int, *, box: str | None = None, box_at: tupl
     """Keyframe -> hint. Frame 0 needs one (``box`` or ``mask``)."""
     hints: dict[int, Hint] = {}
     if box is not None and mask is not None:
-        raise ValueError("--box and --mask both describe frame 0: give one of them")
+        raise UserError("--box and --mask both describe frame 0: give one of them")
     if box is not None:
         hints[0] = Hint(0, box=parse_box(box, width, height))
     if mask is not None:
@@ -69,14 +70,14 @@ def parse_hints(width: int, height: int, *, box: str | None = None, box_at: tupl
     for item in box_at:
         frame, sep, rest = item.partition(":")
         if not sep or not frame.strip().isdigit():
-            raise ValueError(f"--box-at {item!r}: expected FRAME:x,y,w,h (e.g. --box-at 40:120,80,60,90)")
+            raise UserError(f"--box-at {item!r}: expected FRAME:x,y,w,h (e.g. --box-at 40:120,80,60,90)")
         i = int(frame)
         if i in hints and i == 0:
-            raise ValueError(f"--box-at {item}: frame 0 already has --box/--mask")
+            raise UserError(f"--box-at {item}: frame 0 already has --box/--mask")
         hints[i] = Hint(i, box=parse_box(rest, width, height, what=f"--box-at {i}:"))
     if 0 not in hints:
-        raise ValueError("no object hint for frame 0: give --box x,y,w,h (a box around the object in the first frame, "
-                         "in pixels) or --mask PATH (a mask image of it)")  # fmt: skip
+        raise UserError("no object hint for frame 0: give --box x,y,w,h (a box around the object in the first frame, "
+                        "in pixels) or --mask PATH (a mask image of it)")  # fmt: skip
     return dict(sorted(hints.items()))
 
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from intertrack.data.files import FormatError
 from intertrack.data.video import parse_intrinsics
+from intertrack.errors import UserError
 from intertrack.structures.camera import validate_intrinsics
 
 __all__ = [
@@ -156,7 +157,7 @@ def calibrate_checkerboard(clip: str | os.PathLike, board: tuple[int, int], widt
 
     cols, rows = board
     if cols < 2 or rows < 2:
-        raise ValueError(f"--board {cols}x{rows}: give the inner corners of the checkerboard, columns x rows (e.g. 9x6)")
+        raise UserError(f"--board {cols}x{rows}: give the inner corners of the checkerboard, columns x rows (e.g. 9x6)")
     src = FrameSource(clip)
     n = len(src) or max_frames
     step = max(1, n // max_frames)
@@ -237,7 +238,7 @@ def intrinsics_from_exif(photo: str | os.PathLike, width: int, height: int) -> I
 def intrinsics_prior(width: int, height: int, fov_deg: float = DEFAULT_FOV) -> Intrinsics:
     """An assumed pinhole camera: ``fov_deg`` across the long side, principal point at the centre."""
     if not 1.0 < fov_deg < 179.0:
-        raise ValueError(f"--fov {fov_deg}: give a field of view in degrees between 1 and 179")
+        raise UserError(f"--fov {fov_deg}: give a field of view in degrees between 1 and 179")
     f = 0.5 * max(width, height) / math.tan(math.radians(fov_deg) / 2)
     K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]])
     return Intrinsics(K, "prior", f"assumed {fov_deg:g} deg field of view across the long side (f = {f:.0f} px)",
@@ -266,7 +267,7 @@ def resolve_intrinsics(width: int, height: int, *, K: object | None = None, cali
         try:
             Km = parse_intrinsics(K)
         except ValueError as e:
-            raise ValueError(f"--K: {e}") from None
+            raise UserError(f"--K: {e}") from None
         return Intrinsics(Km, "K", f"given: fx={Km[0, 0]:g}, fy={Km[1, 1]:g}, cx={Km[0, 2]:g}, cy={Km[1, 2]:g}")
     if calib is not None:
         return intrinsics_from_file(calib, width, height)

@@ -31,6 +31,7 @@ import numpy as np
 
 from intertrack.data.files import read_mask, write_json_atomic, write_npz_atomic, write_png_atomic
 from intertrack.data.sequence import SequenceMeta, SequenceWriter
+from intertrack.errors import UserError
 from intertrack.prepare.frames import (
     FrameSource,
     processing_size,
@@ -72,7 +73,7 @@ class PrepareConfig:
     of ProciGen-Video clips with a carried object in front of the body; 0.1 misses under 10%)."""
 
 
-class PrepareQCError(ValueError):
+class PrepareQCError(UserError):
     """A per-frame check failed; the message names the frame and the ``--box-at`` that fixes it."""
 
     def __init__(self, message: str, frame: int, reason: str, picture: Path):
@@ -180,20 +181,20 @@ def prepare_video(
     try:
         import cv2  # noqa: F401
     except ImportError:
-        raise ValueError("intertrack prepare needs OpenCV: pip install 'intertrack[video]' "
-                         "(opencv-python-headless)") from None  # fmt: skip
+        raise UserError("intertrack prepare needs OpenCV: pip install 'intertrack[video]' "
+                        "(opencv-python-headless)") from None  # fmt: skip
     cfg = config or PrepareConfig()
     out = Path(out)
     src = FrameSource(video, fps=fps)
     W, H = src.width, src.height
     if box is None and mask is None:
         pic = grid_picture(next(iter(src)), out / ".prepare" / "frame_000000_grid.png")
-        raise ValueError(f"no object hint for frame 0: give --box x,y,w,h, a box around the object in the first frame "
-                         f"in pixels of the {W}x{H} video (read it off {pic}, frame 0 with a pixel grid), "
-                         "or --mask PATH, a mask image of it")  # fmt: skip
+        raise UserError(f"no object hint for frame 0: give --box x,y,w,h, a box around the object in the first frame "
+                        f"in pixels of the {W}x{H} video (read it off {pic}, frame 0 with a pixel grid), "
+                        "or --mask PATH, a mask image of it")  # fmt: skip
     hints = parse_hints(W, H, box=box, box_at=box_at, mask=mask)
     if src.exact_count and max(hints) >= len(src):
-        raise ValueError(f"--box-at {max(hints)}: the clip has {len(src)} frames (0-{len(src) - 1})")
+        raise UserError(f"--box-at {max(hints)}: the clip has {len(src)} frames (0-{len(src) - 1})")
     if segmenter is None:
         from intertrack.prepare.toolenv import PoseWorker
 
@@ -281,16 +282,16 @@ def prepare_video(
                                              min_fragment=cfg.propagation.min_fragment)  # fmt: skip
                         if not m.any():
                             what = "--box" if i == 0 else f"--box-at {i}:"
-                            raise ValueError(f"frame {i}: GrabCut found no object inside {what} {x},{y},{bw},{bh} (the "
-                                             "box holds only background or person colours); draw the box tightly around "
-                                             "the whole object, or give --mask PATH")  # fmt: skip
+                            raise UserError(f"frame {i}: GrabCut found no object inside {what} {x},{y},{bw},{bh} (the "
+                                            "box holds only background or person colours); draw the box tightly around "
+                                            "the whole object, or give --mask PATH")  # fmt: skip
                         obj_full = resize_mask(m, (W, H))
                     else:
                         obj_full = load_mask_hint(Path(h.mask), W, H)
                         m = resize_mask(obj_full, (pw, ph))
                         if not m.any():
-                            raise ValueError(f"{h.mask}: the mask vanishes at the processing size {pw}x{ph}; "
-                                             "raise --max-side or paint a larger mask")  # fmt: skip
+                            raise UserError(f"{h.mask}: the mask vanishes at the processing size {pw}x{ph}; "
+                                            "raise --max-side or paint a larger mask")  # fmt: skip
                     prop.reset(proc, m)
                 else:
                     m, qc = prop.step(proc, prob)
@@ -341,13 +342,13 @@ def prepare_video(
     elapsed = time.perf_counter() - t_loop
     n = done
     if n == 0:
-        raise ValueError(f"{video}: no frames were read")
+        raise UserError(f"{video}: no frames were read")
     if max(hints) >= n:
-        raise ValueError(f"--box-at {max(hints)}: the clip has {n} frames (0-{n - 1})")
+        raise UserError(f"--box-at {max(hints)}: the clip has {n} frames (0-{n - 1})")
     found = [i for i in range(n) if i not in set(missing)]
     if not found:
-        raise ValueError(f"{video}: the pose model found no person in any of the {n} frames (too small, cropped, "
-                         "or hidden?); the tracker needs the person visible")  # fmt: skip
+        raise UserError(f"{video}: the pose model found no person in any of the {n} frames (too small, cropped, "
+                        "or hidden?); the tracker needs the person visible")  # fmt: skip
     if missing:
         log.warning("no person found in %d of %d frames (%s%s): their person masks are copied from the nearest frame "
                     "with one; check preview.png", len(missing), n, ", ".join(map(str, missing[:10])),

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from intertrack.body.cache import user_cache_dir
+from intertrack.errors import UserError
 
 __all__ = [
     "MEDIAPIPE_VERSION",
@@ -98,7 +99,7 @@ def _python_version(python: str | os.PathLike) -> tuple[int, int]:
         out = subprocess.run([str(python), "-c", "import sys; print(sys.version_info[0], sys.version_info[1])"],
                              capture_output=True, text=True, check=True, timeout=60).stdout  # fmt: skip
     except (OSError, subprocess.CalledProcessError, subprocess.TimeoutExpired) as e:
-        raise ValueError(f"--python {python}: cannot run it ({e})") from None
+        raise UserError(f"--python {python}: cannot run it ({e})") from None
     major, minor = (int(x) for x in out.split())
     return major, minor
 
@@ -110,8 +111,8 @@ def setup_tool_env(python: str | os.PathLike | None = None, *, force: bool = Fal
     ver = _python_version(base)
     lo, hi = SUPPORTED_PYTHONS
     if not lo <= ver <= hi:
-        raise ValueError(f"python {ver[0]}.{ver[1]} ({base}): mediapipe {MEDIAPIPE_VERSION} has wheels for CPython "
-                         f"{lo[0]}.{lo[1]}-{hi[0]}.{hi[1]} only; pass --python /path/to/python3.12 (any of those)")  # fmt: skip
+        raise UserError(f"python {ver[0]}.{ver[1]} ({base}): mediapipe {MEDIAPIPE_VERSION} has wheels for CPython "
+                        f"{lo[0]}.{lo[1]}-{hi[0]}.{hi[1]} only; pass --python /path/to/python3.12 (any of those)")  # fmt: skip
     env = tool_env_dir(ver)
     py = _env_python(env)
     if (env / STAMP).is_file() and py.exists() and not force:

@@ -50,8 +50,9 @@ from typing import Literal
 import numpy as np
 import torch
 
-from intertrack.data.files import read_mask
+from intertrack.data.files import FormatError, read_mask
 from intertrack.data.sequence import IntertrackSequence
+from intertrack.errors import UserError
 from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2
 from intertrack.models.weights import load_state, packaged_weights, weights_id
 from intertrack.recon.hdm_data import VIEWS, read_frame_views, views_to_torch
@@ -146,7 +147,7 @@ def load_hdm(path: Path | None, stage: int) -> tuple[torch.nn.Module, dict]:
     p = _weights(path, f"hdm_stage{stage}")
     state, meta = load_state(p)
     if meta.get("stage") != stage or "net" not in meta:
-        raise ValueError(f"{p}: not HDM stage-{stage} weights (its header says stage {meta.get('stage')!r})")
+        raise FormatError(f"{p}: not HDM stage-{stage} weights (its header says stage {meta.get('stage')!r})")
     model = (HDMStage1 if stage == 1 else HDMStage2)(HDMNetConfig.from_dict(meta["net"]))
     model.load_state_dict(state)
     return model.eval(), meta
@@ -157,14 +158,14 @@ def _frame_inputs(seq: IntertrackSequence, frames: list[int], size: int) -> tupl
     out = [read_frame_views(seq, i, size) for i in frames]
     empty = [pos for pos, v in enumerate(out) if v is None]
     if len(empty) == len(frames):
-        raise ValueError(f"{seq.root}: no frame has human or object mask pixels; HDM needs the masks")
+        raise UserError(f"{seq.root}: no frame has human or object mask pixels; HDM needs the masks")
     return out, empty
 
 
 def _gt_depths(seq: IntertrackSequence) -> np.ndarray:
     gh, go = seq.gt_human(), seq.gt_object()
     if gh is None or go is None:
-        raise ValueError(f"{seq.root}: hdm.depth='gt' needs gt/human.npz and gt/object.npz; use depth='learned'")
+        raise UserError(f"{seq.root}: hdm.depth='gt' needs gt/human.npz and gt/object.npz; use depth='learned'")
     allv = np.concatenate([gh.vertices, go.vertices_cam()], axis=1)
     return allv[..., 2].mean(1)
 

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from intertrack.data.sequence import datasets
+from intertrack.errors import UserError
 from intertrack.eval.protocols import Part, evaluate_sequence
 from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2, View
 from intertrack.models.weights import load_state, resume_checkpoint, save_state
@@ -279,7 +280,7 @@ def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:
     if not step and cfg.init_from is not None:
         state, meta = load_state(cfg.init_from)
         if meta.get("stage") != cfg.stage:
-            raise ValueError(f"--init-from {cfg.init_from}: stage-{meta.get('stage')} weights, not stage {cfg.stage}")
+            raise UserError(f"--init-from {cfg.init_from}: stage-{meta.get('stage')} weights, not stage {cfg.stage}")
         model.load_state_dict(state)
         step = warm_from = int(meta.get("step", 0))
         log.info("starting from %s at step %d (fresh optimiser)", cfg.init_from, step)
