@@ -111,7 +111,7 @@ def test_track_and_train_commands(tmp_path, capsys):
     assert "unknown stage" in capsys.readouterr().err
 
 
-# --- a track command with run_track replaced ------------------------------------------------------
+# --- presets: the preset applies first, every flag given wins -----------------------------------
 
 
 @pytest.fixture
@@ -127,6 +127,80 @@ def fake_track(monkeypatch):
 
     monkeypatch.setattr(intertrack.pipeline, "run_track", run_track)
     return seen
+
+
+def _track_cfg(fake_track, tmp_path, *flags):
+    assert main(["track", "SEQ", "--out", str(tmp_path / "run"), *flags]) == 0
+    return fake_track["cfg"]
+
+
+def test_a_flag_set_to_its_default_value_wins_over_the_preset(tmp_path, fake_track):
+    # 300 is the fast preset's (the default) object steps: given explicitly, it stays 300
+    for flags in (["--preset", "paper", "--object.steps", "300"], ["--object.steps", "300", "--preset=paper"]):
+        cfg = _track_cfg(fake_track, tmp_path, *flags)
+        assert cfg.object.opt.steps == 300
+        # ... and the preset's other settings, in the same group and elsewhere, still apply
+        assert (cfg.object.opt.num_points, cfg.object.opt.lr, cfg.joint.steps) == (8192, 6e-4, 2500)
+    assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["args"]["preset"] == "paper"
+    cfg = _track_cfg(fake_track, tmp_path, "--preset", "paper", "--landmarks", "mediapipe", "--hdm.snap")
+    assert cfg.human.landmarks == "mediapipe" and cfg.hdm.snap  # the fast values, given: kept
+    assert cfg.human.opt.steps == 5000
+
+
+def test_the_paper_preset_alone_gives_the_papers_values(tmp_path, fake_track):
+    from intertrack.configs import PRESETS
+
+    cfg = _track_cfg(fake_track, tmp_path, "--preset", "paper")
+    for path, values in PRESETS["paper"].items():
+        obj = cfg
+        for part in path.split("."):
+            obj = getattr(obj, part)
+        assert {k: getattr(obj, k) for k in values} == values, path
+    assert cfg.object.opt.steps == 16000 and cfg.human.opt.steps == 5000 and cfg.human.landmarks == "off"
+
+
+def test_flags_the_preset_does_not_touch_and_the_fast_preset(tmp_path, fake_track):
+    from intertrack.cli.commands import TrackOptions
+
+    default = _track_cfg(fake_track, tmp_path)
+    assert _track_cfg(fake_track, tmp_path, "--preset", "fast") == default  # fast: the defaults, nothing changes
+    assert TrackOptions.from_preset("fast") == TrackOptions()
+    cfg = _track_cfg(fake_track, tmp_path, "--preset", "paper", "--topnet-window", "16", "--object.visibility-gate",
+                     "0.3", "--recon", "noisy-gt")  # fmt: skip
+    assert (cfg.object.topnet_window, cfg.object.opt.visibility_gate, cfg.recon) == (16, 0.3, "noisy-gt")
+    assert cfg.object.opt.steps == 16000
+    cfg = _track_cfg(fake_track, tmp_path, "--topnet-window", "16")  # without a preset: the fast values
+    assert cfg.object.topnet_window == 16 and cfg.object.opt.steps == default.object.opt.steps == 300
+
+
+def test_the_parser_shows_the_presets_values_as_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["track", "--preset", "paper", "--help"])
+    out = capsys.readouterr().out
+    assert "(default: 16000)" in out and "Track the human and the object" in out  # the command's own help
+    with pytest.raises(SystemExit):
+        main(["track", "--help"])
+    assert "(default: 16000)" not in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:  # an unknown preset: the parser's error
+        main(["track", "SEQ", "--out", "RUN", "--preset", "slow"])
+    assert e.value.code == 2
+
+
+def test_track_dataset_takes_the_preset_the_same_way(tmp_path, monkeypatch):
+    import intertrack.eval.dataset
+
+    seen = {}
+
+    def track_dataset(dataset, out, cfg, **kw):
+        seen.update(dataset=dataset, cfg=cfg, **kw)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.md").write_text("")
+        return {"failed": [], "rows": []}
+
+    monkeypatch.setattr(intertrack.eval.dataset, "track_dataset", track_dataset)
+    assert main(["track-dataset", "DS", "--out", str(tmp_path / "runs"), "--preset", "paper", "--object.steps", "300",
+                 "--sequences", "2"]) == 0  # fmt: skip
+    assert seen["cfg"].object.opt.steps == 300 and seen["cfg"].joint.steps == 2500 and seen["sequences"] == 2
 
 
 # --- errors: the user's print one line, bugs a traceback and a request to report them -----------

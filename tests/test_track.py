@@ -1,6 +1,7 @@
 """``intertrack track`` end to end on a tiny sequence: the four stages, their caches, the outputs,
 template mode, presets and the error paths."""
 
+import dataclasses
 import json
 import os
 
@@ -118,14 +119,17 @@ def test_track_errors(tmp_path, weights):
         run_track(seq, tmp_path / "run4", _cfg(weights, object=obj, overlay=False, recording=False))
 
 
-def test_paper_preset_keeps_explicit_settings():
+def test_apply_preset_sets_the_presets_values_and_leaves_the_rest():
+    """From Python a preset applies first (the command line's flags win over it: test_cli)."""
     cfg = apply_preset(TrackConfig(), "paper")
     assert cfg.object.opt.steps == 16000 and cfg.joint.steps == 2500 and cfg.human.opt.steps == 5000
     assert cfg.human.opt.silhouette_weight == 0.0 and not cfg.hdm.snap  # ours, not the paper's
-    mine = TrackConfig(object=ObjectStageConfig(opt=ObjectOptConfig(steps=500)))
+    mine = TrackConfig(recon="noisy-gt", object=ObjectStageConfig(opt=ObjectOptConfig(steps=500, visibility_gate=0.3)))
     cfg = apply_preset(mine, "paper")
-    assert cfg.object.opt.steps == 500 and cfg.object.opt.num_points == 8192
-    assert apply_preset(TrackConfig(), "fast") == TrackConfig()
+    assert cfg.object.opt.steps == 16000 and cfg.object.opt.num_points == 8192  # the preset's settings: its values
+    assert cfg.object.opt.visibility_gate == 0.3 and cfg.recon == "noisy-gt"  # the others: cfg's
+    assert dataclasses.replace(cfg, joint=dataclasses.replace(cfg.joint, steps=100)).joint.steps == 100  # then change
+    assert apply_preset(TrackConfig(), "fast") == TrackConfig() and apply_preset(mine, "fast") == mine
     with pytest.raises(ValueError, match="unknown preset"):
         apply_preset(TrackConfig(), "slow")
 
@@ -152,7 +156,7 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     gt = TrackConfig(object=ObjectStageConfig(rotations="gt"))
     assert with_source_defaults(gt).object.topnet_weights is None
     assert TrackOptions().config().object.topnet_weights == packaged_weights("topnet_nohuman")
-    assert TrackOptions(recon="noisy-gt", preset="paper").config().object.topnet_weights == packaged_weights("topnet")
+    assert dataclasses.replace(TrackOptions.from_preset("paper"), recon="noisy-gt").config().object.topnet_weights == packaged_weights("topnet")
     assert (hdm.human.opt.steps, noisy.human.opt.steps) == (200, 200)  # with the body landmarks (the default)
     off = HumanStageConfig(landmarks="off")
     hdm_off, noisy_off = (with_source_defaults(TrackConfig(recon=r, human=off)) for r in ("hdm", "noisy-gt"))
@@ -160,13 +164,13 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     assert (hdm.human.opt.reprojection_weight, noisy.human.opt.reprojection_weight) == (3e3, 300.0)
     assert (hdm.human.opt.chamfer_trim, noisy.human.opt.chamfer_trim, hdm_off.human.opt.chamfer_trim) == (0.2, 0.0, None)
     assert TrackOptions().config().human.opt.steps == 200
-    assert TrackOptions(preset="paper").config().human.landmarks == "off"
+    assert TrackOptions.from_preset("paper").config().human.landmarks == "off"
     assert TrackOptions(recon="noisy-gt").config().human.opt.steps == 200
     assert TrackOptions(human=HumanOptConfig(steps=200)).config().human.opt.steps == 200  # given: kept
-    assert TrackOptions(preset="paper").config().human.opt.steps == 5000
+    assert TrackOptions.from_preset("paper").config().human.opt.steps == 5000
     assert (hdm.human.opt.scale_weight, noisy.human.opt.scale_weight) == (100.0, 0.0)
     assert TrackOptions(human=HumanOptConfig(scale_weight=0.0)).config().human.opt.scale_weight == 0.0  # given: kept
-    assert TrackOptions(preset="paper").config().human.opt.scale_weight == 0.0  # the paper's free scale
+    assert TrackOptions.from_preset("paper").config().human.opt.scale_weight == 0.0  # the paper's free scale
     assert TrackOptions(recon="noisy-gt", human=HumanOptConfig(scale_weight=30.0)).config().human.opt.scale_weight == 30.0
     with pytest.raises(ValueError, match="unknown recon source"):
         with_source_defaults(TrackConfig(recon="mesh"))

@@ -3,6 +3,7 @@ random CorrAE / TOPNet weights): the summary and its means, resuming without wor
 sequence, and the same runs on Ray."""
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -181,7 +182,7 @@ def test_command_line(tmp_path, weights, capsys):
     # the same settings as `intertrack track` builds from the same options
     from intertrack.cli.commands import TrackOptions
 
-    opts = TrackOptions(recon="noisy-gt", stages="recon", preset="paper")
+    opts = dataclasses.replace(TrackOptions.from_preset("paper"), recon="noisy-gt", stages="recon")
     assert opts.config().object.opt.steps == 16000 and opts.config().stages == ("recon",)
     with pytest.raises(SystemExit) as e:  # resumed: the two finished ones are not run again
         main(args)

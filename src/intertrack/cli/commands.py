@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import sys
@@ -398,14 +399,14 @@ def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) ->
 
 @dataclasses.dataclass
 class TrackOptions:
-    """The tracker's settings, shared by ``intertrack track`` and ``intertrack track-dataset``."""
+    """The tracker's settings, shared by ``intertrack track`` and ``intertrack track-dataset``.
+
+    The field defaults are the fast preset's; :meth:`from_preset` gives another preset's (the
+    command line reads ``--preset`` first and parses the other options over those, so every option
+    given wins over the preset)."""
 
     stages: str = "recon,pose,human,object,joint"
     """comma-separated stages to run: recon, pose (the body landmarks; also runs with human), human, object, joint."""
-    preset: Literal["fast", "paper"] = "fast"
-    """fast (default: after the per-frame points, ~1.5 min for 64 frames on noisy-gt's points and ~4
-    min on HDM's, one core) or paper (the paper's step counts, point counts and learning rates:
-    hours); options you set explicitly win over the preset."""
     recon: Literal["hdm", "noisy-gt"] = "hdm"
     """per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM weights) or
     noisy-gt (a benchmark source made from the GT)."""
@@ -459,16 +460,48 @@ class TrackOptions:
     the depth of a reconstruction from one image (docs/tracking.md, "A known height"); reruns the object and
     joint stages only."""
 
-    def config(self) -> TrackConfig:
-        """The TrackConfig these options describe, with the preset applied. Unknown stages are a
-        :class:`~intertrack.errors.UserError`."""
+    @classmethod
+    def from_preset(cls, name: str) -> TrackOptions:
+        """The options of ``--preset NAME`` with no other option given: the preset's values in place
+        of the defaults (:func:`intertrack.configs.apply_preset`). Change options afterwards with
+        ``dataclasses.replace``; ``from_preset("fast")`` is ``TrackOptions()``."""
         from intertrack.configs import apply_preset
+
+        cfg = apply_preset(cls()._track_config(), name)
+        opts = cls._from_track_config(cfg)
+        if opts._track_config() != cfg:
+            raise ValueError(f"preset {name!r} sets a setting that no option of intertrack track holds")
+        return opts
+
+    @classmethod
+    def _from_track_config(cls, cfg: TrackConfig) -> TrackOptions:
+        """The options holding ``cfg``'s settings (the inverse of :meth:`_track_config` on what they hold)."""
+        return cls(stages=",".join(cfg.stages), recon=cfg.recon, object_template=cfg.object.template,
+                   human_method=cfg.human.method, heading=cfg.human.heading, landmarks=cfg.human.landmarks,
+                   rotations=cfg.object.rotations, visibility=cfg.object.visibility,
+                   topnet_window=cfg.object.topnet_window, hdm=cfg.hdm, noisy=cfg.noisy, human=cfg.human.opt,
+                   object=cfg.object.opt, joint=cfg.joint, corrae_weights=cfg.human.corrae_weights,
+                   topnet_weights=cfg.object.topnet_weights, overlay=cfg.overlay, recording=cfg.recording,
+                   redo=cfg.redo, person_height=cfg.person_height)  # fmt: skip
+
+    def config(self) -> TrackConfig:
+        """The TrackConfig these options describe, with the settings whose default depends on the
+        recon source filled in (:func:`intertrack.pipeline.with_source_defaults`). Unknown stages are
+        a :class:`~intertrack.errors.UserError`."""
         from intertrack.errors import UserError
-        from intertrack.human.stage import HumanStageConfig
-        from intertrack.object.stage import ObjectStageConfig
         from intertrack.pipeline import STAGES
 
-        cfg = TrackConfig(stages=tuple(x.strip() for x in self.stages.split(",") if x.strip()), recon=self.recon,
+        cfg = self._track_config()
+        bad = [s for s in cfg.stages if s not in STAGES]
+        if bad:
+            raise UserError(f"--stages: unknown stage(s) {', '.join(bad)}; available: {', '.join(STAGES)}")
+        return with_source_defaults(cfg)
+
+    def _track_config(self) -> TrackConfig:
+        from intertrack.human.stage import HumanStageConfig
+        from intertrack.object.stage import ObjectStageConfig
+
+        return TrackConfig(stages=tuple(x.strip() for x in self.stages.split(",") if x.strip()), recon=self.recon,
                           hdm=self.hdm, noisy=self.noisy,
                           human=HumanStageConfig(method=self.human_method, opt=self.human,
                                                  corrae_weights=self.corrae_weights, heading=self.heading,
@@ -478,16 +511,51 @@ class TrackOptions:
                                                    visibility=self.visibility, template=self.object_template),
                           joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo,
                           person_height=self.person_height)  # fmt: skip
-        bad = [s for s in cfg.stages if s not in STAGES]
-        if bad:
-            raise UserError(f"--stages: unknown stage(s) {', '.join(bad)}; available: {', '.join(STAGES)}")
-        return with_source_defaults(apply_preset(cfg, self.preset))
+
+
+PRESET_COMMANDS = ("track", "track-dataset")
+"""The subcommands with ``--preset`` (their tracker options: :class:`TrackOptions`)."""
+
+Preset = Literal["fast", "paper"]
+
+
+def preset_named(args: list[str]) -> str | None:
+    """The value of the last ``--preset NAME`` / ``--preset=NAME`` in ``args`` (the one argparse
+    keeps), or None."""
+    name = None
+    for i, a in enumerate(args):
+        if a == "--":
+            break
+        if a == "--preset" and i + 1 < len(args):
+            name = args[i + 1]
+        elif a.startswith("--preset="):
+            name = a.split("=", 1)[1]
+    return name
+
+
+def with_preset_defaults(commands: dict, args: list[str]) -> dict:
+    """``commands`` for parsing ``args`` (the subcommand first): for ``track`` and ``track-dataset``
+    with ``--preset NAME``, the command with the preset's options as the defaults of its
+    :class:`TrackOptions`, so that the preset applies first and every option given wins over it,
+    even one set to the fast preset's value (``--preset paper --object.steps 300`` keeps 300). An
+    unknown preset is left to the parser to reject."""
+    from intertrack.configs import PRESETS
+
+    if not args or args[0] not in PRESET_COMMANDS:
+        return commands
+    name = preset_named(args[1:])
+    if name is None or name == "fast" or name not in PRESETS:
+        return commands
+    fn = functools.partial(commands[args[0]], opts=TrackOptions.from_preset(name))
+    fn.__doc__ = commands[args[0]].__doc__  # the command's help, not partial's
+    return {**commands, args[0]: fn}
 
 
 def track(
     sequence: tyro.conf.Positional[Path],
     out: Path,
     opts: Annotated[TrackOptions, tyro.conf.arg(name="")],
+    preset: Preset = "fast",
 ) -> None:
     """Track the human and the object of a sequence into a run folder: per-frame points (recon),
     the body (human), the object's shape and poses (object), contact-aware refinement (joint).
@@ -498,11 +566,14 @@ def track(
         out: run folder: config.yaml, recon/ human/ object/ joint/, result.npz, metrics.json (with
             GT), overlay.mp4 + overlay.png, result.rrd (open with `rerun result.rrd`).
         opts: the tracker's settings.
+        preset: fast (default: after the per-frame points, ~1.5 min for 64 frames on noisy-gt's
+            points and ~4 min on HDM's, one core) or paper (the paper's step counts, point counts
+            and learning rates: hours). It applies first: every option you give wins over it.
     """
     from intertrack.pipeline import run_track
 
     cfg = opts.config()
-    save_config(out, "track", sequence=sequence, preset=opts.preset, **dataclasses.asdict(cfg))
+    save_config(out, "track", sequence=sequence, preset=preset, **dataclasses.asdict(cfg))
     metrics = run_track(sequence, out, cfg)
     print(f"wrote {out / 'result.npz'}")
     print_track_metrics(metrics)
@@ -512,6 +583,7 @@ def track_dataset(
     dataset: tyro.conf.Positional[Path],
     out: Path,
     opts: Annotated[TrackOptions, tyro.conf.arg(name="")],
+    preset: Preset = "fast",
     split: str = "test",
     sequences: int | None = None,
     engine: Literal["local", "ray"] = "local",
@@ -531,6 +603,7 @@ def track_dataset(
             folder of sequence folders.
         out: runs folder: one run folder per sequence, config.yaml and the summary.
         opts: the tracker's settings (as for `intertrack track`).
+        preset: fast or paper, as for `intertrack track` (every option you give wins over it).
         split: which split folder of the dataset to track.
         sequences: track only the first N sequences (sorted by name).
         engine: local (this process with --workers 1, else that many processes) or ray (Ray tasks of
@@ -548,7 +621,7 @@ def track_dataset(
     _check_engine(engine, ray_address)
     cfg, workers = opts.config(), _workers(workers, engine)
     save_config(out, "track-dataset", dataset=dataset, split=split, sequences=sequences, engine=engine,
-                ray_address=ray_address, workers=workers, preset=opts.preset, **dataclasses.asdict(cfg))  # fmt: skip
+                ray_address=ray_address, workers=workers, preset=preset, **dataclasses.asdict(cfg))  # fmt: skip
     summary = run(dataset, out, cfg, split=split, sequences=sequences, engine=engine, workers=workers,
                   address=ray_address)  # fmt: skip
     print((out / "summary.md").read_text(), end="")

@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import tyro
 
-    from intertrack.cli.commands import COMMANDS
+    from intertrack.cli.commands import COMMANDS, with_preset_defaults
     from intertrack.cli.common import is_user_error, setup_logging
 
     args = list(sys.argv[1:] if argv is None else argv)
@@ -32,10 +32,11 @@ def main(argv: list[str] | None = None) -> int:
     args = [a for a in args if a not in ("--debug", "--verbose")]
     if len(args) >= 2 and f"{args[0]}-{args[1]}" in COMMANDS:  # `intertrack synth preview SEQ`, `train corrae`
         args = [f"{args[0]}-{args[1]}", *args[2:]]
+    commands = with_preset_defaults(COMMANDS, args)
     setup_logging(verbose or debug)
     try:
         tyro.extras.subcommand_cli_from_dict(
-            COMMANDS,
+            commands,
             prog="intertrack",
             description="Template-free human-object tracking from one RGB video. Add --debug for tracebacks.",
             args=args,

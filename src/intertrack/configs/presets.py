@@ -14,8 +14,12 @@ counts, batch sizes and learning rates: hours on a CPU, as the paper's take hour
 | ours, not in the paper: MediaPipe heading cue (``--heading mediapipe``) | off | off |
 | ours, not in the paper: MediaPipe body landmarks (``--landmarks``) | mediapipe | off |
 
-A preset replaces only the settings a user left at their defaults: ``--preset paper --object.opt.steps 500``
-keeps the 500.
+A preset applies first and every option given explicitly wins over it, an option set to the fast
+preset's value too: ``intertrack track SEQ --out RUN --preset paper --object.steps 300`` runs 300
+object steps with the paper's other settings. The command line does it by reading ``--preset`` first
+and making the preset's values the defaults of the other options
+(:meth:`intertrack.cli.commands.TrackOptions.from_preset`); from Python, :func:`apply_preset` first,
+then change what you want (``dataclasses.replace``).
 """
 
 from __future__ import annotations
@@ -40,15 +44,17 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 def _replace_path(obj, path: list[str], values: dict[str, Any]):
     if not path:
-        default = type(obj)()
-        keep = {k: v for k, v in values.items() if getattr(obj, k) == getattr(default, k)}
-        return dataclasses.replace(obj, **keep)
+        return dataclasses.replace(obj, **values)
     head, *rest = path
     return dataclasses.replace(obj, **{head: _replace_path(getattr(obj, head), rest, values)})
 
 
 def apply_preset(cfg, name: str):
-    """``cfg`` (a TrackConfig) with preset ``name`` applied to every setting left at its default."""
+    """``cfg`` (a :class:`~intertrack.pipeline.TrackConfig`) with every setting that preset ``name``
+    names set to the preset's value, whatever ``cfg`` had there; the other settings are ``cfg``'s.
+    Apply it first and change settings afterwards: ``dataclasses.replace(apply_preset(TrackConfig(),
+    "paper"), recon="noisy-gt")`` is the paper preset on noisy-gt's points. ``fast`` (the defaults)
+    changes nothing."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     for path, values in PRESETS[name].items():
