@@ -203,6 +203,26 @@ def test_track_dataset_takes_the_preset_the_same_way(tmp_path, monkeypatch):
     assert seen["cfg"].object.opt.steps == 300 and seen["cfg"].joint.steps == 2500 and seen["sequences"] == 2
 
 
+# --- two-word commands never capture a positional argument --------------------------------------
+
+
+def test_track_dataset_as_a_folder_name_is_a_sequence(tmp_path, fake_track):
+    from pathlib import Path
+
+    from intertrack.cli.commands import COMMANDS
+    from intertrack.cli.main import resolve_command
+
+    assert main(["track", "dataset", "--out", str(tmp_path / "run")]) == 0
+    assert fake_track["sequence"] == Path("dataset")  # track's SEQ, not `track-dataset`
+    assert resolve_command(["track", "dataset", "--out", "RUN"], COMMANDS) == ["track", "dataset", "--out", "RUN"]
+    # the documented two-word forms: the first word is no command, or one without a positional argument
+    assert resolve_command(["synth", "preview", "SEQ"], COMMANDS) == ["synth-preview", "SEQ"]
+    assert resolve_command(["train", "hdm", "--out", "X"], COMMANDS) == ["train-hdm", "--out", "X"]
+    assert resolve_command(["import", "video", "V"], COMMANDS) == ["import-video", "V"]
+    assert resolve_command(["setup", "body"], COMMANDS) == ["setup-body"]
+    assert resolve_command(["synth", "--out", "DS"], COMMANDS) == ["synth", "--out", "DS"]
+
+
 # --- errors: the user's print one line, bugs a traceback and a request to report them -----------
 
 

@@ -115,12 +115,14 @@ def option_strings(command: str) -> frozenset[str]:
 
 
 def resolve(words: list[str]) -> tuple[str | None, list[str]]:
-    """(subcommand, its arguments) as ``intertrack.cli.main`` reads them: ``synth preview`` is
-    ``synth-preview``; None when no subcommand of that name exists."""
+    """(subcommand, its arguments) as ``intertrack.cli.main`` reads them (its own
+    ``resolve_command``: ``synth preview`` is ``synth-preview``, ``track dataset`` a sequence named
+    dataset); None when no subcommand of that name exists."""
+    from intertrack.cli.main import resolve_command
+
     commands = _commands()
     words = [w.rstrip(")]}.,:'\"") if i < 2 else w for i, w in enumerate(words)]
-    if len(words) >= 2 and f"{words[0]}-{words[1]}" in commands:
-        return f"{words[0]}-{words[1]}", words[2:]
+    words = resolve_command(words, commands)
     if words and words[0] in commands:
         return words[0], words[1:]
     return None, words[1:]

@@ -11,11 +11,39 @@ exception through with its traceback.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable, Mapping, Sequence
 
-__all__ = ["entrypoint", "main"]
+__all__ = ["entrypoint", "main", "resolve_command"]
 
 REPORT = ("intertrack: internal error: this is a bug in intertrack, not a problem with your input; please report it "
           "with the command line, the traceback above and the output of `intertrack info`")  # fmt: skip
+
+
+def takes_positional(fn: Callable) -> bool:
+    """Whether a subcommand's function has a positional argument (``tyro.conf.Positional``)."""
+    import inspect
+    import typing
+
+    import tyro
+
+    marker = typing.get_args(tyro.conf.Positional[int])[1]
+    hints = typing.get_type_hints(fn, include_extras=True)
+    return any(marker in getattr(hints.get(name), "__metadata__", ()) for name in inspect.signature(fn).parameters)
+
+
+def resolve_command(args: Sequence[str], commands: Mapping[str, Callable]) -> list[str]:
+    """``args`` with a two-word command written as its subcommand: ``synth preview SEQ`` is
+    ``synth-preview SEQ``, ``train hdm`` is ``train-hdm``. The two words are joined only when the
+    first is no command of its own (``train``, ``import``, ``setup``) or a command without a
+    positional argument (``synth``), so a command's positional argument is never taken for the
+    second word: ``track dataset --out RUN`` tracks the folder named ``dataset`` (``track-dataset``
+    tracks a dataset)."""
+    args = list(args)
+    if len(args) >= 2 and f"{args[0]}-{args[1]}" in commands:
+        first = commands.get(args[0])
+        if first is None or not takes_positional(first):
+            return [f"{args[0]}-{args[1]}", *args[2:]]
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,8 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in args
     verbose = "--verbose" in args
     args = [a for a in args if a not in ("--debug", "--verbose")]
-    if len(args) >= 2 and f"{args[0]}-{args[1]}" in COMMANDS:  # `intertrack synth preview SEQ`, `train corrae`
-        args = [f"{args[0]}-{args[1]}", *args[2:]]
+    args = resolve_command(args, COMMANDS)
     commands = with_preset_defaults(COMMANDS, args)
     setup_logging(verbose or debug)
     try:
