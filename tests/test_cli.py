@@ -277,3 +277,36 @@ def test_a_failed_task_is_the_users_error_when_its_own_error_is():
     assert not is_user_error(failed(IndexError("index 7 is out of bounds")))
     assert not is_user_error(TaskError("synth 00003_chair", 3, None, "WorkerDied", "killed"))  # no cause
     assert not is_user_error(ValueError("a bug")) and not is_user_error(KeyError("a bug"))
+
+
+# --- synth-mocap writes into the user cache, not the installed package --------------------------
+
+
+def test_synth_mocap_writes_into_the_user_cache(tmp_path, monkeypatch, capsys):
+    import hashlib
+
+    import torch
+
+    import intertrack.body
+    from intertrack.synth.motion import mocap as M
+
+    folder = tmp_path / "bvh"
+    folder.mkdir()
+    (folder / "a.bvh").write_text("HIERARCHY")
+    monkeypatch.setenv("INTERTRACK_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(intertrack.body, "load_body_model", lambda *a, **k: None)
+    monkeypatch.setattr(M, "read_bvh", lambda f: f)
+    monkeypatch.setattr(M, "retarget", lambda model, clip, fps, steps, progress: M.RetargetedClip(
+        clip.stem, fps, torch.zeros(2, 3), torch.zeros(2, 4, 3), torch.zeros(2, 3), 0.5))  # fmt: skip
+    packaged = hashlib.sha256(M.PACKAGED.read_bytes()).hexdigest()
+    assert main(["synth", "mocap", "--folder", str(folder)]) == 0
+    out = tmp_path / "cache" / "mocap" / "mocap_anny.npz"
+    assert [c.name for c in M.load_library(out)] == ["a"]
+    assert hashlib.sha256(M.PACKAGED.read_bytes()).hexdigest() == packaged
+    assert f"--out {M.PACKAGED}" in capsys.readouterr().out  # how to replace the packaged file
+    assert main(["synth", "mocap", "--folder", str(folder), "--out", str(tmp_path / "mine.npz")]) == 0
+    assert (tmp_path / "mine.npz").is_file()
+    with pytest.raises(SystemExit):
+        main(["synth", "mocap", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "user cache" in help_text and "synth/motion/data/mocap_anny.npz" in help_text

@@ -326,16 +326,20 @@ def synth(
 def synth_mocap(out: Path | None = None, folder: Path = Path("/usr/share/assimp/models/BVH"), fps: float = 15.0,
                 steps: int = 300) -> None:
     """Retarget the BVH motion-capture clips (Debian's assimp-testmodels: CMU 01_01 and 01_03, and
-    Boxing_Toes) to Anny by bone-direction matching and write them as one .npz; by default the
-    packaged file that `intertrack synth` uses (src/intertrack/synth/motion/data/mocap_anny.npz).
+    Boxing_Toes) to Anny by bone-direction matching and write them as one .npz, by default into the
+    user cache (<user cache>/mocap/mocap_anny.npz; `intertrack info` prints the user cache). It does
+    not change what `intertrack synth` uses: the packaged copy, intertrack/synth/motion/data/mocap_anny.npz
+    inside the installed package (src/intertrack/synth/motion/data/ in a source checkout). To replace
+    that one deliberately (a rebuild to commit), give its path as --out.
 
     Args:
-        out: where to write (default: the packaged file).
+        out: where to write (default: <user cache>/mocap/mocap_anny.npz).
         folder: folder of .bvh files.
         fps: frame rate to resample to (ProciGen-Video's: 15).
         steps: Adam steps of the retargeting per clip.
     """
     from intertrack.body import load_body_model
+    from intertrack.body.cache import user_cache_dir
     from intertrack.synth.motion.mocap import (
         PACKAGED,
         find_bvh_files,
@@ -344,13 +348,17 @@ def synth_mocap(out: Path | None = None, folder: Path = Path("/usr/share/assimp/
         save_library,
     )
 
+    files = find_bvh_files(folder)  # a missing folder before the minute of loading the body model
     model = load_body_model("anny", topology="tracking")
     clips = []
-    for f in find_bvh_files(folder):
+    for f in files:
         r = retarget(model, read_bvh(f), fps=fps, steps=steps, progress=True)
         print(f"{f.name}: {len(r.body_pose)} frames at {fps:g} fps, mean bone-direction error {r.direction_error_deg:.2f} deg")
         clips.append(r)
-    print(f"wrote {save_library(clips, out or PACKAGED)}")
+    path = save_library(clips, out if out is not None else user_cache_dir() / "mocap" / "mocap_anny.npz")
+    print(f"wrote {path}")
+    if path.resolve() != PACKAGED.resolve():
+        print(f"intertrack synth uses the packaged {PACKAGED}; to replace it, rerun with --out {PACKAGED}")
 
 
 def synth_preview(sequence: tyro.conf.Positional[Path], out: Path | None = None, frames: int = 8) -> None:
