@@ -139,6 +139,7 @@ def main() -> None:
     res_path = args.out / "results.json"
     rows = json.loads(res_path.read_text()) if res_path.is_file() else []
     done = {(r["seq"], r["source"], r["setting"]) for r in rows}
+    tracking = load_body_model("anny", topology="tracking")
     sources = [s.strip() for s in args.sources.split(",")]
     settings = [s.strip() for s in args.settings.split(",")]
     for path in seqs:
@@ -173,7 +174,6 @@ def main() -> None:
                 t0 = time.time()
                 arrays = run_human_stage(hcfg, points, seq=seq, landmarks=lm, progress=False)
                 secs = time.time() - t0
-                tracking = load_body_model("anny", topology="tracking")
                 with torch.no_grad():
                     joints = tracking(BodyParams.from_numpy(arrays, "param_")).joints.double().numpy()
                 row = {"seq": seq.root.name, "source": source, "setting": name, "steps": hcfg.opt.steps,

@@ -202,18 +202,21 @@ def test_ray_quiet_tasks_send_their_warnings_back(ray_2cpu, caplog):
     assert msgs == ["[item 0 (1)] warning from task 1", "[item 1 (2)] warning from task 2"]
 
 
-def test_a_failed_task_is_one_line_on_the_command_line(tmp_path, monkeypatch, capsys):
+def test_a_task_whose_worker_died_is_reported_as_a_bug(tmp_path, monkeypatch, capsys):
+    """A worker that died is not the user's error: the command shows the task's error with its
+    traceback and asks for a report (exit code 1); a failed task caused by a user error is one line
+    (tests/test_cli.py)."""
     import intertrack.synth.generate as generate
-    from intertrack.cli.main import main
+    from intertrack.cli.main import REPORT, main
 
     def fail(*a, **k):
         raise TaskError("synth interaction 4", 4, None, "WorkerDied", "a worker process died", "Traceback: in the worker")
 
     monkeypatch.setattr(generate, "generate_dataset", fail)
-    assert main(["synth", "--out", str(tmp_path / "ds"), "--sequences", "1"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == "intertrack: error: synth interaction 4: WorkerDied: a worker process died"
-    assert not any("Traceback" in line for line in err)
+    assert main(["synth", "--out", str(tmp_path / "ds"), "--sequences", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "synth interaction 4: WorkerDied: a worker process died" in err and "Traceback" in err
+    assert err.strip().splitlines()[-1] == REPORT.strip().splitlines()[-1]
 
 
 def _sleep_and_record(item: tuple) -> int:

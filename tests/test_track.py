@@ -39,10 +39,14 @@ def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monk
     seq = write_seq(tmp_path / "seq", t=3)
     run = tmp_path / "run"
     metrics = run_track(seq, run, _cfg(weights))
-    for f in ("recon/points.npz", "human/track.npz", "object/track.npz", "joint/track.npz", "result.npz", "metrics.json",
-              "overlay.mp4", "overlay.png", "result.rrd"):  # fmt: skip
+    for f in ("recon/points.npz", "pose/landmarks.npz", "human/track.npz", "object/track.npz", "joint/track.npz",
+              "result.npz", "metrics.json", "overlay.mp4", "overlay.png", "result.rrd"):  # fmt: skip
         assert (run / f).is_file(), f
+    assert metrics["depth_source"] == "noisy-gt points"
     res = TrackResult.load(run / "result.npz")
+    # the body landmarks' per-frame confidences (no person in the noise frames: no landmark counts)
+    assert res.extra["human_confidence_landmarks"].shape == (3,) and res.extra["human_confidence_mask"].shape == (3,)
+    assert (res.extra["human_confidence_landmarks"] == 0).all()
     assert res.human_vertices.shape == (3, 13718, 3) and res.has_object and not res.is_template
     assert res.R.shape == (3, 3, 3) and res.visibility.shape == (3,)
     for name in ("tracked", "input_points"):

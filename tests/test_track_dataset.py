@@ -23,12 +23,10 @@ from intertrack.human.stage import HumanStageConfig
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.object.optimize import ObjectOptConfig
 from intertrack.object.stage import ObjectStageConfig
-from intertrack.pipeline import TrackConfig
+from intertrack.pipeline import STAGES, TrackConfig
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
 from seq_fixture import tiny_track_weights, write_seq
-
-STAGES = ("recon", "human", "object", "joint")
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +107,7 @@ def test_track_dataset_summary_and_resume(tmp_path, weights, monkeypatch):
 
     # a second run does no work: no task, no stage file rewritten, the same rows
     stamps = {p: p.stat().st_mtime_ns for p in runs.glob("*/*/*.npz")}
-    assert len(stamps) == 3 * 4
+    assert len(stamps) == 3 * len(STAGES)  # recon, pose, human, object, joint
 
     def boom(*a, **k):
         raise AssertionError("re-ran a finished sequence")

@@ -38,6 +38,16 @@ def build_result(human: dict, obj: dict | None, joint: dict | None):
     return TrackResult(human_vertices=verts, human_faces=faces, params=params, extra=extra, **kw)
 
 
+def depth_source(points: PointsSeq, human: dict) -> str:
+    """What sets the track's distance from the camera: a known height (``--person-height``), else
+    the per-frame points' depth (HDM's learned or GT depth; noisy-gt's GT-based one). The image
+    landmarks, when on, fix only where the body is in the image and how it is posed."""
+    if "scene_scale" in human:
+        return f"person height {float(human['person_height']):.3f} m"
+    depth = points.info.get("config", {}).get("depth") if points.source.startswith("hdm") else None
+    return f"{points.source} points ({depth} depth)" if depth else f"{points.source} points"
+
+
 def _stage_seconds(out: Path) -> dict[str, float]:
     res = {}
     for s in ("recon", "pose", "human", "object", "joint"):
@@ -60,6 +70,7 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
     result.save(out / "result.npz")
     metrics: dict = {"sequence": str(seq.root), "num_frames": len(seq), "recon": points.source,
                      "stage_seconds": _stage_seconds(out)}  # fmt: skip
+    metrics["depth_source"] = depth_source(points, human)
     if "scene_scale" in human:
         metrics["person_height"] = {"height_m": float(human["person_height"]), "scene_scale": float(human["scene_scale"]),
                                     "image_size_ratio": float(human["image_size_ratio"])}  # fmt: skip

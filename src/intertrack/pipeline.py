@@ -31,6 +31,7 @@ import numpy as np
 
 from intertrack.data.files import write_json_atomic, write_npz_atomic
 from intertrack.data.sequence import read_sequence
+from intertrack.errors import UserError
 from intertrack.human.optimize import DEFAULT_STEPS
 from intertrack.human.stage import (
     HumanStageConfig,
@@ -155,7 +156,7 @@ def gt_person_height(seq) -> float:
     """The standing height (metres) of a sequence's GT body (``--person-height gt``)."""
     gt = seq.gt_human()
     if gt is None or "shape" not in gt.params or gt.body_model != "anny":
-        raise ValueError(f"{seq.root}: --person-height gt needs Anny GT body parameters (gt/human.npz); give the height in metres")
+        raise UserError(f"{seq.root}: --person-height gt needs Anny GT body parameters (gt/human.npz); give the height in metres")
     return anny_height(gt.params["shape"], gt.params.get("scale", np.ones(1)))
 
 

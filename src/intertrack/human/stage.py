@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from intertrack.data.sequence import IntertrackSequence
+from intertrack.errors import UserError
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.ops.crop import mask_box
 from intertrack.recon.points import PointsSeq
@@ -81,14 +82,17 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     prior = GaussianPosePrior.fit(body)
     t0 = time.time()
     out: dict[str, np.ndarray] = {}
+    crops = None  # the human crops of the person masks: the silhouette term, the mask gate, the confidence
+    if seq is not None:
+        from intertrack.human.optimize import human_mask_crops
+
+        m_obj, m_hum, _ = seq.masks()
+        crops = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
     masks = None
     if cfg.opt.silhouette_weight > 0 and cfg.method != "latent":  # the latent baseline has no body to splat
         if seq is None:
             raise ValueError("--human.silhouette-weight > 0 needs the sequence's masks (pass seq)")
-        from intertrack.human.optimize import human_mask_crops
-
-        m_obj, m_hum, _ = seq.masks()
-        masks = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
+        masks = crops
     cue, log = None, {}
     image_cues = cfg.method != "latent"  # the latent baseline has no body to turn or place
     if image_cues and (cfg.heading == "mediapipe" or cfg.landmarks == "mediapipe") and landmarks is None:
@@ -113,13 +117,12 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
         from intertrack.human.optimize import LandmarkTerms
 
         lmap = landmark_map(body)
-        ev = landmark_evidence(landmarks, lmap, min_visibility=cfg.min_visibility, human_masks=seq.masks()[1],
+        ev = landmark_evidence(landmarks, lmap, min_visibility=cfg.min_visibility, human_masks=m_hum,
                                mask_margin=cfg.mask_margin)  # fmt: skip
         terms = LandmarkTerms(lmap, ev, seq.camera.K, cfg.opt.reprojection_sigma, body.dtype)
         out.update({f"lm_{k}": np.asarray(getattr(ev, k)) for k in ("uv", "conf", "world_cam", "size_px", "reliable", "t_hips_cam")})
         out["confidence_landmarks"] = ev.conf.mean(1).astype(np.float32)
         log["landmark_map"] = dict(zip(lmap.names, lmap.kinds, strict=True))
-        log["depth_source"] = "cloud"
     if cfg.method == "corrae":
         res = track_human(body, load_corrae(cfg.corrae_weights), hp, opt=cfg.opt, prior=prior, masks=masks,
                           heading_cue=cue, heading_threshold_deg=cfg.heading_threshold_deg, landmarks=terms,
@@ -138,13 +141,9 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     else:
         verts, encode_s = optimize_latent(load_corrae(cfg.corrae_weights), hp)
         params, timings = None, {"correspondence": encode_s, "optimise": time.time() - t0 - encode_s}
-    if params is not None and seq is not None:
-        from intertrack.human.optimize import human_mask_crops, silhouette_iou
+    if params is not None and crops is not None:
+        from intertrack.human.optimize import silhouette_iou
 
-        crops = masks
-        if crops is None:
-            m_obj, m_hum, _ = seq.masks()
-            crops = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
         out["confidence_mask"] = np.nan_to_num(silhouette_iou(body, verts, crops, cfg.opt)).astype(np.float32)
     timings["total"] = time.time() - t0
     out["vertices_tracking"] = verts.detach().float().numpy()
@@ -181,7 +180,7 @@ def anny_height(shape: np.ndarray, scale: np.ndarray) -> float:
 def tracked_height(arrays: dict[str, np.ndarray]) -> float:
     """The tracked person's standing height (metres, :func:`anny_height` of the human stage's result)."""
     if "param_shape" not in arrays:
-        raise ValueError("the human stage's result has no body parameters (--human.method latent): no height to set")
+        raise UserError("the human stage's result has no body parameters (--human.method latent): no height to set")
     return anny_height(arrays["param_shape"], arrays["param_scale"])
 
 
@@ -213,7 +212,7 @@ def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K:
     "A known height"). Returns (arrays with ``scene_scale``, ``person_height`` and
     ``image_size_ratio`` added, k)."""
     if not 0.3 < person_height < 3.0:
-        raise ValueError(f"person height must be in metres, between 0.3 and 3, got {person_height}")
+        raise UserError(f"person height must be in metres, between 0.3 and 3, got {person_height}")
     k = person_height / tracked_height(arrays)
     ratio = 1.0
     if human_masks is not None:

@@ -9,6 +9,7 @@ import time
 import numpy as np
 
 from intertrack.data.sequence import IntertrackSequence
+from intertrack.errors import UserError
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.contacts import find_contacts
 from intertrack.joint.optimize import JointOptConfig, optimize_joint
@@ -47,7 +48,7 @@ def run_joint_stage(cfg: JointOptConfig, seq: IntertrackSequence, points: Points
     from intertrack.human.prior import GaussianPosePrior
 
     if "param_body_pose" not in human:
-        raise ValueError("the joint stage needs body parameters from the human stage (--human-method corrae or nicp)")
+        raise UserError("the joint stage needs body parameters from the human stage (--human-method corrae or nicp)")
     t0 = time.time()
     body = load_body_model("anny", topology="tracking")
     track = object_track_from_arrays(obj)
