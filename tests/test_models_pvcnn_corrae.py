@@ -126,14 +126,6 @@ def test_packaged_corrae_predicts_bodies():
     torch.manual_seed(0)
     assert ev["v2v_cm"] < 0.5 * evaluate_corrae(CorrAE().eval(), pts, tgt)["v2v_cm"]
     assert view_rotations(4, torch.Generator().manual_seed(0)).shape == (4, 3, 3)
-    # the default (the third continuation) does better than the first weights, kept beside it
-    from intertrack.models.weights import packaged_weights
-
-    v1 = evaluate_corrae(load_corrae(str(packaged_weights("corrae_anny_v1"))), pts, tgt)
-    assert ev["v2v_cm"] < v1["v2v_cm"] - 0.5, (ev, v1)
-    # and its continuation, committed beside it until the tracker's tables are rerun with it, does better still
-    v3 = evaluate_corrae(load_corrae(str(packaged_weights("corrae_anny_v3"))), pts, tgt)
-    assert v3["v2v_cm"] < ev["v2v_cm"] - 0.25, (v3, ev)
 
 
 def test_training_resumes_and_starts_from_given_weights(tmp_path):

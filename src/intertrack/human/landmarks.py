@@ -230,7 +230,7 @@ def init_from_landmarks(body: BodyModel, lmap: LandmarkMap, ev: LandmarkEvidence
     """Per-frame bodies from the landmarks (see the module docstring), through intrinsics ``K``. ``shape`` (S,) the sequence's
     body shape; ``depth`` (T,) the camera-space depth (m) of each frame's body centre (its vertices'
     mean); ``fallback`` (T) the params of frames without a reliable detection. Returns the params
-    and a log (frames initialised, their final 3-D and 2-D residuals)."""
+    and a log (frames initialised from the landmarks, their median final 2-D residual in pixels)."""
     t = len(ev)
     if fallback.batch_size != t or len(depth) != t:
         raise ValueError(f"init_from_landmarks: {t} frames of landmarks, {fallback.batch_size} fallback, {len(depth)} depths")
@@ -285,11 +285,11 @@ def _place(body: BodyModel, lmap: LandmarkMap, ev_t: dict[str, Tensor], sel: np.
     go, pose = p.global_orient.clone().requires_grad_(True), p.body_pose.clone().requires_grad_(True)
     tr = transl.clone().requires_grad_(True)
     opt = torch.optim.Adam([go, pose, tr], lr=lr / 3)
-    n = len(sel)
+    n, pairs = len(sel), limb_pairs(lmap)
     for _ in range(steps):  # the image fixes placement and pose; the depth and the 3-D shape stay held
         out = body(BodyParams(go, pose, p.shape, tr, p.scale))
         pts = lmap.body_points(out.vertices, out.joints)
-        loss = (100.0 * reprojection_loss(pts, Kt, ev_t["uv"], ev_t["conf"], ev_t["size_px"], sigma, limb_pairs(lmap))
+        loss = (100.0 * reprojection_loss(pts, Kt, ev_t["uv"], ev_t["conf"], ev_t["size_px"], sigma, pairs)
                 + 10.0 * pose3d_loss(pts, ev_t["world_cam"], ev_t["conf3d"], hips)
                 + 10.0 * (out.vertices[..., 2].mean(1) - z).pow(2).mean()) * n + prior_weight * prior(pose).sum()
         opt.zero_grad()
