@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -154,17 +154,16 @@ def _pick_per_frame(body: BodyModel, a: BodyParams, b: BodyParams, points: Tenso
 
     target = random_subset_torch(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
     weight = DEFAULT_REPROJECTION if cfg.reprojection_weight is None else cfg.reprojection_weight
+    shape = a.shape.mean(0, keepdim=True).expand_as(a.shape).to(body.dtype)
     cost = []
     for p in (a, b):
-        p = p.to(dtype=body.dtype)
-        p.shape = a.shape.mean(0, keepdim=True).expand_as(a.shape).to(body.dtype)
-        out = body(p)
+        out = body(replace(p.to(dtype=body.dtype), shape=shape))
         cost.append(cfg.chamfer_weight * chamfer_distance(out.vertices, target)
                     + weight * landmarks.per_frame(out.vertices, out.joints))  # fmt: skip
     take = (cost[1] < cost[0])
     k = take[:, None]
     pick = BodyParams(torch.where(k, b.global_orient, a.global_orient), torch.where(k[..., None], b.body_pose, a.body_pose),
-                      a.shape.mean(0, keepdim=True).expand_as(a.shape).clone(), torch.where(k, b.transl, a.transl),
+                      shape.clone(), torch.where(k, b.transl, a.transl),
                       torch.where(take, b.scale, a.scale))  # fmt: skip
     return pick, int(take.sum())
 
