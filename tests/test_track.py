@@ -140,8 +140,8 @@ def test_apply_preset_sets_the_presets_values_and_leaves_the_rest():
 
 def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     """With no --topnet-weights, --recon hdm uses the packaged TOPNet w/o human features and noisy-gt
-    the full one; with no --human.steps, 200 human steps with the body landmarks and 1000 and 200 without
-    them; the landmarks' weight and Chamfer trim per source; with no --human.scale-weight, a
+    the full one; with no --human.steps, 1000 and 200 human steps, with the body landmarks or without;
+    the landmarks' weight and Chamfer trim per source; with no --human.scale-weight, a
     scale prior of 100 and none; given values, GT rotations, presets and unknown sources are handled."""
     from intertrack.cli.commands import TrackOptions
     from intertrack.models.weights import packaged_weights
@@ -161,13 +161,13 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     assert with_source_defaults(gt).object.topnet_weights is None
     assert TrackOptions().config().object.topnet_weights == packaged_weights("topnet_nohuman")
     assert dataclasses.replace(TrackOptions.from_preset("paper"), recon="noisy-gt").config().object.topnet_weights == packaged_weights("topnet")
-    assert (hdm.human.opt.steps, noisy.human.opt.steps) == (200, 200)  # with the body landmarks (the default)
+    assert (hdm.human.opt.steps, noisy.human.opt.steps) == (1000, 200)  # with the body landmarks (the default)
     off = HumanStageConfig(landmarks="off")
     hdm_off, noisy_off = (with_source_defaults(TrackConfig(recon=r, human=off)) for r in ("hdm", "noisy-gt"))
-    assert (hdm_off.human.opt.steps, noisy_off.human.opt.steps) == (1000, 200)  # the points alone need more
+    assert (hdm_off.human.opt.steps, noisy_off.human.opt.steps) == (1000, 200)  # and without them
     assert (hdm.human.opt.reprojection_weight, noisy.human.opt.reprojection_weight) == (3e3, 300.0)
     assert (hdm.human.opt.chamfer_trim, noisy.human.opt.chamfer_trim, hdm_off.human.opt.chamfer_trim) == (0.2, 0.0, None)
-    assert TrackOptions().config().human.opt.steps == 200
+    assert TrackOptions().config().human.opt.steps == 1000
     assert TrackOptions.from_preset("paper").config().human.landmarks == "off"
     assert TrackOptions(recon="noisy-gt").config().human.opt.steps == 200
     assert TrackOptions(human=HumanOptConfig(steps=200)).config().human.opt.steps == 200  # given: kept

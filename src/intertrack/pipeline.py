@@ -101,7 +101,10 @@ DEFAULT_HUMAN_STEPS = {"hdm": 1000, "noisy-gt": DEFAULT_STEPS}
 HDM's clouds are spread and a few cm off: the temporal optimisation keeps gaining after the fast
 preset's 200 steps (four validation sequences, learned depth: human F@1cm 0.157 -> 0.180 at 1000,
 3 of 4 better; docs/results.md has the test split), at ~4x the human
-stage's time; on noisy-gt's near-GT points 200 is enough."""
+stage's time; on noisy-gt's near-GT points 200 is enough. The same with the
+body landmarks: the whole tracker with them at 200 steps scored below the points-only stage at 1,000
+on six test sequences (learned depth, human F@1cm 0.159 against 0.171), while at equal steps the
+landmarks add (docs/body-from-landmarks.md)."""
 
 
 DEFAULT_SCALE_WEIGHT = {"hdm": 100.0, "noisy-gt": 0.0}
@@ -125,12 +128,6 @@ DEFAULT_CHAMFER_TRIM = {"hdm": 0.2, "noisy-gt": 0.0}
 """The Chamfer term's trimmed fraction (``--human.chamfer-trim``) per recon source when left at None
 and the stage has landmarks: HDM's clouds have points in the wrong place; noisy-gt's hardly any."""
 
-LANDMARK_HUMAN_STEPS = 200
-"""The human optimisation's steps with the image landmarks (``--landmarks mediapipe``) when
-``--human.steps`` is not given: the landmarks start every detected frame near its pose, and the
-stage stays near a minute for 64 frames; without them :data:`DEFAULT_HUMAN_STEPS`."""
-
-
 def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     """``cfg`` with the settings whose default depends on the recon source filled in where left at
     None: the TOPNet weights (:data:`DEFAULT_TOPNET`), the human optimisation's steps
@@ -138,8 +135,7 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     if cfg.recon not in DEFAULT_TOPNET:
         raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
     landmarks = cfg.human.landmarks != "off"
-    steps = {k: LANDMARK_HUMAN_STEPS for k in DEFAULT_HUMAN_STEPS} if landmarks else DEFAULT_HUMAN_STEPS
-    tables = [("steps", steps), ("scale_weight", DEFAULT_SCALE_WEIGHT), ("reprojection_weight", DEFAULT_REPROJECTION_WEIGHT)]
+    tables = [("steps", DEFAULT_HUMAN_STEPS), ("scale_weight", DEFAULT_SCALE_WEIGHT), ("reprojection_weight", DEFAULT_REPROJECTION_WEIGHT)]
     if landmarks:
         tables.append(("chamfer_trim", DEFAULT_CHAMFER_TRIM))
     fill = {k: table[cfg.recon] for k, table in tables if getattr(cfg.human.opt, k) is None}
