@@ -37,6 +37,7 @@ from intertrack.eval.protocols import Part, evaluate_protocols
 from intertrack.human.heading import body_forward, heading_angles
 from intertrack.human.landmarks import landmark_evidence, sequence_landmarks
 from intertrack.human.stage import HumanStageConfig, full_mesh, run_human_stage
+from intertrack.ops.align import apply_similarity, similarity_align
 from intertrack.pipeline import TrackConfig, with_source_defaults
 from intertrack.recon.noisy_gt import noisy_gt_points
 from intertrack.recon.points import PointsSeq
@@ -48,23 +49,12 @@ def _project(x: np.ndarray, K: np.ndarray) -> np.ndarray:
     return p[..., :2] / p[..., 2:3]
 
 
-def _procrustes(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """``src`` (J, 3) similarity-aligned onto ``dst`` (J, 3)."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    u, s, vt = np.linalg.svd(b.T @ a)
-    d = np.sign(np.linalg.det(u @ vt))
-    D = np.diag([1.0, 1.0, d])
-    R = u @ D @ vt
-    scale = (s * np.diag(D)).sum() / (a * a).sum()
-    return scale * a @ R.T + md
-
-
 def joint_metrics(joints: np.ndarray, gt_joints: np.ndarray, K: np.ndarray) -> dict[str, float]:
     """MPJPE / PA-MPJPE (cm), 2-D joint error (px) and median heading error (deg) of tracked joints
     (T, 25, 3) against the GT's."""
     j, g = np.asarray(joints, np.float64), np.asarray(gt_joints, np.float64)
-    pa = np.stack([_procrustes(j[t], g[t]) for t in range(len(j))])
+    jt, gt = torch.as_tensor(j), torch.as_tensor(g)
+    pa = apply_similarity(similarity_align(jt, gt), jt).numpy()  # per frame
     fwd, up = body_forward(g)
     ang = heading_angles(body_forward(j)[0], up, fwd)
     return {"mpjpe_cm": float(np.linalg.norm(j - g, axis=-1).mean() * 100),

@@ -36,6 +36,7 @@ from torch import Tensor
 from intertrack.body.base import BodyModel
 from intertrack.body.landmarks import LandmarkMap
 from intertrack.human.prior import GaussianPosePrior
+from intertrack.ops.align import similarity_align
 from intertrack.ops.rotations import matrix_to_axis_angle
 from intertrack.structures.body import BodyParams
 
@@ -162,7 +163,8 @@ def reprojection_per_frame(points: Tensor, K: Tensor, uv: Tensor, conf: Tensor, 
     frames without confidence. ``pairs`` (P, 2): rows (left, right) whose two landmarks may have been
     swapped (2-D pose models confuse a limb's sides, most often on a small or occluded person): each
     such pair costs the lower of its two assignments, so that a swapped pair does not twist the body."""
-    r = torch.linalg.norm(project(points, K) - uv, dim=-1) / size_px[:, None]
+    px = project(points, K)
+    r = torch.linalg.norm(px - uv, dim=-1) / size_px[:, None]
     cost = conf * gmof(r, sigma)
     wsum = conf.sum(-1)
     if pairs is None or len(pairs) == 0:
@@ -170,7 +172,7 @@ def reprojection_per_frame(points: Tensor, K: Tensor, uv: Tensor, conf: Tensor, 
     a, b = pairs[:, 0], pairs[:, 1]
     free = torch.zeros(points.shape[1], dtype=torch.bool, device=points.device)
     free[a] = free[b] = True
-    pa, pb = project(points[:, a], K), project(points[:, b], K)
+    pa, pb = px[:, a], px[:, b]
     sa = conf[:, b] * gmof(torch.linalg.norm(pa - uv[:, b], dim=-1) / size_px[:, None], sigma)  # a's point on b's landmark
     sb = conf[:, a] * gmof(torch.linalg.norm(pb - uv[:, a], dim=-1) / size_px[:, None], sigma)
     pair = torch.minimum(cost[:, a] + cost[:, b], sa + sb)
@@ -216,14 +218,6 @@ def pose3d_loss(points: Tensor, world_cam: Tensor, conf: Tensor, hips: tuple[int
     return ((conf * d2).sum(-1)[ok] / wsum[ok]).mean()
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Rotation R (3, 3) minimising |R src_i - dst_i| over centred point sets (N, 3)."""
-    a, b = src - src.mean(0), dst - dst.mean(0)
-    u, _, vt = np.linalg.svd(b.T @ a)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
 def init_from_landmarks(body: BodyModel, lmap: LandmarkMap, ev: LandmarkEvidence, K: np.ndarray, shape: Tensor,
                         depth: np.ndarray, fallback: BodyParams, prior: GaussianPosePrior, *, steps: int = 150, lr: float = 0.03,
                         prior_weight: float = 1e-3, sigma: float = 0.1) -> tuple[BodyParams, dict]:  # fmt: skip
@@ -248,8 +242,8 @@ def init_from_landmarks(body: BodyModel, lmap: LandmarkMap, ev: LandmarkEvidence
     with torch.no_grad():
         rest = body(p)
         pts0 = lmap.body_points(rest.vertices, rest.joints).double().numpy()
-    R = np.stack([_kabsch(pts0[i, torso], ev.world_cam[j, torso]) for i, j in enumerate(sel)])
-    p.global_orient = matrix_to_axis_angle(torch.as_tensor(R, dtype=dt))
+    R = similarity_align(torch.as_tensor(pts0[:, torso]), torch.as_tensor(ev.world_cam[sel][:, torso]), with_scale=False).R
+    p.global_orient = matrix_to_axis_angle(R.to(dt))
     go = p.global_orient.clone().requires_grad_(True)
     pose = p.body_pose.clone().requires_grad_(True)
     opt = torch.optim.Adam([go, pose], lr=lr)
