@@ -218,7 +218,7 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
         raise ValueError(f"{out / 'recon/points.npz'} has {len(points)} frames, the sequence {len(seq)}")
 
     landmarks = None
-    if cfg.human.method != "latent" and (cfg.human.landmarks == "mediapipe" or cfg.human.heading == "mediapipe"):
+    if cfg.human.uses_landmarks:
         from intertrack.human.landmarks import sequence_landmarks
 
         src = seq.root / "pose" / "mediapipe.npz"

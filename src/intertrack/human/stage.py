@@ -53,6 +53,12 @@ class HumanStageConfig:
     """a landmark farther than this fraction of the person's extent outside the person mask is not used
     (MediaPipe guesses the joints an object hides and reports them visible)."""
 
+    @property
+    def uses_landmarks(self) -> bool:
+        """Whether the stage needs MediaPipe's landmarks (the body landmarks or the heading cue; the
+        latent baseline has no body to place or turn)."""
+        return self.method != "latent" and "mediapipe" in (self.landmarks, self.heading)
+
 
 def corrae_weights_id(path: Path | None) -> str:
     """Path, size and mtime of the CorrAE weights: retrained weights invalidate the human stage."""
@@ -95,7 +101,7 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
         masks = crops
     cue, log = None, {}
     image_cues = cfg.method != "latent"  # the latent baseline has no body to turn or place
-    if image_cues and (cfg.heading == "mediapipe" or cfg.landmarks == "mediapipe") and landmarks is None:
+    if cfg.uses_landmarks and landmarks is None:
         if seq is None:
             raise ValueError("--heading / --landmarks mediapipe need the sequence's frames (pass seq), or set them off")
         from intertrack.human.landmarks import sequence_landmarks
