@@ -44,7 +44,7 @@ def depth_source(points: PointsSeq, human: dict) -> str:
     landmarks, when on, fix only where the body is in the image and how it is posed."""
     if "scene_scale" in human:
         return f"person height {float(human['person_height']):.3f} m"
-    depth = points.info.get("config", {}).get("depth") if points.source.startswith("hdm") else None
+    depth = points.info.get("config", {}).get("depth") if points.source.startswith(("hdm", "depthmaps")) else None
     return f"{points.source} points ({depth} depth)" if depth else f"{points.source} points"
 
 

@@ -43,6 +43,7 @@ from intertrack.human.stage import (
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.models.weights import file_id, packaged_weights
 from intertrack.object.stage import ObjectStageConfig, run_object_stage, topnet_weights_id
+from intertrack.recon.depthmaps import DepthMapsConfig, depthmap_points, depthmaps_weights_ids
 from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
@@ -60,10 +61,11 @@ class TrackConfig:
 
     stages: tuple[str, ...] = STAGES
     """stages to run, in order (recon, human, object, joint); later stages need the earlier ones' caches."""
-    recon: Literal["hdm", "noisy-gt"] = "hdm"
-    """per-frame reconstruction source: hdm (from the frames and masks) or noisy-gt (a benchmark source
-    made from the sequence's GT)."""
+    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "hdm"
+    """per-frame reconstruction source: hdm or depthmaps (from the frames and masks) or noisy-gt (a
+    benchmark source made from the sequence's GT)."""
     hdm: HDMConfig = field(default_factory=HDMConfig)
+    depthmaps: DepthMapsConfig = field(default_factory=DepthMapsConfig)
     noisy: NoisyGTConfig = field(default_factory=NoisyGTConfig)
     human: HumanStageConfig = field(default_factory=HumanStageConfig)
     object: ObjectStageConfig = field(default_factory=ObjectStageConfig)
@@ -88,7 +90,7 @@ class TrackConfig:
     own cache is kept: another height reruns the object and joint stages only."""
 
 
-DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "noisy-gt": "topnet"}
+DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "depthmaps": "topnet_nohuman", "noisy-gt": "topnet"}
 """The packaged TOPNet each recon source uses when no weights are given. On HDM's points the human
 stage's body is a few cm to decimetres off, and the model trained without human features turns the
 object better from it (docs/tracking.md: on four validation sequences
@@ -96,7 +98,7 @@ rotation 28.8 -> 14.2 degrees, object F@1cm 0.235 -> 0.275); on noisy-gt's near-
 model is the better one (the rotation ablation with GT bodies)."""
 
 
-DEFAULT_HUMAN_STEPS = {"hdm": 1000, "noisy-gt": DEFAULT_STEPS}
+DEFAULT_HUMAN_STEPS = {"hdm": 1000, "depthmaps": 1000, "noisy-gt": DEFAULT_STEPS}
 """The human optimisation's Adam steps for each recon source when ``--human.steps`` is not given.
 HDM's clouds are spread and a few cm off: the temporal optimisation keeps gaining after the fast
 preset's 200 steps (four validation sequences, learned depth: human F@1cm 0.157 -> 0.180 at 1000,
@@ -107,7 +109,7 @@ on six test sequences (learned depth, human F@1cm 0.159 against 0.171), while at
 landmarks add (docs/body-from-landmarks.md)."""
 
 
-DEFAULT_SCALE_WEIGHT = {"hdm": 100.0, "noisy-gt": 0.0}
+DEFAULT_SCALE_WEIGHT = {"hdm": 100.0, "depthmaps": 100.0, "noisy-gt": 0.0}
 """The weight of the human optimisation's prior on the per-frame body scale when
 ``--human.scale-weight`` is not given. HDM's human clouds are too small (0.81 of the GT's radius,
 docs/per-frame-models.md); a free scale follows them and the silhouette then draws
@@ -119,12 +121,12 @@ val sequences first (human stage, learned depth: 0.188 -> 0.195). noisy-gt's clo
 size on average: there the free scale absorbs its per-frame scale jitter."""
 
 
-DEFAULT_REPROJECTION_WEIGHT = {"hdm": 3e3, "noisy-gt": 300.0}
+DEFAULT_REPROJECTION_WEIGHT = {"hdm": 3e3, "depthmaps": 3e3, "noisy-gt": 300.0}
 """The weight of the landmarks' reprojection term (``--human.reprojection-weight``) per recon source
 when left at None: the image wins over a learned cloud and defers to a near-GT one
 (docs/body-from-landmarks.md has the sweep)."""
 
-DEFAULT_CHAMFER_TRIM = {"hdm": 0.2, "noisy-gt": 0.0}
+DEFAULT_CHAMFER_TRIM = {"hdm": 0.2, "depthmaps": 0.2, "noisy-gt": 0.0}
 """The Chamfer term's trimmed fraction (``--human.chamfer-trim``) per recon source when left at None
 and the stage has landmarks: HDM's clouds have points in the wrong place; noisy-gt's hardly any."""
 
@@ -133,7 +135,7 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     None: the TOPNet weights (:data:`DEFAULT_TOPNET`), the human optimisation's steps
     (:data:`DEFAULT_HUMAN_STEPS`) and its scale prior (:data:`DEFAULT_SCALE_WEIGHT`)."""
     if cfg.recon not in DEFAULT_TOPNET:
-        raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
+        raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")
     landmarks = cfg.human.landmarks != "off"
     tables = [("steps", DEFAULT_HUMAN_STEPS), ("scale_weight", DEFAULT_SCALE_WEIGHT), ("reprojection_weight", DEFAULT_REPROJECTION_WEIGHT)]
     if landmarks:
@@ -204,11 +206,14 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     if cfg.recon == "hdm":
         fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.hdm), hdm_weights_ids(cfg.hdm))
         reconstruct = lambda: hdm_points(seq, cfg.hdm, progress=True)  # noqa: E731
+    elif cfg.recon == "depthmaps":
+        fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.depthmaps), depthmaps_weights_ids(cfg.depthmaps))
+        reconstruct = lambda: depthmap_points(seq, cfg.depthmaps, progress=True)  # noqa: E731
     elif cfg.recon == "noisy-gt":
         fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.noisy))
         reconstruct = lambda: noisy_gt_points(seq, cfg.noisy, progress=True)  # noqa: E731
     else:
-        raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm or noisy-gt")
+        raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")
     recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"], lambda: reconstruct().to_arrays(),
                           file="points.npz")  # fmt: skip
     if recon is None:

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 import tyro
 
 from intertrack.cli.common import save_config, user_input
-from intertrack.cli.hdm import recon, train_hdm
+from intertrack.cli.hdm import recon, train_depthmaps, train_hdm
 from intertrack.cli.prepare import prepare
 from intertrack.cli.topnet import train_topnet
 from intertrack.human.corrae_train import CorrAETrainConfig
@@ -21,6 +21,7 @@ from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.object.optimize import ObjectOptConfig
 from intertrack.pipeline import TrackConfig, with_source_defaults
+from intertrack.recon.depthmaps import DepthMapsConfig
 from intertrack.recon.hdm import HDMConfig
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
@@ -415,8 +416,9 @@ class TrackOptions:
 
     stages: str = "recon,pose,human,object,joint"
     """comma-separated stages to run: recon, pose (the body landmarks; also runs with human), human, object, joint."""
-    recon: Literal["hdm", "noisy-gt"] = "hdm"
-    """per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM weights) or
+    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "hdm"
+    """per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM weights),
+    depthmaps (from the frames and masks: front and back depth maps, one network pass a frame) or
     noisy-gt (a benchmark source made from the GT)."""
     object_template: Path | None = None
     """template mode: a known object mesh (metres, the category's canonical frame: Y up, +Z front);
@@ -440,6 +442,8 @@ class TrackOptions:
     masks (synthetic data)."""
     topnet_window: int = 64
     """TOPNet's test-time window (stride 1, overlapping predictions averaged)."""
+    depthmaps: DepthMapsConfig = dataclasses.field(default_factory=DepthMapsConfig)
+    """depth-map model settings (points per part, depth source, amodal pixels, weights)."""
     hdm: HDMConfig = dataclasses.field(default_factory=HDMConfig)
     """HDM settings (DDIM steps, stage 2, point counts, depth source, weights, seed)."""
     noisy: NoisyGTConfig = dataclasses.field(default_factory=NoisyGTConfig)
@@ -487,7 +491,8 @@ class TrackOptions:
         return cls(stages=",".join(cfg.stages), recon=cfg.recon, object_template=cfg.object.template,
                    human_method=cfg.human.method, heading=cfg.human.heading, landmarks=cfg.human.landmarks,
                    rotations=cfg.object.rotations, visibility=cfg.object.visibility,
-                   topnet_window=cfg.object.topnet_window, hdm=cfg.hdm, noisy=cfg.noisy, human=cfg.human.opt,
+                   topnet_window=cfg.object.topnet_window, hdm=cfg.hdm, depthmaps=cfg.depthmaps, noisy=cfg.noisy,
+                   human=cfg.human.opt,
                    object=cfg.object.opt, joint=cfg.joint, corrae_weights=cfg.human.corrae_weights,
                    topnet_weights=cfg.object.topnet_weights, overlay=cfg.overlay, recording=cfg.recording,
                    redo=cfg.redo, person_height=cfg.person_height)  # fmt: skip
@@ -510,7 +515,7 @@ class TrackOptions:
         from intertrack.object.stage import ObjectStageConfig
 
         return TrackConfig(stages=tuple(x.strip() for x in self.stages.split(",") if x.strip()), recon=self.recon,
-                          hdm=self.hdm, noisy=self.noisy,
+                          hdm=self.hdm, depthmaps=self.depthmaps, noisy=self.noisy,
                           human=HumanStageConfig(method=self.human_method, opt=self.human,
                                                  corrae_weights=self.corrae_weights, heading=self.heading,
                                                  landmarks=self.landmarks),
@@ -697,6 +702,7 @@ COMMANDS = {
     "track-dataset": track_dataset,
     "recon": recon,
     "train-hdm": train_hdm,
+    "train-depthmaps": train_depthmaps,
     "train-topnet": train_topnet,
     "prepare": prepare,
 }

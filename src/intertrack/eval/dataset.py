@@ -108,6 +108,10 @@ def run_fingerprint(sequence: Path, cfg: TrackConfig) -> str:
     weights: list = []
     if cfg.recon == "hdm":
         weights += hdm_weights_ids(cfg.hdm)
+    elif cfg.recon == "depthmaps":
+        from intertrack.recon.depthmaps import depthmaps_weights_ids
+
+        weights += depthmaps_weights_ids(cfg.depthmaps)
     if "human" in cfg.stages and cfg.human.method != "nicp":
         weights.append(corrae_weights_id(cfg.human.corrae_weights))
     if "object" in cfg.stages and cfg.object.rotations == "topnet":

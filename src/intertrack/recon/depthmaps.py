@@ -1,0 +1,178 @@
+"""``depthmaps``: per-frame reconstruction from front and back depth maps, one network pass a frame.
+
+From HDM's union crop of the frame (:mod:`intertrack.recon.hdm_data`: RGB with the background
+removed, both masks, the crop's intrinsics) :class:`intertrack.models.depthmaps.DepthMapNet` predicts,
+for the human and the object, the depth where each pixel's ray enters the part and where it leaves
+it, and each part's amodal silhouette. A part's points are the back-projections of both depths at its
+pixels: the pixels of its own mask (where the image says exactly where it is) and, where the other
+part covers it, the pixels its predicted amodal silhouette claims (the object behind the hands, the
+legs behind a box). Each point is drawn from a pixel at a uniformly random position inside it, so
+the clouds have ``num_points`` points whatever the mask's size.
+
+Metric depth as HDM's: the relative depths are scaled by the crop's reference depth ``d``, from the
+network's scale head (``depth="learned"``, metric up to the learned size of people and objects) or
+from the GT (``depth="gt"``, for evaluating shape alone).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from intertrack.data.files import FormatError
+from intertrack.data.sequence import IntertrackSequence
+from intertrack.errors import UserError
+from intertrack.models.depthmaps import DepthMapNet, DepthMapNetConfig, DepthMapOutput
+from intertrack.models.hdm import View
+from intertrack.models.weights import load_state, packaged_weights, weights_id
+from intertrack.recon.hdm_data import read_frame_views, views_to_torch
+from intertrack.recon.points import PointsSeq
+
+__all__ = ["DepthMapsConfig", "backproject", "depthmap_points", "depthmaps_weights_ids", "load_depthmaps", "maps_to_points"]
+
+WEIGHTS = "depthmaps"
+INFERENCE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DepthMapsConfig:
+    """Settings of the ``depthmaps`` reconstruction source."""
+
+    num_points: int = 8192
+    """points per part and frame."""
+    depth: Literal["learned", "gt"] = "learned"
+    """metric depth of each frame: the learned scale head, or the GT (needs gt/)."""
+    amodal: bool = True
+    """add each part's pixels hidden behind the other part where its predicted amodal silhouette is."""
+    amodal_threshold: float = 0.5
+    """probability above which a pixel is in a part's amodal silhouette."""
+    batch: int = 8
+    """frames per network pass."""
+    weights: Path | None = None
+    """weights file (default: the packaged depthmaps weights)."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.num_points < 16:
+            raise ValueError(f"depthmaps.num_points must be >= 16, got {self.num_points}")
+        if self.batch < 1:
+            raise ValueError(f"depthmaps.batch must be >= 1, got {self.batch}")
+        if not 0 < self.amodal_threshold < 1:
+            raise ValueError(f"depthmaps.amodal_threshold must be in (0, 1), got {self.amodal_threshold}")
+
+
+def depthmaps_weights_ids(cfg: DepthMapsConfig) -> list[str]:
+    """File id of the weights and the inference version (for cache fingerprints)."""
+    return [f"inference-v{INFERENCE_VERSION}", weights_id(cfg.weights, WEIGHTS, "depth-map")]
+
+
+def load_depthmaps(path: Path | None = None) -> tuple[DepthMapNet, dict]:
+    """The network from a weights file written by ``intertrack train depthmaps`` (default: packaged)."""
+    p = Path(path) if path else packaged_weights(WEIGHTS)
+    state, meta = load_state(p)
+    if meta.get("model") != "depthmaps" or "net" not in meta:
+        raise FormatError(f"{p}: not depth-map weights (its header says model {meta.get('model')!r})")
+    net = DepthMapNet(DepthMapNetConfig.from_dict(meta["net"]))
+    net.load_state_dict(state)
+    return net.eval(), meta
+
+
+def backproject(u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-space points (..., 3) of pixel coordinates ``u``, ``v`` at depths ``z`` under ``K`` (3, 3)."""
+    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    return torch.stack([x * z, y * z, z], -1)
+
+
+def _part_pixels(own: torch.Tensor, other: torch.Tensor, amodal_prob: torch.Tensor | None, threshold: float) -> torch.Tensor:
+    """(S, S) bool: the pixels whose depths make a part's points (see the module docstring)."""
+    sel = own > 0.5
+    if amodal_prob is not None:
+        sel = sel | ((amodal_prob > threshold) & (other > 0.5))
+    if not sel.any() and amodal_prob is not None:  # the part is hidden: its amodal guess, or its likeliest pixels
+        sel = amodal_prob > threshold
+        if not sel.any():
+            flat = torch.zeros(amodal_prob.numel(), dtype=torch.bool)
+            flat[torch.topk(amodal_prob.reshape(-1), 16).indices] = True
+            sel = flat.reshape(amodal_prob.shape)
+    return sel
+
+
+def maps_to_points(out: DepthMapOutput, view: View, depth: torch.Tensor, n: int, *, amodal: bool = True,
+                   threshold: float = 0.5, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """(human, object) points (B, n, 3), camera space, from the network's maps of ``view`` scaled by
+    the reference depths ``depth`` (B,)."""
+    b, _, s, _ = out.front.shape
+    prob = torch.sigmoid(out.amodal) if amodal else None
+    parts = []
+    for p in range(2):
+        pts = torch.zeros(b, n, 3)
+        for i in range(b):
+            sel = _part_pixels(view.masks[i, p], view.masks[i, 1 - p], None if prob is None else prob[i, p], threshold)
+            if not sel.any():  # no pixel at all (no amodal guess asked for): the crop centre's ray
+                sel = torch.zeros(s, s, dtype=torch.bool)
+                sel[s // 2, s // 2] = True
+            ys, xs = torch.nonzero(sel, as_tuple=True)
+            pick = torch.randint(len(ys), (n,), generator=generator)
+            layer = torch.randint(2, (n,), generator=generator)
+            jitter = torch.rand(n, 2, generator=generator) - 0.5
+            rel = torch.where(layer == 0, out.front[i, p, ys[pick], xs[pick]], out.back[i, p, ys[pick], xs[pick]])
+            z = depth[i] * (1 + rel)
+            pts[i] = backproject(xs[pick].float() + jitter[:, 0], ys[pick].float() + jitter[:, 1], z, view.K[i])
+        parts.append(pts)
+    return parts[0], parts[1]
+
+
+def _gt_depths(seq: IntertrackSequence, frames: list[int]) -> np.ndarray:
+    from intertrack.recon.depthmaps_data import reference_depth
+
+    gh, go = seq.gt_human(), seq.gt_object()
+    if gh is None or go is None:
+        raise UserError(f"{seq.root}: depthmaps.depth='gt' needs gt/human.npz and gt/object.npz; use depth='learned'")
+    ov = go.vertices_cam()
+    return np.array([reference_depth(gh.vertices[i], gh.faces, ov[i], go.faces) for i in frames], np.float32)
+
+
+@torch.no_grad()
+def depthmap_points(seq: IntertrackSequence, cfg: DepthMapsConfig | None = None, *, frames: list[int] | None = None,
+                    progress: bool = True) -> PointsSeq:  # fmt: skip
+    """The depth-map model's per-frame human and object points of ``seq`` (camera space, metres), of
+    every frame or of the listed ``frames`` (in that order). Frames without any mask pixel copy the
+    nearest frame that has some (``info["empty_frames"]``)."""
+    from tqdm import tqdm
+
+    cfg = cfg or DepthMapsConfig()
+    frames = list(range(len(seq))) if frames is None else [int(i) for i in frames]
+    if not frames or min(frames) < 0 or max(frames) >= len(seq):
+        raise ValueError(f"frames must be a non-empty list of indices in [0, {len(seq)})")
+    net, meta = load_depthmaps(cfg.weights)
+    size = net.cfg.image_size
+    views = [read_frame_views(seq, i, size) for i in frames]
+    valid = [i for i, v in enumerate(views) if v is not None]
+    if not valid:
+        raise UserError(f"{seq.root}: no frame has human or object mask pixels; the depth-map model needs the masks")
+    gt = _gt_depths(seq, frames) if cfg.depth == "gt" else None
+    g = torch.Generator().manual_seed(cfg.seed)
+    n = cfg.num_points
+    hum = np.zeros((len(frames), n, 3), np.float32)
+    obj = np.zeros((len(frames), n, 3), np.float32)
+    depths = np.zeros(len(frames), np.float32)
+    for a in tqdm(range(0, len(valid), cfg.batch), desc="depthmaps", disable=not progress, unit="batch"):
+        idx = valid[a : a + cfg.batch]
+        fv = [views[i] for i in idx]
+        view = views_to_torch(*(np.stack([getattr(v, k)[0] for v in fv]) for k in ("image", "masks", "dist", "K")))
+        out = net(view)
+        d = torch.as_tensor(gt[idx]) if gt is not None else out.log_scale.exp() / view.radius
+        h, o = maps_to_points(out, view, d, n, amodal=cfg.amodal, threshold=cfg.amodal_threshold, generator=g)
+        hum[idx], obj[idx], depths[idx] = h.numpy(), o.numpy(), d.numpy()
+    empty = [i for i, v in enumerate(views) if v is None]
+    for i in empty:
+        j = min(valid, key=lambda k: abs(k - i))
+        hum[i], obj[i], depths[i] = hum[j], obj[j], depths[j]
+    info = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+            "weights_step": meta.get("step"), "empty_frames": [frames[i] for i in empty], "depth_m": depths.round(4).tolist()}  # fmt: skip
+    return PointsSeq(hum, obj, "depthmaps", info)

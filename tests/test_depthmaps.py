@@ -1,0 +1,140 @@
+"""The depth-map model: exact depth layers of meshes, back-projection, the network's shapes and
+determinism, the points it gives, and the shared training loop (resume, two processes = one)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from intertrack.models.depthmaps import DepthMapNet, DepthMapNetConfig, DepthMapOutput, crop_rays
+from intertrack.models.hdm import View
+from intertrack.ops.raster import depth_layers
+from intertrack.recon.depthmaps import backproject, maps_to_points
+
+
+def _slab(lo, hi, K, size):
+    """Naive reference: entry / exit depth of each pixel centre's ray through an axis-aligned box."""
+    h, w = size
+    Kinv = np.linalg.inv(K)
+    front = np.full(size, np.inf)
+    back = np.full(size, -np.inf)
+    for y in range(h):
+        for x in range(w):
+            d = Kinv @ np.array([x, y, 1.0])
+            d = d / d[2]
+            t0, t1 = -np.inf, np.inf
+            for a in range(3):
+                if d[a] == 0:
+                    if not lo[a] <= 0 <= hi[a]:
+                        t0, t1 = np.inf, -np.inf
+                    continue
+                ta, tb = sorted((lo[a] / d[a], hi[a] / d[a]))
+                t0, t1 = max(t0, ta), min(t1, tb)
+            if t1 >= t0:
+                front[y, x], back[y, x] = t0, t1  # z = t since d_z = 1
+    return front, back
+
+
+@pytest.mark.parametrize("centre", [(0.0, 0.0, 2.0), (0.3, -0.2, 1.5)])
+def test_box_depth_layers_match_the_analytic_values(centre):
+    box = trimesh.creation.box(extents=[0.4, 0.3, 0.5])
+    v = box.vertices + np.array(centre)
+    K = np.array([[90.0, 0.0, 23.7], [0.0, 95.0, 24.2], [0.0, 0.0, 1.0]])
+    front, back, cover = depth_layers(v, box.faces, K, (48, 50))
+    ref_f, ref_b = _slab(v.min(0), v.max(0), K, (48, 50))
+    hit = np.isfinite(ref_f)
+    # pixel centres exactly on an edge may go either way; elsewhere the cover is exact
+    assert (cover != hit).sum() <= 0.01 * hit.sum()
+    both = cover & hit
+    assert both.sum() > 100
+    np.testing.assert_allclose(front[both], ref_f[both], atol=1e-5)
+    np.testing.assert_allclose(back[both], ref_b[both], atol=1e-5)
+    assert np.isinf(front[~cover]).all() and np.isinf(back[~cover]).all()
+
+
+def test_depth_layers_of_a_large_triangle_and_errors():
+    # one triangle covering the whole image: the largest bucket, depth of a plane z = 2 + 0.1 x
+    v = np.array([[-10.0, -10.0, 2.0 - 1.0], [10.0, -10.0, 2.0 + 1.0], [0.0, 10.0, 2.0]])
+    K = np.array([[20.0, 0, 15.5], [0, 20.0, 15.5], [0, 0, 1]])
+    front, back, cover = depth_layers(v, np.array([[0, 1, 2]]), K, (32, 32))
+    assert cover.all()
+    np.testing.assert_allclose(front, back)
+    assert front.min() > 1.0 and front.max() < 3.0
+    with pytest.raises(ValueError, match="expected"):
+        depth_layers(v[:, :2], np.array([[0, 1, 2]]), K, (32, 32))
+    with pytest.raises(ValueError, match="positive"):
+        depth_layers(v, np.array([[0, 1, 2]]), K, (0, 32))
+
+
+def test_backproject_against_a_per_pixel_reference():
+    K = torch.tensor([[100.0, 0.0, 30.0], [0.0, 110.0, 25.0], [0.0, 0.0, 1.0]])
+    g = torch.Generator().manual_seed(0)
+    u, v, z = torch.rand(50, generator=g) * 60, torch.rand(50, generator=g) * 50, 1 + torch.rand(50, generator=g) * 3
+    p = backproject(u, v, z, K)
+    Kinv = np.linalg.inv(K.numpy().astype(np.float64))
+    for i in range(50):
+        ref = z[i].item() * (Kinv @ np.array([u[i].item(), v[i].item(), 1.0]))
+        np.testing.assert_allclose(p[i].numpy(), ref, rtol=1e-5, atol=1e-6)
+        uvw = K.numpy() @ p[i].numpy()
+        np.testing.assert_allclose(uvw[:2] / uvw[2], [u[i].item(), v[i].item()], atol=1e-3)
+
+
+def _view(b: int, s: int, seed: int = 0) -> View:
+    g = torch.Generator().manual_seed(seed)
+    masks = torch.zeros(b, 2, s, s)
+    masks[:, 0, s // 4 : s // 2, s // 4 : 3 * s // 4] = 1
+    masks[:, 1, s // 2 : 3 * s // 4, s // 3 : 2 * s // 3] = 1
+    K = torch.tensor([[s * 1.2, 0, (s - 1) / 2], [0, s * 1.2, (s - 1) / 2], [0, 0, 1.0]]).expand(b, 3, 3).clone()
+    centre = torch.tensor([0.0, 0.0, 1.0]).expand(b, 3).clone()
+    return View(torch.rand(b, 3, s, s, generator=g) * 2 - 1, masks, torch.rand(b, 2, s, s, generator=g), K, centre,
+                torch.full((b,), s / (2 * s * 1.2)))  # fmt: skip
+
+
+def test_network_shapes_order_and_determinism():
+    torch.manual_seed(0)
+    net = DepthMapNet(DepthMapNetConfig(image_size=32, width=8, levels=3)).eval()
+    for p in net.head.parameters():  # a non-zero head, so that the maps vary
+        torch.nn.init.normal_(p, std=0.5)
+    view = _view(3, 32)
+    with torch.no_grad():
+        a, b = net(view), net(view)
+    assert a.front.shape == a.back.shape == a.amodal.shape == (3, 2, 32, 32)
+    assert a.log_scale.shape == (3,)
+    assert (a.back >= a.front).all()
+    assert torch.equal(a.front, b.front) and torch.equal(a.log_scale, b.log_scale)
+    with pytest.raises(ValueError, match="32-px"):
+        net(_view(1, 16))
+    with pytest.raises(ValueError, match="divisible"):
+        DepthMapNet(DepthMapNetConfig(image_size=30, levels=3))
+    rays = crop_rays(view.K, 32)
+    assert rays.shape == (3, 2, 32, 32)
+    assert torch.allclose(rays[0, :, 16, 16], (torch.tensor([16.0, 16.0]) - 15.5) / (32 * 1.2))
+
+
+def test_points_come_from_the_right_pixels_and_depths():
+    s, b = 32, 2
+    view = _view(b, s)
+    front = torch.zeros(b, 2, s, s)
+    back = torch.full((b, 2, s, s), 0.1)
+    amodal = torch.full((b, 2, s, s), -10.0)
+    amodal[:, 1, s // 4 : s // 2, s // 3 : 2 * s // 3] = 10.0  # the object's hidden part, behind the human
+    out = DepthMapOutput(front, back, amodal, torch.zeros(b))
+    d = torch.tensor([2.0, 3.0])
+    g = torch.Generator().manual_seed(0)
+    h, o = maps_to_points(out, view, d, 2000, generator=g)
+    assert h.shape == o.shape == (b, 2000, 3)
+    for i in range(b):
+        z = h[i, :, 2]
+        assert torch.isclose(z, d[i]).logical_or(torch.isclose(z, d[i] * 1.1)).all()
+        uvw = h[i] @ view.K[i].T
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        assert (u > s // 4 - 0.51).all() and (u < 3 * s // 4 - 0.49).all() and (v > s // 4 - 0.51).all() and (v < s // 2 - 0.49).all()
+        ov = o[i] @ view.K[i].T
+        rows = ov[:, 1] / ov[:, 2]
+        assert (rows < s // 4 - 0.501).sum() == 0
+        assert ((rows > s // 4) & (rows < s // 2)).any(), "the amodal pixels behind the human give object points"
+    _, o_vis = maps_to_points(out, view, d, 2000, amodal=False, generator=g)
+    rows = (o_vis[0] @ view.K[0].T)[:, 1] / (o_vis[0] @ view.K[0].T)[:, 2]
+    assert (rows > s // 2 - 0.51).all(), "without amodal pixels only the object's own mask"
