@@ -1,5 +1,6 @@
-"""HDM per frame on ProciGen-Video test sequences: F@1cm human / object / combined (normalized
-protocol) and seconds per frame, for several DDIM settings, the stage-1-only ablation and noisy-gt.
+"""Per-frame reconstruction on ProciGen-Video test sequences: F@1cm human / object / combined
+(normalized protocol) and seconds per frame of HDM (several DDIM settings, the stage-1-only
+ablation), the depth-map model (``depthmaps ...`` settings) and noisy-gt, all in one process.
 
 Run: ``python benchmarks/bench_hdm.py --dataset DS`` with DS from
 ``intertrack synth --out DS --split test --sequences 10 --seed 1``. Frames: every ``--frame-stride``-th
@@ -23,6 +24,7 @@ import torch
 
 from intertrack.data.sequence import find_sequences, read_sequence
 from intertrack.eval.protocols import Part, evaluate_sequence
+from intertrack.recon.depthmaps import DepthMapsConfig, depthmap_points
 from intertrack.recon.hdm import HDMConfig, hdm_points
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 
@@ -43,6 +45,8 @@ SETTINGS = {
     "2 samples of 4096": HDMConfig(samples=2),
     "3 samples of 2048": HDMConfig(samples=3, stage1_points=2048),
     "no silhouette guidance": HDMConfig(guide=False),
+    "depthmaps (default)": DepthMapsConfig(),
+    "depthmaps, visible pixels only": DepthMapsConfig(amodal=False),
 }
 
 
@@ -75,6 +79,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench_hdm"))
     ap.add_argument("--weights-stage1", type=Path, default=None, help="stage-1 weights to score (default: the packaged ones)")
     ap.add_argument("--weights-stage2", type=Path, default=None, help="stage-2 weights to score (default: the packaged ones)")
+    ap.add_argument("--depthmaps-weights", type=Path, default=None, help="depth-map weights to score (default: the packaged ones)")
     args = ap.parse_args()
     weights = {"weights_stage1": args.weights_stage1, "weights_stage2": args.weights_stage2}
     seqs = find_sequences(args.dataset, args.split)[: args.sequences]
@@ -91,6 +96,9 @@ def main() -> None:
             if name == "noisy-gt":
                 p = noisy_gt_points(seq, NoisyGTConfig(), progress=False)
                 p = replace(p, human_points=p.human_points[frames], object_points=p.object_points[frames])
+            elif isinstance(SETTINGS[name], DepthMapsConfig):
+                cfg = replace(SETTINGS[name], depth=args.depth, seed=args.seed, weights=args.depthmaps_weights)
+                p = depthmap_points(seq, cfg, frames=frames, progress=False)
             else:
                 p = hdm_points(seq, replace(SETTINGS[name], depth=args.depth, seed=args.seed, **weights), frames=frames, progress=False)
             secs += time.perf_counter() - t0
@@ -100,8 +108,8 @@ def main() -> None:
                       **{part: _mean(per_seq, "normalized", part, "fscore@0.01") for part in ("human", "object", "combined")},
                       "metric_chamfer_cm": _mean(per_seq, "metric", "combined", "chamfer")}  # fmt: skip
         print(name, json.dumps(runs[name]), flush=True)
-    named = ", ".join(f"{k} {v}" for k, v in weights.items() if v)
-    lines = [f"HDM per frame{' (' + named + ')' if named else ''}, {len(seqs)} {args.split} sequences, every "
+    named = ", ".join(f"{k} {v}" for k, v in {**weights, "depthmaps": args.depthmaps_weights}.items() if v)
+    lines = [f"Per frame{' (' + named + ')' if named else ''}, {len(seqs)} {args.split} sequences, every "
              f"{args.frame_stride}th frame, depth {args.depth} "
              f"(F@1cm, normalized protocol; 2-core CPU, {torch.get_num_threads()} threads)", "",
              "| source | human | object | combined | metric Chamfer (cm) | s / frame |", "|---|---|---|---|---|---|"]  # fmt: skip
@@ -112,7 +120,7 @@ def main() -> None:
     (args.out / "results.json").write_text(json.dumps(runs, indent=1))
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    record([("hdm per frame", f"{name}{f', seed {args.seed}' if args.seed else ''}{', ' + named if named else ''}, depth {args.depth}: F@1cm comb {runs[name]['combined']:.3f} ({runs[name]['frames']} "
+    record([("depthmaps per frame" if name.startswith("depthmaps") else "hdm per frame", f"{name}{f', seed {args.seed}' if args.seed else ''}{', ' + named if named else ''}, depth {args.depth}: F@1cm comb {runs[name]['combined']:.3f} ({runs[name]['frames']} "
              f"{args.split} frames of {args.dataset.name})", runs[name]["seconds_per_frame"] * 1000, None) for name in names])  # fmt: skip
 
 

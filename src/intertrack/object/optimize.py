@@ -38,12 +38,19 @@ from torch import Tensor
 from intertrack.ops.crop import crop_image, crop_intrinsics, mask_box, square_box
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.rotations import axis_angle_to_matrix
-from intertrack.ops.splat import edge_distance_map, edge_loss, silhouette_loss, soft_silhouette
+from intertrack.ops.splat import (
+    edge_distance_map,
+    edge_loss,
+    outside_distance_loss,
+    outside_distance_map,
+    silhouette_loss,
+    soft_silhouette,
+)
 from intertrack.ops.subset import random_subset
 from intertrack.ops.temporal import acceleration
 
 __all__ = ["MaskCrops", "ObjectLosses", "ObjectOptConfig", "ObjectPose", "ObjectTrack", "carry_points", "crop_masks",
-           "normalising_frame", "optimize_object", "random_subset", "remove_outliers", "warmup_cosine"]  # fmt: skip
+           "normalising_frame", "object_mask_iou", "reinit_missing_frames", "optimize_object", "random_subset", "remove_outliers", "warmup_cosine"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +81,15 @@ class ObjectOptConfig:
     chamfer_weight: float = 10.0
     silhouette_weight: float = 1e-3
     """occlusion-aware silhouette (sum over pixels at 224 px; rescaled to ``render_size``)."""
+    outside_weight: float = 0.0
+    """the points' distance to the object and human masks in the object crop (squared, in 112-px
+    crop pixels, mean over points; :func:`intertrack.ops.splat.outside_distance_loss`): points that
+    project off both masks are pulled in from any distance, where the silhouette term's gradient
+    reaches a few pixels. The human mask counts as inside (the object may be behind the person)."""
+    reinit_miss: float = 0.5
+    """a visible frame whose initial projection misses its mask (2-D centroids further apart than this
+    fraction of the mask box's larger side, or boxes overlapping less than 10%) has its initial
+    translation moved, at its depth, so that the two centroids meet (0: never)."""
     edge_weight: float = 0.0
     """edge distance-transform term (official code: 1e-4, `--preset paper`; off by default: its
     7x7 max-pool costs as much as the silhouette itself for little gain over the silhouette)."""
@@ -117,19 +133,21 @@ class ObjectTrack:
 @dataclass
 class MaskCrops:
     """Per-frame object-crop masks at ``size`` px and the crop intrinsics: ``object`` / ``human``
-    (T, S, S) bool, ``K`` (T, 3, 3), ``edge`` (T, S, S) float32 edge distance maps."""
+    (T, S, S) bool, ``K`` (T, 3, 3), ``edge`` (T, S, S) float32 edge distance maps, ``outside``
+    (T, S, S) float32 distance (pixels) to the union of the two masks."""
 
     object: np.ndarray
     human: np.ndarray
     K: np.ndarray
     edge: np.ndarray
+    outside: np.ndarray | None = None
 
 
 def crop_masks(object_masks: np.ndarray, human_masks: np.ndarray, K: np.ndarray, size: int) -> MaskCrops:
     """Object crops (object-mask box x 1.5; the union box when the object has < 30 pixels; the
     whole frame when both are empty) of every frame's masks."""
     t, h, w = object_masks.shape
-    obj, hum, Ks, edge = [], [], [], []
+    obj, hum, Ks, edge, outside = [], [], [], [], []
     for i in range(t):
         box = mask_box(object_masks[i], min_pixels=30)
         box = square_box(box, scale=1.5) if box is not None else None
@@ -137,11 +155,76 @@ def crop_masks(object_masks: np.ndarray, human_masks: np.ndarray, K: np.ndarray,
             union = mask_box(object_masks[i] | human_masks[i])
             box = square_box(union, scale=1.0) if union is not None else square_box((0, 0, w, h), scale=1.0)
         om = crop_image(object_masks[i].astype(np.uint8), box, size, nearest=True) > 0
+        hm = crop_image(human_masks[i].astype(np.uint8), box, size, nearest=True) > 0
         obj.append(om)
-        hum.append(crop_image(human_masks[i].astype(np.uint8), box, size, nearest=True) > 0)
+        hum.append(hm)
         Ks.append(crop_intrinsics(K, box, size))
         edge.append(edge_distance_map(om))
-    return MaskCrops(np.stack(obj), np.stack(hum), np.stack(Ks), np.stack(edge).astype(np.float32))
+        outside.append(outside_distance_map(om | hm) if om.any() else np.zeros(om.shape, np.float32))
+    return MaskCrops(np.stack(obj), np.stack(hum), np.stack(Ks), np.stack(edge).astype(np.float32),
+                     np.stack(outside).astype(np.float32))  # fmt: skip
+
+
+@torch.no_grad()
+def object_mask_iou(points_cam: np.ndarray, masks: MaskCrops, *, radius_px: float = 1.7, chunk: int = 16) -> np.ndarray:
+    """(T,) IoU of the object's projection (``points_cam`` (T, N, 3) splatted, coverage > 0.5) with its
+    mask in each frame's object crop, over the pixels outside the human mask (where the human hides
+    the object, its mask says nothing); NaN where neither has a pixel."""
+    t, size = points_cam.shape[0], masks.object.shape[-1]
+    out = np.full(t, np.nan)
+    for a in range(0, t, chunk):
+        sl = slice(a, min(t, a + chunk))
+        S = soft_silhouette(torch.as_tensor(points_cam[sl], dtype=DTYPE), torch.as_tensor(masks.K[sl], dtype=DTYPE),
+                            (size, size), radius_px=radius_px).numpy() > 0.5  # fmt: skip
+        free = ~masks.human[sl]
+        m = masks.object[sl]
+        inter = (S & m & free).sum((1, 2))
+        union = ((S | m) & free).sum((1, 2))
+        out[sl] = np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+    return out
+
+
+def _box(mask: np.ndarray) -> tuple[float, float, float, float] | None:
+    ys, xs = np.nonzero(mask)
+    return None if len(xs) == 0 else (xs.min(), ys.min(), xs.max() + 1.0, ys.max() + 1.0)
+
+
+def _box_iou(a, b) -> float:
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def reinit_missing_frames(points_cam: np.ndarray, masks: MaskCrops, frames: np.ndarray, miss: float) -> tuple[np.ndarray, list[int]]:
+    """Image-plane shifts (T, 3), camera space, that move each listed frame's ``points_cam`` (T, N, 3)
+    at its depth so that its projection's 2-D centroid meets its object mask's, for the frames whose
+    projection misses the mask (centroids further apart than ``miss`` x the mask box's larger side,
+    or boxes overlapping less than 10%); zero elsewhere. Returns (shifts, the frames moved)."""
+    shifts = np.zeros((points_cam.shape[0], 3))
+    moved = []
+    for i in np.flatnonzero(frames):
+        mb = _box(masks.object[i])
+        if mb is None:
+            continue
+        K = masks.K[i]
+        p = points_cam[i]
+        front = p[:, 2] > 1e-6
+        if not front.any():
+            continue
+        uv = (p[front] @ K.T)[:, :2] / (p[front] @ K.T)[:, 2:]
+        ys, xs = np.nonzero(masks.object[i])
+        mc = np.array([xs.mean(), ys.mean()])
+        pc = uv.mean(0)
+        pb = (*uv.min(0), *(uv.max(0) + 1.0))
+        side = max(mb[2] - mb[0], mb[3] - mb[1])
+        if np.linalg.norm(mc - pc) > miss * side or _box_iou(mb, pb) < 0.1:
+            z = float(np.median(p[front, 2]))
+            shifts[i, 0] = z * (mc[0] - pc[0]) / K[0, 0]
+            shifts[i, 1] = z * (mc[1] - pc[1]) / K[1, 1]
+            moved.append(int(i))
+    return shifts, moved
 
 
 def normalising_frame(human_points: np.ndarray, object_points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -244,9 +327,11 @@ class ObjectLosses:
             self.m_obj, self.m_hum = (torch.as_tensor(m, dtype=dt) for m in (masks.object, masks.human))
             self.K = torch.as_tensor(masks.K, dtype=dt)
             self.edge = torch.as_tensor(masks.edge, dtype=dt)
+            self.outside = None if masks.outside is None else torch.as_tensor(masks.outside, dtype=dt) * (112 / cfg.render_size)
         self.sil_scale = (224 / cfg.render_size) ** 2
         self._chamfers: dict[tuple, CachedChamfer] = {}
         self.weights = {"chamfer": cfg.chamfer_weight, "silhouette": cfg.silhouette_weight, "edge": cfg.edge_weight,
+                        "outside": cfg.outside_weight,
                         "acc_points": cfg.acc_points_weight, "acc_rotation": cfg.acc_rotation_weight,
                         "acc_translation": cfg.acc_translation_weight, "acc_scale": cfg.acc_scale_weight}  # fmt: skip
 
@@ -258,6 +343,11 @@ class ObjectLosses:
             self._chamfers[key] = CachedChamfer(self.target[sl], every=self.cfg.search_every)
         cw = self.cw[sl]
         out["chamfer"] = (self._chamfers[key](x, step) * cw).sum() / cw.sum().clamp_min(1e-9)
+        if self.masks is not None and self.cfg.outside_weight > 0 and self.outside is not None:
+            idx_all = torch.arange(sl.start or 0, (sl.start or 0) + x.shape[0])
+            d = outside_distance_loss(x * self.D + self.centre, self.K[idx_all], self.outside[idx_all])
+            fw = self.fw[idx_all]
+            out["outside"] = (d * fw).sum() / fw.sum().clamp_min(1e-9)
         if self.masks is not None and (self.cfg.silhouette_weight > 0 or self.cfg.edge_weight > 0):
             idx = torch.arange(sl.start or 0, (sl.start or 0) + x.shape[0])
             if step is not None and self.cfg.silhouette_frames < len(idx):
@@ -326,6 +416,13 @@ def optimize_object(
         shape = can0.clone().requires_grad_(True)
     else:
         shape = torch.as_tensor(template / D, dtype=dt)
+    reinit: list[int] = []
+    if masks is not None and cfg.reinit_miss > 0:  # frames whose initial projection misses the mask
+        with torch.no_grad():
+            can = shape - shape.mean(0) if template is None else shape
+            x0 = (can @ Rp.transpose(1, 2) + torch.as_tensor(t_init, dtype=dt)[:, None]).double().numpy() * D + centre
+        shifts, reinit = reinit_missing_frames(x0, masks, good, cfg.reinit_miss)
+        t_init = t_init + shifts / D
     w = torch.zeros(t_frames, 3, dtype=dt, requires_grad=True)
     tr = torch.as_tensor(t_init, dtype=dt).clone().requires_grad_(True)
     log_s = torch.zeros(t_frames, dtype=dt, requires_grad=True)
@@ -357,6 +454,6 @@ def optimize_object(
             moved = carry_points(dense, can_clean.double().numpy(), shape.detach().double().numpy())
             o = (moved - shape.detach().double().numpy().mean(0)) * D
         o = remove_outliers(o)
-    history.update(seconds=time.time() - t0, canonical_frame=k, gate=float(gate), frames_gated=int(good.sum()),
+    history.update(seconds=time.time() - t0, canonical_frame=k, gate=float(gate), frames_gated=int(good.sum()), reinitialised=reinit,
                    normalising_size_m=D)  # fmt: skip
     return ObjectTrack(o.astype(np.float32), R.astype(np.float32), t_m.astype(np.float32), s.astype(np.float32), k, history)

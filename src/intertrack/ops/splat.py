@@ -32,6 +32,8 @@ from torch import Tensor
 __all__ = [
     "edge_distance_map",
     "edge_loss",
+    "outside_distance_loss",
+    "outside_distance_map",
     "owned_points",
     "silhouette_loss",
     "soft_silhouette",
@@ -292,6 +294,41 @@ def edge_loss(
     if d.shape not in (s.shape, s.shape[1:]):
         raise ValueError(f"dist_map must be {tuple(s.shape)} or {tuple(s.shape[1:])}, got {tuple(d.shape)}")
     return ((_dilate(s) - s) * d).sum((-2, -1))
+
+
+def outside_distance_map(mask: Bool[np.ndarray, "H W"]) -> Float[np.ndarray, "H W"]:
+    """Euclidean distance (pixels) of every pixel to the nearest pixel of ``mask`` (0 inside); an empty
+    mask gives all zeros (no evidence, no pull). Compute once per frame for :func:`outside_distance_loss`."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask must be (H, W), got shape {m.shape}")
+    m = m > 0.5 if m.dtype != bool else m
+    if not m.any():
+        return np.zeros(m.shape, dtype=np.float32)
+    return ndimage.distance_transform_edt(~m).astype(np.float32)
+
+
+def outside_distance_loss(
+    points_cam: Float[Tensor, "B N 3"], K: Float[Tensor, "B 3 3"], dist_map: Float[Tensor, "B H W"]
+) -> Float[Tensor, " B"]:
+    """Per-frame mean over points of the squared distance (pixels) from each point's projection to the
+    region ``dist_map`` is zero on (:func:`outside_distance_map`): points that project outside the
+    region are pulled back in, from any distance (unlike a splatted silhouette, whose gradient
+    reaches only a few pixels). Bilinear in the image, and beyond the image the distance to its
+    border is added; points behind the camera cost nothing."""
+    if points_cam.ndim != 3 or dist_map.ndim != 3 or K.shape[-2:] != (3, 3):
+        raise ValueError("points_cam (B, N, 3), K (B, 3, 3) and dist_map (B, H, W) expected")
+    h, w = dist_map.shape[-2:]
+    z = points_cam[..., 2]
+    front = z > 1e-6
+    uvw = points_cam @ K.transpose(-1, -2)
+    zs = torch.where(front, uvw[..., 2], torch.ones_like(z))
+    u, v = uvw[..., 0] / zs, uvw[..., 1] / zs
+    uc, vc = u.clamp(0, w - 1), v.clamp(0, h - 1)
+    grid = torch.stack([2 * uc / max(w - 1, 1) - 1, 2 * vc / max(h - 1, 1) - 1], -1)[:, :, None]  # (B, N, 1, 2)
+    d = F.grid_sample(dist_map[:, None].to(points_cam.dtype), grid, mode="bilinear", align_corners=True)[:, 0, :, 0]
+    d = d + (u - uc).abs() + (v - vc).abs()
+    return (d.pow(2) * front).sum(-1) / front.sum(-1).clamp_min(1)
 
 
 # ----------------------------------------------------------------------------- hard z-buffer
