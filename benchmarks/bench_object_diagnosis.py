@@ -103,7 +103,7 @@ def shape_alignment(shape: np.ndarray, gt_v: np.ndarray, gt_f: np.ndarray, n: in
 
 
 def run_sequence(seq, pts: PointsSeq, cfg: ObjectOptConfig) -> dict:
-    go, gh = seq.gt_object(), seq.gt_human()
+    go = seq.gt_object()
     m_obj, m_hum, _ = seq.masks()
     K = seq.camera.K
     vis = visibility_sequence(pts.human_points, pts.object_points, K, (seq.meta.width, seq.meta.height))

@@ -7,7 +7,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from intertrack.object.optimize import MaskCrops, ObjectOptConfig, object_mask_iou, optimize_object, reinit_missing_frames
+from intertrack.object.optimize import (
+    MaskCrops,
+    ObjectOptConfig,
+    object_mask_iou,
+    optimize_object,
+    reinit_missing_frames,
+)
 from intertrack.ops.splat import outside_distance_loss, outside_distance_map
 
 S = 48
@@ -84,6 +90,6 @@ def test_a_frame_whose_projection_misses_its_mask_is_reinitialised():
 def test_object_mask_iou():
     masks = np.stack([_disc(23.5, 23.5, 7), _disc(10, 10, 4), np.zeros((S, S), bool)])
     dense = _ball((0, 0, 2.0), n=4000, r=0.2)  # a disc of 6 px (+ the splat radius) at the centre
-    pts = np.stack([dense, dense, dense + [5.0, 0, 0]])
+    pts = np.stack([dense, dense, dense + np.array([5.0, 0, 0])])
     iou = object_mask_iou(pts, _crops(masks))
     assert iou[0] > 0.7 and iou[1] < 0.1 and np.isnan(iou[2])

@@ -49,8 +49,22 @@ from intertrack.ops.splat import (
 from intertrack.ops.subset import random_subset
 from intertrack.ops.temporal import acceleration
 
-__all__ = ["MaskCrops", "ObjectLosses", "ObjectOptConfig", "ObjectPose", "ObjectTrack", "carry_points", "crop_masks",
-           "normalising_frame", "object_mask_iou", "reinit_missing_frames", "optimize_object", "random_subset", "remove_outliers", "warmup_cosine"]  # fmt: skip
+__all__ = [
+    "MaskCrops",
+    "ObjectLosses",
+    "ObjectOptConfig",
+    "ObjectPose",
+    "ObjectTrack",
+    "carry_points",
+    "crop_masks",
+    "normalising_frame",
+    "object_mask_iou",
+    "optimize_object",
+    "random_subset",
+    "reinit_missing_frames",
+    "remove_outliers",
+    "warmup_cosine",
+]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
