@@ -10,9 +10,7 @@ from seq_fixture import write_seq
 
 
 def test_help_lists_commands(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["--help"])
-    assert e.value.code == 0
+    assert main(["--help"]) == 0
     out = capsys.readouterr().out
     for cmd in ("demo", "validate", "import-behave", "import-video", "eval", "setup-body", "info"):
         assert cmd in out

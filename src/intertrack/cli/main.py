@@ -47,6 +47,16 @@ def resolve_command(args: Sequence[str], commands: Mapping[str, Callable]) -> li
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args
+    verbose = "--verbose" in args
+    args = [a for a in args if a not in ("--debug", "--verbose")]
+    if args in ([], ["-h"], ["--help"]):  # the overview, at once (the commands' settings import torch)
+        from intertrack.cli.overview import overview
+
+        print(overview())
+        return 0
+
     import traceback
 
     import tyro
@@ -54,10 +64,6 @@ def main(argv: list[str] | None = None) -> int:
     from intertrack.cli.commands import COMMANDS, with_preset_defaults
     from intertrack.cli.common import is_user_error, setup_logging
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in args
-    verbose = "--verbose" in args
-    args = [a for a in args if a not in ("--debug", "--verbose")]
     args = resolve_command(args, COMMANDS)
     commands = with_preset_defaults(COMMANDS, args)
     setup_logging(verbose or debug)
