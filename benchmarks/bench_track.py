@@ -28,6 +28,7 @@ import numpy as np
 
 from intertrack.configs import apply_preset
 from intertrack.data.sequence import find_sequences, read_sequence
+from intertrack.eval.protocols import PROTOCOLS
 from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
 from intertrack.object.stage import ObjectStageConfig
@@ -98,7 +99,8 @@ def main() -> None:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
     rows = []
     t_start = time.time()
-    base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth), person_height=height)
+    base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth), person_height=height,
+                       protocols=PROTOCOLS)  # fmt: skip
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
     run_name += "" if height is None else f"-height-{height}"
     for seq in seqs:

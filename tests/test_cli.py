@@ -308,3 +308,11 @@ def test_synth_mocap_writes_into_the_user_cache(tmp_path, monkeypatch, capsys):
         main(["synth", "mocap", "--help"])
     help_text = " ".join(capsys.readouterr().out.split())
     assert "user cache" in help_text and "synth/motion/data/mocap_anny.npz" in help_text
+
+
+def test_track_scores_the_protocols_asked_for(tmp_path, fake_track, capsys):
+    assert _track_cfg(fake_track, tmp_path).protocols == ("normalized",)
+    assert len(_track_cfg(fake_track, tmp_path, "--protocols", "all").protocols) == 4
+    assert _track_cfg(fake_track, tmp_path, "--protocols", "metric,normalized").protocols == ("metric", "normalized")
+    assert main(["track", "SEQ", "--out", str(tmp_path / "run"), "--protocols", "normalised"]) == 2
+    assert "unknown protocol(s) normalised" in capsys.readouterr().err

@@ -50,7 +50,7 @@ def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monk
     assert res.human_vertices.shape == (3, 13718, 3) and res.has_object and not res.is_template
     assert res.R.shape == (3, 3, 3) and res.visibility.shape == (3,)
     for name in ("tracked", "input_points"):
-        assert set(metrics[name]) == {"normalized", "procrustes-frame", "procrustes-window", "metric"}
+        assert set(metrics[name]) == {"normalized"}, "the default scores one protocol"
         for part in ("human", "object", "combined"):
             m = metrics[name]["normalized"][part]
             assert 0 <= m["fscore@0.01"] <= 1 and {"fscore@0.005", "fscore@0.02", "fscore@0.05", "chamfer"} <= set(m)

@@ -76,8 +76,9 @@ class TrackConfig:
     """write RUN/result.rrd (rerun)."""
     eval_samples: int | None = None
     """surface samples per part for metrics.json (default: each protocol's, 8,192 or 10,000)."""
-    protocols: tuple[str, ...] = ("normalized", "procrustes-frame", "procrustes-window", "metric")
-    """evaluation protocols of metrics.json."""
+    protocols: tuple[str, ...] = ("normalized",)
+    """evaluation protocols of metrics.json when the sequence has GT (each costs a scoring pass of the
+    track and of the input points; ``intertrack eval RUN --protocol all`` scores the others later)."""
     redo: bool = False
     """recompute the listed stages even if cached."""
     person_height: float | Literal["gt"] | None = None

@@ -380,7 +380,13 @@ def synth_preview(sequence: tyro.conf.Positional[Path], out: Path | None = None,
 def synth_summary(dataset: tyro.conf.Positional[Path]) -> None:
     """Summarise a generated dataset: sequences and distinct instances per category, mean object
     visibility, share of frames with contact, and GT checks (max penetration depth, max hand-object
-    gap in contact frames). Writes <dataset>/summary.json.
+    gap in contact frames); per sequence the motion's checks: the object's and the wrists' median
+    and peak acceleration (cm/frame^2 at the sequence's frame rate, and m/s^2), the share of frames
+    with the body over 1 cm inside the object, the deepest point, the contact share and the share
+    of the hands' contact frames in which they touch the object, flagging the sequences outside the
+    bounds (object median 2.25 m/s^2 and peak 10.1 m/s^2, i.e. 1 and 4.5 cm/frame^2 at 15 fps;
+    wrists' peak 13.5 m/s^2 = 6 cm/frame^2; at most 5% of frames over 1 cm deep, none over 2 cm;
+    hands on the object in 95% of their contact frames). Writes <dataset>/summary.json.
 
     Args:
         dataset: the folder given to `intertrack synth --out`.
@@ -394,6 +400,24 @@ def synth_summary(dataset: tyro.conf.Positional[Path]) -> None:
         gap = f"{c['max_hand_gap_cm']:.1f}" if c["max_hand_gap_cm"] is not None else "-"
         print(f"| {cat} | {c['sequences']} | {c['instances']} | {c['mean_visibility']:.2f} | {c['contact_frame_share']:.2f} | "
               f"{c['max_penetration_cm']:.1f} | {c['frames_penetration_over_1cm_share']:.2f} | {gap} |")
+    print()
+    print("| sequence | object accel median / max (cm/frame^2) | (m/s^2) | wrists max (cm/frame^2) | (m/s^2) "
+          "| frames pen > 1 cm | max pen (cm) | contact | hands held | flags |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in s["per_sequence"]:
+        q = r["motion"]
+        o, w = q["object_acceleration"], q["wrist_acceleration"]
+        held = f"{q['hand_contact_held_share']:.2f}" if "hand_contact_held_share" in q else "-"
+        print(f"| {r['path']} | {o['median_cm_per_frame2']:.2f} / {o['max_cm_per_frame2']:.2f} | "
+              f"{o['median_m_s2']:.2f} / {o['max_m_s2']:.2f} | {w['max_cm_per_frame2']:.2f} | {w['max_m_s2']:.2f} | "
+              f"{q['penetration_over_1cm_share']:.2f} | {q['max_penetration_cm']:.1f} | {q.get('contact_share', 0.0):.2f} | "
+              f"{held} | {len(q['flags'])} |")  # fmt: skip
+    if s["flagged"]:
+        print(f"\n{len(s['flagged'])} of {s['sequences']} sequences outside the motion bounds:")
+        for path, flags in s["flagged"].items():
+            print(f"  {path}: " + "; ".join(flags))
+    else:
+        print(f"\nall {s['sequences']} sequences within the motion bounds")
 
 
 def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) -> None:
@@ -465,6 +489,10 @@ class TrackOptions:
     """write result.rrd."""
     redo: bool = False
     """recompute the listed stages even when cached."""
+    protocols: str = "normalized"
+    """evaluation protocols of metrics.json when the sequence has GT: comma-separated names
+    (normalized, procrustes-frame, procrustes-window, metric) or all; each costs a scoring pass
+    (`intertrack eval RUN SEQ --protocol all` scores a finished run under all four later)."""
     person_height: float | Literal["gt"] | None = None
     """the person's standing height in metres, if you know it (gt: the GT body's, for benchmarks):
     the scene is scaled about the camera to the depth at which a person this tall, in the tracked
@@ -488,6 +516,8 @@ class TrackOptions:
     @classmethod
     def _from_track_config(cls, cfg: TrackConfig) -> TrackOptions:
         """The options holding ``cfg``'s settings (the inverse of :meth:`_track_config` on what they hold)."""
+        from intertrack.eval.protocols import PROTOCOLS
+
         return cls(stages=",".join(cfg.stages), recon=cfg.recon, object_template=cfg.object.template,
                    human_method=cfg.human.method, heading=cfg.human.heading, landmarks=cfg.human.landmarks,
                    rotations=cfg.object.rotations, visibility=cfg.object.visibility,
@@ -495,7 +525,8 @@ class TrackOptions:
                    human=cfg.human.opt,
                    object=cfg.object.opt, joint=cfg.joint, corrae_weights=cfg.human.corrae_weights,
                    topnet_weights=cfg.object.topnet_weights, overlay=cfg.overlay, recording=cfg.recording,
-                   redo=cfg.redo, person_height=cfg.person_height)  # fmt: skip
+                   redo=cfg.redo, person_height=cfg.person_height,
+                   protocols="all" if set(cfg.protocols) == set(PROTOCOLS) else ",".join(cfg.protocols))  # fmt: skip
 
     def config(self) -> TrackConfig:
         """The TrackConfig these options describe, with the settings whose default depends on the
@@ -523,7 +554,17 @@ class TrackOptions:
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),
                           joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo,
-                          person_height=self.person_height)  # fmt: skip
+                          person_height=self.person_height, protocols=self._protocols())  # fmt: skip
+
+    def _protocols(self) -> tuple[str, ...]:
+        from intertrack.errors import UserError
+        from intertrack.eval.protocols import PROTOCOLS
+
+        names = PROTOCOLS if self.protocols.strip() == "all" else tuple(p.strip() for p in self.protocols.split(",") if p.strip())
+        bad = [p for p in names if p not in PROTOCOLS]
+        if bad or not names:
+            raise UserError(f"--protocols: unknown protocol(s) {', '.join(bad) or '(none)'}; choose from {', '.join(PROTOCOLS)} or all")
+        return names
 
 
 PRESET_COMMANDS = ("track", "track-dataset")
