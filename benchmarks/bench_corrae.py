@@ -20,7 +20,7 @@ from intertrack.models.corrae import load_corrae
 
 VIEWS = {"as in training (20% any)": 0.2, "camera-like only": 0.0, "any rotation only": 1.0}
 """Column -> share of uniformly random rotations among the views."""
-VAL_SEED = 1_000_003  # CorrAETrainConfig.seed (0) + 1,000,003, as train_corrae draws its validation bodies
+VAL_SEED = 1_000_003  # the loop seed (0) + 1,000,003, as train_corrae draws its validation bodies
 
 
 def main() -> None:

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -129,32 +130,47 @@ def test_packaged_corrae_predicts_bodies():
 
 
 def test_training_resumes_and_starts_from_given_weights(tmp_path):
-    """`intertrack train corrae`: a run resumes from its checkpoint to the step count asked for;
-    --init-from starts a new run from weights (what it writes after no step is those weights) and
-    refuses weights of another model."""
+    """`intertrack train corrae` (the shared loop): a run resumes from its checkpoint to the step
+    count asked for; --init-from starts a new run from weights (what it writes after no step is
+    those weights) and refuses weights of another model; a batch is the same however it is split."""
     import json
+    from dataclasses import replace
 
-    from intertrack.human.corrae_train import CorrAETrainConfig, train_corrae
+    from intertrack.human.corrae_train import (
+        CORRAE_LOOP,
+        CorrAETask,
+        CorrAETrainConfig,
+        train_corrae,
+    )
 
-    small = dict(batch_size=2, num_points=256, bank_size=4, val_bodies=2, checkpoint_every=1, threads=1)
-    first = train_corrae(CorrAETrainConfig(out=tmp_path / "a", steps=1, **small), progress=False)
-    more = train_corrae(CorrAETrainConfig(out=tmp_path / "a", steps=2, **small), progress=False)
-    steps = [json.loads(line)["step"] for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
-    assert steps == [1, 2] and more == first
-    start, _ = load_state(more)
-    out = train_corrae(CorrAETrainConfig(out=tmp_path / "b", steps=0, init_from=more, **small), progress=False)
+    small = CorrAETrainConfig(num_points=256, bank_size=4, val_bodies=2)
+    loop = replace(CORRAE_LOOP, batch=2, save_every=1, val_every=1, threads=1)
+    first = train_corrae(replace(small, out=tmp_path / "a"), replace(loop, steps=1), progress=False)
+    more = train_corrae(replace(small, out=tmp_path / "a"), replace(loop, steps=2), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert [r["val"]["step"] for r in rows if "val" in r] == [1, 2] and more == first
+    start, meta = load_state(more)
+    assert meta["model"] == "corrae" and meta["step"] == 2 and "v2v_cm" in meta["val_random_bodies"]
+    assert meta["train"]["bank_size"] == 4 and meta["train"]["clip"] == "None" and meta["train"]["ema"] == "0.0"
+    out = train_corrae(replace(small, out=tmp_path / "b"), replace(loop, steps=0, init_from=more), progress=False)
     state, meta = load_state(out)
-    assert meta["train"]["init_from"] == str(more)
+    assert meta["train"]["init_from"] == str(more) and meta["step"] == 0
     for k, v in start.items():
         torch.testing.assert_close(state[k], v)
     m = CorrAE(CorrAEConfig(num_vertices=20, latent_dim=32))
     save_state(tmp_path / "small.safetensors", m, {"model": "corrae", "config": m.config.to_json()})
     with pytest.raises(ValueError, match="not CorrAE weights of this architecture"):
-        train_corrae(CorrAETrainConfig(out=tmp_path / "c", steps=1, init_from=tmp_path / "small.safetensors", **small),
+        train_corrae(replace(small, out=tmp_path / "c"), replace(loop, steps=1, init_from=tmp_path / "small.safetensors"),
                      progress=False)  # fmt: skip
+    task = CorrAETask(replace(small, val_bodies=0), seed=0, progress=False)
+    idx, seeds = np.array([3, 0, 1, 3]), np.array([11, 12, 13, 14])
+    whole = task.make_batch(idx, seeds)
+    halves = [task.make_batch(idx[a : a + 2], seeds[a : a + 2]) for a in (0, 2)]
+    for k in range(2):
+        torch.testing.assert_close(torch.cat([h[k] for h in halves]), whole[k], rtol=0, atol=0)
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="no CUDA device"):
-            train_corrae(CorrAETrainConfig(out=tmp_path / "d", steps=1, device="cuda", **small), progress=False)
+            train_corrae(replace(small, out=tmp_path / "d"), replace(loop, steps=1, device="cuda"), progress=False)
     else:  # a GPU machine: the same run there
-        assert load_state(train_corrae(CorrAETrainConfig(out=tmp_path / "d", steps=1, device="cuda", **small),
+        assert load_state(train_corrae(replace(small, out=tmp_path / "d"), replace(loop, steps=1, device="cuda"),
                                        progress=False))[1]["train"]["device"] == "cuda"  # fmt: skip

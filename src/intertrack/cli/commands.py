@@ -16,9 +16,10 @@ from intertrack.cli.common import save_config, user_input
 from intertrack.cli.hdm import recon, train_depthmaps, train_hdm
 from intertrack.cli.prepare import prepare
 from intertrack.cli.topnet import train_topnet
-from intertrack.human.corrae_train import CorrAETrainConfig
+from intertrack.human.corrae_train import CORRAE_LOOP, CorrAETrainConfig
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.optimize import JointOptConfig
+from intertrack.models.training import LoopConfig
 from intertrack.object.optimize import ObjectOptConfig
 from intertrack.pipeline import TrackConfig, with_source_defaults
 from intertrack.recon.depthmaps import DepthMapsConfig
@@ -420,13 +421,17 @@ def synth_summary(dataset: tyro.conf.Positional[Path]) -> None:
         print(f"\nall {s['sequences']} sequences within the motion bounds")
 
 
-def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")]) -> None:
+def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")],
+                 loop: Annotated["LoopConfig", tyro.conf.arg(name="")] = CORRAE_LOOP) -> None:  # fmt: skip
     """Train CorrAE (points -> Anny tracking-mesh vertices) on random bodies in random orientations
-    with HDM-like corruption (optionally mixed with ProciGen-Video GT bodies). Resumable: rerun the
-    same command to continue from <out>/checkpoint.pt. Writes <out>/corrae.safetensors (fp16)."""
+    with HDM-like corruption (optionally mixed with ProciGen-Video GT bodies), with the shared
+    training loop. Resumable: rerun the same command to continue from <out>/checkpoint.pt
+    (--minutes stops early and saves). Data-parallel with
+    `torchrun --nproc_per_node N -m intertrack train corrae ...`. Writes <out>/corrae.safetensors
+    (fp16) and <out>/log.jsonl."""
     from intertrack.human.corrae_train import train_corrae as run
 
-    path = run(cfg)
+    path = run(cfg, loop)
     print(f"wrote {path}")
 
 

@@ -76,7 +76,8 @@ class BodyPointSampler:
     of the full mesh and tracking-mesh vertices (n, V, 3)); ``from_bank(...)`` then makes each
     training batch from the bank with a fresh random view rotation, a fresh subset of the
     samples and fresh corruption, so every step sees new inputs at the cost of a few tensor ops
-    instead of a body-model forward pass. ``sample(batch, generator)`` does both for one batch.
+    instead of a body-model forward pass (``from_bank_seeded``: the same with each sample's randomness
+from its own seed, as training draws them). ``sample(batch, generator)`` does both for one batch.
     """
 
     def __init__(
@@ -133,6 +134,21 @@ class BodyPointSampler:
         sub = torch.argsort(torch.rand(batch, pts.shape[1], generator=generator), dim=1)[:, : self.num_points]
         pts = torch.gather(pts, 1, sub[..., None].expand(-1, -1, 3))
         return corrupt_points(pts, self.corruption, generator=generator), tgt
+
+    @torch.no_grad()
+    def from_bank_seeded(self, points: Tensor, targets: Tensor, indices: np.ndarray, seeds: np.ndarray) -> tuple[Tensor, Tensor]:
+        """As :meth:`from_bank` for the bank entries ``indices``, each sample's view, subset and
+        corruption drawn from its own seed (so a batch is the same however it is split)."""
+        pts, tgt = [], []
+        for i, seed in zip(indices, seeds, strict=True):
+            g = torch.Generator().manual_seed(int(seed))
+            R = view_rotations(1, g).to(points.dtype)
+            p, t = points[int(i)][None] @ R.transpose(1, 2), targets[int(i)][None] @ R.transpose(1, 2)
+            sub = torch.argsort(torch.rand(1, p.shape[1], generator=g), dim=1)[:, : self.num_points]
+            p = torch.gather(p, 1, sub[..., None].expand(-1, -1, 3))
+            pts.append(corrupt_points(p, self.corruption, generator=g))
+            tgt.append(t)
+        return torch.cat(pts), torch.cat(tgt)
 
     def sample(self, batch: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         return self.from_bank(*self.bank(batch, generator), batch, generator)

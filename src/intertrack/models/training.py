@@ -4,9 +4,11 @@ A model plugs in as a :class:`TrainTask`: its network, its training-set size, ho
 from frame indices (each sample's randomness from its own seed, so a batch is the same however it is
 split), its loss, and its held-out validation. :func:`run_training` does the rest the same way for
 every model: AdamW with a warm-up and a cosine schedule, gradient clipping, an EMA of the weights,
-a checkpoint in the run folder that a rerun resumes from (model, EMA, optimiser, step), a held-out
-curve in ``log.jsonl``, a progress bar, a wall-clock budget (``minutes``), the EMA weights as fp16
-safetensors with the settings and the last validation in the header.
+a checkpoint in the run folder that a rerun resumes from (model, EMA, optimiser, step), a start from
+a weights file (``init_from``), a held-out curve in ``log.jsonl``, a progress bar, a wall-clock
+budget (``minutes``), the EMA weights as fp16 safetensors with the settings and the last validation
+in the header. The hyper-parameters a model sets differently (betas, clipping, EMA, the cosine's
+floor, ...) are fields of :class:`LoopConfig` whose per-model defaults its command sets.
 
 Data-parallel: started by ``torchrun --nproc_per_node N intertrack train ...`` (``WORLD_SIZE`` > 1
 in the environment), the processes join a ``torch.distributed`` group (gloo on CPU, NCCL on CUDA),
@@ -25,17 +27,19 @@ import math
 import os
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Annotated, Any, Protocol
 
 import numpy as np
 import torch
+import tyro
 from torch import nn
 
-from intertrack.models.weights import save_state
+from intertrack.models.weights import load_state, save_state
 
-__all__ = ["LoopConfig", "TrainTask", "distributed_context", "run_training"]
+__all__ = ["LoopConfig", "TrainTask", "distributed_context", "learning_rate", "main_process_first", "run_training"]
 
 log = logging.getLogger(__name__)
 
@@ -45,33 +49,61 @@ class LoopConfig:
     """Settings every training command shares."""
 
     steps: int = 4000
-    """optimiser steps (the learning-rate schedule follows this number)."""
-    batch: int = 16
-    """frames per step, over all processes."""
+    """optimiser steps (the learning-rate schedule follows this number; 0: only write the weights,
+    e.g. those of --init-from, with their validation)."""
+    batch: Annotated[int, tyro.conf.arg(aliases=("--batch-size",))] = 16
+    """samples per step, over all processes."""
     lr: float = 1e-3
+    """peak AdamW learning rate."""
     weight_decay: float = 1e-4
+    """AdamW weight decay (of the weight matrices; also of biases and norms with --decay-norms)."""
+    decay_norms: bool = False
+    """apply the weight decay to biases and normalisation weights too."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW betas."""
     warmup: int = 200
-    """steps of linear warm-up; then cosine decay to 10% at ``steps``."""
+    """steps of linear warm-up (again after --init-from); then cosine decay to --min-lr at ``steps``."""
+    min_lr: float = 0.1
+    """the cosine's floor, a fraction of --lr."""
     ema: float = 0.999
-    clip: float = 10.0
-    """gradient-norm clip."""
+    """EMA decay of the saved weights (0: no EMA, the weights as trained)."""
+    clip: Annotated[float | None, tyro.conf.arg(aliases=("--grad-clip",))] = 10.0
+    """gradient-norm clip (None: no clipping)."""
     minutes: float | None = None
     """stop after this many minutes of training (resume later with the same command)."""
+    stop_step: int | None = None
+    """stop (with checkpoint and weights) at this step without changing the schedule."""
     val_every: int = 500
+    """steps between held-out validations (and weights written)."""
     save_every: int = 100
+    """steps between checkpoints."""
+    init_from: Path | None = None
+    """start from these weights when the run folder has no checkpoint: model and EMA from the file,
+    a fresh optimiser (with a new warm-up); a checkpoint in the run folder wins over it."""
+    init_continue: bool = True
+    """with --init-from: continue the step count of the file's header (--no-init-continue: step 0 of
+    this run's schedule)."""
     seed: int = 0
+    """random seed (initialisation, batches, augmentation)."""
     device: str = "cpu"
+    """torch device (cuda: the same run on a GPU; each process of torchrun on its own)."""
     threads: int | None = None
     """torch threads per process (None: torch's default)."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch", "val_every", "save_every"):
+        for name in ("batch", "val_every", "save_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.minutes is not None and not self.minutes > 0:
             raise ValueError(f"minutes must be > 0, got {self.minutes}")
+        if not 0 <= self.ema < 1:
+            raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+        if self.warmup < 0 or not 0 <= self.min_lr <= 1:
+            raise ValueError(f"warmup must be >= 0 and min_lr in [0, 1], got {self.warmup}, {self.min_lr}")
 
 
 class TrainTask(Protocol):
@@ -97,8 +129,12 @@ class TrainTask(Protocol):
         ...
 
     def metadata(self) -> dict:
-        """JSON-serialisable facts for the weights' header (network config, data)."""
+        """JSON-serialisable facts for the weights' header (network config, data); a ``train`` entry
+        is merged with the loop's settings into the header's ``train``."""
         ...
+
+    # Optional: ``check_init(self, meta: dict) -> None`` raises when the header ``meta`` of the
+    # ``init_from`` file is not weights of this model (checked before they are loaded).
 
 
 @dataclass(frozen=True)
@@ -127,11 +163,27 @@ def distributed_context(device: str) -> DistributedContext:
     return DistributedContext(dist.get_rank(), dist.get_world_size())
 
 
-def _lr(cfg: LoopConfig, step: int) -> float:
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    t = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
-    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t)))
+@contextmanager
+def main_process_first(device: str):
+    """Rank 0 runs the block (e.g. building a data cache) before the other processes do (they then
+    read what it wrote); alone, just the block. Yields the :class:`DistributedContext`."""
+    ctx = distributed_context(device)
+    if ctx.world > 1 and not ctx.main:
+        torch.distributed.barrier()
+    yield ctx
+    if ctx.world > 1 and ctx.main:
+        torch.distributed.barrier()
+
+
+def learning_rate(cfg: LoopConfig, step: int, warm_from: int = 0) -> float:
+    """The learning rate of ``step``: cosine from ``lr`` after the warm-up to ``min_lr * lr`` at
+    ``steps``, scaled by a linear warm-up over the ``warmup`` steps after ``warm_from`` (0, or the
+    step a run started from ``init_from`` weights)."""
+    t = min(1.0, max(0.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)))
+    lr = cfg.lr * (cfg.min_lr + (1 - cfg.min_lr) * 0.5 * (1 + math.cos(math.pi * t)))
+    if step - warm_from < cfg.warmup:
+        lr *= (step - warm_from + 1) / cfg.warmup
+    return lr
 
 
 def _settings(cfg: LoopConfig) -> dict:
@@ -161,19 +213,31 @@ def run_training(task: TrainTask, cfg: LoopConfig, out: str | os.PathLike, *, pr
     ema = copy.deepcopy(model).eval()
     decay, no_decay = [], []
     for name, p in model.named_parameters():
-        (no_decay if p.ndim <= 1 or "norm" in name else decay).append(p)
+        if p.requires_grad:  # frozen parts (e.g. a pretrained backbone) stay out of the optimiser
+            (no_decay if not cfg.decay_norms and (p.ndim <= 1 or "norm" in name) else decay).append(p)
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-                            lr=cfg.lr, betas=(0.9, 0.999))  # fmt: skip
+                            lr=cfg.lr, betas=tuple(cfg.betas))  # fmt: skip
     ckpt = out / "checkpoint.pt"
-    step, minutes_before = 0, 0.0
+    step, minutes_before, warm_from = 0, 0.0, 0
     if ckpt.exists():
         saved = torch.load(ckpt, map_location="cpu", weights_only=False)
         model.load_state_dict(saved["model"])
         ema.load_state_dict(saved["ema"])
         opt.load_state_dict(saved["optimizer"])
         step, minutes_before = int(saved["step"]), float(saved.get("minutes", 0.0))
+        warm_from = int(saved.get("warm_from", 0))
         if ctx.main:
             log.info("resuming %s at step %d", ckpt, step)
+    elif cfg.init_from is not None:
+        state, meta = load_state(cfg.init_from)
+        check = getattr(task, "check_init", None)
+        if check is not None:
+            check(meta)
+        model.load_state_dict(state)
+        ema.load_state_dict(state)
+        step = warm_from = int(meta.get("step", 0)) if cfg.init_continue else 0
+        if ctx.main:
+            log.info("starting from %s at step %d (fresh optimiser)", cfg.init_from, step)
     net = model
     if ctx.world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[int(device.split(":")[1])] if ":" in device else None)
@@ -184,7 +248,9 @@ def run_training(task: TrainTask, cfg: LoopConfig, out: str | os.PathLike, *, pr
         raise ValueError("the training set is empty")
 
     def save_weights() -> None:
-        save_state(weights, ema, {**task.metadata(), "step": step, "train": _settings(cfg), "val": last_val,
+        meta = task.metadata()
+        save_state(weights, ema, {**meta, "step": step, "complete": step >= cfg.steps,
+                                  "train": {**meta.get("train", {}), **_settings(cfg)}, "val": last_val,
                                   "processes": ctx.world})  # fmt: skip
 
     def minutes() -> float:
@@ -193,7 +259,7 @@ def run_training(task: TrainTask, cfg: LoopConfig, out: str | os.PathLike, *, pr
     def save_checkpoint() -> None:
         tmp = ckpt.with_suffix(".tmp")
         torch.save({"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                    "minutes": minutes()}, tmp)  # fmt: skip
+                    "minutes": minutes(), "warm_from": warm_from}, tmp)  # fmt: skip
         tmp.replace(ckpt)
 
     def validate() -> None:
@@ -207,7 +273,8 @@ def run_training(task: TrainTask, cfg: LoopConfig, out: str | os.PathLike, *, pr
     bar = tqdm(total=cfg.steps, initial=step, desc=f"train {task.name}", disable=not (progress and ctx.main), unit="step")
     share = cfg.batch // ctx.world
     stop = torch.zeros(1)
-    while step < cfg.steps:
+    end = cfg.steps if cfg.stop_step is None else min(cfg.steps, cfg.stop_step)
+    while step < end:
         if ctx.main and cfg.minutes is not None and time.time() - t_start > 60 * cfg.minutes:
             stop[0] = 1
         if ctx.world > 1:
@@ -224,15 +291,19 @@ def run_training(task: TrainTask, cfg: LoopConfig, out: str | os.PathLike, *, pr
         model.train()
         loss, parts = task.loss(net, batch, device)
         for grp in opt.param_groups:
-            grp["lr"] = _lr(cfg, step)
+            grp["lr"] = learning_rate(cfg, step, warm_from)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        if cfg.clip is not None:
+            parts = {**parts, "grad_norm": float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip))}
         opt.step()
         with torch.no_grad():
             d = min(cfg.ema, (1 + step) / (10 + step))
             for pe, pm in zip(ema.parameters(), model.parameters(), strict=True):
-                pe.lerp_(pm, 1 - d)
+                if d > 0:
+                    pe.lerp_(pm, 1 - d)
+                else:
+                    pe.copy_(pm)
             for be, bm in zip(ema.buffers(), model.buffers(), strict=True):
                 be.copy_(bm)
         step += 1
@@ -243,7 +314,7 @@ def run_training(task: TrainTask, cfg: LoopConfig, out: str | os.PathLike, *, pr
             bar.set_postfix(loss=f"{loss.item():.4f}")
             if step % 50 == 0:
                 with open(out / "log.jsonl", "a") as f:
-                    f.write(json.dumps({"step": step, "loss": loss.item(), **parts, "lr": _lr(cfg, step),
+                    f.write(json.dumps({"step": step, "loss": loss.item(), **parts, "lr": learning_rate(cfg, step, warm_from),
                                         "minutes": minutes()}) + "\n")  # fmt: skip
             if step % cfg.save_every == 0:
                 save_checkpoint()
