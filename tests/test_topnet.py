@@ -6,6 +6,7 @@ import importlib.util
 import json
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,8 @@ from intertrack.models.topnet import (
     category_index,
     human_feature_dim,
 )
-from intertrack.models.weights import save_state
+from intertrack.models.training import LoopConfig
+from intertrack.models.weights import load_state, save_state
 from intertrack.object.rotation import (
     estimate_rotations,
     load_topnet,
@@ -39,7 +41,13 @@ from intertrack.object.topnet_data import (
     sequence_inputs,
     velocity_mask,
 )
-from intertrack.object.topnet_train import TopNetTrainConfig, sample_batch, train_topnet
+from intertrack.object.topnet_train import (
+    TOPNET_LOOP,
+    TopNetTask,
+    TopNetTrainConfig,
+    sample_batch,
+    train_topnet,
+)
 from intertrack.ops.crop import mask_box, square_box
 from intertrack.ops.rotations import (
     axis_angle_to_matrix,
@@ -308,35 +316,53 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
 
 def _cfg(ds: Path, out: Path, **kw) -> TopNetTrainConfig:
-    base = dict(data=ds, val_data=ds, out=out, steps=5, batch_size=2, window=4, image_size=16, val_every=2,
-                val_window=4, warmup=2, threads=1, seed=3)  # fmt: skip
+    base = dict(data=ds, val_data=ds, out=out, window=4, image_size=16, val_window=4)
     return TopNetTrainConfig(**{**base, **kw})
 
 
+def _loop(**kw) -> LoopConfig:
+    return replace(TOPNET_LOOP, **{"steps": 5, "batch": 2, "val_every": 2, "save_every": 2, "warmup": 2, "threads": 1,
+                                   "seed": 3, **kw})  # fmt: skip
+
+
 def test_train_resume_equals_uninterrupted(tiny_dataset, tmp_path):
-    full = train_topnet(_cfg(tiny_dataset, tmp_path / "full"), progress=False)
+    full = train_topnet(_cfg(tiny_dataset, tmp_path / "full"), _loop(), progress=False)
     part = tmp_path / "part"
-    train_topnet(_cfg(tiny_dataset, part, stop_step=3), progress=False)
+    train_topnet(_cfg(tiny_dataset, part), _loop(stop_step=3), progress=False)
     assert torch.load(part / "checkpoint.pt", weights_only=False)["step"] == 3
-    resumed = train_topnet(_cfg(tiny_dataset, part), progress=False)
+    resumed = train_topnet(_cfg(tiny_dataset, part), _loop(), progress=False)
     a, b = load_topnet(full).state_dict(), load_topnet(resumed).state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     rows = [json.loads(r) for r in (part / "log.jsonl").read_text().splitlines()]
     ref = [json.loads(r) for r in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [r["step"] for r in ref] == [0, 1, 2, 3, 4, 5]
-    assert [r.get("loss") for r in rows] == [r.get("loss") for r in ref]
-    assert "val_constant" in rows[0] and "chamfer_cm" in rows[2]["val"] and "deg" in rows[5]["val"]
+    assert [r["val"]["step"] for r in ref if "val" in r] == [2, 4, 5]
+    assert [r["val"]["step"] for r in rows if "val" in r] == [2, 3, 4, 5]  # the stop at 3 validates too
+    assert "val_constant" in rows[0] and "chamfer_cm" in rows[1]["val"] and "deg" in rows[-1]["val"]
+    meta = load_state(full)[1]
+    assert meta["model"] == "topnet" and meta["complete"] and meta["train"]["betas"] == "(0.95, 0.999)"
+    # --init-from: TOPNet weights of this configuration only
+    more = train_topnet(_cfg(tiny_dataset, tmp_path / "more"), _loop(steps=6, init_from=full), progress=False)
+    assert load_state(more)[1]["step"] == 6
+    with pytest.raises(ValueError, match="not TOPNet weights of this configuration"):
+        train_topnet(_cfg(tiny_dataset, tmp_path / "other", use_human=False), _loop(init_from=full), progress=False)
+
+
+def test_a_batch_is_the_same_however_it_is_split(tiny_dataset, tmp_path):
+    task = TopNetTask(_cfg(tiny_dataset, tmp_path), progress=False)
+    idx, seeds = np.arange(task.train_size())[[0, 1, 1, 0]], np.array([5, 6, 7, 8])
+    whole = task.make_batch(idx, seeds)
+    halves = [task.make_batch(idx[a : a + 2], seeds[a : a + 2]) for a in (0, 2)]
+    for k, v in whole.items():
+        if k != "dropout_seed":
+            torch.testing.assert_close(torch.cat([h[k] for h in halves]), v, rtol=0, atol=0)
 
 
 def test_training_on_several_datasets_caches_their_train_splits_together(tiny_dataset, tmp_path):
     import shutil
 
-    from intertrack.models.weights import load_state
-
     other = tmp_path / "other"
     shutil.copytree(tiny_dataset / "train" / "a", other / "train" / "z")
-    path = train_topnet(_cfg((tiny_dataset, other), tmp_path / "run", val_data=tiny_dataset, steps=2, val_every=2),
-                        progress=False)
+    path = train_topnet(_cfg((tiny_dataset, other), tmp_path / "run", val_data=tiny_dataset), _loop(steps=2), progress=False)
     meta = load_state(path)[1]
     assert sorted(meta["train_sequences"]) == ["a", "b", "z"] and len(meta["train"]["data"]) == 2
     assert json.loads((tmp_path / "run" / "config.json").read_text())["data"] == [str(tiny_dataset), str(other)]
@@ -348,9 +374,9 @@ def test_time_reversal_flips_velocities(tiny_dataset, tmp_path):
     cache = TopNetCache(build_cache(tiny_dataset, "train", tmp_path / "c.npz", image_size=16, context=1.25, progress=False))
     starts = np.array([0])
     vm = velocity_mask(25, cache.human.shape[1])
-    fwd = sample_batch(cache, starts, cfg, [4, 4], torch.Generator().manual_seed(0), vm, 10)
+    fwd = sample_batch(cache, starts, cfg, [4, 4], torch.Generator().manual_seed(0), vm, 10, batch=2)
     cfg.reverse_prob = 1.0
-    bwd = sample_batch(cache, starts, cfg, [4, 4], torch.Generator().manual_seed(0), vm, 10)
+    bwd = sample_batch(cache, starts, cfg, [4, 4], torch.Generator().manual_seed(0), vm, 10, batch=2)
     torch.testing.assert_close(bwd["target"], fwd["target"].flip(1))
     torch.testing.assert_close(bwd["human"][..., ~vm], fwd["human"].flip(1)[..., ~vm])
     torch.testing.assert_close(bwd["human"][..., vm], -fwd["human"].flip(1)[..., vm])

@@ -1,4 +1,5 @@
-"""Training TOPNet (``intertrack train topnet``): reproducible, resumable, with progress.
+"""Training TOPNet (``intertrack train topnet``) with the shared loop
+(:mod:`intertrack.models.training`: resumable, seeded, held-out curve, data-parallel with ``torchrun``).
 
 Data: windows of ``window`` (16, the paper's) consecutive frames of the train split of a
 ProciGen-Video dataset, cached once (:func:`~intertrack.object.topnet_data.build_cache`).
@@ -10,10 +11,13 @@ target and human features rotated together), a random rotation of the body about
 the frame positions so that windows longer than 16 at test time see positions they were trained on.
 
 Loss (the release's ``rot+acc-l1``): ``L1(pred6d, gt6d) + acc_weight * L1(acc(pred6d), acc(gt6d))``,
-``acc(x)_t = x[t-1] - 2 x[t] + x[t+1]``, ``acc_weight`` = 0.2 (TOPNet-5obj). AdamW (lr 3e-4, weight
-decay 1e-6, betas 0.95 / 0.999, the release's defaults), gradient-norm clipping, a short linear
-warm-up and cosine decay to 5%. Every step's batch, augmentation and dropout come from generators
-seeded by (seed, step), so a resumed run sees exactly the batches an uninterrupted one would.
+``acc(x)_t = x[t-1] - 2 x[t] + x[t+1]``, ``acc_weight`` = 0.2 (TOPNet-5obj). The loop's settings for
+TOPNet (:data:`TOPNET_LOOP`): AdamW (lr 3e-4, weight decay 1e-6 on every parameter, betas
+0.95 / 0.999, the release's defaults), gradient-norm clipping at 1, 100 warm-up steps and cosine
+decay to 5%, no EMA. The loop picks each step's windows; each window's augmentation comes from its
+own seed (so a batch is the same however it is split) and the dropout from the first seed of the
+process's share, so a resumed run sees exactly the batches an uninterrupted one would (a
+data-parallel run differs from one process by its dropout masks only).
 Validation (every ``val_every`` steps, on the val split of ``--val-data``) runs the inference path
 (:func:`~intertrack.object.rotation.predict_rotations`, windows of ``val_window``, averaged) and
 logs the geodesic rotation error (degrees) and the paper's pose error (Chamfer, cm, between the
@@ -22,11 +26,11 @@ GT object's vertices under the predicted and the GT rotation).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import logging
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -34,11 +38,11 @@ from typing import Literal
 import numpy as np
 import torch
 
-from intertrack.data.files import atomic_path, write_json_atomic
+from intertrack.data.files import write_json_atomic
 from intertrack.data.sequence import datasets
 from intertrack.errors import UserError
 from intertrack.models.topnet import TOPNet, TOPNetConfig, category_index, human_feature_dim
-from intertrack.models.weights import resume_checkpoint, save_state
+from intertrack.models.training import LoopConfig, main_process_first, run_training
 from intertrack.object.rotation import predict_rotations
 from intertrack.object.topnet_data import (
     CropJitter,
@@ -58,17 +62,22 @@ from intertrack.ops.rotations import (
     rotation_6d_to_matrix,
 )
 
-__all__ = ["TopNetTrainConfig", "body_rotations", "category_body_offsets", "category_mean_rotations", "evaluate_body_heading",
-           "evaluate_constant", "evaluate_rotations", "evaluate_topnet", "topnet_loss", "train_topnet"]
+__all__ = ["TOPNET_LOOP", "TopNetTask", "TopNetTrainConfig", "body_rotations", "category_body_offsets", "category_mean_rotations", "evaluate_body_heading",
+           "evaluate_constant", "evaluate_rotations", "evaluate_topnet", "sample_batch", "sample_windows", "topnet_loss",
+           "train_topnet"]
 
 log = logging.getLogger(__name__)
 
 CACHE_CONTEXT = 1.25
 
+TOPNET_LOOP = LoopConfig(steps=4000, batch=8, lr=3e-4, weight_decay=1e-6, decay_norms=True, betas=(0.95, 0.999),
+                         warmup=100, min_lr=0.05, ema=0.0, clip=1.0, val_every=200, save_every=200)  # fmt: skip
+"""TOPNet's loop settings (the release's and the packaged weights' recipe): ``intertrack train topnet``'s defaults."""
+
 
 @dataclass
 class TopNetTrainConfig:
-    """Settings of ``intertrack train topnet``."""
+    """TOPNet's own settings of ``intertrack train topnet`` (the loop's are :class:`LoopConfig`)."""
 
     data: tuple[Path, ...] = (Path("data/procigen-video"),)
     """ProciGen-Video dataset(s) (``intertrack synth``); their train splits (``<data>/train/*/sequence.json``)
@@ -77,22 +86,8 @@ class TopNetTrainConfig:
     """dataset whose val split gives the held-out curve (default: none)."""
     out: Path = Path("runs/train/topnet")
     """run folder: cache/ (crops), checkpoint.pt (resume), log.jsonl, topnet.safetensors (fp16), config.json."""
-    steps: int = 4000
-    """optimisation steps (the cosine schedule spans them)."""
-    batch_size: int = 8
-    """windows per step."""
     window: int = 16
     """frames per training window (paper: 16)."""
-    lr: float = 3e-4
-    """AdamW learning rate (release: 3e-4)."""
-    weight_decay: float = 1e-6
-    """AdamW weight decay (release: 1e-6)."""
-    betas: tuple[float, float] = (0.95, 0.999)
-    """AdamW betas (release)."""
-    grad_clip: float = 1.0
-    """gradient-norm clipping."""
-    warmup: int = 100
-    """linear warm-up steps."""
     acc_weight: float = 0.2
     """weight of the 6D acceleration L1 (release, TOPNet-5obj: 0.2)."""
     use_human: bool = True
@@ -125,32 +120,15 @@ class TopNetTrainConfig:
     """training frame positions are offset at random so that they span 0 .. max_position - 1."""
     augment: bool = True
     """crop, colour and mask augmentation."""
-    seed: int = 0
-    """random seed (initialisation, data order, augmentation)."""
-    val_every: int = 200
-    """steps between validations and checkpoints."""
     val_window: int = 64
     """test-time window of the validation (paper: 64)."""
-    minutes: float | None = None
-    """stop (with checkpoint and weights) after this many minutes of this invocation; rerun to continue."""
-    stop_step: int | None = None
-    """stop (with checkpoint and weights) at this step without changing the schedule."""
-    threads: int | None = None
-    """torch CPU threads (default: torch's choice)."""
 
 
-def _plain(cfg: TopNetTrainConfig) -> dict:
+def _plain(cfg) -> dict:
     def plain(v):
         return str(v) if isinstance(v, Path) else [plain(x) for x in v] if isinstance(v, (tuple, list)) else v
 
     return {k: plain(v) for k, v in dataclasses.asdict(cfg).items()}
-
-
-def _lr(cfg: TopNetTrainConfig, step: int) -> float:
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    p = min((step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1), 1.0)
-    return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
 
 
 def model_config(cfg: TopNetTrainConfig, human_dim: int) -> TOPNetConfig:
@@ -170,10 +148,20 @@ def topnet_loss(pred6d: torch.Tensor, gt6d: torch.Tensor, acc_weight: float) -> 
     return rot + acc_weight * acc, {"l1_6d": float(rot.detach()), "acc_l1": float(acc.detach())}
 
 
+def sample_windows(cache: TopNetCache, starts: np.ndarray, cfg: TopNetTrainConfig, cat_index: list[int], seeds: np.ndarray,
+                   vel_mask: torch.Tensor, unknown: int) -> dict:  # fmt: skip
+    """The training windows starting at frames ``starts``, each augmented from its own seed (so a
+    batch is the same however it is split): :func:`sample_batch` of one window per seed, stacked."""
+    one = [sample_batch(cache, starts[i : i + 1], cfg, cat_index, torch.Generator().manual_seed(int(seed)), vel_mask,
+                        unknown, batch=1) for i, seed in enumerate(seeds)]  # fmt: skip
+    return {k: torch.cat([x[k] for x in one]) for k in one[0]}
+
+
 def sample_batch(cache: TopNetCache, starts: np.ndarray, cfg: TopNetTrainConfig, cat_index: list[int],
-                 g: torch.Generator, vel_mask: torch.Tensor, unknown: int) -> dict:  # fmt: skip
-    """One training batch (deterministic given the generator ``g``); ``unknown``: the category index of category dropout."""
-    b, w = cfg.batch_size, cfg.window
+                 g: torch.Generator, vel_mask: torch.Tensor, unknown: int, batch: int = 1) -> dict:  # fmt: skip
+    """``batch`` training windows drawn from ``starts`` (deterministic given the generator ``g``);
+    ``unknown``: the category index of category dropout."""
+    b, w = batch, cfg.window
     pick = torch.from_numpy(starts)[torch.randint(0, len(starts), (b,), generator=g)]
     idx = pick[:, None] + torch.arange(w)  # (B, W) global frames
     reverse = torch.rand(b, generator=g) < cfg.reverse_prob
@@ -283,104 +271,91 @@ def evaluate_body_heading(cache: TopNetCache, offsets: dict[str, torch.Tensor]) 
     return evaluate_rotations(cache, lambda i, inp: body_rotations(torch.as_tensor(inp.human)) @ offsets.get(inp.category, eye))
 
 
-def train_topnet(cfg: TopNetTrainConfig, *, progress: bool = True) -> Path:
-    """Train (or resume) and write ``cfg.out/topnet.safetensors``; returns its path."""
-    from tqdm import tqdm
+class TopNetTask:
+    """TOPNet as a :class:`intertrack.models.training.TrainTask` (one sample: a window of frames)."""
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if cfg.window < 1 or cfg.batch_size < 1 or cfg.steps < 1:
-        raise ValueError("window, batch_size and steps must be positive")
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "config.json", _plain(cfg))
-    t_start = time.time()
-    data = datasets(cfg.data)
-    train_cache = TopNetCache(build_cache(data, "train", out / "cache" / "train.npz", image_size=cfg.image_size,
-                                          context=CACHE_CONTEXT, progress=progress))  # fmt: skip
-    val_cache = None
-    if cfg.val_data is not None:
-        val_cache = TopNetCache(build_cache(cfg.val_data, "val", out / "cache" / "val.npz", image_size=cfg.image_size,
-                                            context=CACHE_CONTEXT, progress=progress))  # fmt: skip
-    starts = train_cache.window_starts(cfg.window)
-    if len(starts) == 0:
-        raise UserError(f"{', '.join(map(str, data))}: no sequence has {cfg.window} frames (--window)")
-    human_dim = train_cache.human.shape[-1]
-    mcfg = model_config(cfg, human_dim)
-    if human_dim != human_feature_dim(35) and mcfg.body_model == "anny":
-        log.warning("human features have %d values; Anny's are %d", human_dim, human_feature_dim(35))
-    cat_index = [category_index(mcfg, c) for c in train_cache.categories]
-    vel_mask = velocity_mask(25, human_dim)
-    means = category_mean_rotations(train_cache)
-    offsets = category_body_offsets(train_cache)
-    val_constant = evaluate_constant(val_cache, means) if val_cache is not None else {}
-    val_body = evaluate_body_heading(val_cache, offsets) if val_cache is not None else {}
+    name = "topnet"
 
-    torch.manual_seed(cfg.seed)
-    model = TOPNet(mcfg)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
-    ckpt = out / "checkpoint.pt"
-    step = resume_checkpoint(ckpt, model, opt)
-    log_path = out / "log.jsonl"
-    if step:
-        if log_path.exists():  # drop rows an interrupted run wrote after its last checkpoint
-            rows = [r for r in log_path.read_text().splitlines() if r.strip() and json.loads(r).get("step", 0) <= step]
-            with atomic_path(log_path) as tmp:
-                tmp.write_text("".join(r + "\n" for r in rows))
-    elif log_path.exists():
-        log_path.unlink()
-    logf = open(log_path, "a")
-    if step == 0 and val_constant:
-        logf.write(json.dumps({"step": 0, "val_constant": val_constant, "val_body_heading": val_body}) + "\n")
-    end = min(cfg.steps, cfg.stop_step) if cfg.stop_step else cfg.steps
-    bar = tqdm(total=cfg.steps, initial=step, desc="train topnet", disable=not progress, unit="step")
-    t0 = time.time()
+    def __init__(self, cfg: TopNetTrainConfig, *, progress: bool = True):
+        if cfg.window < 1:
+            raise ValueError("window must be positive")
+        self.cfg = cfg
+        out = Path(cfg.out)
+        data = datasets(cfg.data)
+        self.train = TopNetCache(build_cache(data, "train", out / "cache" / "train.npz", image_size=cfg.image_size,
+                                             context=CACHE_CONTEXT, progress=progress))  # fmt: skip
+        self.val = None
+        if cfg.val_data is not None:
+            self.val = TopNetCache(build_cache(cfg.val_data, "val", out / "cache" / "val.npz", image_size=cfg.image_size,
+                                               context=CACHE_CONTEXT, progress=progress))  # fmt: skip
+        self.starts = self.train.window_starts(cfg.window)
+        if len(self.starts) == 0:
+            raise UserError(f"{', '.join(map(str, data))}: no sequence has {cfg.window} frames (--window)")
+        human_dim = self.train.human.shape[-1]
+        self.net_cfg = model_config(cfg, human_dim)
+        if human_dim != human_feature_dim(35) and self.net_cfg.body_model == "anny":
+            log.warning("human features have %d values; Anny's are %d", human_dim, human_feature_dim(35))
+        self.cat_index = [category_index(self.net_cfg, c) for c in self.train.categories]
+        self.vel_mask = velocity_mask(25, human_dim)
+        self.means = category_mean_rotations(self.train)
+        self.offsets = category_body_offsets(self.train)
+        self.val_constant = evaluate_constant(self.val, self.means) if self.val is not None else {}
+        self.val_body = evaluate_body_heading(self.val, self.offsets) if self.val is not None else {}
 
-    def save_checkpoint() -> None:
-        with atomic_path(ckpt) as tmp:
-            torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step}, tmp)
+    def build_model(self) -> TOPNet:
+        return TOPNet(self.net_cfg)
 
-    while step < end:
-        model.train()
-        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        batch = sample_batch(train_cache, starts, cfg, cat_index, g, vel_mask, len(mcfg.categories))
-        torch.manual_seed(cfg.seed * 7_919 + step)  # dropout
-        lr = _lr(cfg, step)
-        for group in opt.param_groups:
-            group["lr"] = lr
-        pred = model(batch["images"], batch["human"], batch["visibility"], batch["category"], batch["positions"])
-        loss, parts = topnet_loss(pred, batch["target"], cfg.acc_weight)
-        opt.zero_grad()
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        step += 1
+    def train_size(self) -> int:
+        return len(self.starts)
+
+    def make_batch(self, indices: np.ndarray, seeds: np.ndarray) -> dict:
+        batch = sample_windows(self.train, self.starts[indices], self.cfg, self.cat_index, seeds, self.vel_mask,
+                               len(self.net_cfg.categories))  # fmt: skip
+        batch["dropout_seed"] = int(seeds[0])
+        return batch
+
+    def loss(self, model, batch: dict, device: str):
+        torch.manual_seed(batch["dropout_seed"])
+        x = {k: v.to(device) for k, v in batch.items() if k != "dropout_seed"}
+        pred = model(x["images"], x["human"], x["visibility"], x["category"], x["positions"])
+        loss, parts = topnet_loss(pred, x["target"], self.cfg.acc_weight)
         with torch.no_grad():
-            deg = float(torch.rad2deg(geodesic_distance(rotation_6d_to_matrix(pred), rotation_6d_to_matrix(batch["target"]))).mean())
-        bar.update(1)
-        bar.set_postfix(loss=f"{float(loss.detach()):.4f}", deg=f"{deg:.1f}")
-        row = {"step": step, "loss": float(loss.detach()), **parts, "train_deg": deg, "grad_norm": float(gnorm), "lr": lr,
-               "time_s": time.time() - t0}  # fmt: skip
-        out_of_time = cfg.minutes is not None and time.time() - t0 > cfg.minutes * 60
-        if step % cfg.val_every == 0 or step == end or out_of_time:
-            if val_cache is not None:
-                row["val"] = evaluate_topnet(model, val_cache, window=cfg.val_window)
-                bar.write(f"step {step}: val {row['val']['deg']:.1f} deg, {row['val']['chamfer_cm']:.2f} cm")
-            save_checkpoint()
-        logf.write(json.dumps(row) + "\n")
-        logf.flush()
-        if out_of_time:
-            log.info("stopping after %.1f minutes at step %d (rerun the command to continue)", cfg.minutes, step)
-            break
-    bar.close()
-    logf.close()
-    final_val = evaluate_topnet(model, val_cache, window=cfg.val_window) if val_cache is not None else {}
-    meta = {"model": "topnet", "config": model.config.to_json(), "step": step, "complete": step >= cfg.steps,
-            "train": _plain(cfg), "train_sequences": train_cache.names,
-            "val_sequences": val_cache.names if val_cache is not None else [], "val": final_val,
-            "val_constant": val_constant, "val_body_heading": val_body,
-            "category_mean_rotation": {c: R.tolist() for c, R in means.items()},
-            "category_body_offset": {c: R.tolist() for c, R in offsets.items()},
-            "wall_s_this_run": time.time() - t_start}  # fmt: skip
-    return save_state(out / "topnet.safetensors", model, meta)
+            parts["train_deg"] = float(torch.rad2deg(geodesic_distance(rotation_6d_to_matrix(pred),
+                                                                       rotation_6d_to_matrix(x["target"]))).mean())  # fmt: skip
+        return loss, parts
+
+    def validate(self, model, device: str) -> dict:
+        if self.val is None:
+            return {}
+        if device != "cpu":  # the inference path runs on the CPU
+            model = copy.deepcopy(model).cpu()
+        return evaluate_topnet(model, self.val, window=self.cfg.val_window)
+
+    def check_init(self, meta: dict) -> None:
+        if meta.get("model") != "topnet" or meta.get("config") != json.loads(json.dumps(self.net_cfg.to_json())):
+            raise ValueError(f"--init-from: not TOPNet weights of this configuration (header model {meta.get('model')!r})")
+
+    def metadata(self) -> dict:
+        return {"model": "topnet", "config": self.net_cfg.to_json(), "train": _plain(self.cfg),
+                "train_sequences": self.train.names, "val_sequences": self.val.names if self.val is not None else [],
+                "val_constant": self.val_constant, "val_body_heading": self.val_body,
+                "category_mean_rotation": {c: R.tolist() for c, R in self.means.items()},
+                "category_body_offset": {c: R.tolist() for c, R in self.offsets.items()}}  # fmt: skip
+
+
+def train_topnet(cfg: TopNetTrainConfig, loop: LoopConfig = TOPNET_LOOP, *, progress: bool = True) -> Path:
+    """Train (or resume) and write ``cfg.out/topnet.safetensors``; returns its path."""
+    if loop.threads:
+        torch.set_num_threads(loop.threads)
+    out = Path(cfg.out)
+    with main_process_first(loop.device) as ctx:  # rank 0 builds the caches, the others then read them
+        if ctx.main:
+            out.mkdir(parents=True, exist_ok=True)
+        task = TopNetTask(cfg, progress=progress and ctx.main)
+    if ctx.main:
+        write_json_atomic(out / "config.json", {**_plain(cfg), **_plain(loop)})
+        if not (out / "checkpoint.pt").exists():  # a new run: a new log, the baselines a model must beat first
+            with open(out / "log.jsonl", "w") as f:
+                if task.val_constant:
+                    f.write(json.dumps({"step": 0, "val_constant": task.val_constant, "val_body_heading": task.val_body}) + "\n")
+    return run_training(task, loop, out, progress=progress)
