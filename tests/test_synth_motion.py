@@ -163,7 +163,9 @@ def test_motion_plays_at_real_speed_whatever_the_frame_count(family, category):
 
 def test_body_speed_does_not_depend_on_the_frame_count():
     """The body of the scripted motion (reference pose, no optimisation) moves identically in a
-    16-frame and a 64-frame window: same per-frame joint velocities at the same times."""
+    16-frame and a 64-frame window: same per-frame joint velocities at the same times, away from the
+    window's ends (the floor placement is smoothed over 0.1 s twice, which reaches 12 frames in; at
+    the ends it differs by millimetres)."""
     model = load_body_model("anny", topology="tracking")
     obj = procedural_instance("box", 1)
     shape = model.mean_shape(1)
@@ -180,7 +182,8 @@ def test_body_speed_does_not_depend_on_the_frame_count():
         sc = make_script("carry", obj, T, np.random.default_rng(2), fps=FPS)
         j = joints(sc)
         start = round(sc.start_s * FPS)
-        np.testing.assert_allclose(j, whole[start : start + T], atol=1e-5)
+        np.testing.assert_allclose(j[12:-12], whole[start + 12 : start + T - 12], atol=1e-5)
+        np.testing.assert_allclose(j, whole[start : start + T], atol=0.01)
         pelvis = np.linalg.norm(np.diff(j[:, model.joint_names.index("pelvis")], axis=0), axis=-1) * FPS
         assert pelvis.max() < 2.0
     speed = np.linalg.norm(np.diff(whole, axis=0), axis=-1) * FPS
@@ -201,37 +204,106 @@ def test_a_window_longer_than_the_motion_holds_its_ends():
 
 
 def test_release_penetration_frees_held_objects_only_where_it_helps():
-    """A held box with a 'finger' 1.5 cm inside its +X side steps off it along -X; a frame not held
-    stays; a box squeezed from both sides stays; a box on the floor is not pushed down."""
+    """A held box with a 'finger' 1.5 cm inside its +X side steps off it along -X, smoothly in time;
+    the frames where it rests stay (and the shift fades in towards them with zero velocity); a box
+    squeezed from both sides stays; a box on the floor is not pushed down."""
     import trimesh
 
     from intertrack.synth.motion.sdf import ObjectSDF
-    from intertrack.synth.motion.solve import FAR, release_penetration, signed_distance
+    from intertrack.synth.motion.solve import (
+        FAR,
+        object_envelope,
+        release_penetration,
+        signed_distance,
+    )
 
     box = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
     sdf = ObjectSDF(box, num_samples=20_000, seed=0)
-    T = 5
+    T = 20
     R = np.tile(np.eye(3), (T, 1, 1))
     t = np.tile([0.0, 1.0, 0.0], (T, 1))  # held 1 m up (its base at 0.8 m)
     finger = np.array([[0.185, 1.0, 0.0], [0.185, 1.02, 0.01], [0.19, 0.98, -0.01]])  # 1-1.5 cm inside +X
     v = np.tile(finger, (T, 1, 1))
-    moving = np.array([True, True, True, True, False])
-    out, dist = release_penetration(v, R, t, sdf, moving, box.vertices)
+    moving = np.arange(T) < 15
+    env = object_envelope(moving, FPS)
+    out, dist = release_penetration(v, R, t, sdf, moving, box.vertices, fps=FPS)
     d, sd, _ = signed_distance(torch.tensor(v, dtype=torch.float32), torch.tensor(R, dtype=torch.float32),
                                torch.tensor(out, dtype=torch.float32), sdf)  # fmt: skip
     assert torch.allclose(dist, d, atol=1e-6)  # the distances at the returned translations, for the contacts
-    out_all, dist_all = release_penetration(v, R, t, sdf, moving, box.vertices, contact_range=None)
+    out_all, dist_all = release_penetration(v, R, t, sdf, moving, box.vertices, contact_range=None, fps=FPS)
     assert np.array_equal(out_all, out) and torch.equal(dist_all, dist)  # the search bound changes nothing here
     far = np.concatenate([v, v + np.array([0.15, 0.0, 0.0])], 1)  # and points 13-16 cm off the box are reported FAR with it
-    d_far = release_penetration(far, R, t, sdf, moving, box.vertices)[1]
+    d_far = release_penetration(far, R, t, sdf, moving, box.vertices, fps=FPS)[1]
     assert torch.equal(d_far[:, 3:], torch.full_like(d_far[:, 3:], FAR))
-    d_far_all = release_penetration(far, R, t, sdf, moving, box.vertices, contact_range=None)[1][:, 3:]
+    d_far_all = release_penetration(far, R, t, sdf, moving, box.vertices, contact_range=None, fps=FPS)[1][:, 3:]
     assert ((d_far_all > 0.1) & (d_far_all < 0.2)).all()
-    assert (-sd[:4]).max() < 0.004 + 1e-3  # freed to within the tolerance
-    assert np.all(out[:4, 0] < t[:4, 0] - 0.01) and np.abs(out[:4, 1:] - t[:4, 1:]).max() < 2e-3  # along -X only
-    assert np.array_equal(out[4], t[4])  # not held: unchanged
+    held = env == 1.0
+    assert held.sum() >= 8 and (-sd[held]).max() < 0.004 + 1e-3  # freed to within the tolerance where fully held
+    assert np.all(out[held, 0] < t[held, 0] - 0.01) and np.abs(out[:, 1:] - t[:, 1:]).max() < 2e-3  # along -X only
+    assert np.array_equal(out[~moving], t[~moving])  # resting: unchanged
+    acc = np.linalg.norm(np.diff(out, 2, axis=0), axis=-1)
+    assert acc.max() < 0.02  # m/frame^2 (1.3 cm here): the 1.7 cm shift fades in and out over 0.3 s, no jump
     squeezed = np.tile(np.concatenate([finger, finger * [-1, 1, 1]]), (T, 1, 1))  # the same from -X
-    assert np.array_equal(release_penetration(squeezed, R, t, sdf, moving, box.vertices)[0], t)
+    assert np.array_equal(release_penetration(squeezed, R, t, sdf, moving, box.vertices, fps=FPS)[0], t)
     on_floor = np.tile([0.0, 0.2, 0.0], (T, 1))
     top = np.tile([[0.0, 0.385, 0.0], [0.01, 0.385, 0.0]], (T, 1, 1))  # pressing into the top, straight down
-    assert np.array_equal(release_penetration(top, R, on_floor, sdf, moving, box.vertices)[0], on_floor)
+    assert np.array_equal(release_penetration(top, R, on_floor, sdf, moving, box.vertices, fps=FPS)[0], on_floor)
+
+
+def test_temporal_basis_and_object_envelope():
+    """The splines' basis sums to 1 at every frame (a constant is representable) at any frame rate;
+    the object's correction weight is 0 where it rests and rises with zero velocity."""
+    from intertrack.synth.motion.solve import object_envelope, temporal_basis
+
+    for T, fps in ((16, 15.0), (200, 15.0), (40, 30.0), (10, 4.0)):
+        B = temporal_basis(T, fps, dtype=torch.float64)
+        assert B.shape[0] == T and torch.allclose(B.sum(1), torch.ones(T, dtype=torch.float64))
+    moving = np.r_[np.zeros(5, bool), np.ones(20, bool), np.zeros(5, bool)]
+    e = object_envelope(moving, 15.0)
+    assert (e[~moving] == 0).all() and e[12:18].min() == 1.0 and 0 < e[5] < 0.1  # the first held frame barely
+    assert np.abs(np.diff(e, 2)).max() < 0.25
+    assert (object_envelope(np.ones(8, bool), 15.0) == 1).all()
+
+
+def test_motion_quality_measures_accelerations_and_flags():
+    from intertrack.synth.motion.quality import BOUNDS, motion_quality
+
+    T = 30
+    t = np.arange(T, dtype=float)
+    obj = np.zeros((T, 4, 3))
+    obj[:, :, 0] = 0.004 * t[:, None] ** 2  # 0.8 cm/frame^2 everywhere
+    wrists = np.zeros((T, 2, 3))
+    wrists[15, 0, 1] = 0.1  # a 10 cm jump in one frame: a 20 cm/frame^2 spike
+    depth = np.zeros(T)
+    depth[:3] = 0.015
+    q = motion_quality(obj, wrists, depth, 15.0, hand_gaps=np.full(10, 0.01), contact_frames=15)
+    o, w = q["object_acceleration"], q["wrist_acceleration"]
+    assert o["median_cm_per_frame2"] == pytest.approx(0.8) and o["max_m_s2"] == pytest.approx(1.8)
+    assert w["max_cm_per_frame2"] == pytest.approx(20.0) and w["median_cm_per_frame2"] == 0.0
+    assert q["penetration_over_1cm_share"] == pytest.approx(0.1) and q["max_penetration_cm"] == pytest.approx(1.5)
+    assert q["contact_share"] == 0.5 and q["hand_contact_held_share"] == 1.0
+    assert any("wrist" in f for f in q["flags"]) and any("% of frames" in f for f in q["flags"])
+    assert not any(f.startswith("object acceleration") for f in q["flags"]) and BOUNDS.object_max == pytest.approx(0.045 * 225)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("frames", [16, 64, 200])
+def test_generated_motion_is_smooth_and_in_contact_at_any_length(tmp_path, frames):
+    """The generator's ground-truth motion (:func:`~intertrack.synth.generate.interaction_motion`: the
+    optimised interaction, no rendering) of a backpack carry keeps the motion bounds at 15 fps for
+    16, 64 and 200 frames: object acceleration median <= 1 and peak <= 4.5 cm/frame^2, wrists' peak
+    <= 6 cm/frame^2, the hands on the object in 95% of their contact frames, the body at most 1 cm
+    inside it in 95% of the frames and 2 cm in all. (Before the spline trajectories: a 64-frame
+    backpack carry of the test split peaked at 8.8 cm/frame^2 for the object and 33.8 for the wrists.)"""
+    from intertrack.synth.generate import SynthConfig, interaction_motion
+    from intertrack.synth.motion.quality import world_motion_quality
+
+    cfg = SynthConfig(out=tmp_path, frames=frames, categories=("backpack",), split="test", seed=1,
+                      procedural_per_category=4)  # fmt: skip
+    it = interaction_motion(0, cfg)
+    assert it.family == "carry" and it.v_world.shape[0] == frames
+    hands = {c.part.split("_")[0]: c.frames for c in it.script.contacts if c.part.endswith("hand")}
+    q = world_motion_quality(it.v_world, it.j_world, it.obj.mesh, it.sol.R_obj, it.sol.t_obj, cfg.fps, hand_frames=hands,
+                             hand_vertices={s: it.parts[f"{s}_hand"].numpy() for s in hands},
+                             contact_frames=int(it.human_contact.any(1).sum()))  # fmt: skip
+    assert q["flags"] == [], q

@@ -53,7 +53,7 @@ if TYPE_CHECKING:
     from intertrack.synth.room import Room
     from intertrack.synth.shading import LightRig
 
-__all__ = ["SynthConfig", "draw_interaction", "generate_dataset", "generate_interaction", "interaction_sdf", "light_rig", "sequence_name", "validate_config"]
+__all__ = ["SynthConfig", "draw_interaction", "generate_dataset", "generate_interaction", "interaction_motion", "interaction_sdf", "light_rig", "sequence_name", "validate_config"]
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +122,13 @@ MOCAP_JOINTS = {"carry": ["neck", "spine"], "hold": ["neck", "spine", *_LEGS], "
 SOLVE_CONTEXT = 4
 """Frames of the motion optimised before and after each window and then dropped, so that the
 window's first and last frames have neighbours (the acceleration term; mid-motion windows)."""
+MOCAP_SMOOTH_S = 0.15
+"""Seconds (a Gaussian's standard deviation) over which the mocap layer is low-passed: the packaged
+clips' per-frame retargeting and capture tremor would jerk the wrists by several cm/frame^2."""
+GENERATOR_VERSION = 2
+"""The motion generator's version, written to every ``sequence.json`` (``generator``) and to
+``index.json``: 2 made the motion smooth (spline trajectories in the interaction optimisation,
+minimum-jerk scripts, a low-passed mocap layer, smooth releases); 1 (or none) is the one before."""
 MOCAP_GAIN = 0.5
 """Share of the mocap's deviation from its mean pose that is layered on: the packaged 64-frame calm
 windows are boxing footwork (a full share turns each of Anny's five spine bones by up to 13 deg)."""
@@ -152,14 +159,13 @@ def validate_config(cfg: SynthConfig) -> None:
 
 
 class _Context:
-    """What a worker loads once: body models, object library, renderer."""
+    """What a worker loads once: body models, object library, renderer (``render``: False leaves out
+    the renderer and the furniture, for the motion alone: :func:`interaction_motion`)."""
 
-    def __init__(self, cfg: SynthConfig):
+    def __init__(self, cfg: SynthConfig, render: bool = True):
         from intertrack.body import load_body_model
         from intertrack.synth.camera import behave_like_camera
         from intertrack.synth.objects.library import ObjectLibrary, load_user_mesh
-        from intertrack.synth.render import Renderer
-
         self.tracking = load_body_model("anny", topology="tracking")
         self.full = load_body_model("anny", topology="full")
         self.library = ObjectLibrary(procedural_per_category=cfg.procedural_per_category)
@@ -173,9 +179,13 @@ class _Context:
 
             self.mocap = load_mocap_library(self.tracking, fps=cfg.fps)  # real speed at any frame rate
         self.camera = behave_like_camera(cfg.width, cfg.height)
-        self.renderer = Renderer(self.camera)
+        self.renderer = None
+        if render:
+            from intertrack.synth.render import Renderer
+
+            self.renderer = Renderer(self.camera)
         self.furniture = None
-        if cfg.room:
+        if cfg.room and render:
             from intertrack.synth.room import FurnitureLibrary
 
             self.furniture = FurnitureLibrary()
@@ -294,6 +304,18 @@ def generate_interaction(index: int, cfg: SynthConfig, ctx: _Context) -> list[Pa
     return roots
 
 
+def interaction_motion(index: int, cfg: SynthConfig, ctx: _Context | None = None) -> _Interaction:
+    """Interaction ``index``'s ground-truth motion in the world frame (Y up) as
+    :func:`generate_interaction` makes it (the same draws, the same bytes), without cameras or
+    rendering: the script, the optimised body (``v_world``, ``j_world``: the full mesh) and object
+    (``sol.R_obj``, ``sol.t_obj``), the contacts. ``ctx``: a context loaded once for many calls
+    (``_Context(cfg, render=False)``; made here if not given)."""
+    validate_config(cfg)
+    ctx = ctx or _Context(cfg, render=False)
+    category, instance_id, family, rng, gen = draw_interaction(index, cfg, ctx)
+    return _solve(index, sequence_name(index, category, family), category, instance_id, family, cfg, ctx, rng, gen)
+
+
 def interaction_sdf(mesh, index: int):
     """The object's signed distance of interaction ``index`` (40,000 surface samples, seeded by the
     index), as the interaction optimisation and the contacts use it."""
@@ -317,11 +339,12 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
     obj = ctx.library.get(instance_id)
     T, c = cfg.frames, SOLVE_CONTEXT
     padded = make_script(family, obj, T, rng, fps=cfg.fps, context=c)
-    layer, mocap = mocap_layer(ctx.tracking, ctx.mocap, T + 2 * c, rng, MOCAP_JOINTS[family], gain=MOCAP_GAIN) if ctx.mocap else (None, {})
+    layer, mocap = (mocap_layer(ctx.tracking, ctx.mocap, T + 2 * c, rng, MOCAP_JOINTS[family], gain=MOCAP_GAIN,
+                                smooth_s=MOCAP_SMOOTH_S) if ctx.mocap else (None, {}))  # fmt: skip
     shape = ctx.tracking.random_shape(1, generator=gen)
     sdf = interaction_sdf(obj.mesh, index)  # one SDF serves the solver and the contacts
     sol = solve_interaction(ctx.tracking, padded, obj, shape, skin_model=ctx.full, iters=cfg.optimisation_steps, sdf=sdf,
-                            pose_layer=layer)  # fmt: skip
+                            pose_layer=layer, fps=cfg.fps)  # fmt: skip
     script = padded.window(c, T, cfg.fps)
     if mocap:
         mocap = {**mocap, "start_frame": mocap["start_frame"] + c}  # the clip frame of the sequence's frame 0
@@ -330,7 +353,8 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
         out = ctx.full(sol.params)
     v_world, j_world = out.vertices.numpy().astype(np.float64), out.joints.numpy().astype(np.float64)
     # what the coarse mesh's sparse vertices let the rendered fingers sink into, the held object leaves
-    t_free, d = release_penetration(v_world, sol.R_obj, sol.t_obj, sdf, np.asarray(script.moving, bool), obj.mesh.vertices)
+    t_free, d = release_penetration(v_world, sol.R_obj, sol.t_obj, sdf, np.asarray(script.moving, bool), obj.mesh.vertices,
+                                    fps=cfg.fps)  # fmt: skip
     sol = dataclasses.replace(sol, t_obj=t_free)
     # contacts: body vertices within 2 cm of the object surface (d: their distance at t_free), and the object vertices near them
     human_contact = (d < 0.02).numpy()
@@ -373,7 +397,7 @@ def _write_view(root: Path, it: _Interaction, view: int, cfg: SynthConfig, ctx: 
     meta = SequenceMeta(
         fps=cfg.fps, width=cfg.width, height=cfg.height, K=ctx.camera.K.tolist(), num_frames=T, category=it.category,
         object_id=it.instance_id, body_model="anny", source="procigen-video",
-        extra={"split": cfg.split, "family": it.family, "seed": cfg.seed, "index": it.index, "interaction": it.name,
+        extra={"generator": GENERATOR_VERSION, "split": cfg.split, "family": it.family, "seed": cfg.seed, "index": it.index, "interaction": it.name,
                "view": view, "views": cfg.views, "licence": obj.licence, "attribution": obj.attribution,
                "R_cam_from_world": R_cw[0].tolist(), "camera_centre_world": eye[0].tolist(),
                "camera_motion": "static" if handheld is None else {"kind": "handheld", **handheld},
@@ -466,14 +490,16 @@ def write_index(out: Path) -> Path:
                      "family": m.get("family"), "interaction": m.get("interaction"), "view": m.get("view"),
                      "object_id": m["object_id"], "licence": m.get("licence"),
                      "attribution": m.get("attribution"), "num_frames": m["num_frames"],
-                     "mocap": (m.get("mocap") or {}).get("clip"), "camera_motion": _motion_kind(m.get("camera_motion"))})  # fmt: skip
+                     "mocap": (m.get("mocap") or {}).get("clip"), "camera_motion": _motion_kind(m.get("camera_motion")),
+                     "generator": m.get("generator", 1)})  # fmt: skip
         for a in (m.get("room") or {}).get("licences", []):
             room_assets.add((a["source"], a["licence"], a["attribution"]))
         light = m.get("light") or {}
         if light.get("source"):
             lights.add((light["source"], light.get("licence")))
     licences = sorted({(r["object_id"], r["licence"], r["attribution"]) for r in rows})
-    index = {"dataset": "ProciGen-Video (intertrack)", "format": "intertrack-seq/1", "sequences": rows,
+    index = {"dataset": "ProciGen-Video (intertrack)", "format": "intertrack-seq/1", "generator": GENERATOR_VERSION,
+             "sequences": rows,
              "object_licences": [{"object_id": i, "licence": lic, "attribution": a} for i, lic, a in licences],
              "room_licences": [{"source": s, "licence": lic, "attribution": a} for s, lic, a in sorted(room_assets)],
              "light_sources": [{"source": s, "licence": lic} for s, lic in sorted(lights)],

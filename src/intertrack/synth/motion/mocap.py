@@ -345,11 +345,14 @@ def calm_windows(clip: RetargetedClip, length: int) -> np.ndarray:
 
 
 def mocap_layer(model: BodyModel, library: list[RetargetedClip], num_frames: int, rng: np.random.Generator,
-                joints: list[str], *, gain: float = 1.0) -> tuple[Tensor, dict]:  # fmt: skip
+                joints: list[str], *, gain: float = 1.0, smooth_s: float = 0.0) -> tuple[Tensor, dict]:  # fmt: skip
     """(T, P, 3, 3) local rotations to compose onto a scripted pose (identity outside ``joints``,
     keys of the anatomical table such as "neck", "spine", "left_hip"), from a random calm window of
-    a random clip: each frame's rotation relative to the window's mean, times ``gain``; and a record
-    of where it came from (clip, start frame) for the sequence's metadata."""
+    a random clip: each frame's rotation relative to the window's mean, times ``gain``, low-passed
+    in time by a Gaussian of ``smooth_s`` seconds (the rotation vectors; 0: as captured: the
+    retargeting's per-frame fits and the capture's own tremor jerk the wrists); and a record of
+    where it came from (clip, start frame) for the sequence's metadata. The draws do not depend on
+    ``smooth_s``."""
     T, P = num_frames, model.num_pose_joints
     layer = torch.eye(3, dtype=model.dtype).repeat(T, P, 1, 1)
     choices = [(c, s) for c in library for s in calm_windows(c, T)]
@@ -365,6 +368,10 @@ def mocap_layer(model: BodyModel, library: list[RetargetedClip], num_frames: int
     # the window's mean rotation per joint (chordal: project the mean matrix to SO(3))
     M = chordal_mean(R, dim=0)
     rel = matrix_to_axis_angle(R @ M.transpose(-1, -2)[None]) * gain
+    if smooth_s > 0 and smooth_s * clip.fps >= 0.3 and T > 1:
+        from scipy.ndimage import gaussian_filter1d
+
+        rel = torch.from_numpy(gaussian_filter1d(rel.numpy(), smooth_s * clip.fps, axis=0, mode="nearest"))
     layer[:, ids] = axis_angle_to_matrix(rel).to(model.dtype)
     return layer, {"clip": clip.name, "start_frame": int(start), "fps": clip.fps, "joints": list(joints),
-                   "credit": clip_credit(clip.name)}  # fmt: skip
+                   "smooth_s": float(smooth_s), "credit": clip_credit(clip.name)}  # fmt: skip

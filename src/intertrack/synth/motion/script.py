@@ -20,7 +20,7 @@ import numpy as np
 
 from intertrack.synth.objects.canonical import ObjectInstance
 
-__all__ = ["DURATIONS", "FAMILIES", "InteractionScript", "make_script", "smoothstep"]
+__all__ = ["DURATIONS", "FAMILIES", "InteractionScript", "make_script", "min_jerk", "smoothstep"]
 
 FAMILIES: dict[str, tuple[str, ...]] = {
     "box": ("carry", "hold"), "backpack": ("carry",), "suitcase": ("carry",), "toolbox": ("carry",),
@@ -54,8 +54,24 @@ PUSH_TOP = {**PUSH, "left_shoulder": (50, 15, 0), "right_shoulder": (50, 15, 0),
 
 
 def smoothstep(x: np.ndarray) -> np.ndarray:
+    """The cubic ease ``3 x^2 - 2 x^3`` on [0, 1] (clipped): zero velocity at both ends, but a jump in
+    acceleration there (the scripts use :func:`min_jerk`)."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3 - 2 * x)
+
+
+def min_jerk(x: np.ndarray) -> np.ndarray:
+    """The minimum-jerk profile ``10 x^3 - 15 x^4 + 6 x^5`` on [0, 1] (clipped): zero velocity and
+    acceleration at both ends, so that a motion made of such segments (keyframe blends, a lift, a
+    walk) has continuous acceleration."""
+    x = np.clip(x, 0.0, 1.0)
+    return x**3 * (10 - 15 * x + 6 * x * x)
+
+
+def _gait_envelope(p: float) -> float:
+    """Weight of a gait's swing at phase ``p`` in [0, 1] of the walk: ``sin^2(pi p)``, so that the
+    legs start and stop swinging with zero velocity."""
+    return float(np.sin(np.pi * np.clip(p, 0.0, 1.0)) ** 2)
 
 
 def _blend(a: dict, b: dict, w: float) -> dict:
@@ -190,26 +206,30 @@ def _script(family: str, obj: ObjectInstance, u: np.ndarray, rng: np.random.Gene
         down1, up1, carry_end, down2 = 0.2, 0.45, 0.65, 0.9
         for i, x in enumerate(u):
             if x < down1:
-                w = smoothstep(x / down1)
+                w = min_jerk(x / down1)
                 angles.append(_blend(STAND, REACH_LOW, w))
             elif x < up1:
-                w = smoothstep((x - down1) / (up1 - down1))
+                w = min_jerk((x - down1) / (up1 - down1))
                 angles.append(_blend(REACH_LOW, HOLD_CHEST, w))
             elif x < carry_end:  # one gait cycle (two steps) over the 0.4-0.8 m walk
-                g = np.sin(2 * np.pi * (x - up1) / (carry_end - up1))
+                p = (x - up1) / (carry_end - up1)
+                e = _gait_envelope(p)
+                g = np.sin(2 * np.pi * p)
                 a = dict(HOLD_CHEST)
-                # about the chest hold's legs (hips 2, knees -5 deg), which it starts and ends with
-                a["left_hip"], a["right_hip"] = (2 + 20 * g, 3, 0), (2 - 20 * g, 3, 0)
-                a["left_knee"], a["right_knee"] = (-5 - 15 * max(-g, 0), 0, 0), (-5 - 15 * max(g, 0), 0, 0)
+                # about the chest hold's legs (hips 2, knees -5 deg), which it starts and ends with;
+                # each knee bends most when its hip swings back (a smooth (1 -+ g)^2 / 4, not a kink)
+                a["left_hip"], a["right_hip"] = (2 + 20 * e * g, 3, 0), (2 - 20 * e * g, 3, 0)
+                a["left_knee"] = (-5 - 15 * e * (1 - g) ** 2 / 4, 0, 0)
+                a["right_knee"] = (-5 - 15 * e * (1 + g) ** 2 / 4, 0, 0)
                 angles.append(a)
             elif x < down2:
-                w = smoothstep((x - carry_end) / (down2 - carry_end))
+                w = min_jerk((x - carry_end) / (down2 - carry_end))
                 angles.append(_blend(HOLD_CHEST, REACH_LOW, w))
             else:
-                angles.append(_blend(REACH_LOW, STAND, smoothstep((x - down2) / (1 - down2))))
-            root[i, 1] = walk * smoothstep((x - up1) / (carry_end - up1))
+                angles.append(_blend(REACH_LOW, STAND, min_jerk((x - down2) / (1 - down2))))
+            root[i, 1] = walk * min_jerk((x - up1) / (carry_end - up1))
         # the object: on the ground, lifted to the chest, carried, put down again
-        lift = smoothstep((u - (down1 + 0.02)) / (up1 - down1 - 0.02)) * (1 - smoothstep((u - carry_end - 0.02) / (down2 - carry_end - 0.02)))
+        lift = min_jerk((u - (down1 + 0.02)) / (up1 - down1 - 0.02)) * (1 - min_jerk((u - carry_end - 0.02) / (down2 - carry_end - 0.02)))
         height = half_h + lift * max(0.0, 1.05 - half_h - 0.1)
         t_obj[:, 1] = height
         t_obj[:, 2] = root[:, 1] + d0 - lift * (d0 - 0.28 - ext[2] / 2)
@@ -221,7 +241,7 @@ def _script(family: str, obj: ObjectInstance, u: np.ndarray, rng: np.random.Gene
         turn = rng.uniform(0.6, 1.1) * rng.choice([-1, 1])
         angles = [dict(HOLD_CHEST) for _ in u]
         t_obj[:] = [0.0, height, d0]
-        R_obj = np.stack([_yaw(yaw0 + turn * np.sin(np.pi * x)) for x in u])
+        R_obj = np.stack([_yaw(yaw0 + turn * np.sin(np.pi * x) ** 2) for x in u])  # out and back, still at both ends
         hands[:] = True
         sides = ["left_hand", "right_hand"]
     elif family == "sit":
@@ -229,7 +249,7 @@ def _script(family: str, obj: ObjectInstance, u: np.ndarray, rng: np.random.Gene
         stand_z = ext[2] / 2 + 0.12
         down, up = 0.3, 0.7
         for i, x in enumerate(u):
-            w = smoothstep(x / down) * (1 - smoothstep((x - up) / (1 - up - 0.05)))
+            w = min_jerk(x / down) * (1 - min_jerk((x - up) / (1 - up - 0.05)))
             angles.append(_blend(STAND, SIT, w))
             root[i, 1] = stand_z * (1 - w) + 0.05 * w
             pelvis_h[i] = np.nan if w < 0.999 else seat + 0.08
@@ -245,16 +265,17 @@ def _script(family: str, obj: ObjectInstance, u: np.ndarray, rng: np.random.Gene
         turn = rng.uniform(-0.5, 0.5)
         start, end = 0.2, 0.85
         for i, x in enumerate(u):
-            w = smoothstep(x / start)
+            w = min_jerk(x / start)
             a = _blend(STAND, PUSH_TOP if obj.category == "table" else PUSH, w)
             if start <= x < end:
-                g = np.sin(2 * np.pi * 2 * (x - start) / (end - start))
+                p = (x - start) / (end - start)
+                g = _gait_envelope(p) * np.sin(2 * np.pi * 2 * p)
                 a["left_hip"], a["right_hip"] = (20 + 15 * g, 3, 0), (20 - 15 * g, 3, 0)
             angles.append(a)
-            m = smoothstep((x - start) / (end - start))
+            m = min_jerk((x - start) / (end - start))
             yaw[i] = turn * m
             root[i] = [0.0, dist * m]
-        m = smoothstep((u - start) / (end - start))
+        m = min_jerk((u - start) / (end - start))
         R_obj = np.stack([_yaw(a) for a in yaw])  # the object turns with the person pushing it
         fwd = np.stack([np.sin(yaw), np.cos(yaw)], 1)
         t_obj[:, [0, 2]] = root + d0 * fwd

@@ -6,6 +6,13 @@ terms, plus ground terms that keep the feet on the floor and the object above it
 The optimisation runs on Anny's coarse tracking mesh (fast), each vertex carrying how far the
 rendered full mesh lies outside it, so that contacts and penetration hold for the rendered skin.
 
+Smooth in time by construction: every optimised trajectory (the body's pose and placement on top of
+the script's reference, the held object's correction) is a cubic B-spline with a knot every
+:data:`KNOT_SPACING_S` seconds (:func:`temporal_basis`), whatever the frame rate and the frame count;
+the object's correction fades in and out over :data:`ENVELOPE_RAMP_S` where it is picked up and put
+down (:func:`object_envelope`), so it starts and stops with zero velocity; the floor placement and
+the release of the last penetrations are smoothed over :data:`FLOOR_SMOOTH_S`.
+
 Distances come from :class:`~intertrack.synth.motion.sdf.ObjectSDF` (exact nearest-sample
 distance, sign from a filled voxel grid), which copes with non-watertight furniture meshes.
 """
@@ -26,14 +33,63 @@ from intertrack.ops.mesh import vertex_normals
 from intertrack.ops.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from intertrack.ops.temporal import acceleration
 from intertrack.structures.body import BodyParams
-from intertrack.synth.motion.script import InteractionScript
+from intertrack.synth.motion.script import InteractionScript, min_jerk
 from intertrack.synth.motion.sdf import ObjectSDF
 from intertrack.synth.objects.canonical import ObjectInstance
 
-__all__ = ["InteractionWeights", "SolvedMotion", "body_part_vertices", "near_object", "release_penetration", "signed_distance",
-           "solve_interaction"]
+__all__ = ["InteractionWeights", "SolvedMotion", "body_part_vertices", "near_object", "object_envelope", "release_penetration",
+           "signed_distance", "smooth_in_time", "solve_interaction", "temporal_basis"]
 
 log = logging.getLogger(__name__)
+
+
+KNOT_SPACING_S = 0.2
+"""Seconds between the knots of the body's optimised trajectories' cubic B-splines."""
+OBJECT_KNOT_SPACING_S = 0.5
+"""Seconds between the knots of the held object's correction (a grip's offset changes slowly; with
+the body's 0.2 s the correction wobbled by 1-2 cm/frame^2)."""
+ENVELOPE_RAMP_S = 0.3
+"""Seconds over which the held object's correction fades in after it leaves its rest and out before
+it rests again."""
+FLOOR_SMOOTH_S = 0.1
+"""Standard deviation (seconds) of the Gaussian that smooths the per-frame floor placement and the
+release shifts."""
+
+
+def temporal_basis(num_frames: int, fps: float, spacing_s: float = KNOT_SPACING_S, dtype: torch.dtype = torch.float32) -> Tensor:
+    """(T, K) uniform cubic B-spline basis at the frames: knots every ``spacing_s`` seconds (at
+    least one frame), the first one knot before frame 0 and the last one after frame T - 1, so that
+    the rows sum to 1 (a constant is representable) and every trajectory ``basis @ coefficients`` is
+    twice continuously differentiable in time with bounded acceleration."""
+    h = max(1.0, spacing_s * fps)  # frames between knots
+    k = np.arange(-1, int(np.ceil((num_frames - 1) / h)) + 2)
+    x = np.abs(np.arange(num_frames)[:, None] - k[None] * h) / h
+    b = np.where(x < 1, 2 / 3 - x**2 + x**3 / 2, np.where(x < 2, (2 - x) ** 3 / 6, 0.0))
+    return torch.tensor(b, dtype=dtype)
+
+
+def smooth_in_time(x: np.ndarray, fps: float, sigma_s: float = FLOOR_SMOOTH_S) -> np.ndarray:
+    """``x`` (T, ...) low-passed along time by a Gaussian of ``sigma_s`` seconds (ends held)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    sigma = sigma_s * fps
+    if sigma < 0.3 or len(x) < 2:
+        return np.asarray(x, dtype=np.float64).copy()
+    return gaussian_filter1d(np.asarray(x, dtype=np.float64), sigma, axis=0, mode="nearest")
+
+
+def object_envelope(moving: np.ndarray, fps: float, ramp_s: float = ENVELOPE_RAMP_S) -> np.ndarray:
+    """(T,) weight in [0, 1] of the held object's correction: 0 where it rests (not ``moving``),
+    rising along a minimum-jerk profile over ``ramp_s`` seconds from the last frame it rests (and
+    falling to the next), so that a correction starts and ends with zero velocity and acceleration.
+    Frames beyond the window's ends count as moving."""
+    moving = np.asarray(moving, bool)
+    T = len(moving)
+    rest = np.flatnonzero(~moving)
+    if len(rest) == 0:
+        return np.ones(T)
+    gap = np.abs(np.arange(T)[:, None] - rest[None]).min(1)  # frames to the nearest resting frame
+    return min_jerk(gap / max(ramp_s * fps, 1.0))
 
 
 @dataclass
@@ -143,6 +199,7 @@ def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
 
 PEN_LINEAR = 50.0  # x penetration weight, per metre of each frame's deepest point (100 left gaps of 2.4 cm, 300 broke contacts)
 FOOT_SKATE = 1.0  # x ground weight, on squared sole steps (m per frame) of planted feet (10 tried: worse)
+GRASP_OFFSET = 0.02  # m: the hand joint (the middle finger's base) off its anchor, along the anchor's normal
 PEN_RANGE = 0.15  # m: vertices farther than this from the object's surface have no penetration term
 PEN_VERTICES = 1229  # Anny's tracking mesh, on which the penetration weight was tuned
 
@@ -176,7 +233,7 @@ class _Problem:
     """The interaction objective: the script as tensors, the object's SDF, the weights."""
 
     def __init__(self, script: InteractionScript, obj: ObjectInstance, shape: Tensor, sdf: ObjectSDF,
-                 w: InteractionWeights, dt: torch.dtype, ref_pose: Tensor, skin: Tensor | None):  # fmt: skip
+                 w: InteractionWeights, dt: torch.dtype, ref_pose: Tensor, skin: Tensor | None, fps: float):  # fmt: skip
         T = script.num_frames
         self.skin = skin  # (V,) skin offsets of the optimised mesh's vertices, or None
         self.T, self.w, self.sdf, self.dt = T, w, sdf, dt
@@ -188,6 +245,7 @@ class _Problem:
         self.R_script = torch.tensor(script.R_obj, dtype=dt)
         self.t_script = torch.tensor(script.t_obj, dtype=dt)
         self.moving = torch.tensor(script.moving, dtype=torch.bool)
+        self.envelope = torch.tensor(object_envelope(script.moving, fps), dtype=dt)
         self.xz_ref = torch.tensor(script.root_xz, dtype=dt)
         self.contact_masks = {c.part: torch.zeros(T, dtype=torch.bool) for c in script.contacts}
         for c in script.contacts:
@@ -197,6 +255,9 @@ class _Problem:
         # the object's lowest points, for the term that keeps a held object above the floor
         v = np.asarray(obj.mesh.vertices)
         self.obj_low = torch.tensor(v[np.argsort(v[:, 1])[: min(len(v), 256)]], dtype=dt)
+        # and its bounding box's corners, whose accelerations count a turn as much as a translation
+        lo, hi = v.min(0), v.max(0)
+        self.obj_corners = torch.tensor(np.stack(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij"), -1).reshape(-1, 3), dtype=dt)
         self._queries: dict[str, SDFQuery] = {}  # the last nearest-sample search of each term
 
     def _sdf(self, key: str, points: Tensor, R: Tensor, t: Tensor, search: bool, **kw) -> tuple[Tensor, Tensor, Tensor]:
@@ -205,8 +266,9 @@ class _Problem:
         return d, sd, n
 
     def object_pose(self, dt_obj: Tensor, drot: Tensor) -> tuple[Tensor, Tensor]:
-        """The object's (R (T, 3, 3), t (T, 3)): the script's, corrected where it is held."""
-        m = self.moving[:, None].to(self.dt)
+        """The object's (R (T, 3, 3), t (T, 3)): the script's, corrected where it is held (the
+        correction weighted by :func:`object_envelope`: none where it rests)."""
+        m = self.envelope[:, None]
         return axis_angle_to_matrix(drot * m) @ self.R_script, self.t_script + dt_obj * m
 
     def terms(self, model: BodyModel, parts: dict[str, Tensor], p: BodyParams, dt_obj: Tensor, drot: Tensor, *,
@@ -242,7 +304,7 @@ class _Problem:
             if part in self.anchors:  # the grasp: the hand joint 2 cm off the anchor, along its normal
                 a, n = self.anchors[part]
                 Rm = R_obj[mask].transpose(-1, -2)
-                target = (a + (0.02 + hover) * n) @ Rm + t_obj[mask]
+                target = (a + (GRASP_OFFSET + hover) * n) @ Rm + t_obj[mask]
                 c_loss = c_loss + (out.joints[mask][:, model.joint_names.index(part)] - target).norm(dim=-1).mean()
                 # and the whole hand on the outer side of the anchor's tangent plane: nearest-surface
                 # penetration cannot free a hand that sank into a thin part (its pushes cancel)
@@ -275,9 +337,9 @@ class _Problem:
                                   + (p.transl[:, [0, 2]] - self.xz_ref).square().mean()
                                   + 0.1 * (p.shape[:1] - self.shape0).square().mean()) \
             + w.object_rotation_init * drot.square().sum(-1).mean()  # fmt: skip
+        corners = self.obj_corners @ R_obj.transpose(-1, -2) + t_obj[:, None]
         terms["acceleration"] = w.acceleration * 100 * (acceleration(out.joints).square().sum(-1).mean()
-                                                        + acceleration(t_obj).square().sum(-1).mean()
-                                                        + 0.1 * acceleration(R_obj.flatten(1)).square().sum(-1).mean())  # fmt: skip
+                                                        + acceleration(corners).square().sum(-1).mean())  # fmt: skip
         low = v[:, parts["soles"], 1].min(dim=-1).values
         obj_low = ((self.obj_low @ R_obj.transpose(-1, -2))[..., 1] + t_obj[:, None, 1]).min(-1).values
         # seated, the seat carries the body: the feet only rest near the floor (a tenth of the weight)
@@ -295,28 +357,53 @@ class _Problem:
         return terms, v
 
 
-def _adam(problem: _Problem, model: BodyModel, x: dict[str, Tensor], iters: int, lr: float, *,
+class _Trajectories:
+    """The optimised variables as spline coefficients (``x``: pose, transl, dt_obj, drot (K, ...),
+    and the shape) and the per-frame trajectories they give: the body's pose and placement on top
+    of the bases ``pose0`` (T, P, 3) and ``transl0`` (T, 3), the object's correction alone."""
+
+    def __init__(self, basis: Tensor, object_basis: Tensor, pose0: Tensor, transl0: Tensor, shape0: Tensor):
+        K, Ko, dt = basis.shape[1], object_basis.shape[1], pose0.dtype
+        self.basis, self.object_basis, self.pose0, self.transl0 = basis.to(dt), object_basis.to(dt), pose0, transl0
+        self.x = {"pose": torch.zeros(K, *pose0.shape[1:], dtype=dt), "transl": torch.zeros(K, 3, dtype=dt),
+                  "shape": shape0.clone(), "dt_obj": torch.zeros(Ko, 3, dtype=dt), "drot": torch.zeros(Ko, 3, dtype=dt)}  # fmt: skip
+
+    def _curve(self, c: Tensor, basis: Tensor | None = None) -> Tensor:
+        basis = self.basis if basis is None else basis
+        return (basis @ c.reshape(len(c), -1)).reshape(-1, *c.shape[1:])
+
+    def body(self, go: Tensor) -> BodyParams:
+        T = len(self.pose0)
+        return BodyParams(go, self.pose0 + self._curve(self.x["pose"]), self.x["shape"].expand(T, -1),
+                          self.transl0 + self._curve(self.x["transl"]), torch.ones(T, dtype=self.pose0.dtype))  # fmt: skip
+
+    def object(self) -> tuple[Tensor, Tensor]:
+        return self._curve(self.x["dt_obj"], self.object_basis), self._curve(self.x["drot"], self.object_basis)
+
+
+def _adam(problem: _Problem, model: BodyModel, traj: _Trajectories, iters: int, lr: float, *,
           margin_free: float, margin_contact: float, search_every: int = 4) -> dict[str, float]:  # fmt: skip
-    """Adam on the variables ``x`` (pose, transl, shape, dt_obj, drot; updated in place) against
-    ``problem``'s objective posed on ``model``; returns the final terms. The object's nearest
-    surface samples are searched every ``search_every`` steps."""
+    """Adam on the spline coefficients of ``traj`` (updated in place) against ``problem``'s
+    objective posed on ``model``; returns the final terms. The object's nearest surface samples
+    are searched every ``search_every`` steps."""
     parts = body_part_vertices(model)
+    x = traj.x
     for v in x.values():
         v.requires_grad_(True)
     opt = torch.optim.Adam([{"params": [x["pose"], x["transl"], x["dt_obj"], x["drot"]], "lr": lr},
                             {"params": [x["shape"]], "lr": lr * 0.1}])  # fmt: skip
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - 0.9 * i / max(iters, 1))  # decay to 10%
-    T = problem.T
     losses: dict[str, float] = {}
     for it in range(iters):
-        p = BodyParams(problem.go, x["pose"], x["shape"].expand(T, -1), x["transl"], torch.ones(T, dtype=problem.dt))
+        p = traj.body(problem.go)
+        dt_obj, drot = traj.object()
         opt.zero_grad()
         # penetration ramps in (x0.1 -> x1 over the first half): the limbs must first move past the
         # object to their contacts; meanwhile the grasp holds the hands 8 cm -> 0 farther off the
         # anchor, so that they come in along its normal. (A final x5 phase was tried: it breaks contacts.)
         ramp = min(1.0, 0.1 + 2.0 * it / iters)
         hover = 0.08 * max(0.0, 1.0 - it / (0.4 * iters))
-        terms, _ = problem.terms(model, parts, p, x["dt_obj"], x["drot"], ramp=ramp, margin_free=margin_free,
+        terms, _ = problem.terms(model, parts, p, dt_obj, drot, ramp=ramp, margin_free=margin_free,
                                  margin_contact=margin_contact, search=it % search_every == 0, hover=hover)  # fmt: skip
         sum(terms.values()).backward()
         opt.step()
@@ -346,10 +433,14 @@ def solve_interaction(
     sdf: ObjectSDF | None = None,
     pose_layer: Tensor | None = None,
     seed: int = 0,
+    fps: float = 15.0,
 ) -> SolvedMotion:
     """Optimise the body (and the held object's rotation and translation) so that the script's
     contacts hold, nothing interpenetrates, the feet stay on the ground and the motion is smooth:
-    ``iters`` Adam steps on ``model`` (Anny's coarse tracking mesh: fast).
+    ``iters`` Adam steps on ``model`` (Anny's coarse tracking mesh: fast), over the coefficients of
+    cubic B-splines in time (:func:`temporal_basis` at ``fps``, the script's frame rate): the body's
+    pose and placement correct the script's reference, the object's correction fades in and out
+    where it is picked up and put down (:func:`object_envelope`).
 
     ``skin_model``: the finer topology of the same body that is rendered (Anny's full mesh lies up
     to 2 cm outside the tracking mesh, most at the fingers): with it, every coarse vertex carries
@@ -359,23 +450,17 @@ def solve_interaction(
     off their contacts, or, for hands inside thin parts, cancelled out.) ``sdf``: the object's
     signed distance (built here with ``seed`` if not given). ``pose_layer`` (T, P, 3, 3): local
     rotations composed onto the script's reference pose (the mocap layer, :func:`~intertrack.synth.
-    motion.mocap.mocap_layer`)."""
+    motion.mocap.mocap_layer`).
+
+    The reference placement stands the reference pose on the floor frame by frame, smoothed over
+    :data:`FLOOR_SMOOTH_S` (the lowest sole vertex jumps between heel, toes and feet); so is the
+    final placement (the soles within a few millimetres of the floor)."""
     if skin_model is not None and (skin_model.name != model.name or skin_model.shape_names != model.shape_names):
         raise ValueError("skin_model must be the same body model as model (another topology)")
     w = weights or InteractionWeights()
     T = script.num_frames
     dt = model.dtype
     parts = body_part_vertices(model)
-    with torch.no_grad():
-        sole_y = model(model.rest_params(1)).vertices[0, parts["soles"], 1].min()
-    transl0 = torch.zeros(T, 3, dtype=dt)
-    transl0[:, 0] = torch.tensor(script.root_xz[:, 0], dtype=dt)
-    transl0[:, 2] = torch.tensor(script.root_xz[:, 1], dtype=dt)
-    transl0[:, 1] = -sole_y
-    pelvis_h = torch.tensor(script.pelvis_height, dtype=dt)
-    has_h = ~torch.isnan(pelvis_h)
-    if has_h.any():
-        transl0[has_h, 1] = pelvis_h[has_h]
     if sdf is None:
         sdf = ObjectSDF(obj.mesh, num_samples=20_000, seed=seed)
     ref_pose = torch.stack([model.anatomical_pose(a) for a in script.angles]).to(dt)
@@ -383,6 +468,18 @@ def solve_interaction(
         if pose_layer.shape != (T, model.num_pose_joints, 3, 3):
             raise ValueError(f"pose_layer must be ({T}, {model.num_pose_joints}, 3, 3), got {tuple(pose_layer.shape)}")
         ref_pose = matrix_to_axis_angle(pose_layer.to(dt) @ axis_angle_to_matrix(ref_pose))
+    yaw = torch.tensor(script.yaw, dtype=dt)
+    go = torch.stack([torch.zeros_like(yaw), yaw, torch.zeros_like(yaw)], -1)
+    transl0 = torch.zeros(T, 3, dtype=dt)
+    transl0[:, 0] = torch.tensor(script.root_xz[:, 0], dtype=dt)
+    transl0[:, 2] = torch.tensor(script.root_xz[:, 1], dtype=dt)
+    with torch.no_grad():  # the reference pose standing on the floor, or at the scripted seat height
+        ref = model(BodyParams(go, ref_pose, shape.to(dt).reshape(1, -1).expand(T, -1), transl0, torch.ones(T, dtype=dt)))
+        height = -ref.vertices[:, parts["soles"], 1].min(dim=-1).values.double().numpy()
+    pelvis_h = np.asarray(script.pelvis_height, dtype=np.float64)
+    has_h = ~np.isnan(pelvis_h)
+    height[has_h] = pelvis_h[has_h]
+    transl0[:, 1] = torch.tensor(smooth_in_time(height, fps), dtype=dt)
     skin = None
     if skin_model is not None:
         # the buttocks take 3.5 cm neighbourhoods, which reach the fine vertices between their
@@ -390,36 +487,42 @@ def solve_interaction(
         radius = np.full(model.num_vertices, 0.02)
         radius[parts["buttocks"].numpy()] = 0.035
         skin = skin_offsets(model, skin_model, shape, radius=radius)
-    problem = _Problem(script, obj, shape, sdf, w, dt, ref_pose, skin)
-    x = {"pose": ref_pose.clone(), "transl": transl0, "shape": problem.shape0.clone(),
-         "dt_obj": torch.zeros(T, 3, dtype=dt), "drot": torch.zeros(T, 3, dtype=dt)}  # fmt: skip
-    losses = _adam(problem, model, x, iters, lr, margin_free=skin_margin if skin is None else 0.003,
+    problem = _Problem(script, obj, shape, sdf, w, dt, ref_pose, skin, fps)
+    traj = _Trajectories(temporal_basis(T, fps, dtype=dt), temporal_basis(T, fps, OBJECT_KNOT_SPACING_S, dtype=dt),
+                         ref_pose, transl0, problem.shape0)  # fmt: skip
+    losses = _adam(problem, model, traj, iters, lr, margin_free=skin_margin if skin is None else 0.003,
                    margin_contact=0.002)  # fmt: skip
     final = skin_model or model
     with torch.no_grad():
-        R_obj, t_obj = problem.object_pose(x["dt_obj"], x["drot"])
-        p = BodyParams(problem.go, x["pose"], x["shape"].expand(T, -1), x["transl"], torch.ones(T, dtype=dt))
+        R_obj, t_obj = problem.object_pose(*traj.object())
+        p = traj.body(problem.go)
         low = final(p).vertices[:, body_part_vertices(final)["soles"], 1].min(dim=-1).values
-        # the floor: shift each frame so that the lowest sole vertex touches y = 0, except where the
-        # person sits (a shift would push them into the seat; the ground term keeps the feet near it)
+        # the floor: shift the body so that the lowest sole vertex touches y = 0 (smoothed in time),
+        # except where the person sits (a shift would push them into the seat; the ground term keeps
+        # the feet near it)
         if "buttocks" in problem.contact_masks:
             low = torch.where(problem.contact_masks["buttocks"], low.clamp(max=0.0), low)
+        low = torch.tensor(smooth_in_time(low.double().numpy(), fps), dtype=dt)
         p.transl = p.transl - torch.stack([torch.zeros_like(low), low, torch.zeros_like(low)], -1)
     return SolvedMotion(p, R_obj.numpy().astype(np.float64), t_obj.numpy().astype(np.float64), losses)
 
 
 def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarray, sdf: ObjectSDF, moving: np.ndarray,
                         object_vertices: np.ndarray, *, tolerance: float = 0.004, max_shift: float = 0.03,
-                        rounds: int = 4, contact_range: float | None = 0.05) -> tuple[np.ndarray, Tensor]:  # fmt: skip
+                        rounds: int = 4, contact_range: float | None = 0.05, fps: float = 15.0) -> tuple[np.ndarray, Tensor]:  # fmt: skip
     """The held object's translations (T, 3) moved off the rendered body where it still sinks in
     after the optimisation (fingers and wrists round handles and box sides, which the coarse mesh's
-    sparse vertices straddle): at each frame where the object is ``moving`` (held or pushed), the
-    object steps away from the vertices of ``vertices`` (T, V, 3, the full mesh) more than
-    ``tolerance`` inside it, along their depth-weighted mean outward normal, by the deepest depth
-    (each frame at most ``max_shift`` in all); frames whose penetrations push opposite ways (a box
-    squeezed between two hands) are left as they are, an object standing on the floor moves within
-    the floor plane, and a frame keeps a shift only if its deepest point gets no deeper. A few
-    rounds, each with a light temporal smoothing of the shifts so that the object does not jitter.
+    sparse vertices straddle): where the object is ``moving`` (held or pushed), it steps away from
+    the vertices of ``vertices`` (T, V, 3, the full mesh) more than ``tolerance`` inside it, along
+    their depth-weighted mean outward normal, by the deepest depth (each frame at most ``max_shift``
+    in all); frames whose penetrations push opposite ways (a box squeezed between two hands) do not
+    push, an object standing on the floor moves within the floor plane.
+
+    The shifts are smooth in time (at ``fps``): each round's steps are spread to the frames within
+    :data:`FLOOR_SMOOTH_S` (each takes its neighbourhood's largest), Gaussian-smoothed over that
+    time and weighted by :func:`object_envelope` (none where the object rests, fading in and out
+    with zero velocity); where a round would make a frame's deepest point deeper (a toolbox pushed
+    off the hand must not swing into the leg), the round's change fades out smoothly around it.
     ``object_vertices``: the object's canonical vertices (its size and lowest point). World frame,
     Y up, floor at y = 0. Also returns the distance (T, V) of ``vertices`` to the object at those
     translations (:func:`signed_distance`'s first output; ``FAR`` for the vertices outside the object
@@ -433,6 +536,8 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
     ov = np.asarray(object_vertices, float)  # canonical
     radius = float(np.linalg.norm(np.ptp(ov, 0)))
     floor_y = np.einsum("nj,tij->tni", ov, R_obj)[..., 1].min(1)  # (T,) lowest point above t_y
+    env = object_envelope(moving, fps)
+    half = max(1, round(FLOOR_SMOOTH_S * fps))  # frames each step spreads to
 
     def penetration(sh: np.ndarray) -> tuple[np.ndarray, Tensor, Tensor]:
         # only the vertices inside (always searched) and those near the surface matter here
@@ -440,10 +545,15 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
                                    max_distance=contact_range)  # fmt: skip
         return (-sd - tolerance).clamp_min(0).numpy(), n, d  # (T, V) depth beyond the tolerance, normals, distance
 
+    def spread(x: np.ndarray) -> np.ndarray:  # each frame takes the largest of its neighbourhood, then a Gaussian
+        norm = np.linalg.norm(x, axis=1) if x.ndim == 2 else x
+        pick = [lo + int(np.argmax(norm[lo : f + half + 1])) for f in range(T) for lo in [max(0, f - half)]]
+        return smooth_in_time(x[pick], fps)
+
     depth, n, dist = penetration(shift)
     for _ in range(rounds):
         step = np.zeros((T, 3))
-        for f in np.nonzero(moving & (depth.max(1) > 0))[0]:
+        for f in np.nonzero((env > 0) & (depth.max(1) > 0))[0]:
             w = depth[f]
             u = (w[:, None] * n[f].numpy()).sum(0) / w.sum()
             if np.linalg.norm(u) < 0.5:  # opposite pushes cancel: moving would not free both sides
@@ -456,18 +566,15 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
             step[f] = -u * (w.max() + 0.002)  # the object moves away from the body
         if not step.any():
             break
-        new = shift + step
-        # light temporal smoothing, keeping each frame's own correction at least where it was largest
-        sm = new.copy()
-        sm[1:-1] = 0.25 * new[:-2] + 0.5 * new[1:-1] + 0.25 * new[2:]
-        take = np.linalg.norm(new, axis=1) > np.linalg.norm(sm, axis=1)
-        sm[take] = new[take]
-        norm = np.linalg.norm(sm, axis=1, keepdims=True)
-        sm = sm * np.minimum(1.0, max_shift / np.maximum(norm, 1e-12))
-        # a frame keeps its new shift only if its deepest point got no deeper (a toolbox pushed off
-        # the hand must not swing into the leg)
-        new_depth, new_n, new_d = penetration(sm)
-        keep = new_depth.max(1) <= depth.max(1) + 1e-4
-        shift[keep], depth[keep], n[keep] = sm[keep], new_depth[keep], new_n[keep]
-        dist[torch.as_tensor(keep)] = new_d[torch.as_tensor(keep)]
+        new = shift + spread(step) * env[:, None]
+        norm = np.linalg.norm(new, axis=1, keepdims=True)
+        new = new * np.minimum(1.0, max_shift / np.maximum(norm, 1e-12))
+        new_depth, new_n, new_d = penetration(new)
+        worse = new_depth.max(1) > depth.max(1) + 1e-4
+        if worse.any():  # fade the round's change out around the frames it made deeper
+            keep = 1.0 - np.clip(spread(worse.astype(np.float64)) * 2.0, 0.0, 1.0)
+            keep[worse] = 0.0
+            new = shift + keep[:, None] * (new - shift)
+            new_depth, new_n, new_d = penetration(new)
+        shift, depth, n, dist = new, new_depth, new_n, new_d
     return t_obj + shift, dist
