@@ -108,6 +108,7 @@ def _hdm_training(cache_path: Path, repeat: int) -> list[tuple]:
     from intertrack.models.hdm import HDMStage1, HDMStage2
     from intertrack.recon.hdm_data import HDMCache
     from intertrack.recon.hdm_train import (
+        HDM_LOOP,
         HDMTrainConfig,
         net_config,
         stage1_batch,
@@ -119,7 +120,7 @@ def _hdm_training(cache_path: Path, repeat: int) -> list[tuple]:
     cfg = HDMTrainConfig(data=(cache_path.parent,))
     cache = HDMCache(cache_path)
     rng = np.random.default_rng(0)
-    idx = rng.choice(len(cache), cfg.batch, replace=False)
+    idx = rng.choice(len(cache), HDM_LOOP.batch, replace=False)
     torch.manual_seed(0)
     s1, s2 = HDMStage1(net_config(cfg)), HDMStage2(net_config(cfg))
     b1 = stage1_batch(cache, idx, cfg.points, rng)[:4]
@@ -136,7 +137,7 @@ def _hdm_training(cache_path: Path, repeat: int) -> list[tuple]:
     rows = []
     for name, body in (("HDM stage-1 training step", step1), ("HDM stage-2 training step", step2)):
         t = _paired(lambda body=body: _with(TODAY, body), lambda body=body: _with(BEFORE, body), repeat)
-        rows.append((name, f"batch {cfg.batch}, {cfg.points} points, {cfg.image_size} px crops", *t))
+        rows.append((name, f"batch {HDM_LOOP.batch}, {cfg.points} points, {cfg.image_size} px crops", *t))
     return rows
 
 

@@ -207,25 +207,38 @@ def _dataset(tmp_path: Path) -> Path:
 
 
 def test_train_resumes_and_writes_weights(tmp_path):
-    from intertrack.recon.hdm_train import HDMTrainConfig, train_hdm
+    from intertrack.recon.hdm_train import HDM_LOOP, HDMTask, HDMTrainConfig, train_hdm
 
     ds = _dataset(tmp_path)
-    cfg = HDMTrainConfig(data=ds, out=tmp_path / "hdm", steps=2, batch=2, points=128, image_size=32, width=8,
-                         feat_dim=8, val_every=100, val_frames=2, val_steps=2, save_every=1)  # fmt: skip
-    w = train_hdm(cfg, progress=False)
+    cfg = HDMTrainConfig(data=ds, out=tmp_path / "hdm", points=128, image_size=32, width=8, feat_dim=8, val_frames=2,
+                         val_steps=2)  # fmt: skip
+    loop = replace(HDM_LOOP, steps=2, batch=2, val_every=100, save_every=1)
+    w = train_hdm(cfg, loop, progress=False)
     from intertrack.models.weights import load_state
 
     _, meta = load_state(w)
     assert meta["stage"] == 1 and meta["step"] == 2 and "combined" in meta["val"]
-    train_hdm(replace(cfg, steps=3), progress=False)
+    assert meta["train"]["clip"] == "50.0" and meta["train"]["betas"] == "(0.95, 0.999)"
+    train_hdm(cfg, replace(loop, steps=3), progress=False)
     assert load_state(w)[1]["step"] == 3
     lines = [json.loads(x) for x in (tmp_path / "hdm/stage1/log.jsonl").read_text().splitlines()]
     assert [x["val"]["step"] for x in lines if "val" in x] == [2, 3]
-    w2 = train_hdm(replace(cfg, stage=2), progress=False)
+    w2 = train_hdm(replace(cfg, stage=2), loop, progress=False)
     assert load_state(w2)[1]["stage"] == 2
+    # a batch is the same however it is split (each frame's randomness from its own seed)
+    for stage in (1, 2):
+        task = HDMTask(replace(cfg, stage=stage), progress=False)
+        idx, seeds = np.array([0, 1, 1, 0]), np.array([5, 6, 7, 8])
+        whole, _ = task.make_batch(idx, seeds)
+        halves = [task.make_batch(idx[a : a + 2], seeds[a : a + 2])[0] for a in (0, 2)]
+        for k, col in enumerate(whole):
+            parts = [h[k] for h in halves]
+            for key in ("image", "masks", "dist", "K", "centre", "radius") if hasattr(col, "image") else (None,):
+                got = torch.cat([getattr(x, key) if key else x for x in parts])
+                torch.testing.assert_close(got, getattr(col, key) if key else col, rtol=0, atol=0)
     # two datasets' train splits in one cache, every 2nd frame
     ds2 = _dataset(tmp_path / "second")
-    w3 = train_hdm(replace(cfg, data=(ds, ds2), out=tmp_path / "two", frame_stride=2, steps=1), progress=False)
+    w3 = train_hdm(replace(cfg, data=(ds, ds2), out=tmp_path / "two", frame_stride=2), replace(loop, steps=1), progress=False)
     meta = load_state(w3)[1]
     assert meta["train_frames"] == 4 * 2 and len(meta["sequences"]) == 4  # 4 sequences x frames 0, 2
     assert meta["train"]["data"] == f"{ds},{ds2}"
@@ -488,19 +501,21 @@ def test_track_runs_end_to_end_from_hdm_without_gt(tmp_path, small_weights):
 
 
 def test_train_can_start_from_packaged_style_weights(tmp_path):
+    from intertrack.models.training import learning_rate as _lr
     from intertrack.models.weights import load_state
-    from intertrack.recon.hdm_train import HDMTrainConfig, _lr, train_hdm
+    from intertrack.recon.hdm_train import HDM_LOOP, HDMTrainConfig, train_hdm
 
     ds = _dataset(tmp_path)
-    cfg = HDMTrainConfig(data=ds, out=tmp_path / "a", steps=2, batch=2, points=128, image_size=32, width=8, feat_dim=8,
-                         val_every=100, val_frames=2, val_steps=2)  # fmt: skip
-    w = train_hdm(cfg, progress=False)
-    w2 = train_hdm(replace(cfg, out=tmp_path / "b", steps=3, init_from=w), progress=False)
+    cfg = HDMTrainConfig(data=ds, out=tmp_path / "a", points=128, image_size=32, width=8, feat_dim=8, val_frames=2,
+                         val_steps=2)  # fmt: skip
+    loop = replace(HDM_LOOP, steps=2, batch=2, val_every=100)
+    w = train_hdm(cfg, loop, progress=False)
+    w2 = train_hdm(replace(cfg, out=tmp_path / "b"), replace(loop, steps=3, init_from=w), progress=False)
     assert load_state(w2)[1]["step"] == 3
     with pytest.raises(ValueError, match="stage-1 weights"):
-        train_hdm(replace(cfg, out=tmp_path / "c", stage=2, init_from=w), progress=False)
+        train_hdm(replace(cfg, out=tmp_path / "c", stage=2), replace(loop, init_from=w), progress=False)
     # warm-up again after a restart from weights, then the cosine schedule
-    big = replace(cfg, steps=1000)
+    big = replace(HDM_LOOP, steps=1000)
     assert _lr(big, 0) < _lr(big, 199) == pytest.approx(big.lr)
     assert _lr(big, 500, warm_from=500) < 0.01 * _lr(big, 500)
     assert _lr(big, 999) == pytest.approx(0.1 * big.lr, rel=0.01)
@@ -553,7 +568,7 @@ def test_dinov2_image_encoder_trains_its_head_and_reloads(tmp_path):
 
     from intertrack.models.weights import load_state
     from intertrack.recon.hdm import load_hdm
-    from intertrack.recon.hdm_train import HDMTrainConfig, train_hdm
+    from intertrack.recon.hdm_train import HDM_LOOP, HDMTrainConfig, train_hdm
 
     Dinov2Model(Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
                              image_size=56, patch_size=14)).save_pretrained(tmp_path / "dino")  # fmt: skip
@@ -569,9 +584,9 @@ def test_dinov2_image_encoder_trains_its_head_and_reloads(tmp_path):
     assert m1.encoder.proj[0].weight.grad is not None
     assert all(p.grad is None for p in m1.encoder.backbone._backbone[0].parameters())
     ds = _dataset(tmp_path)
-    tcfg = HDMTrainConfig(data=ds, out=tmp_path / "hdm", steps=1, batch=2, points=128, image_size=32, width=8, feat_dim=8,
-                          val_every=100, val_frames=2, val_steps=2, image_encoder="dinov2", dinov2_path=tmp_path / "dino")  # fmt: skip
-    w = train_hdm(tcfg, progress=False)
+    tcfg = HDMTrainConfig(data=ds, out=tmp_path / "hdm", points=128, image_size=32, width=8, feat_dim=8, val_frames=2,
+                          val_steps=2, image_encoder="dinov2", dinov2_path=tmp_path / "dino")  # fmt: skip
+    w = train_hdm(tcfg, replace(HDM_LOOP, steps=1, batch=2, val_every=100), progress=False)
     assert load_state(w)[1]["net"]["image_encoder"] == "dinov2"
     model, _ = load_hdm(w, 1)
     assert model.encoder.__class__.__name__ == "DinoFeatureEncoder"

@@ -13,7 +13,7 @@ from intertrack.models.training import LoopConfig
 from intertrack.recon.depthmaps import DepthMapsConfig
 from intertrack.recon.depthmaps_train import DepthMapTrainConfig
 from intertrack.recon.hdm import HDMConfig
-from intertrack.recon.hdm_train import HDMTrainConfig
+from intertrack.recon.hdm_train import HDM_LOOP, HDMTrainConfig
 from intertrack.recon.noisy_gt import NoisyGTConfig
 
 __all__ = ["recon", "train_depthmaps", "train_hdm"]
@@ -60,15 +60,17 @@ def recon(
     print(f"wrote {out / 'recon' / 'points.npz'}")
 
 
-def train_hdm(cfg: Annotated["HDMTrainConfig", tyro.conf.arg(name="")]) -> None:
+def train_hdm(cfg: Annotated["HDMTrainConfig", tyro.conf.arg(name="")],
+              loop: Annotated["LoopConfig", tyro.conf.arg(name="")] = HDM_LOOP) -> None:  # fmt: skip
     """Train HDM stage 1 (joint human+object cloud, labels, depth) or stage 2 (the two parts with
     cross-attention) on the train split of a ProciGen-Video dataset, with a held-out curve on the val
-    split of --val-data. Resumable: rerun the same command to continue from
-    <out>/stage<k>/checkpoint.pt (--minutes stops early and saves). Writes
+    split of --val-data, with the shared training loop. Resumable: rerun the same command to continue
+    from <out>/stage<k>/checkpoint.pt (--minutes stops early and saves). Data-parallel with
+    `torchrun --nproc_per_node N -m intertrack train hdm ...`. Writes
     <out>/stage<k>/hdm_stage<k>.safetensors (fp16 EMA weights) and <out>/stage<k>/log.jsonl."""
     from intertrack.recon.hdm_train import train_hdm as run
 
-    print(f"wrote {run(cfg)}")
+    print(f"wrote {run(cfg, loop)}")
 
 
 def train_depthmaps(cfg: Annotated["DepthMapTrainConfig", tyro.conf.arg(name="")],

@@ -416,6 +416,12 @@ class HDMStage1(nn.Module):
         """Logits (B, N): > 0 means human."""
         return self.segmenter(x, self.condition(x, view, fmap))[:, 0]
 
+    def forward(self, view: View, xt: Tensor, t: Tensor, x_seg: Tensor, generator=None) -> tuple[Tensor, Tensor, Tensor]:
+        """The training pass (one call, so that data-parallel training averages its gradients): eps
+        of the noised cloud ``xt`` at steps ``t``, segmentation logits of ``x_seg`` and the log scale."""
+        fmap, glob = self.encode(view)
+        return self.eps(xt, t, view, fmap, generator=generator), self.segment(x_seg, view, fmap), self.scale_head(glob)[:, 0]
+
 
 def _zbuffer_size(cfg: HDMNetConfig, n: int) -> int:
     """A z-buffer whose pixels per point match training (denser clouds get a finer buffer)."""
@@ -456,3 +462,9 @@ class HDMStage2(nn.Module):
             out.append(self.denoisers[i](x, cond, t, other=other, to_shared=(a, c), other_id=j,
                                          generator=generator).transpose(1, 2))  # fmt: skip
         return out[0], out[1]
+
+    def forward(self, xs: tuple[Tensor, Tensor], t: Tensor, views: tuple[View, View], shared: View,
+                generator=None) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """The training pass (one call, so that data-parallel training averages its gradients): eps
+        of both noised parts ``xs`` at steps ``t``."""
+        return self.eps(xs, t, views, self.encode(views), shared, generator=generator)

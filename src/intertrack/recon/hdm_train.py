@@ -1,8 +1,14 @@
-"""``intertrack train hdm``: train HDM's stage 1 or stage 2 on a ProciGen-Video dataset.
+"""``intertrack train hdm``: train HDM's stage 1 or stage 2 on a ProciGen-Video dataset, with the
+shared loop (:mod:`intertrack.models.training`; the run folder of stage k is ``OUT/stage<k>``).
 
-Resumable (``OUT/stage{1,2}/checkpoint.pt`` holds the model, EMA, optimiser, step and RNG state),
-seeded, with a progress bar and a JSON-lines log (``log.jsonl``) of the training losses and the
-held-out scores: stage 1 samples the validation frames with the EMA weights and reports F@1cm
+Resumable (``OUT/stage{1,2}/checkpoint.pt`` holds the model, EMA, optimiser and step), seeded,
+data-parallel with ``torchrun``, with a progress bar and a JSON-lines log (``log.jsonl``) of the
+training losses and the held-out scores. The loop's settings for HDM (:data:`HDM_LOOP`): AdamW
+(lr 6e-4, betas 0.95 / 0.999, weight decay 1e-6), 200 warm-up steps (again after ``--init-from``,
+which continues the file's step count), cosine to 10%, gradient norm clipped at 50, EMA 0.999. Each
+frame's crops, points, mask and colour augmentation, diffusion step and noise come from its own
+seed (the denoiser's random point subsets from the first seed of the process's share). Held-out
+scores: stage 1 samples the validation frames with the EMA weights and reports F@1cm
 (normalized protocol, GT depth) and the scale head's error; stage 2 denoises GT parts noised to step
 499 (its job at test time, but from GT parts instead of stage-1 output). The EMA weights are written as
 fp16 safetensors (``hdm_stage{1,2}.safetensors``) at every validation and at the end.
@@ -10,11 +16,7 @@ fp16 safetensors (``hdm_stage{1,2}.safetensors``) at every validation and at the
 
 from __future__ import annotations
 
-import copy
-import json
 import logging
-import math
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -27,7 +29,7 @@ from intertrack.data.sequence import datasets
 from intertrack.errors import UserError
 from intertrack.eval.protocols import Part, evaluate_sequence
 from intertrack.models.hdm import HDMNetConfig, HDMStage1, HDMStage2, View
-from intertrack.models.weights import load_state, resume_checkpoint, save_state
+from intertrack.models.training import LoopConfig, main_process_first, run_training
 from intertrack.recon.hdm_data import HDMCache, build_cache
 from intertrack.recon.hdm_sample import (
     SCHEDULE,
@@ -37,15 +39,20 @@ from intertrack.recon.hdm_sample import (
     split_parts,
 )
 
-__all__ = ["HDMTrainConfig", "train_hdm"]
+__all__ = ["HDM_LOOP", "HDMTask", "HDMTrainConfig", "train_hdm"]
 
 log = logging.getLogger(__name__)
+
+HDM_LOOP = LoopConfig(steps=6000, batch=8, lr=6e-4, weight_decay=1e-6, betas=(0.95, 0.999), warmup=200, min_lr=0.1,
+                      ema=0.999, clip=50.0, val_every=500, save_every=200, init_continue=True)  # fmt: skip
+"""HDM's loop settings (the packaged weights' recipe; lr: HDM's 3e-4 at batch 64 for 500k steps, higher
+here for a short run): ``intertrack train hdm``'s defaults."""
 
 
 @dataclass
 class HDMTrainConfig:
-    """Training settings (defaults: the committed weights' recipe, except ``mask_aug``, added after
-    them: they were trained with 0)."""
+    """HDM's own training settings (the loop's are :class:`LoopConfig`; defaults: the committed
+    weights' recipe, except ``mask_aug``, added after them: they were trained with 0)."""
 
     data: tuple[Path, ...]
     """dataset(s) written by `intertrack synth` (their train splits are trained on together)."""
@@ -55,23 +62,11 @@ class HDMTrainConfig:
     """folder for caches, checkpoints, logs and weights (resumes from OUT/stage<k>/checkpoint.pt)."""
     stage: Literal[1, 2] = 1
     """which stage to train (HDM trains them separately)."""
-    steps: int = 6000
-    """optimisation steps in total (a resumed run continues to this)."""
-    minutes: float | None = None
-    """stop after this many minutes of training (checkpoint and weights are written); None = run to --steps."""
-    batch: int = 8
-    """frames per step."""
     frame_stride: int = 1
     """every k-th frame of each training sequence goes into the cache (neighbouring frames are
     near-duplicates; 2 halves the cache of a many-view dataset)."""
     points: int = 2048
     """training points per frame: stage 1 the joint cloud (half human, half object); stage 2 per part, half of it."""
-    lr: float = 6e-4
-    """peak AdamW learning rate (HDM: 3e-4 at batch 64 for 500k steps; higher here for a short run);
-    200 warm-up steps, cosine to 10% at --steps."""
-    weight_decay: float = 1e-6
-    ema: float = 0.999
-    """EMA decay of the saved weights (updated every step)."""
     image_size: int = 112
     width: int = 32
     feat_dim: int = 32
@@ -90,29 +85,9 @@ class HDMTrainConfig:
     """strength of the mask-realism augmentation (:func:`intertrack.data.augment.augment_masks`: edges
     in or out, boundary jitter, holes, occluder cut-outs, JPEG round trip) applied to the crops' masks,
     their distance transforms and the masked image; 0 = GT masks as rendered."""
-    val_every: int = 500
     val_frames: int = 32
     val_steps: int = 20
     """DDIM steps when validating."""
-    save_every: int = 200
-    init_from: Path | None = None
-    """start from these weights (e.g. the packaged hdm_stage<k>.safetensors) when OUT has no checkpoint:
-    model and EMA from the file, the step count from its header, a fresh optimiser (with warm-up) -
-    how a later session continues the committed weights without their optimiser state."""
-    seed: int = 0
-    device: str = "cpu"
-    """torch device (cuda when available runs the same script on a GPU)."""
-    threads: int | None = None
-    """torch CPU threads (None: torch's default)."""
-
-
-def _lr(cfg: HDMTrainConfig, step: int, warm_from: int = 0) -> float:
-    """200 warm-up steps (again after --init-from), then cosine to 10% at --steps."""
-    if step - warm_from < 200:
-        scale = (step - warm_from + 1) / 200
-        return scale * _lr(cfg, max(step, 200), 0) if step >= 200 else cfg.lr * scale
-    f = min(1.0, (step - 200) / max(1, cfg.steps - 200))
-    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * f)))
 
 
 def _to(view: View, device: str) -> View:
@@ -154,16 +129,19 @@ def stage1_batch(cache: HDMCache, idx: np.ndarray, n: int, rng: np.random.Genera
     return view, x0, labels, torch.log(d * view.radius), d
 
 
-def stage1_loss(model: HDMStage1, view, x0, labels, log_scale, cfg: HDMTrainConfig, g: torch.Generator) -> tuple[torch.Tensor, dict]:
-    b = x0.shape[0]
-    fmap, glob = model.encode(view)
-    t = torch.randint(0, SCHEDULE.num_steps, (b,), generator=g).to(x0.device)
-    eps = torch.randn(x0.shape, generator=g).to(x0.device)
-    pred = model.eps(SCHEDULE.q_sample(x0, t, eps), t, view, fmap, generator=g)
+def stage1_loss(model: HDMStage1, view, x0, labels, log_scale, cfg: HDMTrainConfig, g: torch.Generator,
+                noise: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict]:  # fmt: skip
+    """The stage-1 loss; ``noise``: (diffusion steps (B,), eps and segmentation noise (B, n, 3)), drawn
+    from ``g`` when None (``g`` also draws the denoiser's point subsets)."""
+    b, dev = x0.shape[0], x0.device
+    if noise is None:
+        noise = (torch.randint(0, SCHEDULE.num_steps, (b,), generator=g), torch.randn(x0.shape, generator=g),
+                 torch.randn(x0.shape, generator=g))  # fmt: skip
+    t, eps, seg_noise = (x.to(dev) for x in noise)
+    pred, seg_logits, pred_scale = model(view, SCHEDULE.q_sample(x0, t, eps), t, x0 + 0.1 * seg_noise, generator=g)
     l_eps = (pred - eps).square().mean()
-    x_seg = x0 + 0.1 * torch.randn(x0.shape, generator=g).to(x0.device)
-    l_seg = (torch.sigmoid(model.segment(x_seg, view, fmap)) - labels).square().mean()
-    l_scale = (model.scale_head(glob)[:, 0] - log_scale).square().mean()
+    l_seg = (torch.sigmoid(seg_logits) - labels).square().mean()
+    l_scale = (pred_scale - log_scale).square().mean()
     loss = l_eps + cfg.seg_weight * l_seg + cfg.scale_weight * l_scale
     return loss, {"eps": l_eps.item(), "seg": l_seg.item(), "scale": l_scale.item()}
 
@@ -187,13 +165,16 @@ def stage2_batch(cache: HDMCache, idx: np.ndarray, n: int, rng: np.random.Genera
     return tuple(views), shared, tuple(xs)
 
 
-def stage2_loss(model: HDMStage2, views, shared, xs, g: torch.Generator) -> tuple[torch.Tensor, dict]:
+def stage2_loss(model: HDMStage2, views, shared, xs, g: torch.Generator,
+                noise: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict]:  # fmt: skip
+    """The stage-2 loss; ``noise``: (diffusion steps (B,), eps of the human and of the object), drawn
+    from ``g`` when None (``g`` also draws the denoiser's point subsets)."""
     b, dev = xs[0].shape[0], xs[0].device
-    fmaps = model.encode(views)
-    t = torch.randint(0, SCHEDULE.num_steps, (b,), generator=g).to(dev)
-    eps = [torch.randn(x.shape, generator=g).to(dev) for x in xs]
+    if noise is None:
+        noise = (torch.randint(0, SCHEDULE.num_steps, (b,), generator=g), *(torch.randn(x.shape, generator=g) for x in xs))
+    t, *eps = (x.to(dev) for x in noise)
     xt = tuple(SCHEDULE.q_sample(x, t, e) for x, e in zip(xs, eps, strict=True))
-    ph, po = model.eps(xt, t, views, fmaps, shared, generator=g)
+    ph, po = model(xt, t, views, shared, generator=g)
     lh, lo = (ph - eps[0]).square().mean(), (po - eps[1]).square().mean()
     return lh + lo, {"eps_human": lh.item(), "eps_object": lo.item()}
 
@@ -205,13 +186,14 @@ def _fscores(ph: torch.Tensor, po: torch.Tensor, gh: torch.Tensor, go: torch.Ten
 
 
 @torch.no_grad()
-def validate_stage1(model: HDMStage1, cache: HDMCache, idx: np.ndarray, cfg: HDMTrainConfig) -> dict:
+def validate_stage1(model: HDMStage1, cache: HDMCache, idx: np.ndarray, cfg: HDMTrainConfig, *, batch: int = 8,
+                    device: str = "cpu") -> dict:  # fmt: skip
     g = torch.Generator().manual_seed(1234)
     rows, err = [], []
-    for a in range(0, len(idx), cfg.batch):
-        bi = idx[a : a + cfg.batch]
+    for a in range(0, len(idx), batch):
+        bi = idx[a : a + batch]
         view, _, _, log_scale, d = stage1_batch(cache, bi, cfg.points, np.random.default_rng(0))
-        x, logits, pred_scale = sample_stage1(model, _to(view, cfg.device), cfg.points, cfg.val_steps, generator=g)
+        x, logits, pred_scale = sample_stage1(model, _to(view, device), cfg.points, cfg.val_steps, generator=g)
         x, logits, pred_scale = x.cpu(), logits.cpu(), pred_scale.cpu()
         ph, po = split_parts(view.to_camera(x) * d[:, None, None], logits, cfg.points // 2, g)
         gh, go = cache.points(bi, None, None)
@@ -224,15 +206,16 @@ def validate_stage1(model: HDMStage1, cache: HDMCache, idx: np.ndarray, cfg: HDM
 
 
 @torch.no_grad()
-def validate_stage2(model: HDMStage2, cache: HDMCache, idx: np.ndarray, cfg: HDMTrainConfig) -> dict:
+def validate_stage2(model: HDMStage2, cache: HDMCache, idx: np.ndarray, cfg: HDMTrainConfig, *, batch: int = 8,
+                    device: str = "cpu") -> dict:  # fmt: skip
     g = torch.Generator().manual_seed(1234)
     rows = []
     n = cfg.points // 2
-    for a in range(0, len(idx), cfg.batch):
-        bi = idx[a : a + cfg.batch]
+    for a in range(0, len(idx), batch):
+        bi = idx[a : a + batch]
         views, shared, xs = stage2_batch(cache, bi, n, np.random.default_rng(0), 0.0)
-        parts = tuple(v.to_camera(x).to(cfg.device) for v, x in zip(views, xs, strict=True))
-        ph, po = refine_stage2(model, tuple(_to(v, cfg.device) for v in views), _to(shared, cfg.device), parts,
+        parts = tuple(v.to_camera(x).to(device) for v, x in zip(views, xs, strict=True))
+        ph, po = refine_stage2(model, tuple(_to(v, device) for v in views), _to(shared, device), parts,
                                steps=max(2, cfg.val_steps // 2), generator=g)  # fmt: skip
         ph, po = ph.cpu(), po.cpu()
         gh, go = cache.points(bi, None, None)
@@ -248,114 +231,78 @@ def net_config(cfg: HDMTrainConfig) -> HDMNetConfig:
                         dinov2_path=str(Path(cfg.dinov2_path).resolve()) if cfg.dinov2_path else None)  # fmt: skip
 
 
-def train_hdm(cfg: HDMTrainConfig, *, progress: bool = True) -> Path:
-    """Train one stage; returns the path of its EMA weights."""
-    from tqdm import tqdm
+def _cat_views(views: list[View]) -> View:
+    return View(*(torch.cat([getattr(v, k) for v in views]) for k in ("image", "masks", "dist", "K", "centre", "radius")))
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if cfg.device != "cpu" and not torch.cuda.is_available():
-        raise RuntimeError(f"--device {cfg.device}: no CUDA device here; use --device cpu")
-    torch.manual_seed(cfg.seed)
-    out = Path(cfg.out)
-    sdir = out / f"stage{cfg.stage}"
-    sdir.mkdir(parents=True, exist_ok=True)
-    data = datasets(cfg.data)
-    train = HDMCache(build_cache(data, "train", out / f"train{cfg.image_size}.npz", image_size=cfg.image_size,
-                                 frame_stride=cfg.frame_stride, progress=progress))  # fmt: skip
-    val = HDMCache(build_cache(cfg.val_data or data[0], "val", out / f"val{cfg.image_size}.npz", image_size=cfg.image_size,
-                               frame_stride=4, progress=progress))  # fmt: skip
-    val_idx = np.linspace(0, len(val) - 1, min(cfg.val_frames, len(val))).round().astype(int)
-    ncfg = net_config(cfg)
-    model = (HDMStage1 if cfg.stage == 1 else HDMStage2)(ncfg).to(cfg.device)
-    ema = copy.deepcopy(model).eval()
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        (no_decay if p.ndim <= 1 or "norm" in name else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-                            lr=cfg.lr, betas=(0.95, 0.999))  # fmt: skip
-    ckpt = sdir / "checkpoint.pt"
-    step = resume_checkpoint(ckpt, model, opt)
-    warm_from = 0
-    if not step and cfg.init_from is not None:
-        state, meta = load_state(cfg.init_from)
-        if meta.get("stage") != cfg.stage:
-            raise UserError(f"--init-from {cfg.init_from}: stage-{meta.get('stage')} weights, not stage {cfg.stage}")
-        model.load_state_dict(state)
-        step = warm_from = int(meta.get("step", 0))
-        log.info("starting from %s at step %d (fresh optimiser)", cfg.init_from, step)
-    rng = np.random.default_rng([cfg.seed, step])
-    g = torch.Generator().manual_seed(cfg.seed * 100003 + step)
-    if ckpt.exists():
-        saved = torch.load(ckpt, map_location="cpu", weights_only=False)
-        ema.load_state_dict(saved["ema"])
-        warm_from = int(saved.get("warm_from", 0))
-    elif warm_from:
-        ema.load_state_dict(model.state_dict())
-    weights = sdir / f"hdm_stage{cfg.stage}.safetensors"
-    last_val: dict = {}
 
-    def save_weights() -> None:
-        meta = {"net": ncfg.to_dict(), "stage": cfg.stage, "step": step, "train": {k: ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
-                                                                          for k, v in asdict(cfg).items()},
-                "train_frames": len(train), "sequences": train.names, "val": last_val}  # fmt: skip
-        save_state(weights, ema, meta)
+class HDMTask:
+    """One HDM stage as a :class:`intertrack.models.training.TrainTask` (one sample: a frame)."""
 
-    def save_checkpoint() -> None:
-        tmp = ckpt.with_suffix(".tmp")
-        torch.save({"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                    "warm_from": warm_from}, tmp)  # fmt: skip
-        tmp.replace(ckpt)
+    def __init__(self, cfg: HDMTrainConfig, batch: int = 8, *, progress: bool = True):
+        self.cfg = cfg
+        self.name = f"hdm_stage{cfg.stage}"
+        self.val_batch = batch
+        out = Path(cfg.out)
+        out.mkdir(parents=True, exist_ok=True)
+        data = datasets(cfg.data)
+        self.train = HDMCache(build_cache(data, "train", out / f"train{cfg.image_size}.npz", image_size=cfg.image_size,
+                                          frame_stride=cfg.frame_stride, progress=progress))  # fmt: skip
+        self.val = HDMCache(build_cache(cfg.val_data or data[0], "val", out / f"val{cfg.image_size}.npz",
+                                        image_size=cfg.image_size, frame_stride=4, progress=progress))  # fmt: skip
+        self.val_idx = np.linspace(0, len(self.val) - 1, min(cfg.val_frames, len(self.val))).round().astype(int)
+        self.net_cfg = net_config(cfg)
 
-    def validate() -> None:
-        nonlocal last_val
-        fn = validate_stage1 if cfg.stage == 1 else validate_stage2
-        last_val = {"step": step, **fn(ema, val, val_idx, cfg)}
-        with open(sdir / "log.jsonl", "a") as f:
-            f.write(json.dumps({"val": last_val}) + "\n")
-        save_weights()
+    def build_model(self):
+        return (HDMStage1 if self.cfg.stage == 1 else HDMStage2)(self.net_cfg)
 
-    t_start = time.time()
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"hdm stage {cfg.stage}", disable=not progress, unit="step")
-    with open(sdir / "log.jsonl", "a") as logf:
-        while step < cfg.steps:
-            if cfg.minutes is not None and time.time() - t_start > 60 * cfg.minutes:
-                break
-            idx = rng.choice(len(train), cfg.batch, replace=False)
-            model.train()
-            dev = cfg.device
+    def train_size(self) -> int:
+        return len(self.train)
+
+    def make_batch(self, indices: np.ndarray, seeds: np.ndarray):
+        """Each frame's crops, points, augmentation and noise from its own seed, then stacked."""
+        cfg, rows = self.cfg, []
+        for i, seed in zip(indices, seeds, strict=True):
+            rng, g = np.random.default_rng(int(seed)), torch.Generator().manual_seed(int(seed))
+            t = torch.randint(0, SCHEDULE.num_steps, (1,), generator=g)
             if cfg.stage == 1:
-                view, x0, labels, log_scale, _ = stage1_batch(train, idx, cfg.points, rng, cfg.mask_aug)
-                loss, parts = stage1_loss(model, _to(_jitter_colour(view, rng), dev), x0.to(dev), labels.to(dev),
-                                          log_scale.to(dev), cfg, g)  # fmt: skip
+                view, x0, labels, log_scale, _ = stage1_batch(self.train, np.array([i]), cfg.points, rng, cfg.mask_aug)
+                rows.append((_jitter_colour(view, rng), x0, labels, log_scale, t, torch.randn(x0.shape, generator=g),
+                             torch.randn(x0.shape, generator=g)))  # fmt: skip
             else:
-                views, shared, xs = stage2_batch(train, idx, cfg.points // 2, rng, cfg.part_jitter, cfg.mask_aug)
-                views = tuple(_to(_jitter_colour(v, rng), dev) for v in views)
-                loss, parts = stage2_loss(model, views, _to(shared, dev), tuple(x.to(dev) for x in xs), g)
-            for grp in opt.param_groups:
-                grp["lr"] = _lr(cfg, step, warm_from)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 50.0)
-            opt.step()
-            with torch.no_grad():
-                d = min(cfg.ema, (1 + step) / (10 + step))
-                for pe, pm in zip(ema.parameters(), model.parameters(), strict=True):
-                    pe.lerp_(pm, 1 - d)
-                for be, bm in zip(ema.buffers(), model.buffers(), strict=True):
-                    be.copy_(bm)
-            step += 1
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.4f}", **({"val": last_val.get("combined")} if last_val else {}))
-            if step % 50 == 0:
-                logf.write(json.dumps({"step": step, "loss": loss.item(), **parts, "lr": _lr(cfg, step, warm_from)}) + "\n")
-                logf.flush()
-            if step % cfg.save_every == 0:
-                save_checkpoint()
-            if step % cfg.val_every == 0:
-                validate()
-    bar.close()
-    save_checkpoint()
-    validate()
-    log.info("stage %d: %d steps, val %s, weights %s", cfg.stage, step, last_val, weights)
-    return weights
+                views, shared, xs = stage2_batch(self.train, np.array([i]), cfg.points // 2, rng, cfg.part_jitter, cfg.mask_aug)
+                views = tuple(_jitter_colour(v, rng) for v in views)
+                rows.append((*views, shared, *xs, t, *(torch.randn(x.shape, generator=g) for x in xs)))
+        cols = list(zip(*rows, strict=True))
+        return [_cat_views(list(c)) if isinstance(c[0], View) else torch.cat(c) for c in cols], int(seeds[0])
+
+    def loss(self, model, batch, device: str):
+        cols, seed = batch
+        g = torch.Generator().manual_seed(seed)  # the denoiser's point subsets
+        cols = [_to(c, device) if isinstance(c, View) else c.to(device) for c in cols]
+        if self.cfg.stage == 1:
+            view, x0, labels, log_scale, *noise = cols
+            return stage1_loss(model, view, x0, labels, log_scale, self.cfg, g, tuple(noise))
+        vh, vo, shared, xh, xo, *noise = cols
+        return stage2_loss(model, (vh, vo), shared, (xh, xo), g, tuple(noise))
+
+    def validate(self, model, device: str) -> dict:
+        fn = validate_stage1 if self.cfg.stage == 1 else validate_stage2
+        return fn(model, self.val, self.val_idx, self.cfg, batch=self.val_batch, device=device)
+
+    def check_init(self, meta: dict) -> None:
+        if meta.get("stage") != self.cfg.stage:
+            raise UserError(f"--init-from: stage-{meta.get('stage')} weights, not stage {self.cfg.stage}")
+
+    def metadata(self) -> dict:
+        return {"model": "hdm", "net": self.net_cfg.to_dict(), "stage": self.cfg.stage,
+                "train": {k: ",".join(map(str, v)) if isinstance(v, tuple) else str(v) for k, v in asdict(self.cfg).items()},
+                "train_frames": len(self.train), "sequences": self.train.names}  # fmt: skip
+
+
+def train_hdm(cfg: HDMTrainConfig, loop: LoopConfig = HDM_LOOP, *, progress: bool = True) -> Path:
+    """Train one stage (run folder ``cfg.out/stage<k>``); returns the path of its EMA weights."""
+    if loop.threads:
+        torch.set_num_threads(loop.threads)
+    with main_process_first(loop.device) as ctx:  # rank 0 builds the caches, the others then read them
+        task = HDMTask(cfg, loop.batch, progress=progress and ctx.main)
+    return run_training(task, loop, Path(cfg.out) / f"stage{cfg.stage}", progress=progress)
