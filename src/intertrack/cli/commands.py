@@ -427,7 +427,7 @@ def train_corrae(cfg: Annotated["CorrAETrainConfig", tyro.conf.arg(name="")],
     with HDM-like corruption (optionally mixed with ProciGen-Video GT bodies), with the shared
     training loop. Resumable: rerun the same command to continue from <out>/checkpoint.pt
     (--minutes stops early and saves). Data-parallel with
-    `torchrun --nproc_per_node N -m intertrack train corrae ...`. Writes <out>/corrae.safetensors
+    `torchrun --nproc_per_node N --no-python intertrack train corrae ...`. Writes <out>/corrae.safetensors
     (fp16) and <out>/log.jsonl."""
     from intertrack.human.corrae_train import train_corrae as run
 

@@ -66,7 +66,7 @@ def train_hdm(cfg: Annotated["HDMTrainConfig", tyro.conf.arg(name="")],
     cross-attention) on the train split of a ProciGen-Video dataset, with a held-out curve on the val
     split of --val-data, with the shared training loop. Resumable: rerun the same command to continue
     from <out>/stage<k>/checkpoint.pt (--minutes stops early and saves). Data-parallel with
-    `torchrun --nproc_per_node N -m intertrack train hdm ...`. Writes
+    `torchrun --nproc_per_node N --no-python intertrack train hdm ...`. Writes
     <out>/stage<k>/hdm_stage<k>.safetensors (fp16 EMA weights) and <out>/stage<k>/log.jsonl."""
     from intertrack.recon.hdm_train import train_hdm as run
 
@@ -79,7 +79,7 @@ def train_depthmaps(cfg: Annotated["DepthMapTrainConfig", tyro.conf.arg(name="")
     silhouettes, the crop's depth) on the train split of a ProciGen-Video dataset, with a held-out
     curve on the val split of --val-data. Resumable: rerun the same command to continue from
     <out>/checkpoint.pt (--minutes stops early and saves). Data-parallel with
-    `torchrun --nproc_per_node N -m intertrack train depthmaps ...` (the same model as one process
+    `torchrun --nproc_per_node N --no-python intertrack train depthmaps ...` (the same model as one process
     with the same --batch). Writes <out>/depthmaps.safetensors (fp16 EMA weights) and <out>/log.jsonl."""
     from intertrack.recon.depthmaps_train import train_depthmaps as run
 

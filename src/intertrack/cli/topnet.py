@@ -18,7 +18,7 @@ def train_topnet(cfg: Annotated["TopNetTrainConfig", tyro.conf.arg(name="")],
     train split of a ProciGen-Video dataset, with a held-out curve on the val split of --val-data,
     with the shared training loop. Resumable: rerun the same command to continue from
     <out>/checkpoint.pt (--minutes stops early and saves). Data-parallel with
-    `torchrun --nproc_per_node N -m intertrack train topnet ...`. Writes <out>/topnet.safetensors
+    `torchrun --nproc_per_node N --no-python intertrack train topnet ...`. Writes <out>/topnet.safetensors
     (fp16) and <out>/log.jsonl."""
     from intertrack.object.topnet_train import train_topnet as run
 
