@@ -33,6 +33,7 @@ from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
 from intertrack.object.stage import ObjectStageConfig
 from intertrack.pipeline import TrackConfig, run_track
+from intertrack.recon.depthmaps import DepthMapsConfig
 from intertrack.recon.hdm import HDMConfig
 
 from common import record
@@ -87,21 +88,27 @@ def main() -> None:
     ap.add_argument("--no-template", action="store_true", help="skip the template-mode runs")
     ap.add_argument("--preset-sequence", default=None, help="also run --preset paper on this sequence")
     ap.add_argument("--reuse", action="store_true", help="read the metrics.json of finished runs instead of re-running")
-    ap.add_argument("--recon", choices=("noisy-gt", "hdm"), default="noisy-gt", help="per-frame points to track")
-    ap.add_argument("--hdm-depth", choices=("learned", "gt"), default="learned",
-                    help="HDM's metric depth: its learned head, or the GT's (the paper's BEHAVE setting: GT centre and scale)")
+    ap.add_argument("--recon", choices=("noisy-gt", "hdm", "depthmaps"), default="noisy-gt", help="per-frame points to track")
+    ap.add_argument("--hdm-depth", "--depth", choices=("learned", "gt"), default="learned", dest="hdm_depth",
+                    help="the learned sources' metric depth (hdm, depthmaps): their learned head, or the GT's (the paper's "
+                         "BEHAVE setting: GT centre and scale)")  # fmt: skip
+    ap.add_argument("--human-steps", type=int, default=None, help="the human stage's steps (default: the source's default)")
+    ap.add_argument("--skip", type=int, default=0, help="leave out the first K sequences (to split a run over processes)")
     ap.add_argument("--person-height", default=None,
                     help="a known person height for every sequence: gt (each GT body's) or metres (docs/tracking.md, 'A known height')")
     args = ap.parse_args()
     height = None if args.person_height is None else (args.person_height if args.person_height == "gt" else float(args.person_height))
-    seqs = find_sequences(args.dataset, args.split)[: args.sequences]
+    seqs = find_sequences(args.dataset, args.split)[: args.sequences][args.skip :]
     if not seqs:
         raise SystemExit(f"no {args.split} sequences in {args.dataset}")
     rows = []
     t_start = time.time()
-    base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth), person_height=height,
-                       protocols=PROTOCOLS)  # fmt: skip
+    base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth),
+                       depthmaps=DepthMapsConfig(depth=args.hdm_depth), person_height=height, protocols=PROTOCOLS)  # fmt: skip
+    if args.human_steps is not None:
+        base = dataclasses.replace(base, human=dataclasses.replace(base.human, opt=dataclasses.replace(base.human.opt, steps=args.human_steps)))
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
+    run_name += "" if args.human_steps is None else f"-human{args.human_steps}"
     run_name += "" if height is None else f"-height-{height}"
     for seq in seqs:
         run = args.out / seq.name / run_name
@@ -126,7 +133,8 @@ def main() -> None:
     def mean(key) -> float:
         return float(np.mean([key(r) for r in rows]))
 
-    source = args.recon + (" (GT depth)" if args.recon == "hdm" and args.hdm_depth == "gt" else "")
+    source = args.recon + (" (GT depth)" if args.recon != "noisy-gt" and args.hdm_depth == "gt" else "")
+    source += "" if args.human_steps is None else f", {args.human_steps} human steps"
     source += "" if height is None else f", person height {height}"
     lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {source} points (F@1cm, normalized protocol)", "",
              "| sequence | object input | object track | combined input | combined track | human input | human track |"

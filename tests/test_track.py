@@ -49,6 +49,8 @@ def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monk
     assert (res.extra["human_confidence_landmarks"] == 0).all()
     assert res.human_vertices.shape == (3, 13718, 3) and res.has_object and not res.is_template
     assert res.R.shape == (3, 3, 3) and res.visibility.shape == (3,)
+    conf = res.extra["object_confidence_mask"]  # the object's mask agreement per frame
+    assert conf.shape == (3,) and ((conf >= 0) & (conf <= 1)).all()
     for name in ("tracked", "input_points"):
         assert set(metrics[name]) == {"normalized"}, "the default scores one protocol"
         for part in ("human", "object", "combined"):

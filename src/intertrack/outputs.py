@@ -38,6 +38,17 @@ def build_result(human: dict, obj: dict | None, joint: dict | None):
     return TrackResult(human_vertices=verts, human_faces=faces, params=params, extra=extra, **kw)
 
 
+def object_mask_agreement(seq: IntertrackSequence, object_points: np.ndarray) -> np.ndarray:
+    """(T,) float32: IoU of the tracked object's projection with its mask in each frame (object crop at
+    112 px, person pixels left out; :func:`intertrack.object.optimize.object_mask_iou`), 0 where
+    neither has pixels."""
+    from intertrack.object.optimize import crop_masks, object_mask_iou
+
+    m_obj, m_hum, _ = seq.masks()
+    iou = object_mask_iou(object_points, crop_masks(m_obj, m_hum, seq.camera.K, 112))
+    return np.nan_to_num(iou, nan=0.0).astype(np.float32)
+
+
 def depth_source(points: PointsSeq, human: dict) -> str:
     """What sets the track's distance from the camera: a known height (``--person-height``), else
     the per-frame points' depth (HDM's learned or GT depth; noisy-gt's GT-based one). The image
@@ -67,6 +78,8 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
     from intertrack.eval.track import evaluate_track
 
     result = build_result(human, obj, joint)
+    if result.has_object:
+        result.extra["object_confidence_mask"] = object_mask_agreement(seq, result.object_points_cam())
     result.save(out / "result.npz")
     metrics: dict = {"sequence": str(seq.root), "num_frames": len(seq), "recon": points.source,
                      "stage_seconds": _stage_seconds(out)}  # fmt: skip

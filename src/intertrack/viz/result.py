@@ -12,7 +12,9 @@ the object keys. Other arrays are kept in :attr:`TrackResult.extra` and written 
 the tracker adds, with the image landmarks, the per-frame confidences of the body
 ``human_confidence_landmarks`` (T,) (the mean confidence of MediaPipe's mapped landmarks, 0 without
 a detection) and ``human_confidence_mask`` (T,) (IoU of the body's silhouette with the person mask,
-object pixels left out; 0 where neither has pixels).
+object pixels left out; 0 where neither has pixels), and of the object ``object_confidence_mask``
+(T,) (IoU of the tracked object's projection with the object mask, person pixels left out; 0 where
+neither has pixels; ``visibility`` says how much of it the masks show).
 """
 
 from __future__ import annotations
