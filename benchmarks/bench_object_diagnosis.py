@@ -102,7 +102,7 @@ def shape_alignment(shape: np.ndarray, gt_v: np.ndarray, gt_f: np.ndarray, n: in
     return sim, 100 * cd, f
 
 
-def run_sequence(seq, pts: PointsSeq, cfg: ObjectOptConfig) -> dict:
+def run_sequence(seq, pts: PointsSeq, cfg: ObjectOptConfig, stage_only: bool = False) -> dict:
     go = seq.gt_object()
     m_obj, m_hum, _ = seq.masks()
     K = seq.camera.K
@@ -120,6 +120,9 @@ def run_sequence(seq, pts: PointsSeq, cfg: ObjectOptConfig) -> dict:
     good = vis > 0.5
     row["stage_mask_iou"] = float(np.nanmean(object_mask_iou(posed, masks)[good])) if good.any() else float("nan")
     row["input_object_f1"] = object_fscore(seq, pts.human_points, pts.object_points)
+    row["reinitialised_frames"] = len(track.log.get("reinitialised", []))
+    if stage_only:
+        return row
     # (a) the GT shape, poses tracked
     g = torch.Generator().manual_seed(0)
     tmpl = sample_surface(torch.as_tensor(go.canonical_vertices, dtype=torch.float64)[None], torch.as_tensor(go.faces),
@@ -162,6 +165,7 @@ def main() -> None:
     ap.add_argument("--sequences", type=int, default=None)
     ap.add_argument("--opt", action="append", default=[], help="FIELD=VALUE of ObjectOptConfig (repeatable)")
     ap.add_argument("--tag", default="", help="a name for this setting in the tables")
+    ap.add_argument("--stage-only", action="store_true", help="only the object stage's scores (to choose its settings)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench_object_diagnosis"))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -178,18 +182,21 @@ def main() -> None:
         if sd.name in res:
             continue
         seq = read_sequence(sd)
-        res[sd.name] = run_sequence(seq, load_points(args.runs, seq, args.depth), cfg)
+        res[sd.name] = run_sequence(seq, load_points(args.runs, seq, args.depth), cfg, args.stage_only)
         print(sd.name, json.dumps({k: round(v, 3) for k, v in res[sd.name].items()}), flush=True)
         res_path.write_text(json.dumps(res, indent=1))
+    cols = [c for c in COLS if all(c[0] in r for r in res.values())]
     lines = [f"Object diagnosis: points of {args.runs.name}, depth {args.depth}{', ' + args.tag if args.tag else ''}, "
              f"{len(res)} {args.split} sequences of {args.dataset.name}", "",
-             "| sequence | " + " | ".join(c[1] for c in COLS) + " |", "|---" * (len(COLS) + 1) + "|"]  # fmt: skip
+             "| sequence | " + " | ".join(c[1] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]  # fmt: skip
     for name, r in res.items():
-        lines.append(f"| {name} | " + " | ".join(f"{r[c]:.3f}" if "f1" in c or "iou" in c else f"{r[c]:.1f}" for c, _ in COLS) + " |")
-    mean = {c: float(np.nanmean([r[c] for r in res.values()])) for c, _ in COLS}
-    lines.append("| **mean** | " + " | ".join(f"**{mean[c]:.3f}**" if "f1" in c or "iou" in c else f"**{mean[c]:.1f}**" for c, _ in COLS) + " |")
+        lines.append(f"| {name} | " + " | ".join(f"{r[c]:.3f}" if "f1" in c or "iou" in c else f"{r[c]:.1f}" for c, _ in cols) + " |")
+    mean = {c: float(np.nanmean([r[c] for r in res.values()])) for c, _ in cols}
+    lines.append("| **mean** | " + " | ".join(f"**{mean[c]:.3f}**" if "f1" in c or "iou" in c else f"**{mean[c]:.1f}**" for c, _ in cols) + " |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+    if args.stage_only:
+        return
     record([("object diagnosis", f"{args.runs.name} points, depth {args.depth}{', ' + args.tag if args.tag else ''}: "
              f"stage {mean['stage_object_f1']:.3f} / template {mean['template_object_f1']:.3f} / GT poses "
              f"{mean['gtpose_object_f1']:.3f} F@1cm, shape {mean['shape_chamfer_cm']:.1f} cm, mask IoU {mean['stage_mask_iou']:.2f} "

@@ -215,9 +215,12 @@ def reinit_missing_frames(points_cam: np.ndarray, masks: MaskCrops, frames: np.n
     """Image-plane shifts (T, 3), camera space, that move each listed frame's ``points_cam`` (T, N, 3)
     at its depth so that its projection's 2-D centroid meets its object mask's, for the frames whose
     projection misses the mask (centroids further apart than ``miss`` x the mask box's larger side,
-    or boxes overlapping less than 10%); zero elsewhere. Returns (shifts, the frames moved)."""
+    or boxes overlapping less than 10%); zero elsewhere. Points that project onto the person mask
+    are left out of the projection's centroid and box (the person may hide that part of the object);
+    a frame with fewer than a fifth of its points left is not judged. Returns (shifts, the frames moved)."""
     shifts = np.zeros((points_cam.shape[0], 3))
     moved = []
+    size = masks.object.shape[-1]
     for i in np.flatnonzero(frames):
         mb = _box(masks.object[i])
         if mb is None:
@@ -227,11 +230,18 @@ def reinit_missing_frames(points_cam: np.ndarray, masks: MaskCrops, frames: np.n
         front = p[:, 2] > 1e-6
         if not front.any():
             continue
-        uv = (p[front] @ K.T)[:, :2] / (p[front] @ K.T)[:, 2:]
+        uvw = p[front] @ K.T
+        uv = uvw[:, :2] / uvw[:, 2:]
+        px = np.clip(np.rint(uv).astype(int), 0, size - 1)
+        inside = (uv >= -0.5).all(1) & (uv < size - 0.5).all(1)
+        free = ~(inside & masks.human[i][px[:, 1], px[:, 0]])
+        if free.sum() < 0.2 * len(uv):
+            continue
+        uv = uv[free]
         ys, xs = np.nonzero(masks.object[i])
         mc = np.array([xs.mean(), ys.mean()])
         pc = uv.mean(0)
-        pb = (*uv.min(0), *(uv.max(0) + 1.0))
+        pb = (*np.percentile(uv, 5, axis=0), *(np.percentile(uv, 95, axis=0) + 1.0))  # robust to stray points
         side = max(mb[2] - mb[0], mb[3] - mb[1])
         if np.linalg.norm(mc - pc) > miss * side or _box_iou(mb, pb) < 0.1:
             z = float(np.median(p[front, 2]))
