@@ -46,7 +46,7 @@ SETTINGS = {
     "3 samples of 2048": HDMConfig(samples=3, stage1_points=2048),
     "no silhouette guidance": HDMConfig(guide=False),
     "depthmaps (default)": DepthMapsConfig(),
-    "depthmaps, visible pixels only": DepthMapsConfig(amodal=False),
+    "depthmaps visible pixels only": DepthMapsConfig(amodal=False),
 }
 
 

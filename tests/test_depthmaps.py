@@ -3,6 +3,8 @@ determinism, the points it gives, and the shared training loop (resume, two proc
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -138,3 +140,59 @@ def test_points_come_from_the_right_pixels_and_depths():
     _, o_vis = maps_to_points(out, view, d, 2000, amodal=False, generator=g)
     rows = (o_vis[0] @ view.K[0].T)[:, 1] / (o_vis[0] @ view.K[0].T)[:, 2]
     assert (rows > s // 2 - 0.51).all(), "without amodal pixels only the object's own mask"
+
+
+# ----------------------------------------------------------------------------- packaged weights
+
+HELD_OUT = Path(__file__).parent / "data" / "hdm_heldout.npz"  # frame 32 of eight test sequences (HDM's held-out set)
+
+
+def _scores(net, cache, idx):
+    from intertrack.eval.metrics import fscore
+
+    view = cache.view(idx, "union")
+    gh, go = cache.points(idx, None, None)
+    d = torch.cat([gh, go], 1)[..., 2].mean(1)
+    with torch.no_grad():
+        out = net(view)
+    h, o = maps_to_points(out, view, d, 2048, generator=torch.Generator().manual_seed(0))
+    fh = fscore(h, gh.float(), 0.02).fscore.mean().item()
+    fo = fscore(o, go.float(), 0.02).fscore.mean().item()
+    scale = ((out.log_scale.exp() / view.radius) / d - 1).abs().mean().item()
+    return {"human": fh, "object": fo, "scale_err": scale}
+
+
+def test_packaged_weights_beat_an_untrained_model_on_unseen_frames():
+    from intertrack.recon.depthmaps import load_depthmaps
+    from intertrack.recon.hdm_data import HDMCache
+
+    cache = HDMCache(HELD_OUT)
+    idx = np.arange(len(cache))
+    trained, meta = load_depthmaps()
+    assert meta["model"] == "depthmaps" and meta["net"]["image_size"] == cache.image_size
+    torch.manual_seed(0)
+    untrained = DepthMapNet(DepthMapNetConfig.from_dict(meta["net"])).eval()
+    a, b = _scores(trained, cache, idx), _scores(untrained, cache, idx)
+    # these frames are of generator 0 (flat colours, noise backgrounds), which the weights never saw;
+    # an untrained model's maps are flat at the crop's depth, inside the masks: a fair baseline
+    # (measured: human 0.168 vs 0.119, object 0.328 vs 0.153 F@2cm, depth error 7.6% vs 10.1%)
+    assert a["human"] > b["human"] + 0.03 and a["object"] > b["object"] + 0.1, (a, b)
+    assert a["scale_err"] < b["scale_err"] - 0.01, (a, b)
+
+
+def test_recon_depthmaps_on_a_sequence_without_gt(tmp_path):
+    import shutil
+
+    from intertrack.cli.main import main
+    from intertrack.recon.points import PointsSeq
+
+    from seq_fixture import write_seq
+
+    seq = write_seq(tmp_path / "seq", t=3)
+    shutil.rmtree(seq / "gt")  # as a user's own video: frames, masks and K only
+    assert main(["recon", str(seq), "--out", str(tmp_path / "run"), "--recon", "depthmaps", "--depthmaps.num-points", "500"]) == 0
+    p = PointsSeq.load(tmp_path / "run" / "recon" / "points.npz")
+    assert p.source == "depthmaps" and p.human_points.shape == (3, 500, 3) and p.object_points.shape == (3, 500, 3)
+    assert (p.human_points[..., 2] > 0).all() and len(p.info["depth_m"]) == 3
+    # depth gt needs the GT
+    assert main(["recon", str(seq), "--out", str(tmp_path / "run2"), "--recon", "depthmaps", "--depthmaps.depth", "gt"]) == 2
