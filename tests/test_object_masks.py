@@ -77,7 +77,8 @@ def test_a_frame_whose_projection_misses_its_mask_is_reinitialised():
     assert abs(shifts[2, 0] + 0.3) < 0.02 and np.abs(shifts[[0, 1, 3]]).max() == 0
     # through the optimisation: the re-initialised frame ends where its mask is
     human = np.stack([_ball((0.4, 0, 2.2), seed=10 + i) for i in range(4)])
-    cfg = ObjectOptConfig(steps=5, num_points=256, target_points=256, output_points=256, render_size=S, silhouette_frames=4)
+    cfg = ObjectOptConfig(steps=5, num_points=256, target_points=256, output_points=256, render_size=S, silhouette_frames=4,
+                          reinit_miss=0.5)  # fmt: skip
     R = np.repeat(np.eye(3)[None], 4, 0)
     track = optimize_object(pts.astype(np.float32), human.astype(np.float32), R, np.ones(4), _crops(masks), cfg)
     assert track.log["reinitialised"] == [2]

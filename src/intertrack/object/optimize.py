@@ -100,10 +100,12 @@ class ObjectOptConfig:
     crop pixels, mean over points; :func:`intertrack.ops.splat.outside_distance_loss`): points that
     project off both masks are pulled in from any distance, where the silhouette term's gradient
     reaches a few pixels. The human mask counts as inside (the object may be behind the person)."""
-    reinit_miss: float = 0.5
+    reinit_miss: float = 0.0
     """a visible frame whose initial projection misses its mask (2-D centroids further apart than this
     fraction of the mask box's larger side, or boxes overlapping less than 10%) has its initial
-    translation moved, at its depth, so that the two centroids meet (0: never)."""
+    translation moved, at its depth, so that the two centroids meet (0: never, the default until a
+    value is chosen on val sequences: on the three val sequences HDM's clouds trip it in no frame; 0.5
+    is the tested setting)."""
     edge_weight: float = 0.0
     """edge distance-transform term (official code: 1e-4, `--preset paper`; off by default: its
     7x7 max-pool costs as much as the silhouette itself for little gain over the silhouette)."""
