@@ -94,6 +94,7 @@ def main() -> None:
                          "BEHAVE setting: GT centre and scale)")  # fmt: skip
     ap.add_argument("--human-steps", type=int, default=None, help="the human stage's steps (default: the source's default)")
     ap.add_argument("--skip", type=int, default=0, help="leave out the first K sequences (to split a run over processes)")
+    ap.add_argument("--protocols", default=",".join(PROTOCOLS), help="comma-separated protocols to score (default: all four)")
     ap.add_argument("--person-height", default=None,
                     help="a known person height for every sequence: gt (each GT body's) or metres (docs/tracking.md, 'A known height')")
     args = ap.parse_args()
@@ -104,7 +105,8 @@ def main() -> None:
     rows = []
     t_start = time.time()
     base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth),
-                       depthmaps=DepthMapsConfig(depth=args.hdm_depth), person_height=height, protocols=PROTOCOLS)  # fmt: skip
+                       depthmaps=DepthMapsConfig(depth=args.hdm_depth), person_height=height,
+                       protocols=tuple(p for p in args.protocols.split(",") if p))  # fmt: skip
     if args.human_steps is not None:
         base = dataclasses.replace(base, human=dataclasses.replace(base.human, opt=dataclasses.replace(base.human.opt, steps=args.human_steps)))
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
@@ -157,7 +159,7 @@ def main() -> None:
     lines += ["", "Means under every protocol (F@1cm; Procrustes and metric thresholds in metres):", "",
               "| protocol | object input | object track | combined input | combined track | human input | human track |",
               "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for p in ("normalized", "procrustes-frame", "procrustes-window", "metric"):
+    for p in base.protocols:
         lines.append(f"| {p} | " + " | ".join(f"{mean(lambda r, a=a, b=b, p=p: _f(r['metrics'], a, b, p)):.3f}" for a, b in cols) + " |")
     lines += ["", "Object rotation error (Chamfer cm / degrees, mean over frames and sequences; TOPNet rows fed the tracked body):", "",
               "| estimator | Chamfer (cm) | degrees |", "|---|---|---|"]  # fmt: skip
