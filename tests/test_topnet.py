@@ -433,7 +433,9 @@ def test_packaged_weights_load_and_beat_the_constant_predictor(name, tmp_path):
     assert torch.allclose(torch.linalg.det(R), torch.ones(3), atol=1e-4)
 
 
-VAL_DATA = Path(os.environ.get("INTERTRACK_TOPNET_VAL", "/work/data/pg_val"))
+# a ProciGen-Video dataset with a val split (`intertrack synth --split val ...`), given by the user;
+# CI checks the packaged weights on bundled frames instead (tests/test_topnet_heldout.py)
+VAL_DATA = Path(os.environ["INTERTRACK_TOPNET_VAL"]) if os.environ.get("INTERTRACK_TOPNET_VAL") else None
 
 
 def test_packaged_topnet_on_a_held_out_sequence(tmp_path):
@@ -443,7 +445,7 @@ def test_packaged_topnet_on_a_held_out_sequence(tmp_path):
     from intertrack.models.weights import WEIGHTS_DIR, load_state
 
     path = WEIGHTS_DIR / "topnet.safetensors"
-    seqs = sorted((VAL_DATA / "val").glob("*_box_*/sequence.json")) if (VAL_DATA / "val").is_dir() else []
+    seqs = sorted((VAL_DATA / "val").glob("*_box_*/sequence.json")) if VAL_DATA is not None and (VAL_DATA / "val").is_dir() else []
     if not path.is_file() or not seqs:
         pytest.skip("needs the packaged topnet weights and a ProciGen-Video val split ($INTERTRACK_TOPNET_VAL)")
     m = load_topnet(path)
