@@ -17,6 +17,7 @@ crop masks read 0 and distance transforms 1).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import asdict, dataclass
@@ -114,6 +115,16 @@ class View:
 
     def index(self, idx) -> View:
         return View(*(getattr(self, k)[idx] for k in ("image", "masks", "dist", "K", "centre", "radius")))
+
+    def to(self, device) -> View:
+        return View(*(getattr(self, k).to(device) for k in ("image", "masks", "dist", "K", "centre", "radius")))
+
+    def jitter_colour(self, gain: Tensor, bias: Tensor) -> View:
+        """The view with its foreground's colours scaled by ``gain`` (B, 3) and offset by ``bias``
+        (B,) in [0, 2] units (training's colour augmentation); the removed background stays 0."""
+        fg = (self.masks.amax(1, keepdim=True) > 0).to(self.image.dtype)
+        g, b = gain.to(self.image)[..., None, None], bias.to(self.image)[:, None, None, None]
+        return dataclasses.replace(self, image=(((self.image + 1) * g - 1 + b).clamp(-1, 1)) * fg)
 
 
 def _norm(c: int) -> nn.GroupNorm:

@@ -14,7 +14,7 @@ pixels (percent of the reference depth), the amodal silhouettes' IoU, the scale 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from intertrack.data.sequence import datasets
 from intertrack.models.depthmaps import DEPTH_SCALE, DepthMapNet, DepthMapNetConfig
-from intertrack.models.training import LoopConfig, distributed_context, run_training
+from intertrack.models.training import LoopConfig, main_process_first, run_training
 from intertrack.recon.depthmaps import backproject, maps_to_points
 from intertrack.recon.depthmaps_data import DepthMapCache, build_cache
 
@@ -90,15 +90,14 @@ class DepthMapTask:
 
         view, rel, d = self.train.batch(indices, augment, flip)
         if self.cfg.colour_aug:
-            gain = torch.as_tensor(np.stack([r.uniform(0.75, 1.25, 3) for r in rngs]), dtype=torch.float32)[..., None, None]
-            bias = torch.as_tensor(np.array([r.uniform(-0.1, 0.1) for r in rngs]), dtype=torch.float32)[:, None, None, None]
-            fg = (view.masks.amax(1, keepdim=True) > 0).float()
-            view = replace(view, image=(((view.image + 1) * gain - 1 + bias).clamp(-1, 1)) * fg)
+            gain = torch.as_tensor(np.stack([r.uniform(0.75, 1.25, 3) for r in rngs]))
+            bias = torch.as_tensor(np.array([r.uniform(-0.1, 0.1) for r in rngs]))
+            view = view.jitter_colour(gain, bias)
         return view, torch.as_tensor(rel), torch.as_tensor(d)
 
     def loss(self, model, batch, device: str):
         view, rel, d = batch
-        view = type(view)(*(getattr(view, k).to(device) for k in ("image", "masks", "dist", "K", "centre", "radius")))
+        view = view.to(device)
         rel, d = rel.to(device), d.to(device)
         out = model(view)
         return depthmap_loss(out, view, rel, d, self.cfg.amodal_weight)
@@ -114,7 +113,7 @@ class DepthMapTask:
         for a in range(0, len(self.val_idx), 8):
             idx = self.val_idx[a : a + 8]
             view, rel, d = self.val.batch(idx)
-            out = model(type(view)(*(getattr(view, k).to(device) for k in ("image", "masks", "dist", "K", "centre", "radius"))))
+            out = model(view.to(device))
             out = type(out)(*(getattr(out, k).cpu() for k in ("front", "back", "amodal", "log_scale")))
             rel = torch.as_tensor(rel)
             dt = torch.as_tensor(d)
@@ -173,10 +172,6 @@ def depthmap_loss(out, view, rel: torch.Tensor, d: torch.Tensor, amodal_weight: 
 def train_depthmaps(cfg: DepthMapTrainConfig, loop: LoopConfig | None = None, *, progress: bool = True) -> Path:
     """Train the depth-map model with the shared loop's settings ``loop``; returns the path of its EMA weights."""
     loop = loop or LoopConfig()
-    ctx = distributed_context(loop.device)
-    if ctx.world > 1 and not ctx.main:  # rank 0 builds the caches, the others then read them
-        torch.distributed.barrier()
-    task = DepthMapTask(cfg, progress=progress and ctx.main)
-    if ctx.world > 1 and ctx.main:
-        torch.distributed.barrier()
+    with main_process_first(loop.device) as ctx:  # rank 0 builds the caches, the others then read them
+        task = DepthMapTask(cfg, progress=progress and ctx.main)
     return run_training(task, loop, cfg.out, progress=progress)

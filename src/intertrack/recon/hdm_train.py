@@ -90,17 +90,9 @@ class HDMTrainConfig:
     """DDIM steps when validating."""
 
 
-def _to(view: View, device: str) -> View:
-    return View(*(getattr(view, k).to(device) for k in ("image", "masks", "dist", "K", "centre", "radius")))
-
-
 def _jitter_colour(view: View, rng: np.random.Generator) -> View:
     b = view.image.shape[0]
-    gain = torch.as_tensor(rng.uniform(0.75, 1.25, (b, 3, 1, 1)), dtype=torch.float32)
-    bias = torch.as_tensor(rng.uniform(-0.1, 0.1, (b, 1, 1, 1)), dtype=torch.float32)
-    fg = (view.masks.amax(1, keepdim=True) > 0).float()
-    img = (((view.image + 1) * gain - 1 + bias).clamp(-1, 1)) * fg
-    return replace(view, image=img)
+    return view.jitter_colour(torch.as_tensor(rng.uniform(0.75, 1.25, (b, 3))), torch.as_tensor(rng.uniform(-0.1, 0.1, b)))
 
 
 def mask_augmenter(rng: np.random.Generator, strength: float) -> Callable[[np.ndarray], np.ndarray] | None:
@@ -193,7 +185,7 @@ def validate_stage1(model: HDMStage1, cache: HDMCache, idx: np.ndarray, cfg: HDM
     for a in range(0, len(idx), batch):
         bi = idx[a : a + batch]
         view, _, _, log_scale, d = stage1_batch(cache, bi, cfg.points, np.random.default_rng(0))
-        x, logits, pred_scale = sample_stage1(model, _to(view, device), cfg.points, cfg.val_steps, generator=g)
+        x, logits, pred_scale = sample_stage1(model, view.to(device), cfg.points, cfg.val_steps, generator=g)
         x, logits, pred_scale = x.cpu(), logits.cpu(), pred_scale.cpu()
         ph, po = split_parts(view.to_camera(x) * d[:, None, None], logits, cfg.points // 2, g)
         gh, go = cache.points(bi, None, None)
@@ -215,7 +207,7 @@ def validate_stage2(model: HDMStage2, cache: HDMCache, idx: np.ndarray, cfg: HDM
         bi = idx[a : a + batch]
         views, shared, xs = stage2_batch(cache, bi, n, np.random.default_rng(0), 0.0)
         parts = tuple(v.to_camera(x).to(device) for v, x in zip(views, xs, strict=True))
-        ph, po = refine_stage2(model, tuple(_to(v, device) for v in views), _to(shared, device), parts,
+        ph, po = refine_stage2(model, tuple(v.to(device) for v in views), shared.to(device), parts,
                                steps=max(2, cfg.val_steps // 2), generator=g)  # fmt: skip
         ph, po = ph.cpu(), po.cpu()
         gh, go = cache.points(bi, None, None)
@@ -278,7 +270,7 @@ class HDMTask:
     def loss(self, model, batch, device: str):
         cols, seed = batch
         g = torch.Generator().manual_seed(seed)  # the denoiser's point subsets
-        cols = [_to(c, device) if isinstance(c, View) else c.to(device) for c in cols]
+        cols = [c.to(device) for c in cols]
         if self.cfg.stage == 1:
             view, x0, labels, log_scale, *noise = cols
             return stage1_loss(model, view, x0, labels, log_scale, self.cfg, g, tuple(noise))

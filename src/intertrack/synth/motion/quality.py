@@ -91,15 +91,11 @@ def check_motion(q: dict, bounds: MotionBounds = BOUNDS) -> list[str]:
     flags = []
     o, w = q["object_acceleration"], q["wrist_acceleration"]
     cm = 100 / q["fps"] ** 2  # m/s^2 -> cm/frame^2 at this frame rate
-    if o["median_m_s2"] > bounds.object_median:
-        flags.append(f"object acceleration median {o['median_m_s2']:.2f} m/s^2 > {bounds.object_median:.2f} "
-                     f"({bounds.object_median * cm:.2f} cm/frame^2)")  # fmt: skip
-    if o["max_m_s2"] > bounds.object_max:
-        flags.append(f"object acceleration max {o['max_m_s2']:.2f} m/s^2 > {bounds.object_max:.2f} "
-                     f"({bounds.object_max * cm:.2f} cm/frame^2)")  # fmt: skip
-    if w["max_m_s2"] > bounds.wrist_max:
-        flags.append(f"wrist acceleration max {w['max_m_s2']:.2f} m/s^2 > {bounds.wrist_max:.2f} "
-                     f"({bounds.wrist_max * cm:.2f} cm/frame^2)")  # fmt: skip
+    for label, stats, stat, bound in (("object acceleration median", o, "median", bounds.object_median),
+                                      ("object acceleration max", o, "max", bounds.object_max),
+                                      ("wrist acceleration max", w, "max", bounds.wrist_max)):  # fmt: skip
+        if stats[f"{stat}_m_s2"] > bound:
+            flags.append(f"{label} {stats[f'{stat}_m_s2']:.2f} m/s^2 > {bound:.2f} ({bound * cm:.2f} cm/frame^2)")
     if q["penetration_over_1cm_share"] > bounds.penetration_soft_share:
         flags.append(f"body over {100 * bounds.penetration_soft:.0f} cm inside the object in "
                      f"{100 * q['penetration_over_1cm_share']:.0f}% of frames > {100 * bounds.penetration_soft_share:.0f}%")  # fmt: skip
