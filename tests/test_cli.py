@@ -12,7 +12,7 @@ from seq_fixture import write_seq
 def test_help_lists_commands(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    for cmd in ("demo", "validate", "import-behave", "import-video", "eval", "setup-body", "info"):
+    for cmd in ("explain-metrics", "validate", "import-behave", "import-video", "eval", "setup-body", "info"):
         assert cmd in out
 
 
@@ -80,9 +80,9 @@ def test_import_video_saves_config(tmp_path):
     assert cfg["command"] == "import-video" and cfg["args"]["K"] == "10,10,5,4"
 
 
-def test_demo_small(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--num-frames", "3", "--noise-levels", "0.01"]) == 0
+def test_explain_metrics_small(tmp_path, capsys):
+    out = tmp_path / "explain"
+    assert main(["explain-metrics", "--out", str(out), "--num-frames", "3", "--noise-levels", "0.01"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert len(m["rows"]) == 2 * 4  # with/without per-frame jitter x four protocols
     rows = {(r["protocol"], r["frame_jitter"]): r for r in m["rows"]}

@@ -31,8 +31,8 @@ log = logging.getLogger("intertrack")
 Protocol = Literal["normalized", "procrustes-frame", "procrustes-window", "metric"]
 
 
-def demo(
-    out: Path = Path("runs/demo"),
+def explain_metrics(
+    out: Path = Path("runs/explain-metrics"),
     num_frames: int = 16,
     noise_levels: tuple[float, ...] = (0.0, 0.005, 0.01, 0.02),
     seed: int = 0,
@@ -51,7 +51,7 @@ def demo(
     """
     from intertrack.eval.sensitivity import metric_sensitivity
 
-    save_config(out, "demo", out=out, num_frames=num_frames, noise_levels=noise_levels, seed=seed, body_model=body_model)
+    save_config(out, "explain-metrics", out=out, num_frames=num_frames, noise_levels=noise_levels, seed=seed, body_model=body_model)
     res = metric_sensitivity(out, num_frames=num_frames, noise_levels=noise_levels, seed=seed, body_model=body_model)
     print(res["table"])
     print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")
@@ -732,7 +732,7 @@ def print_track_metrics(metrics: dict) -> None:
 
 
 COMMANDS = {
-    "demo": demo,
+    "explain-metrics": explain_metrics,
     "info": info,
     "setup-body": setup_body,
     "validate": validate,

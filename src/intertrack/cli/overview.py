@@ -20,7 +20,7 @@ GROUPS: dict[str, dict[str, str]] = {
     },
     "evaluation": {
         "eval": "score a run against its sequence's GT (F-scores, Chamfer, rotation error)",
-        "demo": "what an F-score means under each protocol, on a built-in example",
+        "explain-metrics": "what an F-score means under each protocol, on a built-in example",
     },
     "synthetic data (ProciGen-Video)": {
         "synth": "generate interaction videos with full 3D GT",

@@ -1,4 +1,4 @@
-"""How the scores of each protocol respond to known errors (`intertrack demo`: what an F@1cm means in centimetres).
+"""How the scores of each protocol respond to known errors (`intertrack explain-metrics`: what an F@1cm means in centimetres).
 
 A GT sequence is made from a body model in a smooth random motion holding a box in front of a
 camera; predictions are the GT surfaces resampled with Gaussian noise of known size and with the
