@@ -138,3 +138,14 @@ def test_silhouette_term_pulls_the_body_onto_its_mask(tracking, prior):
 
         HumanLosses(tracking, pts[:3], cfg, prior=prior, masks=masks)
 
+
+
+def test_the_optimisation_stops_when_its_loss_flattens(tracking, prior):
+    p, v = _smooth_motion(tracking, t=6)
+    pts = sample_surface(v, tracking.faces, 1024, generator=torch.Generator().manual_seed(0)).points
+    # from the GT bodies there is little to gain: the loop stops at a window's end, long before 400
+    _, hist = optimize_human(tracking, pts, p, HumanOptConfig(steps=400, stop_tol=1e-2, stop_window=10,
+                                                              silhouette_weight=0.0), prior=prior)  # fmt: skip
+    assert hist["steps"] <= 100 and hist["steps"] % 10 == 0, hist["steps"]
+    _, hist = optimize_human(tracking, pts, p, HumanOptConfig(steps=30, silhouette_weight=0.0), prior=prior)
+    assert hist["steps"] == 30  # stop_tol 0: every step

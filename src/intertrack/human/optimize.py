@@ -43,6 +43,7 @@ from intertrack.human.prior import GaussianPosePrior
 from intertrack.object.optimize import MaskCrops, crop_masks
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.mesh import BarycentricMap, sample_surface
+from intertrack.ops.plateau import Plateau
 from intertrack.ops.splat import silhouette_loss, soft_silhouette
 from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
@@ -63,8 +64,15 @@ class HumanOptConfig:
     """Temporal human optimisation."""
 
     steps: int | None = None
-    """Adam steps (all frames at once); None: 1000 on HDM's points, 200 on noisy-gt's
-    (intertrack.pipeline.DEFAULT_HUMAN_STEPS; 200 when the optimisation is called on its own)."""
+    """most Adam steps (all frames at once; fewer when the loss flattens, ``stop_tol``); None: the
+    recon source's (intertrack.pipeline.DEFAULT_HUMAN_STEPS; 200 when the optimisation is called on
+    its own)."""
+    stop_tol: float = 0.0
+    """stop before ``steps`` when the mean loss of the last ``stop_window`` steps is less than this
+    fraction below that of the window before (:class:`~intertrack.ops.plateau.Plateau`); 0: run all
+    ``steps``."""
+    stop_window: int = 50
+    """steps per window of the plateau test."""
     lr: float = 0.01
     """initial learning rate (decays linearly to 10%)."""
     chamfer_weight: float = 100.0
@@ -196,9 +204,11 @@ def adam_body_fit(
     lr: float,
     progress: bool = False,
     desc: str = "body fit",
+    plateau: Plateau | None = None,
 ) -> BodyParams:
     """Adam over per-frame pose, translation and log-scale (``shape`` fixed) from ``p0``, with the
-    learning rate decayed linearly to 10%; ``objective(params, step)`` returns the scalar loss."""
+    learning rate decayed linearly to 10%; ``objective(params, step)`` returns the scalar loss.
+    ``plateau``: fed every step's loss, it ends the loop early when the loss has flattened."""
     from tqdm import tqdm
 
     go = p0.global_orient.detach().clone().requires_grad_(True)
@@ -213,6 +223,8 @@ def adam_body_fit(
         loss.backward()
         opt.step()
         sched.step()
+        if plateau is not None and plateau.update(float(loss.detach())):
+            break
     return BodyParams(go.detach(), pose.detach(), shape.detach().clone(), transl.detach(), log_s.detach().exp())
 
 
@@ -305,7 +317,7 @@ def optimize_human(
     terms (:class:`LandmarkTerms`).
 
     ``points`` (T, N, 3) are the per-frame human points; ``init`` (T) the per-frame fits. Returns the
-    optimised params and a log (loss terms at the start and the end, seconds).
+    optimised params and a log (loss terms at the start and the end, the steps run, seconds).
     """
     cfg = cfg or HumanOptConfig()
     t_frames = points.shape[0]
@@ -323,8 +335,12 @@ def optimize_human(
             history["start"] = {k: float(v.detach()) for k, v in t.items()}
         return losses.total(t)
 
-    out = adam_body_fit(body, p, shape, objective, steps=DEFAULT_STEPS if cfg.steps is None else cfg.steps, lr=cfg.lr, progress=progress, desc="human optimisation")
+    plateau = Plateau(cfg.stop_tol, window=cfg.stop_window, min_steps=2 * cfg.stop_window)
+    steps = DEFAULT_STEPS if cfg.steps is None else cfg.steps
+    out = adam_body_fit(body, p, shape, objective, steps=steps, lr=cfg.lr, progress=progress, desc="human optimisation",
+                        plateau=plateau)  # fmt: skip
     with torch.no_grad():
         history["end"] = {k: float(v) for k, v in losses(out, None).items()}
+    history["steps"] = plateau.stopped_at or steps
     history["seconds"] = time.time() - t0
     return out, history
