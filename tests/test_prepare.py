@@ -6,7 +6,9 @@ runs the real one)."""
 from __future__ import annotations
 
 import json
+import logging
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +24,7 @@ from intertrack.prepare.intrinsics import (
     intrinsics_prior,
     resolve_intrinsics,
 )
-from intertrack.prepare.masks_object import ObjectPropagator, segment_from_box
+from intertrack.prepare.masks_object import ObjectPropagator, segment_box, segment_from_box
 from intertrack.prepare.run import PrepareConfig, PrepareQCError, prepare_video
 from intertrack.prepare.toolenv import PoseFrame
 
@@ -214,8 +216,10 @@ def test_grabcut_and_propagation_follow_the_object(tmp_path):
     im[20:110, 10:60] = np.where(((yy // 5 + xx // 5) % 2 == 0)[..., None], (230, 30, 30), (250, 200, 20))
     person = np.zeros((H, W), np.float32)
     person[20:110, 10:60] = person[40:70, 70:95] = 1.0
-    assert _iou(segment_from_box(im, (66, 36, 38, 38), person, min_fill=0.0), gts[0]) < 0.5
-    assert _iou(segment_from_box(im, (66, 36, 38, 38), person), gts[0]) > 0.95
+    first = segment_box(im, (66, 36, 38, 38), person, methods=("colour",))
+    assert _iou(first.mask, gts[0]) < 0.5 and first.flag
+    r = segment_box(im, (66, 36, 38, 38), person)
+    assert r.method == "colour-no-person" and not r.flag and _iou(r.mask, gts[0]) > 0.95
     prop = ObjectPropagator()
     prop.reset(frames[0], m)
     for f, gt in zip(frames[1:], gts[1:], strict=True):
@@ -267,7 +271,7 @@ def test_qc_warn_goes_on_and_records(tmp_path):
     read_sequence(tmp_path / "seq")
 
 
-def test_error_paths(tmp_path):
+def test_error_paths(tmp_path, caplog):
     clip = tmp_path / "clip"
     _clip(clip, n=2)
     with pytest.raises(ValueError, match="outside the 160x120 frame"):
@@ -275,13 +279,26 @@ def test_error_paths(tmp_path):
     with pytest.raises(ValueError, match=r"no object hint for frame 0.*frame_000000_grid\.png"):
         prepare_video(clip, tmp_path / "a", segmenter=FakeSegmenter(), progress=False)
     assert (tmp_path / "a" / ".prepare" / "frame_000000_grid.png").is_file()
-    # a box on a blank wall: GrabCut finds no object, an empty first-frame mask
+    # a box on a blank wall: no alternative separates anything; no dead end, but the keyframe is
+    # flagged (saved with the masks, a picture to read click points off) and the warning names the fix
     blank = tmp_path / "blank"
     blank.mkdir()
     for i in range(2):
         Image.new("RGB", (W, H), (128, 128, 128)).save(blank / f"{i}.png")
-    with pytest.raises(ValueError, match="frame 0: GrabCut found no object inside --box 66,36,38,38"):
-        prepare_video(blank, tmp_path / "b", box="66,36,38,38", segmenter=FakeSegmenter(), progress=False)
+    with caplog.at_level(logging.WARNING, logger="intertrack.prepare.run"):
+        r = prepare_video(blank, tmp_path / "b", box="66,36,38,38", segmenter=FakeSegmenter(), progress=False,
+                          config=PrepareConfig(qc="warn"))  # fmt: skip
+    assert "no alternative told the object apart" in r.qc_failed[0]
+    warning = next(m for m in caplog.messages if m.startswith("frame 0: the object mask from --box 66,36,38,38"))
+    assert "--click 0:X,Y,+" in warning and "key_000000.png" in warning
+    assert (tmp_path / "b" / ".prepare" / "key_000000.png").is_file()
+    info = read_sequence(tmp_path / "b").meta.extra["prepare"]
+    assert "0" in info["qc_failed"] and info["keyframes"]["0"]["method"] == "ellipse"
+    assert [t["method"] for t in info["keyframes"]["0"]["tried"]] == ["colour", "edges", "texture-core", "ellipse"]
+    # negative clicks over the whole box leave nothing: the error names the frame and the flags
+    with pytest.raises(ValueError, match=r"frame 0: no object mask from --box 66,36,38,38.*--click 0:X,Y,\+"):
+        prepare_video(blank, tmp_path / "b2", box="66,36,38,38", click=tuple(f"0:{x},{y},-" for x in range(66, 106, 4)
+                      for y in range(36, 76, 4)), segmenter=FakeSegmenter(), progress=False)  # fmt: skip
     Image.new("L", (W, H)).save(tmp_path / "empty.png")
     with pytest.raises(FormatError, match="the mask is empty"):
         prepare_video(clip, tmp_path / "c", mask=tmp_path / "empty.png", segmenter=FakeSegmenter(), progress=False)
@@ -322,3 +339,172 @@ def test_video_file_input(tmp_path):
     seq = read_sequence(tmp_path / "seq")
     assert r.num_frames == 6 and seq.meta.fps == pytest.approx(12) and (seq.meta.width, seq.meta.height) == (W, H)
     assert min(_iou(seq.frame(i).object_mask, gts[i]) for i in range(6)) > 0.85
+
+
+# ---------------------------------------------------------------- box segmentation fallbacks and clicks
+
+OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
+
+
+def _blotches(seed, lo=70, hi=170, cell=10):
+    r = np.random.default_rng(seed)
+    return cv2.resize(r.uniform(lo, hi, (H // cell + 1, W // cell + 1)).astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+
+
+def _grey3(im):
+    return np.repeat(np.clip(im, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def test_each_fallback_on_an_image_that_defeats_the_one_before():
+    from intertrack.prepare.masks_object import BOX_METHODS
+
+    yy, xx = np.mgrid[:H, :W]
+    # grey disc whose inside has the background's tones, set off only by a dark outline: the colour
+    # cut keeps the outline alone (a hollow ring, flagged); the watershed on edges finds the disc
+    disc = np.hypot(xx - 80, yy - 60) <= 22
+    im = _blotches(1)
+    im[disc] = _blotches(2)[disc]
+    im[disc & (np.hypot(xx - 80, yy - 60) > 20.5)] = 35
+    box = (56, 36, 49, 49)
+    colour = segment_box(_grey3(im), box, methods=("colour",))
+    assert "hollow" in colour.flag and _iou(colour.mask, disc) < 0.3
+    r = segment_box(_grey3(im), box)
+    assert r.method == "edges" and not r.flag and _iou(r.mask, disc) > 0.8
+    # a patch set apart only by its fine texture: colour and edges cut along no edge (flagged);
+    # GrabCut on the feature image (local contrast) finds it
+    sq = (abs(xx - 80) <= 18) & (abs(yy - 60) <= 18)
+    im = _blotches(3, 90, 166, cell=12)
+    im[sq] = (_blotches(4, 90, 166, cell=12) + np.where((yy // 2 + xx // 2) % 2 == 0, 25, -25))[sq]
+    box = (60, 40, 41, 41)
+    for m in ("colour", "edges"):
+        assert "follows no edge" in segment_box(_grey3(im), box, methods=(m,)).flag
+    r = segment_box(_grey3(im), box)
+    assert r.method == "texture-core" and not r.flag and _iou(r.mask, sq) > 0.85
+    assert [t["method"] for t in r.tried] == ["colour", "edges", "texture-core"]  # no person: no retry without it
+    # a blank wall: the inscribed ellipse, always flagged
+    r = segment_box(np.full((H, W, 3), 128, np.uint8), (66, 36, 38, 38))
+    assert r.method == "ellipse" and "no alternative told the object apart" in r.flag
+    assert r.mask.sum() == pytest.approx(np.pi * 19 * 19, rel=0.1) and r.mask.shape == (H, W)
+    assert [t["method"] for t in r.tried] == [m for m in BOX_METHODS if m != "colour-no-person"]
+    with pytest.raises(ValueError, match="unknown box method"):
+        segment_box(np.full((H, W, 3), 128, np.uint8), (66, 36, 38, 38), methods=("magic",))
+
+
+def test_fill_checks():
+    from intertrack.prepare.masks_object import check_fill
+
+    box = (10, 10, 40, 40)
+    m = np.zeros((H, W), bool)
+    assert check_fill(m, box) == (0.0, "found nothing")
+    m[10:50, 10:50] = True
+    fill, why = check_fill(m, box)
+    assert fill == 1.0 and "fills 100% of the box" in why
+    m[:] = False
+    m[20:24, 20:24] = True
+    assert "under 8%" in check_fill(m, box)[1]
+    m[:] = False
+    m[10:50, 28:34] = True  # a sliver: 15% of the box, 15% of its width
+    assert check_fill(m, box)[1].startswith("spans 15% of the box's width")
+    m[:] = False
+    m[15:45, 15:45] = True
+    assert check_fill(m, box) == (pytest.approx(900 / 1600), "")
+
+
+@pytest.mark.skipif(not (OPENCV_DATA / "basketball1.png").is_file(), reason="needs Debian's opencv-doc (basketball1.png)")
+def test_basketball_photo_with_a_tight_box():
+    """OpenCV's grey basketball photo (opencv-doc; Apache-2.0 AND BSD-3-Clause), a 52x52 box inside
+    the ball's outline: the colour cuts find nothing (the dead end this replaces); the chain gives a
+    ball mask."""
+    rgb = np.asarray(Image.open(OPENCV_DATA / "basketball1.png").convert("RGB"))
+    yy, xx = np.mgrid[:480, :640]
+    ball = np.hypot(xx - 151, yy - 125) <= 29.5  # fit by hand to the ball's outline
+    box = (125, 99, 52, 52)
+    assert not segment_box(rgb, box, methods=("colour", "colour-no-person")).mask.any()
+    r = segment_box(rgb, box)
+    assert r.method == "edges" and r.mask.any()
+    assert _iou(r.mask, ball) > 0.6 and (r.mask & ~ball).sum() < 0.1 * r.mask.sum()
+
+
+def test_click_parsing():
+    from intertrack.prepare.hints import parse_click
+
+    assert parse_click("3:10,20", W, H) == (3, 10, 20, True)
+    assert parse_click("0: 10.4, 20 ,-", W, H) == (0, 10, 20, False)
+    for bad in ("10,20", "x:1,2", "1:1", "1:1,2,*", "1:a,b"):
+        with pytest.raises(ValueError, match=r"expected FRAME:x,y\[,\+\|-\]"):
+            parse_click(bad, W, H)
+    with pytest.raises(ValueError, match="outside the 160x120 frame"):
+        parse_click("1:160,5", W, H)
+    hints = parse_hints(W, H, box="66,36,38,38", click=("0:80,50", "0:70,40,-", "5:90,50"))
+    assert hints[0].box == (66, 36, 38, 38) and hints[0].clicks == ((80, 50, True), (70, 40, False))
+    assert hints[5].box is None and hints[5].mask is None and hints[5].clicks == ((90, 50, True),)
+    assert hints[5].to_json() == {"clicks": [[90, 50, "+"]]}
+
+
+def test_clicks_fix_a_wrong_mask():
+    from intertrack.prepare.masks_object import refine_with_clicks
+
+    frames = _clip_frames(1)
+    gt = np.zeros((H, W), bool)
+    gt[40:70, 70:100] = True
+    # a distractor in the object's colours touching it: the box around both takes both
+    im = frames[0].copy()
+    im[40:70, 100:115] = (230, 30, 30)
+    r = segment_box(im, (66, 36, 52, 38))
+    assert r.mask[40:70, 100:115].mean() > 0.8
+    fixed = segment_box(im, (66, 36, 52, 38), clicks=[(107, 55, False)])
+    assert fixed.mask[40:70, 100:115].mean() < 0.1 and _iou(fixed.mask, gt) > 0.9
+    # a mask that lost half the object: one positive click on the lost half brings it back
+    half = gt.copy()
+    half[:, 85:] = False
+    assert _iou(refine_with_clicks(frames[0], half, [(92, 55, True)]), gt) > 0.9
+    # a negative click on a wrongly included part takes it out
+    grown = gt.copy()
+    grown[40:70, 100:115] = True
+    assert _iou(refine_with_clicks(im, grown, [(107, 55, False)]), gt) > 0.9
+    with pytest.raises(ValueError, match="no object to refine"):
+        refine_with_clicks(frames[0], np.zeros((H, W), bool), [(5, 5, False)])
+
+
+def _clip_frames(n):
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        _clip(Path(d), n=n)
+        return [np.asarray(Image.open(p)) for p in sorted(Path(d).glob("*.png"))]
+
+
+def test_click_on_a_later_frame_restarts_propagation_there(tmp_path):
+    """The object jumps at frame 4 (the flow loses it); --click 4:x,y on its new place (and one off
+    its old place) corrects the propagated mask there; frames 0-3 are kept from the first run."""
+    gts = _clip(tmp_path / "c", n=7, jump_at=4)
+    cfg = PrepareConfig(qc="warn")
+    r = prepare_video(tmp_path / "c", tmp_path / "s", box="66,36,38,38", segmenter=FakeSegmenter(), progress=False, config=cfg)
+    seq = read_sequence(tmp_path / "s")
+    assert _iou(seq.frame(5).object_mask, gts[5]) < 0.5 and r.qc_failed
+    before = [seq.frame(i).object_mask.copy() for i in range(4)]
+    r = prepare_video(tmp_path / "c", tmp_path / "s", box="66,36,38,38", click=("4:143,55", "4:85,55,-"),
+                      segmenter=FakeSegmenter(), progress=False, config=cfg)  # fmt: skip
+    assert r.resumed_from == 4
+    seq = read_sequence(tmp_path / "s")
+    for i in range(4):
+        assert (seq.frame(i).object_mask == before[i]).all()
+    for i in range(4, 7):
+        assert _iou(seq.frame(i).object_mask, gts[i]) > 0.8, i
+    info = seq.meta.extra["prepare"]
+    assert info["hints"]["4"] == {"clicks": [[143, 55, "+"], [85, 55, "-"]]} and info["keyframes"]["4"]["method"] == "clicks"
+
+
+def test_grey_clip_end_to_end(tmp_path):
+    """A grey video: no dead end at the box, and propagation (on the feature image) follows."""
+    gts = _clip(tmp_path / "c", n=6)
+    grey = tmp_path / "g"
+    grey.mkdir()
+    for p in sorted((tmp_path / "c").glob("*.png")):
+        Image.open(p).convert("L").save(grey / p.name)
+    r = prepare_video(grey, tmp_path / "s", box="66,36,38,38", segmenter=FakeSegmenter(), progress=False,
+                      config=PrepareConfig(qc="warn"))  # fmt: skip
+    seq = read_sequence(tmp_path / "s")
+    assert r.num_frames == 6
+    for i in range(6):
+        assert _iou(seq.frame(i).object_mask, gts[i]) > 0.8, i

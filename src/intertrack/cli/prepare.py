@@ -19,6 +19,7 @@ def prepare(
     box: str | None = None,
     box_at: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
     mask: Path | None = None,
+    click: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
     K: Annotated[str | None, tyro.conf.arg(name="K")] = None,
     calib: Path | None = None,
     checkerboard: Path | None = None,
@@ -44,6 +45,9 @@ def prepare(
         box: x,y,w,h of a box around the object in frame 0, in pixels of the full-size video.
         box_at: FRAME:x,y,w,h, a new box on a later frame (repeatable), e.g. where a check stopped.
         mask: an object mask image for frame 0 (white object on black) instead of --box.
+        click: FRAME:x,y[,+|-], a point on the object (+, the default) or on something wrongly in
+            its mask (-) in that frame (repeatable): the clicks constrain the mask there and the
+            propagation restarts from it.
         K: intrinsics "fx,fy,cx,cy" in pixels (or a .json/.txt/.npy file with the 3x3 matrix).
         calib: calibration file (our K.json, OpenCV .yml/.xml with camera_matrix, .npy, .txt).
         checkerboard: clip or frame folder of a checkerboard filmed with the same camera and zoom.
@@ -80,11 +84,11 @@ def prepare(
         raise UserError(f"--board {board!r}: expected COLUMNSxROWS of inner corners, e.g. 9x6") from None
     from intertrack.prepare.run import PrepareConfig, prepare_video
 
-    save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, K=K, calib=calib,
+    save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                 checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
                 max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence)  # fmt: skip
     cfg = PrepareConfig(max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence)
-    r = prepare_video(video, out, box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard,
+    r = prepare_video(video, out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib, checkerboard=checkerboard,
                       board=(cols, rows), exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg,
                       progress=logging.getLogger().isEnabledFor(logging.INFO))  # fmt: skip
     flagged = f", {len(r.qc_failed)} frames failed a check" if r.qc_failed else ""

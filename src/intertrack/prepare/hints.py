@@ -1,6 +1,8 @@
 """The user's object hints: ``--box x,y,w,h`` (frame 0), ``--box-at FRAME:x,y,w,h`` (keyframes,
-repeatable) and ``--mask PATH`` (an object mask image for frame 0), all in pixels of the full
-video frame; parsed and checked against the frame before any work starts."""
+repeatable), ``--mask PATH`` (an object mask image for frame 0) and ``--click FRAME:x,y[,+|-]``
+(a point on the object, ``+``, the default, or on something that is not the object, ``-``;
+repeatable: every frame with clicks becomes a keyframe), all in pixels of the full video frame;
+parsed and checked against the frame before any work starts."""
 
 from __future__ import annotations
 
@@ -14,21 +16,26 @@ import numpy as np
 from intertrack.data.files import FormatError
 from intertrack.errors import UserError
 
-__all__ = ["Hint", "parse_box", "parse_hints"]
+__all__ = ["Hint", "parse_box", "parse_click", "parse_hints"]
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class Hint:
-    """A keyframe hint: a box (x, y, w, h) or a mask image, in full-frame pixels."""
+    """A keyframe hint: a box (x, y, w, h), a mask image, or neither (the propagated mask), and the
+    clicks (x, y, positive) that correct it, in full-frame pixels."""
 
     frame: int
     box: tuple[int, int, int, int] | None = None
     mask: str | None = None
+    clicks: tuple[tuple[int, int, bool], ...] = ()
 
     def to_json(self) -> dict:
-        return {"box": list(self.box)} if self.box is not None else {"mask": self.mask}
+        d: dict = {"box": list(self.box)} if self.box is not None else {"mask": self.mask} if self.mask else {}
+        if self.clicks:
+            d["clicks"] = [[x, y, "+" if p else "-"] for x, y, p in self.clicks]
+        return d
 
 
 def parse_box(text: str, width: int, height: int, *, what: str = "--box") -> tuple[int, int, int, int]:
@@ -55,9 +62,28 @@ def parse_box(text: str, width: int, height: int, *, what: str = "--box") -> tup
     return bx, by, bw, bh
 
 
+def parse_click(text: str, width: int, height: int) -> tuple[int, int, int, bool]:
+    """(frame, x, y, positive) from "FRAME:x,y[,+|-]"; the point must lie inside the frame."""
+    frame, sep, rest = text.partition(":")
+    parts = [v.strip() for v in rest.split(",")]
+    sign = parts.pop() if len(parts) == 3 else "+"
+    usage = "expected FRAME:x,y[,+|-] (e.g. --click 0:150,120 on the object, --click 0:90,40,- off it)"
+    if not sep or not frame.strip().isdigit() or len(parts) != 2 or sign not in ("+", "-"):
+        raise UserError(f"--click {text!r}: {usage}")
+    try:
+        x, y = (round(float(v)) for v in parts)
+    except ValueError:
+        raise UserError(f"--click {text!r}: {usage}") from None
+    if not (0 <= x < width and 0 <= y < height):
+        raise UserError(f"--click {text}: the point lies outside the {width}x{height} frame (pixels of the full-size "
+                        "video, 0 <= x < width, 0 <= y < height)")  # fmt: skip
+    return int(frame), x, y, sign == "+"
+
+
 def parse_hints(width: int, height: int, *, box: str | None = None, box_at: tuple[str, ...] = (),
-                mask: str | os.PathLike | None = None) -> dict[int, Hint]:  # fmt: skip
-    """Keyframe -> hint. Frame 0 needs one (``box`` or ``mask``)."""
+                mask: str | os.PathLike | None = None, click: tuple[str, ...] = ()) -> dict[int, Hint]:  # fmt: skip
+    """Keyframe -> hint. Frame 0 needs one (``box`` or ``mask``); clicks join the hint of their
+    frame or make one."""
     hints: dict[int, Hint] = {}
     if box is not None and mask is not None:
         raise UserError("--box and --mask both describe frame 0: give one of them")
@@ -78,6 +104,13 @@ def parse_hints(width: int, height: int, *, box: str | None = None, box_at: tupl
     if 0 not in hints:
         raise UserError("no object hint for frame 0: give --box x,y,w,h (a box around the object in the first frame, "
                         "in pixels) or --mask PATH (a mask image of it)")  # fmt: skip
+    by_frame: dict[int, list[tuple[int, int, bool]]] = {}
+    for item in click:
+        i, x, y, positive = parse_click(item, width, height)
+        by_frame.setdefault(i, []).append((x, y, positive))
+    for i, cl in by_frame.items():
+        h = hints.get(i, Hint(i))
+        hints[i] = Hint(i, box=h.box, mask=h.mask, clicks=tuple(cl))
     return dict(sorted(hints.items()))
 
 

@@ -1,4 +1,6 @@
-"""Object masks from one hint: GrabCut from a box (or a given mask) on a keyframe, then
+"""Object masks from one hint: a box segmented by alternatives tried in order until one gives a
+plausible mask (:func:`segment_box`, :data:`BOX_METHODS`; an implausible one is flagged), or a given
+mask, on a keyframe, optionally corrected by clicks (:func:`refine_with_clicks`); then
 propagation frame to frame: DIS optical flow warps the last mask, GrabCut re-decides a band
 around the warped edge (person pixels only *probably* background, since the pose mask bleeds onto
 held objects), small fragments are dropped, and three checks flag a frame whose result should not
@@ -10,11 +12,13 @@ scale with the region, not the frame)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ObjectPropagator", "PropagationConfig", "QCResult", "segment_from_box"]
+__all__ = ["BOX_METHODS", "BoxSegmentation", "ObjectPropagator", "PropagationConfig", "QCResult", "check_fill",
+           "click_discs", "click_regions", "feature_image", "is_grayscale", "outline_contrast", "refine_with_clicks", "segment_box",
+           "segment_from_box"]
 
 
 @dataclass
@@ -118,45 +122,336 @@ def _roi(mask: np.ndarray, margin: float, extra: int = 24) -> tuple[slice, slice
     return slice(max(0, y0 - my), min(h, y1 + my)), slice(max(0, x0 - mx), min(w, x1 + mx))
 
 
-def segment_from_box(rgb: np.ndarray, box: tuple[int, int, int, int], person_prob: np.ndarray | None = None, *,
-                     iterations: int = 5, person_threshold: float = 0.5, min_fragment: float = 0.15,
-                     min_fill: float = 0.2) -> np.ndarray:  # fmt: skip
-    """GrabCut of ``rgb`` (H, W, 3) from ``box`` = (x, y, w, h) in its pixels: outside the box is
-    background, inside probably foreground except person pixels (probably background). The pose
-    mask also spreads onto objects in front of the person (a chair pushed from behind): when the
-    result with it fills under ``min_fill`` of the box, GrabCut runs again without it and the
-    larger mask is kept (a box is drawn around the object, so the object fills a good part of it)."""
+HAND_LANDMARKS = (15, 16, 17, 18, 19, 20, 21, 22)
+"""MediaPipe Pose's wrist, pinky, index and thumb landmarks: where a held object touches the body."""
+
+BOX_METHODS = ("colour", "colour-no-person", "edges", "texture-core", "ellipse")
+"""The alternatives :func:`segment_box` tries in this order, each only when the ones before it gave
+no plausible mask:
+
+- ``colour``: GrabCut on the colours, outside the box background, person pixels probably background
+  except near the hands (the pose mask spreads onto held objects there);
+- ``colour-no-person``: the same without the person mask (it also covers objects in front of the
+  person, a chair pushed from behind);
+- ``edges``: a watershed on the lightly smoothed image from a sure-foreground core (an ellipse at
+  the box's centre, half-axes a quarter of the box's) and the frame beyond a ring around the box
+  (background): the boundary settles on the strongest edges between them,
+  which holds where the object's and the background's tones overlap (a grey ball before a grey
+  door) and where the box was drawn slightly inside the object's outline;
+- ``texture-core``: GrabCut on a feature image (intensity, local contrast, and colour or coarse
+  intensity) that separates grey-on-grey regions of different texture, with the same core, so that
+  the cut cannot come back empty;
+- ``ellipse``: the ellipse inscribed in the box, always flagged: nothing told the object apart."""
+
+
+@dataclass
+class BoxSegmentation:
+    """What :func:`segment_box` found: the mask, the alternative that made it, its share of the box,
+    and ``flag`` ("" when plausible, else why it should be checked); ``tried`` lists each
+    alternative run, its fill and what was wrong with it."""
+
+    mask: np.ndarray
+    method: str
+    fill: float
+    flag: str = ""
+    tried: list[dict] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {"method": self.method, "fill": round(self.fill, 4), "flag": self.flag, "tried": self.tried}
+
+
+def is_grayscale(rgb: np.ndarray, tolerance: int = 4) -> bool:
+    """Whether the three channels of ``rgb`` agree within ``tolerance`` (a grey image stored as RGB)."""
+    s = rgb[::4, ::4].astype(np.int16)
+    return bool(np.abs(s[..., 0] - s[..., 1]).max() <= tolerance and np.abs(s[..., 1] - s[..., 2]).max() <= tolerance)
+
+
+def feature_image(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 that GrabCut can model where colour does not separate the object: channel 0
+    the intensity (lightly smoothed), 1 the local contrast (standard deviation over about 5 px, x4),
+    2 the colour (Lab's a + b) or, for a grey image, the intensity smoothed over about 12 px (the
+    region's tone rather than the pixel's)."""
+    import cv2
+
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    mean = cv2.GaussianBlur(g, (0, 0), 2.5)
+    tex = np.sqrt(np.maximum(cv2.GaussianBlur(g * g, (0, 0), 2.5) - mean * mean, 0.0))
+    if is_grayscale(rgb):
+        c0, c2 = cv2.GaussianBlur(g, (0, 0), 1.0), cv2.GaussianBlur(g, (0, 0), 6.0)
+    else:
+        lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
+        c0, c2 = lab[..., 0], 0.5 * (lab[..., 1] + lab[..., 2])
+    return np.clip(np.stack([c0, 4.0 * tex, c2], axis=-1), 0, 255).astype(np.uint8)
+
+
+def hands_region(landmarks: np.ndarray | None, shape: tuple[int, int], radius: float) -> np.ndarray:
+    """(H, W) bool: discs of ``radius`` px around the hand landmarks (normalised x, y as MediaPipe
+    gives them); all False without landmarks."""
+    h, w = shape
+    out = np.zeros((h, w), bool)
+    if landmarks is None or not np.isfinite(landmarks[list(HAND_LANDMARKS), :2]).all():
+        return out
+    yy, xx = np.ogrid[:h, :w]
+    for j in HAND_LANDMARKS:
+        u, v = landmarks[j, 0] * w, landmarks[j, 1] * h
+        out |= (xx - u) ** 2 + (yy - v) ** 2 <= radius * radius
+    return out
+
+
+def check_fill(mask: np.ndarray, box: tuple[int, int, int, int], *, min_fill: float = 0.08, max_fill: float = 0.95,
+               min_span: float = 0.45) -> tuple[float, str]:  # fmt: skip
+    """The share of ``box`` the mask fills, and "" when that is plausible for a box drawn around the
+    object, else why not: empty, under ``min_fill``, over ``max_fill`` (the box may cut through the
+    object, or nothing in it was told apart), or spanning under ``min_span`` of the box's width or
+    height (a fragment)."""
+    x, y, bw, bh = box
+    inside = mask[y:y + bh, x:x + bw]
+    fill = float(inside.sum() / max(bw * bh, 1))
+    if not mask.any():
+        return 0.0, "found nothing"
+    if fill < min_fill:
+        return fill, f"fills {fill:.0%} of the box (under {min_fill:.0%})"
+    if fill > max_fill:
+        return fill, f"fills {fill:.0%} of the box (the box may cut through the object, or nothing in it differs from it)"
+    ys, xs = np.nonzero(inside)
+    span = min((xs.max() - xs.min() + 1) / bw, (ys.max() - ys.min() + 1) / bh) if len(xs) else 0.0
+    if span < min_span:
+        return fill, f"spans {span:.0%} of the box's {'width' if (xs.max() - xs.min() + 1) / bw < min_span else 'height'}"
+    return fill, ""
+
+
+def outline_contrast(rgb: np.ndarray, mask: np.ndarray, box: tuple[int, int, int, int]) -> tuple[float, float]:
+    """The mean gradient magnitude (Sobel of the lightly smoothed image, the largest of its
+    channels) on the outline of ``mask``, and the median over the box grown by half its size: a cut
+    through a uniform region (a blank wall) has no stronger edges on its outline than around it.
+    ``rgb`` is the image the cut was made on (the feature image for ``texture-core``)."""
     import cv2
 
     x, y, bw, bh = box
+    h, w = mask.shape
+    m = max(bw, bh) // 2 + 2
+    ys, xs = slice(max(0, y - m), min(h, y + bh + m)), slice(max(0, x - m), min(w, x + bw + m))
+    g = cv2.GaussianBlur(np.ascontiguousarray(rgb[ys, xs]).astype(np.float32), (0, 0), 1.0)
+    grad = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)).max(axis=-1)
+    sub = mask[ys, xs].astype(np.uint8)
+    edge = sub.astype(bool) & ~cv2.erode(sub, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE).astype(bool)
+    if not edge.any():
+        return 0.0, float(np.median(grad))
+    return float(grad[edge].mean()), float(np.median(grad))
+
+
+def segment_box(rgb: np.ndarray, box: tuple[int, int, int, int], person_prob: np.ndarray | None = None,
+                landmarks: np.ndarray | None = None, *, iterations: int = 5, person_threshold: float = 0.5,
+                min_fragment: float = 0.15, min_fill: float = 0.08, max_fill: float = 0.95,
+                methods: tuple[str, ...] = BOX_METHODS, core: float = 0.25, ring: float = 0.08, min_edge_ratio: float = 2.0,
+                clicks: list[tuple[int, int, bool]] | tuple = ()) -> BoxSegmentation:  # fmt: skip
+    """The object's mask in ``rgb`` (H, W, 3) from ``box`` = (x, y, w, h) in its pixels, trying
+    ``methods`` in order (:data:`BOX_METHODS`) until one gives a plausible mask (:func:`check_fill`,
+    more than the sure core, an outline on edges at least ``min_edge_ratio`` times as strong as
+    the median around the box: :func:`outline_contrast`); when none does, the least implausible one is returned with ``flag`` set. ``landmarks`` (33, >=2)
+    normalised MediaPipe landmarks mark the hands; ``clicks`` (x, y, positive) in pixels make
+    their discs and the similar-coloured regions around them inside the box sure object / sure
+    background in every alternative (:func:`click_regions`)."""
+    import cv2
+    from scipy import ndimage
+
+    x, y, bw, bh = box
     h, w = rgb.shape[:2]
-    tri = np.full((h, w), cv2.GC_BGD, np.uint8)
-    tri[y:y + bh, x:x + bw] = cv2.GC_PR_FGD
-    plain = tri.copy()
-    person_used = False
+    inside = np.zeros((h, w), bool)
+    inside[y:y + bh, x:x + bw] = True
+    person = np.zeros((h, w), bool)
     if person_prob is not None:
-        inside = tri == cv2.GC_PR_FGD
         person = inside & (person_prob > person_threshold)
-        # the pose mask spreads onto held objects: where it covers most of the box it says nothing
-        if person.sum() < 0.6 * inside.sum():
-            tri[person] = cv2.GC_PR_BGD
-            person_used = bool(person.any())
-    # work on the box plus a margin: GrabCut needs background colour samples around the object
+        person &= ~hands_region(landmarks, (h, w), max(8.0, 0.25 * max(bw, bh)))
+        if person.sum() >= 0.6 * inside.sum():  # the pose mask covers most of the box: it says nothing
+            person[:] = False
     m = max(bw, bh) + 16
     ys, xs = slice(max(0, y - m), min(h, y + bh + m)), slice(max(0, x - m), min(w, x + bw + m))
+    pos, neg = click_regions(rgb, clicks, box, (x, y, x + bw, y + bh))
+    yy, xx = np.ogrid[:h, :w]
+    centre = ((xx - (x + bw / 2)) / max(core * bw, 1)) ** 2 + ((yy - (y + bh / 2)) / max(core * bh, 1)) ** 2 <= 1
+    core_area = int((centre & ~neg).sum())
+    feats = None
 
-    def cut(trimap: np.ndarray) -> np.ndarray:
+    def run(method: str) -> np.ndarray:
+        nonlocal feats
+        if method == "ellipse":
+            e = ((xx - (x + bw / 2 - 0.5)) / (bw / 2)) ** 2 + ((yy - (y + bh / 2 - 0.5)) / (bh / 2)) ** 2 <= 1
+            return (e & inside | pos) & ~neg
+        if method == "edges":
+            rx, ry = int(ring * bw) + 2, int(ring * bh) + 2
+            mk = np.full((h, w), 2, np.int32)
+            mk[max(0, y - ry):y + bh + ry, max(0, x - rx):x + bw + rx] = 0
+            mk[centre | pos] = 1
+            mk[neg] = 2
+            sub = np.ascontiguousarray(mk[ys, xs])
+            cv2.watershed(np.ascontiguousarray(cv2.GaussianBlur(rgb[ys, xs], (0, 0), 1.0)), sub)
+            out = np.zeros((h, w), bool)
+            out[ys, xs] = sub == 1
+            return out & ~neg
+        tri = np.full((h, w), cv2.GC_BGD, np.uint8)
+        tri[inside] = cv2.GC_PR_FGD
+        if method == "colour":
+            tri[person] = cv2.GC_PR_BGD
+        if method.startswith("texture"):
+            tri[centre & ~neg] = cv2.GC_FGD
+            if feats is None:
+                feats = feature_image(rgb[ys, xs])
+            img = feats
+        else:
+            img = rgb[ys, xs]
+        tri[pos] = cv2.GC_FGD
+        tri[neg] = cv2.GC_BGD
         out = np.zeros((h, w), bool)
-        out[ys, xs] = _grabcut(rgb[ys, xs], trimap[ys, xs], iterations)
-        return _clean(out, min_fragment)
+        out[ys, xs] = _grabcut(img, tri[ys, xs], iterations)
+        out = _clean(out, min_fragment)
+        if pos.any():  # keep the parts a positive click touches (and those the cut found beside them)
+            out |= pos
+        return out & ~neg
 
-    out = cut(tri)
-    area = max(bw * bh, 1)
-    if person_used and out.sum() < min_fill * area:
-        alt = cut(plain)
-        if alt.sum() > out.sum():
-            out = alt
-    return out
+    def feats_full() -> np.ndarray:
+        full = np.zeros_like(rgb)
+        full[ys, xs] = feats if feats is not None else feature_image(rgb[ys, xs])
+        return full
+
+    tried, results = [], []
+    for method in methods:
+        if method not in BOX_METHODS:
+            raise ValueError(f"unknown box method {method!r}; expected one of {BOX_METHODS}")
+        if method == "colour-no-person" and not person.any() and "colour" in methods:
+            continue  # identical to "colour"
+        mask = run(method)
+        fill, why = check_fill(mask, box, min_fill=min_fill, max_fill=max_fill)
+        if not why and method in ("texture-core", "edges") and mask.sum() < 1.5 * core_area:
+            why = "kept little beyond the sure core"
+        if not why and method != "ellipse":
+            holes = ndimage.binary_fill_holes(mask)
+            if mask.sum() < 0.5 * holes.sum():
+                why = f"is a hollow outline ({mask.sum() / holes.sum():.0%} of what it encloses)"
+        if not why and method != "ellipse":
+            on, around = outline_contrast(np.asarray(feats_full()) if method == "texture-core" else rgb, mask, box)
+            if on < min_edge_ratio * around or on < 10.0:
+                why = f"its outline follows no edge (gradient {on:.0f} on it, {around:.0f} around)"
+        tried.append({"method": method, "fill": round(fill, 4), "problem": why})
+        results.append((method, mask, fill, why))
+        if not why and method != "ellipse":
+            return BoxSegmentation(mask, method, fill, "", tried)
+    # none plausible: the result whose fill is nearest to the plausible range among those whose only
+    # problem is their fill, else the ellipse (a cut along no edge or only the core is no better)
+    def badness(r):
+        method, mask, fill, why = r
+        if not mask.any():
+            return np.inf
+        if method == "ellipse":
+            return 5.0
+        if why.startswith(("fills", "spans", "is a hollow")):
+            return max(min_fill - fill, fill - max_fill, 0.0)
+        return 10.0
+
+    method, mask, fill, why = min(results, key=badness)
+    if not mask.any():
+        why = "found nothing"
+    elif method == "ellipse":
+        why = "no alternative told the object apart; the mask is the ellipse inscribed in the box"
+    listing = ", ".join(f"{t['method']} {t['fill']:.0%}" for t in tried)
+    return BoxSegmentation(mask, method, fill, f"{why} (tried, with their fill of the box: {listing})", tried)
+
+
+def click_discs(clicks, shape: tuple[int, int], box: tuple[int, int, int, int] | None = None,
+                radius: float | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(positive, negative) (H, W) bool discs around ``clicks`` (x, y, positive) in pixels: radius
+    ``radius``, or 6% of the box's larger side (at least 3 px, 5 px without a box); a pixel both
+    clicks cover is negative."""
+    h, w = shape
+    pos, neg = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    if not len(clicks):
+        return pos, neg
+    r = radius if radius is not None else (max(3.0, 0.06 * max(box[2], box[3])) if box is not None else 5.0)
+    yy, xx = np.ogrid[:h, :w]
+    for cx, cy, positive in clicks:
+        d = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+        if positive:
+            pos |= d
+        else:
+            neg |= d
+    return pos & ~neg, neg
+
+
+def click_regions(rgb: np.ndarray, clicks, box: tuple[int, int, int, int], bounds: tuple[int, int, int, int],
+                  similar: float = 12.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(positive, negative) (H, W) bool: each click's disc (:func:`click_discs`) and the connected
+    region around it, within ``bounds`` (x0, y0, x1, y1), whose smoothed colour stays within
+    ``similar`` of the clicked one (dropped when over a quarter of the bounds: a click on a
+    uniform background)."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    pos, neg = click_discs(clicks, (h, w), box)
+    bx0, by0, bx1, by1 = bounds
+    if not len(clicks) or bx1 <= bx0 or by1 <= by0:
+        return pos, neg
+    sub = np.ascontiguousarray(cv2.GaussianBlur(rgb[by0:by1, bx0:bx1], (0, 0), 1.5))
+    cap = 0.25 * (bx1 - bx0) * (by1 - by0)
+    tol = (similar,) * 3
+    for cx, cy, positive in clicks:
+        if not (bx0 <= cx < bx1 and by0 <= cy < by1):
+            continue
+        ff = np.zeros((by1 - by0 + 2, bx1 - bx0 + 2), np.uint8)
+        cv2.floodFill(sub, ff, (int(cx - bx0), int(cy - by0)), (0, 0, 0), tol, tol,
+                      4 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | (255 << 8))  # fmt: skip
+        region = ff[1:-1, 1:-1] > 0
+        if region.sum() > cap:
+            continue
+        full = np.zeros((h, w), bool)
+        full[by0:by1, bx0:bx1] = region
+        if positive:
+            pos |= full & ~neg
+        else:
+            neg |= full
+            pos &= ~full
+    return pos, neg
+
+
+def segment_from_box(rgb: np.ndarray, box: tuple[int, int, int, int], person_prob: np.ndarray | None = None, *,
+                     iterations: int = 5, person_threshold: float = 0.5, min_fragment: float = 0.15,
+                     min_fill: float = 0.08) -> np.ndarray:  # fmt: skip
+    """The mask of :func:`segment_box` (all its alternatives, no landmarks)."""
+    return segment_box(rgb, box, person_prob, iterations=iterations, person_threshold=person_threshold,
+                       min_fragment=min_fragment, min_fill=min_fill).mask
+
+
+def refine_with_clicks(rgb: np.ndarray, prior: np.ndarray, clicks, *, iterations: int = 5, min_fragment: float = 0.15,
+                       similar: float = 12.0) -> np.ndarray:  # fmt: skip
+    """``prior`` (H, W) bool (a propagated or given mask, possibly empty) corrected by ``clicks``
+    (x, y, positive) in ``rgb``'s pixels: GrabCut on the box around the prior and the positive
+    clicks (grown by a third), the prior probably object, the rest of the box probably background;
+    each click's disc is sure object / background, and so is the
+    connected region around a click whose smoothed colour stays within ``similar`` of the clicked
+    one (at most a quarter of the box), so that one click moves a whole wrongly decided part."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    pos_clicks = [(cx, cy) for cx, cy, p in clicks if p]
+    ys, xs = np.nonzero(prior)
+    px = np.concatenate([xs, [c[0] for c in pos_clicks]]).astype(int)
+    py = np.concatenate([ys, [c[1] for c in pos_clicks]]).astype(int)
+    if not len(px):
+        raise ValueError("no object to refine: the mask is empty and no click is positive")
+    x0, x1, y0, y1 = px.min(), px.max() + 1, py.min(), py.max() + 1
+    mx, my = (x1 - x0) // 3 + 8, (y1 - y0) // 3 + 8
+    bx0, by0, bx1, by1 = max(0, x0 - mx), max(0, y0 - my), min(w, x1 + mx), min(h, y1 + my)
+    box = (int(x0), int(y0), int(x1 - x0), int(y1 - y0))
+    pos, neg = click_regions(rgb, clicks, box, (bx0, by0, bx1, by1), similar)
+    tri = np.full((h, w), cv2.GC_BGD, np.uint8)
+    tri[by0:by1, bx0:bx1] = cv2.GC_PR_BGD
+    tri[prior] = cv2.GC_PR_FGD
+    tri[pos] = cv2.GC_FGD
+    tri[neg] = cv2.GC_BGD
+    img = feature_image(rgb[by0:by1, bx0:bx1]) if is_grayscale(rgb) else rgb[by0:by1, bx0:bx1]
+    out = np.zeros((h, w), bool)
+    out[by0:by1, bx0:bx1] = _grabcut(img, tri[by0:by1, bx0:bx1], iterations)
+    out = _clean(out, min_fragment) | pos
+    return out & ~neg
 
 
 class ObjectPropagator:
@@ -169,12 +464,14 @@ class ObjectPropagator:
         self.flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         self.prev_gray: np.ndarray | None = None
         self.prev_mask: np.ndarray | None = None
+        self.grayscale = False
 
     def reset(self, rgb: np.ndarray, mask: np.ndarray) -> None:
         import cv2
 
         self.prev_gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         self.prev_mask = mask.astype(bool)
+        self.grayscale = is_grayscale(rgb)  # colour does not separate anything: GrabCut on the feature image
 
     def step(self, rgb: np.ndarray, person_prob: np.ndarray | None = None) -> tuple[np.ndarray, QCResult]:
         """The object mask of the next frame ``rgb`` (processing size) and its checks;
@@ -216,7 +513,8 @@ class ObjectPropagator:
                 # inside the object, as on keyframes: a pose mask over most of it is spreading onto it
                 if (person & warped).sum() < 0.6 * n_warp:
                     tri[person & warped & (tri != cv2.GC_FGD)] = cv2.GC_PR_BGD
-            new = _clean(_grabcut(rgb[ys, xs], tri, cfg.iterations), cfg.min_fragment)
+            img = feature_image(rgb[ys, xs]) if self.grayscale else rgb[ys, xs]
+            new = _clean(_grabcut(img, tri, cfg.iterations), cfg.min_fragment)
         full = np.zeros_like(self.prev_mask)
         full[ys, xs] = new
         a0, a1 = float(self.prev_mask.sum()), float(full.sum())

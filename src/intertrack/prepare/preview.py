@@ -15,7 +15,7 @@ from PIL import Image, ImageDraw
 from intertrack.data.sequence import read_sequence
 from intertrack.synth.preview import overlay
 
-__all__ = ["contact_sheet", "grid_picture", "qc_picture"]
+__all__ = ["contact_sheet", "grid_picture", "keyframe_picture", "qc_picture"]
 
 ORANGE = (255, 150, 0)
 
@@ -94,5 +94,26 @@ def grid_picture(rgb: np.ndarray, path: str | os.PathLike, *, step: int | None =
         d.text((2, y + 2), str(y), fill=(255, 255, 0))
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
+    im.save(p)
+    return p
+
+
+def keyframe_picture(path: str | os.PathLike, frame: int, rgb: np.ndarray, obj: np.ndarray, note: str, *,
+                     box: tuple[int, int, int, int] | None = None, clicks=()) -> Path:  # fmt: skip
+    """A keyframe's object mask (green) over the full-size frame with a labelled pixel grid (to read
+    ``--click`` points off), its box (yellow) and clicks (green +, red -), and ``note``."""
+    im = Image.fromarray(overlay(rgb, np.zeros_like(obj), obj, obj))
+    p = grid_picture(np.asarray(im), path)
+    im = Image.open(p).convert("RGB")
+    d = ImageDraw.Draw(im)
+    if box is not None:
+        x, y, w, h = box
+        d.rectangle([x, y, x + w - 1, y + h - 1], outline=(255, 255, 0), width=2)
+    for x, y, positive in clicks:
+        c = (0, 255, 0) if positive else (255, 0, 0)
+        d.line([(x - 6, y), (x + 6, y)], fill=c, width=2)
+        if positive:
+            d.line([(x, y - 6), (x, y + 6)], fill=c, width=2)
+    _label(im, f"frame {frame}: {note[:90]}", ORANGE)
     im.save(p)
     return p

@@ -47,8 +47,13 @@ from intertrack.prepare.masks_human import (
     landmarks_to_pixels,
     pnp_hips,
 )
-from intertrack.prepare.masks_object import ObjectPropagator, PropagationConfig, segment_from_box
-from intertrack.prepare.preview import contact_sheet, grid_picture, qc_picture
+from intertrack.prepare.masks_object import (
+    ObjectPropagator,
+    PropagationConfig,
+    refine_with_clicks,
+    segment_box,
+)
+from intertrack.prepare.preview import contact_sheet, grid_picture, keyframe_picture, qc_picture
 
 __all__ = ["PrepareConfig", "PrepareQCError", "PrepareResult", "prepare_video"]
 
@@ -99,6 +104,10 @@ def _box_json(mask: np.ndarray) -> str:
     if not len(xs):
         return "?"
     return f"{xs.min()},{ys.min()},{xs.max() - xs.min() + 1},{ys.max() - ys.min() + 1}"
+
+
+def _hint_flag(h: Hint) -> str:
+    return "--box-at" if h.box is not None else "--click"
 
 
 def _model_name(segmenter: object) -> str:
@@ -160,6 +169,7 @@ def prepare_video(
     box: str | None = None,
     box_at: tuple[str, ...] = (),
     mask: str | os.PathLike | None = None,
+    click: tuple[str, ...] = (),
     K: object | None = None,
     calib: str | os.PathLike | None = None,
     checkerboard: str | os.PathLike | None = None,
@@ -173,7 +183,7 @@ def prepare_video(
     progress: bool = True,
 ) -> PrepareResult:
     """Prepare ``video`` into the sequence folder ``out`` (see the module docstring). ``box`` /
-    ``box_at`` / ``mask`` are the object hints (:mod:`intertrack.prepare.hints`); ``K`` ...
+    ``box_at`` / ``mask`` / ``click`` are the object hints (:mod:`intertrack.prepare.hints`); ``K`` ...
     ``fov`` the intrinsics sources (:mod:`intertrack.prepare.intrinsics`); ``segmenter``
     defaults to MediaPipe in the tool environment."""
     from tqdm import tqdm
@@ -192,9 +202,9 @@ def prepare_video(
         raise UserError(f"no object hint for frame 0: give --box x,y,w,h, a box around the object in the first frame "
                         f"in pixels of the {W}x{H} video (read it off {pic}, frame 0 with a pixel grid), "
                         "or --mask PATH, a mask image of it")  # fmt: skip
-    hints = parse_hints(W, H, box=box, box_at=box_at, mask=mask)
+    hints = parse_hints(W, H, box=box, box_at=box_at, mask=mask, click=click)
     if src.exact_count and max(hints) >= len(src):
-        raise UserError(f"--box-at {max(hints)}: the clip has {len(src)} frames (0-{len(src) - 1})")
+        raise UserError(f"{_hint_flag(hints[max(hints)])} {max(hints)}: the clip has {len(src)} frames (0-{len(src) - 1})")
     if segmenter is None:
         from intertrack.prepare.toolenv import PoseWorker
 
@@ -209,7 +219,8 @@ def prepare_video(
                          "person_confidence": cfg.person_confidence})  # fmt: skip
     start = state.start_frame(hints)
     prev_obj_full = None
-    if start > 0 and start not in hints:
+    needs_prev = start not in hints or (hints[start].box is None and hints[start].mask is None)  # clicks alone
+    if start > 0 and needs_prev:
         p = out / "frames" / f"{start - 1:06d}" / "object_mask.png"
         prev_obj_full = read_mask(p) if p.is_file() else None
         if prev_obj_full is None or not prev_obj_full.any():
@@ -274,24 +285,48 @@ def prepare_video(
                 qc = None
                 if i in hints:
                     h = hints[i]
+                    clicks = [(int(cx * s), int(cy * s), positive) for cx, cy, positive in h.clicks]
+                    clicks = [(min(cx, pw - 1), min(cy, ph - 1), positive) for cx, cy, positive in clicks]
+                    what = "--box" if i == 0 else f"--box-at {i}:"
                     if h.box is not None:
                         x, y, bw, bh = h.box
                         b = (int(x * s), int(y * s), max(4, round(bw * s)), max(4, round(bh * s)))
-                        m = segment_from_box(proc, b, prob, iterations=cfg.propagation.init_iterations,
-                                             person_threshold=cfg.propagation.person_threshold,
-                                             min_fragment=cfg.propagation.min_fragment)  # fmt: skip
-                        if not m.any():
-                            what = "--box" if i == 0 else f"--box-at {i}:"
-                            raise UserError(f"frame {i}: GrabCut found no object inside {what} {x},{y},{bw},{bh} (the "
-                                            "box holds only background or person colours); draw the box tightly around "
-                                            "the whole object, or give --mask PATH")  # fmt: skip
-                        obj_full = resize_mask(m, (W, H))
+                        seg_r = segment_box(proc, b, prob, pose.landmarks if pose.found else None,
+                                            iterations=cfg.propagation.init_iterations,
+                                            person_threshold=cfg.propagation.person_threshold,
+                                            min_fragment=cfg.propagation.min_fragment, clicks=clicks)  # fmt: skip
+                        m = seg_r.mask
+                        key_info = {"keyframe": seg_r.to_json(), "ok": not seg_r.flag, "reason": seg_r.flag}
+                        where = f"{what} {x},{y},{bw},{bh}"
                     else:
+                        if h.mask is not None:
+                            m = resize_mask(load_mask_hint(Path(h.mask), W, H), (pw, ph))
+                            if not m.any():
+                                raise UserError(f"{h.mask}: the mask vanishes at the processing size {pw}x{ph}; "
+                                                "raise --max-side or paint a larger mask")  # fmt: skip
+                            where = f"--mask {h.mask}"
+                        else:  # clicks alone: they correct the mask propagated to this frame
+                            m, _ = prop.step(proc, prob)
+                            where = f"the mask propagated to frame {i}"
+                        m = refine_with_clicks(proc, m, clicks) if clicks else m
+                        fill = float(m.sum() / max(pw * ph, 1))
+                        key_info = {"keyframe": {"method": "clicks" if clicks else "mask", "fill_of_frame": round(fill, 6)},
+                                    "ok": bool(m.any()), "reason": "" if m.any() else "the clicks left no object"}  # fmt: skip
+                    if not m.any():
+                        raise UserError(f"frame {i}: no object mask from {where}: {key_info['reason']}; add "
+                                        f"--click {i}:X,Y,+ on the object (pixels of the {W}x{H} video), or give "
+                                        f"{what}X,Y,W,H tightly around the whole object, or --mask PATH")  # fmt: skip
+                    obj_full = resize_mask(m, (W, H))
+                    if h.mask is not None and not clicks:
                         obj_full = load_mask_hint(Path(h.mask), W, H)
-                        m = resize_mask(obj_full, (pw, ph))
-                        if not m.any():
-                            raise UserError(f"{h.mask}: the mask vanishes at the processing size {pw}x{ph}; "
-                                            "raise --max-side or paint a larger mask")  # fmt: skip
+                    if key_info["reason"]:
+                        pic = keyframe_picture(state.dir / f"key_{i:06d}.png", i, rgb, obj_full, key_info["reason"],
+                                               box=h.box, clicks=h.clicks)  # fmt: skip
+                        log.warning("frame %d: the object mask from %s is doubtful: it %s. Look at %s (the mask in "
+                                    "green over a pixel grid) and, if it is wrong, rerun adding --click %d:X,Y,+ on a "
+                                    "missed part of the object or --click %d:X,Y,- on a wrongly included part "
+                                    "(repeatable; the run restarts at frame %d)", i, where, key_info["reason"], pic, i, i, i)  # fmt: skip
+                    qc_all[i] = key_info
                     prop.reset(proc, m)
                 else:
                     m, qc = prop.step(proc, prob)
@@ -307,6 +342,8 @@ def prepare_video(
                 px = landmarks_to_pixels(pose, W, H)
                 arrays["image"][i], arrays["world"][i], arrays["found"][i] = px, pose.world, pose.found
                 t3 = time.perf_counter()
+                if i in hints and not qc_all[i]["ok"]:
+                    qc_failed[i] = qc_all[i]["reason"]
                 if qc is not None and not qc.ok:
                     qc_failed[i] = qc.reason
                     if cfg.qc == "stop":
@@ -319,8 +356,10 @@ def prepare_video(
                         raise PrepareQCError(
                             f"frame {i}: object mask check failed: {qc.reason}. See {pic}. Rerun the same command adding "
                             f"--box-at {i}:X,Y,W,H (a box around the object in frame {i}, in pixels of the {W}x{H} video; "
-                            f"in frame {i - 1} it was {_box_json(prev_obj_full)}): frames 0-{i - 1} are kept and the "
-                            "run restarts there. Or add --qc warn to go on regardless.", i, qc.reason, pic)  # fmt: skip
+                            f"in frame {i - 1} it was {_box_json(prev_obj_full)}), or --click {i}:X,Y,+ on the object "
+                            f"(and --click {i}:X,Y,- on what is not) to correct the propagated mask: frames 0-{i - 1} "
+                            "are kept and the run restarts there. Or add --qc warn to go on regardless.", i, qc.reason,
+                            pic)  # fmt: skip
                     log.warning("frame %d: object mask check failed: %s (going on: --qc warn)", i, qc.reason)
                 while len(pending) >= 4:
                     pending.popleft().result()
@@ -344,7 +383,7 @@ def prepare_video(
     if n == 0:
         raise UserError(f"{video}: no frames were read")
     if max(hints) >= n:
-        raise UserError(f"--box-at {max(hints)}: the clip has {n} frames (0-{n - 1})")
+        raise UserError(f"{_hint_flag(hints[max(hints)])} {max(hints)}: the clip has {n} frames (0-{n - 1})")
     found = [i for i in range(n) if i not in set(missing)]
     if not found:
         raise UserError(f"{video}: the pose model found no person in any of the {n} frames (too small, cropped, "
@@ -377,6 +416,7 @@ def prepare_video(
             "processing_size": [pw, ph],
             "hints": {str(k): h.to_json() for k, h in hints.items()},
             "qc_failed": {str(k): v for k, v in sorted(qc_failed.items())},
+            "keyframes": {str(k): qc_all[k]["keyframe"] for k in sorted(hints) if "keyframe" in qc_all.get(k, {})},
             "person_missing": sorted(set(missing)),
             "human_model": _model_name(segmenter),
             "landmarks": "pose/mediapipe.npz",
