@@ -32,9 +32,12 @@ from intertrack.eval.protocols import PROTOCOLS
 from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
 from intertrack.object.stage import ObjectStageConfig
-from intertrack.pipeline import TrackConfig, run_track
+from intertrack.pipeline import TrackConfig, run_track, write_recon_stage
 from intertrack.recon.depthmaps import DepthMapsConfig
+from intertrack.recon.depthmaps import gt_depths as depthmaps_gt_depths
 from intertrack.recon.hdm import HDMConfig
+from intertrack.recon.hdm import gt_depths as hdm_gt_depths
+from intertrack.recon.points import PointsSeq
 
 from common import record
 
@@ -69,6 +72,17 @@ def _rotation_ablation(seq_dir: Path, run: Path) -> dict:
     return out
 
 
+def _rescaled_recon(seq: Path, learned_run: Path, run: Path, cfg: TrackConfig) -> None:
+    """``run``'s recon stage: ``learned_run``'s points at the GT depth of every frame."""
+    src = learned_run / "recon" / "points.npz"
+    if not src.is_file():
+        raise SystemExit(f"--rescale-from: {src} missing (run the learned-depth benchmark first)")
+    points = PointsSeq.load(src)
+    s = read_sequence(seq)
+    depths = hdm_gt_depths(s) if cfg.recon == "hdm" else depthmaps_gt_depths(s)
+    write_recon_stage(run, seq, cfg, points.at_depths(depths))
+
+
 def _run(seq: Path, run: Path, cfg: TrackConfig, reuse: bool) -> dict:
     if reuse and (run / "metrics.json").is_file() and (run / "joint" / "track.npz").is_file():
         return json.loads((run / "metrics.json").read_text())
@@ -95,6 +109,10 @@ def main() -> None:
     ap.add_argument("--human-steps", type=int, default=None, help="the human stage's steps (default: the source's default)")
     ap.add_argument("--skip", type=int, default=0, help="leave out the first K sequences (to split a run over processes)")
     ap.add_argument("--protocols", default=",".join(PROTOCOLS), help="comma-separated protocols to score (default: all four)")
+    ap.add_argument("--rescale-from", default=None, metavar="RUN_NAME",
+                    help="with --depth gt: the recon stage is <out>/<seq>/RUN_NAME's (a learned-depth run of the same "
+                         "source and settings) moved to the GT depth per frame, which is what --depth gt computes "
+                         "(tests/test_recon.py checks it), instead of reconstructing again")  # fmt: skip
     ap.add_argument("--person-height", default=None,
                     help="a known person height for every sequence: gt (each GT body's) or metres (docs/tracking.md, 'A known height')")
     args = ap.parse_args()
@@ -112,8 +130,12 @@ def main() -> None:
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
     run_name += "" if args.human_steps is None else f"-human{args.human_steps}"
     run_name += "" if height is None else f"-height-{height}"
+    if args.rescale_from and (args.hdm_depth != "gt" or args.recon == "noisy-gt"):
+        raise SystemExit("--rescale-from needs --depth gt and --recon hdm or depthmaps")
     for seq in seqs:
         run = args.out / seq.name / run_name
+        if args.rescale_from and not (run / "recon" / "points.npz").is_file():
+            _rescaled_recon(seq, args.out / seq.name / args.rescale_from, run, base)
         m = _run(seq, run, base, args.reuse)
         row = {"seq": seq.name, "category": read_sequence(seq).meta.category, "metrics": m}
         if not args.no_template:

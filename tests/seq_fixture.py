@@ -41,6 +41,19 @@ def write_seq(root: Path, t: int = 3, *, synthetic: bool = True, seed: int = 0) 
     return w.finish()
 
 
+def push_gt_in_front(root: Path, dz: float = 3.0) -> Path:
+    """Move a :func:`write_seq` sequence's GT human and object ``dz`` metres along the optical axis
+    (its random GT sits around the camera centre; a depth needs it in front)."""
+    for name, keys in (("human", ("vertices", "joints", "param_transl")), ("object", ("t",))):
+        path = Path(root) / "gt" / f"{name}.npz"
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        for k in keys:
+            arrays[k] = arrays[k] + np.array([0.0, 0.0, dz], arrays[k].dtype)
+        np.savez(path, **arrays)
+    return Path(root)
+
+
 def tiny_track_weights(folder: Path) -> tuple[Path, Path]:
     """(CorrAE, TOPNet) weight files of untrained small models (seeded), for running the tracker fast."""
     import torch

@@ -196,3 +196,22 @@ def test_recon_depthmaps_on_a_sequence_without_gt(tmp_path):
     assert (p.human_points[..., 2] > 0).all() and len(p.info["depth_m"]) == 3
     # depth gt needs the GT
     assert main(["recon", str(seq), "--out", str(tmp_path / "run2"), "--recon", "depthmaps", "--depthmaps.depth", "gt"]) == 2
+
+
+def test_gt_depth_points_are_the_learned_ones_moved_to_the_gt_depth(tmp_path):
+    from dataclasses import replace
+
+    from intertrack.data.sequence import read_sequence
+    from intertrack.recon.depthmaps import DepthMapsConfig, depthmap_points, gt_depths
+
+    from seq_fixture import push_gt_in_front, write_seq
+
+    seq = read_sequence(push_gt_in_front(write_seq(tmp_path / "seq", t=3)))
+    cfg = DepthMapsConfig(num_points=300)
+    learned, gt = depthmap_points(seq, cfg, progress=False), depthmap_points(seq, replace(cfg, depth="gt"), progress=False)
+    d = gt_depths(seq)
+    np.testing.assert_allclose(gt.info["depth_m"], d, atol=1e-4)
+    assert not np.allclose(learned.info["depth_m"], d, rtol=0.01)  # the learned depths differ
+    moved = learned.at_depths(d)
+    np.testing.assert_allclose(moved.human_points, gt.human_points, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(moved.object_points, gt.object_points, rtol=1e-4, atol=1e-5)

@@ -277,6 +277,19 @@ def test_hdm_points_determinism_and_errors(tmp_path, small_weights):
     assert 0 < moved.mean() < 1
     with pytest.raises(ValueError, match="stage-2"):
         load_hdm(small_weights[0], 2)
+    # the GT-depth run is the learned-depth one moved to the GT depth (one set of unit-depth samples)
+    from intertrack.recon.hdm import gt_depths
+
+    from seq_fixture import push_gt_in_front
+
+    seq = read_sequence(push_gt_in_front(seq.root))
+    g = hdm_points(seq, replace(cfg, depth="gt"), progress=False)
+    moved_to_gt = a.at_depths(gt_depths(seq))
+    np.testing.assert_allclose(moved_to_gt.human_points, g.human_points, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(moved_to_gt.object_points, g.object_points, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(a.human_points, g.human_points, atol=1e-3)  # the depths differ
+    with pytest.raises(ValueError, match="depths must be"):
+        a.at_depths([1.0])
     shutil.rmtree(seq.root / "gt")
     with pytest.raises(ValueError, match="needs gt"):
         hdm_points(read_sequence(seq.root), replace(cfg, depth="gt"), progress=False)

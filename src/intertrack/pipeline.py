@@ -48,7 +48,8 @@ from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["DEFAULT_HUMAN_STEPS", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "run_track", "with_source_defaults"]
+__all__ = ["DEFAULT_HUMAN_STEPS", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "recon_fingerprint", "run_track", "with_source_defaults",
+           "write_recon_stage"]
 
 log = logging.getLogger(__name__)
 
@@ -191,6 +192,29 @@ def _stage(out: Path, name: str, fp: str, run: bool, redo: bool, compute: Callab
     return arrays, True
 
 
+def recon_fingerprint(sequence: str | Path, cfg: TrackConfig) -> str:
+    """The fingerprint of the recon stage of ``sequence`` under ``cfg`` (source, its settings, its weights)."""
+    asd, where = dataclasses.asdict, str(Path(sequence).resolve())
+    if cfg.recon == "hdm":
+        return _fingerprint(where, cfg.recon, asd(cfg.hdm), hdm_weights_ids(cfg.hdm))
+    if cfg.recon == "depthmaps":
+        return _fingerprint(where, cfg.recon, asd(cfg.depthmaps), depthmaps_weights_ids(cfg.depthmaps))
+    if cfg.recon == "noisy-gt":
+        return _fingerprint(where, cfg.recon, asd(cfg.noisy))
+    raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")
+
+
+def write_recon_stage(out: str | Path, sequence: str | Path, cfg: TrackConfig, points: PointsSeq) -> Path:
+    """Write ``points`` as the cached recon stage of the run folder ``out`` for ``sequence`` under
+    ``cfg``, so that :func:`run_track` uses them instead of reconstructing. Only for points equal to
+    what ``cfg``'s source computes, such as a learned-depth recon moved to the GT depth with
+    :meth:`~intertrack.recon.points.PointsSeq.at_depths` (the benchmarks' GT-depth runs)."""
+    d = Path(out) / "recon"
+    write_npz_atomic(d / "points.npz", **points.to_arrays())
+    write_json_atomic(d / "stage.json", {"fingerprint": recon_fingerprint(sequence, cfg), "seconds": 0.0, "written_by": "write_recon_stage"})
+    return d / "points.npz"
+
+
 def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = None) -> dict:
     """Run the configured stages on ``sequence`` into the run folder ``out``; returns the metrics
     (without GT: only the timings)."""
@@ -204,17 +228,13 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     redo = {s: cfg.redo and s in cfg.stages for s in STAGES}
     asd = dataclasses.asdict
 
+    fp = recon_fingerprint(sequence, cfg)
     if cfg.recon == "hdm":
-        fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.hdm), hdm_weights_ids(cfg.hdm))
         reconstruct = lambda: hdm_points(seq, cfg.hdm, progress=True)  # noqa: E731
     elif cfg.recon == "depthmaps":
-        fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.depthmaps), depthmaps_weights_ids(cfg.depthmaps))
         reconstruct = lambda: depthmap_points(seq, cfg.depthmaps, progress=True)  # noqa: E731
-    elif cfg.recon == "noisy-gt":
-        fp = _fingerprint(str(Path(sequence).resolve()), cfg.recon, asd(cfg.noisy))
-        reconstruct = lambda: noisy_gt_points(seq, cfg.noisy, progress=True)  # noqa: E731
     else:
-        raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")
+        reconstruct = lambda: noisy_gt_points(seq, cfg.noisy, progress=True)  # noqa: E731
     recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"], lambda: reconstruct().to_arrays(),
                           file="points.npz")  # fmt: skip
     if recon is None:

@@ -32,7 +32,7 @@ from intertrack.models.weights import load_state, packaged_weights, weights_id
 from intertrack.recon.hdm_data import read_frame_views, views_to_torch
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["DepthMapsConfig", "backproject", "depthmap_points", "depthmaps_weights_ids", "load_depthmaps", "maps_to_points"]
+__all__ = ["DepthMapsConfig", "backproject", "depthmap_points", "depthmaps_weights_ids", "gt_depths", "load_depthmaps", "maps_to_points"]
 
 WEIGHTS = "depthmaps"
 INFERENCE_VERSION = 1
@@ -127,13 +127,15 @@ def maps_to_points(out: DepthMapOutput, view: View, depth: torch.Tensor, n: int,
     return parts[0], parts[1]
 
 
-def _gt_depths(seq: IntertrackSequence, frames: list[int]) -> np.ndarray:
+def gt_depths(seq: IntertrackSequence, frames: list[int] | None = None) -> np.ndarray:
+    """Per listed frame (all: None) the GT reference depth ``depth="gt"`` uses (:func:`~intertrack.recon.depthmaps_data.reference_depth` of the GT meshes)."""
     from intertrack.recon.depthmaps_data import reference_depth
 
     gh, go = seq.gt_human(), seq.gt_object()
     if gh is None or go is None:
         raise UserError(f"{seq.root}: depthmaps.depth='gt' needs gt/human.npz and gt/object.npz; use depth='learned'")
     ov = go.vertices_cam()
+    frames = range(len(seq)) if frames is None else frames
     return np.array([reference_depth(gh.vertices[i], gh.faces, ov[i], go.faces) for i in frames], np.float32)
 
 
@@ -155,7 +157,7 @@ def depthmap_points(seq: IntertrackSequence, cfg: DepthMapsConfig | None = None,
     valid = [i for i, v in enumerate(views) if v is not None]
     if not valid:
         raise UserError(f"{seq.root}: no frame has human or object mask pixels; the depth-map model needs the masks")
-    gt = _gt_depths(seq, frames) if cfg.depth == "gt" else None
+    gt = gt_depths(seq, frames) if cfg.depth == "gt" else None
     g = torch.Generator().manual_seed(cfg.seed)
     n = cfg.num_points
     hum = np.zeros((len(frames), n, 3), np.float32)

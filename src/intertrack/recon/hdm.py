@@ -66,7 +66,7 @@ from intertrack.recon.hdm_sample import (
 )
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["HDMConfig", "hdm_points", "hdm_weights_ids", "load_hdm", "snap_to_silhouette"]
+__all__ = ["HDMConfig", "gt_depths", "hdm_points", "hdm_weights_ids", "load_hdm", "snap_to_silhouette"]
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +162,8 @@ def _frame_inputs(seq: IntertrackSequence, frames: list[int], size: int) -> tupl
     return out, empty
 
 
-def _gt_depths(seq: IntertrackSequence) -> np.ndarray:
+def gt_depths(seq: IntertrackSequence) -> np.ndarray:
+    """Per frame (T,) the GT depth HDM's ``depth="gt"`` places its unit-depth samples at: the mean z of the GT human and object vertices."""
     gh, go = seq.gt_human(), seq.gt_object()
     if gh is None or go is None:
         raise UserError(f"{seq.root}: hdm.depth='gt' needs gt/human.npz and gt/object.npz; use depth='learned'")
@@ -186,7 +187,7 @@ def hdm_points(seq: IntertrackSequence, cfg: HDMConfig | None = None, *, frames:
     size = s1.cfg.image_size
     views, empty = _frame_inputs(seq, frames, size)
     valid = [i for i, v in enumerate(views) if v is not None]
-    gt_depth = _gt_depths(seq)[frames] if cfg.depth == "gt" else None
+    gt_depth = gt_depths(seq)[frames] if cfg.depth == "gt" else None
     g = torch.Generator().manual_seed(cfg.seed)
     n = cfg.num_points
     hum = np.zeros((len(frames), n, 3), np.float32)

@@ -46,6 +46,23 @@ class PointsSeq:
         info = {**self.info, "scene_scale": float(k) * float(self.info.get("scene_scale", 1.0))}
         return PointsSeq(self.human_points * np.float32(k), self.object_points * np.float32(k), self.source, info)
 
+    def at_depths(self, depths) -> PointsSeq:
+        """The points with each frame scaled about the camera centre from its depth ``info["depth_m"]``
+        (the metric depth a learned source placed it at) to ``depths`` (T,): what the source gives
+        with those depths, since HDM and the depth-map model draw their samples at unit depth and
+        scale them last."""
+        if "depth_m" not in self.info:
+            raise ValueError(f"{self.source} points have no per-frame depth (info['depth_m']) to rescale from")
+        old = np.asarray(self.info["depth_m"], np.float64)
+        new = np.asarray(depths, np.float64).reshape(-1)
+        if old.shape != (len(self),) or new.shape != (len(self),):
+            raise ValueError(f"depths must be ({len(self)},), got {new.shape} (points' depths {old.shape})")
+        if not (old > 0).all() or not (new > 0).all():
+            raise ValueError("depths must be > 0")
+        k = (new / old).astype(np.float32)[:, None, None]
+        info = {**self.info, "depth_m": new.round(4).tolist()}
+        return PointsSeq(self.human_points * k, self.object_points * k, self.source, info)
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The arrays of ``points.npz``."""
         return {"human_points": self.human_points, "object_points": self.object_points,
