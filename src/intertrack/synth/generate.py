@@ -125,10 +125,12 @@ window's first and last frames have neighbours (the acceleration term; mid-motio
 MOCAP_SMOOTH_S = 0.15
 """Seconds (a Gaussian's standard deviation) over which the mocap layer is low-passed: the packaged
 clips' per-frame retargeting and capture tremor would jerk the wrists by several cm/frame^2."""
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 """The motion generator's version, written to every ``sequence.json`` (``generator``) and to
-``index.json``: 2 made the motion smooth (spline trajectories in the interaction optimisation,
-minimum-jerk scripts, a low-passed mocap layer, smooth releases); 1 (or none) is the one before."""
+``index.json``: 3 pushes the body's skin out of the object where it still sinks in after the
+optimisation (:func:`~intertrack.synth.motion.solve.project_out`); 2 made the motion smooth (spline
+trajectories in the interaction optimisation, minimum-jerk scripts, a low-passed mocap layer, smooth
+releases); 1 (or none) is the one before."""
 MOCAP_GAIN = 0.5
 """Share of the mocap's deviation from its mean pose that is layered on: the packaged 64-frame calm
 windows are boxing footwork (a full share turns each of Anny's five spine bones by up to 13 deg)."""
@@ -330,8 +332,10 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
     into the held object (:func:`~intertrack.synth.motion.solve.release_penetration`), the contacts."""
     from intertrack.synth.motion.mocap import mocap_layer
     from intertrack.synth.motion.script import make_script
+    from intertrack.synth.motion.sdf import ObjectSDF
     from intertrack.synth.motion.solve import (
         body_part_vertices,
+        project_out,
         release_penetration,
         solve_interaction,
     )
@@ -356,6 +360,10 @@ def _solve(index: int, name: str, category: str, instance_id: str, family: str, 
     t_free, d = release_penetration(v_world, sol.R_obj, sol.t_obj, sdf, np.asarray(script.moving, bool), obj.mesh.vertices,
                                     fps=cfg.fps)  # fmt: skip
     sol = dataclasses.replace(sol, t_obj=t_free)
+    # and what still sinks in (both hands squeezing it, the thighs on a seat) the body's skin leaves,
+    # measured by the denser signed distance the dataset summary checks with (the solver's 40,000
+    # samples leave up to a centimetre between them)
+    v_world, d = project_out(v_world, sol.R_obj, t_free, ObjectSDF(obj.mesh, num_samples=100_000, seed=1), fps=cfg.fps)
     # contacts: body vertices within 2 cm of the object surface (d: their distance at t_free), and the object vertices near them
     human_contact = (d < 0.02).numpy()
     o_world = np.einsum("nj,tij->tni", np.asarray(obj.mesh.vertices, dtype=np.float64), sol.R_obj) + sol.t_obj[:, None]

@@ -37,8 +37,19 @@ from intertrack.synth.motion.script import InteractionScript, min_jerk
 from intertrack.synth.motion.sdf import ObjectSDF
 from intertrack.synth.objects.canonical import ObjectInstance
 
-__all__ = ["InteractionWeights", "SolvedMotion", "body_part_vertices", "near_object", "object_envelope", "release_penetration",
-           "signed_distance", "smooth_in_time", "solve_interaction", "temporal_basis"]
+__all__ = [
+    "InteractionWeights",
+    "SolvedMotion",
+    "body_part_vertices",
+    "near_object",
+    "object_envelope",
+    "project_out",
+    "release_penetration",
+    "signed_distance",
+    "smooth_in_time",
+    "solve_interaction",
+    "temporal_basis",
+]
 
 log = logging.getLogger(__name__)
 
@@ -578,3 +589,47 @@ def release_penetration(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarr
             new_depth, new_n, new_d = penetration(new)
         shift, depth, n, dist = new, new_depth, new_n, new_d
     return t_obj + shift, dist
+
+
+def project_out(vertices: np.ndarray, R_obj: np.ndarray, t_obj: np.ndarray, sdf: ObjectSDF, *, tolerance: float = 0.003,
+                rounds: int = 3, contact_range: float = 0.05, fps: float = 15.0) -> tuple[np.ndarray, Tensor]:  # fmt: skip
+    """The body's vertices (T, V, 3, world) pushed out of the object posed by ``R_obj``, ``t_obj``
+    where they still lie more than ``tolerance`` inside it after the optimisation and the release
+    (fingers pressed into a carried box's sides, thighs into a seat): each such vertex moves along
+    the direction to its nearest surface point by its depth beyond ``tolerance``; the depths
+    are smooth in time (at ``fps``: each frame takes the largest of the frames within
+    :data:`FLOOR_SMOOTH_S`, Gaussian-smoothed over that time), so that a vertex pressed in over a
+    few frames comes out and goes back in without a jump. ``rounds`` passes (a push can leave a
+    vertex inside a neighbouring part of the object). Also returns the distance (T, V) of the
+    result to the object (``FAR`` for vertices outside it farther than ``contact_range``), as
+    :func:`release_penetration` does."""
+    from scipy.ndimage import maximum_filter1d
+
+    v = np.asarray(vertices, dtype=np.float64).copy()
+    R, t = np.asarray(R_obj, dtype=np.float64), np.asarray(t_obj, dtype=np.float64)
+    samples = sdf.samples.double().numpy()
+    radius = float(np.linalg.norm(np.ptp(samples, 0)))
+    half = max(1, round(FLOOR_SMOOTH_S * fps))
+    for _ in range(rounds):
+        near = near_object(torch.tensor(v), torch.tensor(t), radius).numpy()
+        fi, vi = np.nonzero(near)
+        local = np.einsum("nj,nji->ni", v[fi, vi] - t[fi], R[fi])  # R^T (p - t)
+        idx = sdf.nearest_index(torch.tensor(local, dtype=torch.float32), contact_range)
+        keep = idx.numpy() >= 0
+        fi, vi, local, idx = fi[keep], vi[keep], local[keep], idx[keep]
+        _, sd, _ = sdf(torch.tensor(local, dtype=torch.float32), idx)
+        depth = np.zeros(v.shape[:2])
+        depth[fi, vi] = np.maximum(0.0, -sd.double().numpy() - tolerance)
+        if not depth.any():
+            break
+        # towards the nearest surface point (out, whatever way its normal faces), 2 mm beyond the
+        # tolerance, so that the next round does not find the same vertices at its edge
+        out = np.zeros((*v.shape[:2], 3))
+        u = samples[idx.numpy()] - local
+        out[fi, vi] = np.einsum("nij,nj->ni", R[fi], u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9))
+        step = np.where(depth > 0, depth + 0.002, 0.0)
+        push = np.maximum(smooth_in_time(maximum_filter1d(step, 2 * half + 1, axis=0), fps), step)
+        v += push[..., None] * out
+    d, _, _ = signed_distance(torch.tensor(v, dtype=torch.float32), torch.tensor(R, dtype=torch.float32),
+                              torch.tensor(t, dtype=torch.float32), sdf, radius=radius, max_distance=contact_range)  # fmt: skip
+    return v, d
