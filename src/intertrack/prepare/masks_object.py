@@ -199,7 +199,7 @@ def hands_region(landmarks: np.ndarray | None, shape: tuple[int, int], radius: f
 
 
 def check_fill(mask: np.ndarray, box: tuple[int, int, int, int], *, min_fill: float = 0.08, max_fill: float = 0.95,
-               min_span: float = 0.45) -> tuple[float, str]:  # fmt: skip
+               min_span: float = 0.2) -> tuple[float, str]:  # fmt: skip
     """The share of ``box`` the mask fills, and "" when that is plausible for a box drawn around the
     object, else why not: empty, under ``min_fill``, over ``max_fill`` (the box may cut through the
     object, or nothing in it was told apart), or spanning under ``min_span`` of the box's width or
@@ -425,9 +425,8 @@ def refine_with_clicks(rgb: np.ndarray, prior: np.ndarray, clicks, *, iterations
     """``prior`` (H, W) bool (a propagated or given mask, possibly empty) corrected by ``clicks``
     (x, y, positive) in ``rgb``'s pixels: GrabCut on the box around the prior and the positive
     clicks (grown by a third), the prior probably object, the rest of the box probably background;
-    each click's disc is sure object / background, and so is the
-    connected region around a click whose smoothed colour stays within ``similar`` of the clicked
-    one (at most a quarter of the box), so that one click moves a whole wrongly decided part."""
+    each click's disc and its similar-coloured region (:func:`click_regions`) sure object / sure
+    background, so that one click moves a whole wrongly decided part."""
     import cv2
 
     h, w = rgb.shape[:2]
