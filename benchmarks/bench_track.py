@@ -207,7 +207,7 @@ def main() -> None:
             if not (prun / stage).exists():
                 shutil.copytree(args.out / seq.name / run_name / stage, prun / stage)
         t0 = time.time()
-        pm = run_track(seq, prun, apply_preset(base, "paper"))
+        pm = run_track(seq, prun, dataclasses.replace(apply_preset(base, "paper"), recon=base.recon, hdm=base.hdm))  # the same points
         paper_s = time.time() - t0
         dm = next(r for r in rows if r["seq"] == seq.name)["metrics"]
         fast_s = sum(dm["stage_seconds"].get(s, 0.0) for s in ("human", "object", "joint"))

@@ -151,7 +151,7 @@ def test_the_paper_preset_alone_gives_the_papers_values(tmp_path, fake_track):
     cfg = _track_cfg(fake_track, tmp_path, "--preset", "paper")
     for path, values in PRESETS["paper"].items():
         obj = cfg
-        for part in path.split("."):
+        for part in [p for p in path.split(".") if p]:  # "": TrackConfig's own fields
             obj = getattr(obj, part)
         assert {k: getattr(obj, k) for k in values} == values, path
     assert cfg.object.opt.steps == 16000 and cfg.human.opt.steps == 5000 and cfg.human.landmarks == "off"

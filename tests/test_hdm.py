@@ -500,13 +500,13 @@ def test_track_runs_end_to_end_from_hdm_without_gt(tmp_path, small_weights):
     root = write_seq(tmp_path / "s", t=3, synthetic=False)
     shutil.rmtree(root / "gt")
     cfg = TrackConfig(
+        recon="hdm",
         hdm=HDMConfig(steps=2, stage2_steps=2, stage1_points=128, num_points=200, weights_stage1=small_weights[0],
                       weights_stage2=small_weights[1]),
         human=HumanStageConfig(opt=HumanOptConfig(steps=2, num_points=100), corrae_weights=corrae),
         object=ObjectStageConfig(opt=ObjectOptConfig(steps=2, num_points=100, target_points=100, render_size=32),
                                  topnet_weights=topnet),
         joint=JointOptConfig(steps=1), overlay=False, recording=False)  # fmt: skip
-    assert cfg.recon == "hdm"  # the default source
     metrics = run_track(root, tmp_path / "run", cfg)
     assert (tmp_path / "run/result.npz").is_file() and "stage_seconds" in metrics
     with np.load(tmp_path / "run/recon/points.npz") as z:

@@ -147,5 +147,6 @@ def test_the_optimisation_stops_when_its_loss_flattens(tracking, prior):
     _, hist = optimize_human(tracking, pts, p, HumanOptConfig(steps=400, stop_tol=1e-2, stop_window=10,
                                                               silhouette_weight=0.0), prior=prior)  # fmt: skip
     assert hist["steps"] <= 100 and hist["steps"] % 10 == 0, hist["steps"]
-    _, hist = optimize_human(tracking, pts, p, HumanOptConfig(steps=30, silhouette_weight=0.0), prior=prior)
+    _, hist = optimize_human(tracking, pts, p, HumanOptConfig(steps=30, stop_tol=0.0, stop_window=10, silhouette_weight=0.0),
+                             prior=prior)  # fmt: skip
     assert hist["steps"] == 30  # stop_tol 0: every step

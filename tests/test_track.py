@@ -133,7 +133,8 @@ def test_apply_preset_sets_the_presets_values_and_leaves_the_rest():
     mine = TrackConfig(recon="noisy-gt", object=ObjectStageConfig(opt=ObjectOptConfig(steps=500, visibility_gate=0.3)))
     cfg = apply_preset(mine, "paper")
     assert cfg.object.opt.steps == 16000 and cfg.object.opt.num_points == 8192  # the preset's settings: its values
-    assert cfg.object.opt.visibility_gate == 0.3 and cfg.recon == "noisy-gt"  # the others: cfg's
+    assert cfg.object.opt.visibility_gate == 0.3 and cfg.object.opt.window == 64  # the others: cfg's
+    assert cfg.recon == "hdm" and TrackConfig().recon == "depthmaps"  # the paper's point diffusion
     assert dataclasses.replace(cfg, joint=dataclasses.replace(cfg.joint, steps=100)).joint.steps == 100  # then change
     assert apply_preset(TrackConfig(), "fast") == TrackConfig() and apply_preset(mine, "fast") == mine
     with pytest.raises(ValueError, match="unknown preset"):
@@ -164,16 +165,18 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     assert TrackOptions().config().object.topnet_weights == packaged_weights("topnet_nohuman")
     assert dataclasses.replace(TrackOptions.from_preset("paper"), recon="noisy-gt").config().object.topnet_weights == packaged_weights("topnet")
     assert (hdm.human.opt.steps, noisy.human.opt.steps) == (1000, 200)  # with the body landmarks (the default)
+    assert with_source_defaults(TrackConfig()).human.opt.steps == 200  # the depth maps, the default source
     off = HumanStageConfig(landmarks="off")
     hdm_off, noisy_off = (with_source_defaults(TrackConfig(recon=r, human=off)) for r in ("hdm", "noisy-gt"))
     assert (hdm_off.human.opt.steps, noisy_off.human.opt.steps) == (1000, 200)  # and without them
     assert (hdm.human.opt.reprojection_weight, noisy.human.opt.reprojection_weight) == (3e3, 300.0)
     assert (hdm.human.opt.chamfer_trim, noisy.human.opt.chamfer_trim, hdm_off.human.opt.chamfer_trim) == (0.2, 0.0, None)
-    assert TrackOptions().config().human.opt.steps == 1000
+    assert TrackOptions().config().human.opt.steps == 200 and TrackOptions(recon="hdm").config().human.opt.steps == 1000
     assert TrackOptions.from_preset("paper").config().human.landmarks == "off"
     assert TrackOptions(recon="noisy-gt").config().human.opt.steps == 200
-    assert TrackOptions(human=HumanOptConfig(steps=200)).config().human.opt.steps == 200  # given: kept
-    assert TrackOptions.from_preset("paper").config().human.opt.steps == 5000
+    assert TrackOptions(recon="hdm", human=HumanOptConfig(steps=200)).config().human.opt.steps == 200  # given: kept
+    paper = TrackOptions.from_preset("paper").config()
+    assert paper.human.opt.steps == 5000 and paper.human.opt.stop_tol == 0.0 and paper.recon == "hdm"
     assert (hdm.human.opt.scale_weight, noisy.human.opt.scale_weight) == (100.0, 0.0)
     assert TrackOptions(human=HumanOptConfig(scale_weight=0.0)).config().human.opt.scale_weight == 0.0  # given: kept
     assert TrackOptions.from_preset("paper").config().human.opt.scale_weight == 0.0  # the paper's free scale

@@ -62,9 +62,10 @@ class TrackConfig:
 
     stages: tuple[str, ...] = STAGES
     """stages to run, in order (recon, human, object, joint); later stages need the earlier ones' caches."""
-    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "hdm"
-    """per-frame reconstruction source: hdm or depthmaps (from the frames and masks) or noisy-gt (a
-    benchmark source made from the sequence's GT)."""
+    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "depthmaps"
+    """per-frame reconstruction source: depthmaps (the default) or hdm (the paper's point diffusion;
+    ``--preset paper``), both from the frames and masks, or noisy-gt (a benchmark source made from the
+    sequence's GT)."""
     hdm: HDMConfig = field(default_factory=HDMConfig)
     depthmaps: DepthMapsConfig = field(default_factory=DepthMapsConfig)
     noisy: NoisyGTConfig = field(default_factory=NoisyGTConfig)
@@ -100,15 +101,16 @@ rotation 28.8 -> 14.2 degrees, object F@1cm 0.235 -> 0.275); on noisy-gt's near-
 model is the better one (the rotation ablation with GT bodies)."""
 
 
-DEFAULT_HUMAN_STEPS = {"hdm": 1000, "depthmaps": 1000, "noisy-gt": DEFAULT_STEPS}
-"""The human optimisation's Adam steps for each recon source when ``--human.steps`` is not given.
-HDM's clouds are spread and a few cm off: the temporal optimisation keeps gaining after the fast
-preset's 200 steps (four validation sequences, learned depth: human F@1cm 0.157 -> 0.180 at 1000,
-3 of 4 better; docs/results.md has the test split), at ~4x the human
-stage's time; on noisy-gt's near-GT points 200 is enough. The same with the
-body landmarks: the whole tracker with them at 200 steps scored below the points-only stage at 1,000
-on six test sequences (learned depth, human F@1cm 0.159 against 0.171), while at equal steps the
-landmarks add (docs/body-from-landmarks.md)."""
+DEFAULT_HUMAN_STEPS = {"hdm": 1000, "depthmaps": 200, "noisy-gt": DEFAULT_STEPS}
+"""The human optimisation's most Adam steps for each recon source when ``--human.steps`` is not given
+(fewer when the loss flattens, ``HumanOptConfig.stop_tol``). On the depth maps' points, started from the
+body landmarks, what more steps buy depends on the sequence: human F@1cm at GT depth (steps 0 / 50 /
+100 / 200 / 300 / 600) rose 0.27 / 0.39 / 0.41 / 0.44 / 0.44 on a monitor push and peaked early on a chair
+push whose person stands behind the chair, 0.24 / 0.34 / 0.34 / 0.31 / 0.31 / 0.32: 200 keeps most of
+both, and the whole tracker at 200 steps beats its input on the test split (docs/results.md). HDM's clouds
+are spread and a few cm off: without the landmarks the optimisation kept gaining after 200 steps (four
+validation sequences, learned depth: human F@1cm 0.157 -> 0.180 at 1000), at ~4x the time; on
+noisy-gt's near-GT points 200 is enough."""
 
 
 DEFAULT_SCALE_WEIGHT = {"hdm": 100.0, "depthmaps": 100.0, "noisy-gt": 0.0}

@@ -445,10 +445,10 @@ class TrackOptions:
 
     stages: str = "recon,pose,human,object,joint"
     """comma-separated stages to run: recon, pose (the body landmarks; also runs with human), human, object, joint."""
-    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "hdm"
-    """per-frame reconstruction source: hdm (from the frames and masks; the packaged HDM weights),
-    depthmaps (from the frames and masks: front and back depth maps, one network pass a frame) or
-    noisy-gt (a benchmark source made from the GT)."""
+    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "depthmaps"
+    """per-frame reconstruction source: depthmaps (the default: front and back depth maps from the
+    frames and masks, one network pass a frame), hdm (the paper's point diffusion from the frames and
+    masks, the packaged HDM weights; ``--preset paper``) or noisy-gt (a benchmark source made from the GT)."""
     object_template: Path | None = None
     """template mode: a known object mesh (metres, the category's canonical frame: Y up, +Z front);
     only the object's per-frame transforms are optimised."""

@@ -26,7 +26,7 @@ _DEPTHMAPS_DEFAULT = DepthMapsConfig()
 def recon(
     sequence: tyro.conf.Positional[Path],
     out: Path,
-    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "hdm",
+    recon: Literal["hdm", "depthmaps", "noisy-gt"] = "depthmaps",
     steps: int = _HDM_DEFAULT.steps,
     hdm: HDMConfig = _HDM_DEFAULT,
     depthmaps: DepthMapsConfig = _DEPTHMAPS_DEFAULT,

@@ -5,7 +5,8 @@ counts, batch sizes and learning rates: hours on a CPU, as the paper's take hour
 
 | setting | fast | paper |
 |---|---|---|
-| human optimisation steps | 1,000 on HDM's points, 200 on noisy-gt's (``pipeline.DEFAULT_HUMAN_STEPS``) | 5,000 (release: main_humopt) |
+| per-frame points (``--recon``) | depthmaps | hdm (the paper's point diffusion) |
+| human optimisation steps | at most 200 on the depth maps' and noisy-gt's points, 1,000 on HDM's (``pipeline.DEFAULT_HUMAN_STEPS``), fewer once the loss flattens (``stop_tol``) | 5,000 (release: main_humopt), all of them |
 | object steps / window / canonical points / lr | 300 / 64 / 2,048 / 3e-3 | 16,000 / 64 / 8,192 / 6e-4 |
 | object silhouette size | 112 px | 224 px (release: 224) |
 | joint steps / lr human / lr object | 100 / 3e-3 / 2e-3 | 2,500 / 1e-3 / 6e-4 |
@@ -32,8 +33,9 @@ __all__ = ["PRESETS", "apply_preset"]
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "fast": {},
     "paper": {
+        "": {"recon": "hdm"},
         "human": {"landmarks": "off"},
-        "human.opt": {"steps": 5000, "silhouette_weight": 0.0, "scale_weight": 0.0},
+        "human.opt": {"steps": 5000, "stop_tol": 0.0, "silhouette_weight": 0.0, "scale_weight": 0.0},
         "hdm": {"snap": False},
         "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,
                        "render_size": 224},
@@ -58,5 +60,5 @@ def apply_preset(cfg, name: str):
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     for path, values in PRESETS[name].items():
-        cfg = _replace_path(cfg, path.split("."), values)
+        cfg = _replace_path(cfg, [p for p in path.split(".") if p], values)  # "": TrackConfig's own fields
     return cfg

@@ -67,10 +67,12 @@ class HumanOptConfig:
     """most Adam steps (all frames at once; fewer when the loss flattens, ``stop_tol``); None: the
     recon source's (intertrack.pipeline.DEFAULT_HUMAN_STEPS; 200 when the optimisation is called on
     its own)."""
-    stop_tol: float = 0.0
+    stop_tol: float = 0.01
     """stop before ``steps`` when the mean loss of the last ``stop_window`` steps is less than this
     fraction below that of the window before (:class:`~intertrack.ops.plateau.Plateau`); 0: run all
-    ``steps``."""
+    ``steps`` (``--preset paper``). From pixels the loss still falls 3-8% per 50 steps at 200 steps
+    (two test sequences), so the default stops only optimisations that have converged (a short clip,
+    a photo, near-GT points)."""
     stop_window: int = 50
     """steps per window of the plateau test."""
     lr: float = 0.01
