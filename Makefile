@@ -9,11 +9,7 @@ setup:
 	bash scripts/setup.sh
 
 demo: setup
-	$(VENV)/bin/intertrack synth --out runs/demo/procigen --sequences 2 --categories box,chair
-	for s in runs/demo/procigen/train/*/; do $(VENV)/bin/intertrack synth preview $$s; done
-	$(VENV)/bin/intertrack synth-summary runs/demo/procigen
-	$(VENV)/bin/intertrack track runs/demo/procigen/train/00000_box_carry --out runs/demo/track --hdm.steps 10 --hdm.stage2-steps 5 --human.steps 200
-	$(VENV)/bin/intertrack explain-metrics --out runs/demo/metrics
+	$(VENV)/bin/python scripts/demo.py
 
 test: setup lint
 	$(VENV)/bin/python -m pytest -q

@@ -53,7 +53,10 @@ class Part:
     faces: Tensor | None = None
 
     def __post_init__(self) -> None:
-        self.vertices = torch.as_tensor(self.vertices, dtype=torch.float64)
+        v = self.vertices
+        if isinstance(v, np.ndarray) and not v.flags.writeable:  # e.g. read-only views of loaded arrays
+            v = v.copy()
+        self.vertices = torch.as_tensor(v, dtype=torch.float64)
         if self.vertices.ndim != 3 or self.vertices.shape[-1] != 3:
             raise ValueError(f"Part.vertices must be (T, V, 3), got {tuple(self.vertices.shape)}")
         if not torch.isfinite(self.vertices).all():
