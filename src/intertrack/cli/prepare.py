@@ -32,6 +32,8 @@ def prepare(
     qc: Literal["stop", "warn"] = "stop",
     preview_frames: int = 8,
     person_confidence: float = 0.1,
+    interactive: bool = False,
+    port: int = 0,
     setup: bool = False,
     python: Path | None = None,
 ) -> None:
@@ -63,6 +65,11 @@ def prepare(
         preview_frames: frames on the contact sheet.
         person_confidence: minimum person-detection confidence of the pose model (raise it if it
             finds a person where there is none).
+        interactive: after preparing, serve a page on 127.0.0.1 (the URL is printed) that shows
+            every frame with its masks and takes clicks (shift-click or the toggle: negative); the
+            clicks of a frame rerun the preparation as --click does, from that frame on; "done"
+            ends the command and prints the --click flags that repeat the result. Implies --qc warn.
+        port: with --interactive: the port to serve on (0: a free one).
         setup: create the mediapipe tool environment (one time; about 420 MB, under a minute from
             PyPI) and exit.
         python: with --setup: the interpreter to base the tool environment on (CPython 3.9-3.12).
@@ -87,10 +94,28 @@ def prepare(
     save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                 checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
                 max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence)  # fmt: skip
-    cfg = PrepareConfig(max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence)
-    r = prepare_video(video, out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib, checkerboard=checkerboard,
-                      board=(cols, rows), exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg,
-                      progress=logging.getLogger().isEnabledFor(logging.INFO))  # fmt: skip
+    cfg = PrepareConfig(max_side=max_side, qc="warn" if interactive else qc, preview_frames=preview_frames,
+                        person_confidence=person_confidence)  # fmt: skip
+    kwargs = dict(box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard, board=(cols, rows),
+                  exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg)  # fmt: skip
+    if interactive:
+        from intertrack.prepare.interactive import PrepareServer
+
+        if not 0 <= port <= 65535:
+            raise UserError(f"--port {port}: expected 0-65535 (0: a free port)")
+        server = PrepareServer(video, out, click=click, port=port, progress=False, **kwargs)  # binds the port first
+        print(f"preparing {video}; then the page is at {server.url}", flush=True)
+        r = server.prepare()
+        print(f"open {server.url} to check the masks and click corrections ('done' there ends this command)", flush=True)
+        server.serve()
+        r, click = server.result, server.click_strings()
+        save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
+                    checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
+                    max_side=max_side, qc="warn", preview_frames=preview_frames, person_confidence=person_confidence)  # fmt: skip
+        if click:
+            print("the same masks headless: the command without --interactive, with --qc warn and " + server.click_flags)
+    else:
+        r = prepare_video(video, out, click=click, progress=logging.getLogger().isEnabledFor(logging.INFO), **kwargs)
     flagged = f", {len(r.qc_failed)} frames failed a check" if r.qc_failed else ""
     missing = f", no person in {len(r.person_missing)}" if r.person_missing else ""
     print(f"wrote {out} ({r.num_frames} frames, {r.fps:.1f} frames/s, K from {r.intrinsics.source}{flagged}{missing}); "

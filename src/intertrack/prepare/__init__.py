@@ -2,7 +2,8 @@
 body landmarks from MediaPipe Pose in a tool environment (:mod:`.toolenv`, :mod:`.masks_human`),
 object masks from one box by GrabCut and optical-flow propagation with checks
 (:mod:`.masks_object`), intrinsics with their provenance (:mod:`.intrinsics`), previews
-(:mod:`.preview`), and the run that ties them together with resume from keyframes (:mod:`.run`).
+(:mod:`.preview`), the run that ties them together with resume from keyframes (:mod:`.run`), and
+the page that takes clicks on its masks (:mod:`.interactive`, ``--interactive``).
 Needs OpenCV (``pip install intertrack[video]``)."""
 
 from intertrack.prepare.intrinsics import Intrinsics, resolve_intrinsics
