@@ -53,3 +53,32 @@ def test_nearest_index_within_max_distance():
     assert torch.equal(bounded[[0, 2, 3]], full[[0, 2, 3]])
     assert bounded[1] == -1 and bounded[4] == -1
     assert torch.equal(sdf.nearest_index(q[None], max_distance=10.0)[0], full)  # any leading shape
+
+
+def test_project_out_pushes_skin_out_of_a_box_and_leaves_the_rest():
+    import numpy as np
+    import trimesh
+
+    from intertrack.synth.motion.sdf import ObjectSDF
+    from intertrack.synth.motion.solve import project_out
+
+    box = trimesh.creation.box(extents=(0.4, 0.4, 0.4))  # centred at the origin: faces at +-0.2
+    sdf = ObjectSDF(box, num_samples=40_000, seed=0)
+    t_frames = 9
+    R = np.repeat(np.eye(3)[None], t_frames, 0)
+    t = np.zeros((t_frames, 3))
+    depth = np.zeros(t_frames)
+    depth[4] = 0.03  # one vertex presses 3 cm into the +x face on the middle frame only
+    inside = np.stack([np.array([0.2 - d, 0.0, 0.0]) for d in depth])
+    far = np.tile(np.array([1.0, 0.5, 0.0]), (t_frames, 1))  # far from the box: never moved
+    near = np.tile(np.array([0.202, 0.1, 0.0]), (t_frames, 1))  # just outside: never moved
+    v = np.stack([inside, far, near], axis=1)
+    out, dist = project_out(v, R, t, sdf, fps=15.0)
+    np.testing.assert_allclose(out[:, 1:], v[:, 1:])
+    assert out[4, 0, 0] >= 0.2 - 0.003 - 0.002  # out to within the tolerance of the surface (sample spacing)
+    assert out[4, 0, 0] - v[4, 0, 0] > 0.02
+    # the push is smooth in time: the neighbours move out too, by less than the pressed frame, and
+    # nothing moves inwards
+    assert (out[:, 0, 0] >= v[:, 0, 0] - 1e-9).all()
+    assert out[3, 0, 0] - v[3, 0, 0] > 0 and out[3, 0, 0] - v[3, 0, 0] <= out[4, 0, 0] - v[4, 0, 0] + 1e-9
+    assert dist.shape == (t_frames, 3)
