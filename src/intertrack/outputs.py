@@ -15,7 +15,10 @@ from intertrack.eval.protocols import PROTOCOLS
 from intertrack.human.stage import full_mesh
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["build_result", "write_outputs"]
+__all__ = ["RESULT_CHUNK", "build_result", "write_outputs", "write_result"]
+
+RESULT_CHUNK = 64
+"""Frames of ``result.npz``'s per-frame arrays computed and written at a time."""
 
 
 def build_result(human: dict, obj: dict | None, joint: dict | None):
@@ -49,6 +52,64 @@ def object_mask_agreement(seq: IntertrackSequence, object_points: np.ndarray) ->
     return np.nan_to_num(iou, nan=0.0).astype(np.float32)
 
 
+def write_result(seq: IntertrackSequence, path: Path, human: dict, obj: dict | None, joint: dict | None) -> Path:
+    """Write ``result.npz`` (the arrays of :func:`build_result` and ``object_confidence_mask``)
+    :data:`RESULT_CHUNK` frames at a time: the full-topology body and the object's projections are
+    computed per chunk and streamed into an uncompressed ``.npz``
+    (:class:`~intertrack.data.npz_stream.NpzStreamWriter`), so a long sequence's result is never in
+    memory whole and :func:`~intertrack.data.npz_stream.open_npz` maps it back."""
+    import torch
+
+    from intertrack.data.npz_stream import NpzStreamWriter
+    from intertrack.object.optimize import crop_masks, object_mask_iou
+    from intertrack.structures.body import BodyParams
+
+    body = joint if joint is not None else human
+    t_frames = len(body["vertices_tracking"])
+    with NpzStreamWriter(path) as w:
+        if "param_body_pose" in body:
+            from intertrack.body import load_body_model
+
+            full = load_body_model("anny")
+            params = BodyParams.from_numpy(body, "param_")
+            rows = w.begin("human_vertices", (t_frames, full.num_vertices, 3), np.float32)
+            for a in range(0, t_frames, RESULT_CHUNK):
+                with torch.no_grad():
+                    rows.write(full(params[a : a + RESULT_CHUNK]).vertices.float().numpy())
+            w.end()
+            w.add("human_faces", full.faces.numpy().astype(np.int64))
+        else:
+            w.add("human_vertices", np.asarray(body["vertices_tracking"], np.float32))
+            w.add("human_faces", np.asarray(body["faces_tracking"], np.int64))
+        for k, v in body.items():
+            if k.startswith("param_"):
+                w.add(k, np.asarray(v))
+        if obj is not None:
+            R, t, scale = (joint if joint is not None else obj)["R"], obj["t"], obj["scale"]
+            template = "template_faces" in obj
+            p = np.asarray(obj["canonical"])
+            if template:
+                w.add("object_template_vertices", p.astype(np.float32))
+                w.add("object_faces", np.asarray(obj["template_faces"], np.int64))
+            else:
+                w.add("object_points_canonical", p.astype(np.float32))
+            for k, v in (("R", R), ("t", t), ("scale", scale), ("visibility", obj["visibility"])):
+                w.add(k, np.asarray(v, np.float32))
+        for k in ("confidence_landmarks", "confidence_mask"):
+            if k in human:
+                w.add(f"human_{k}", np.asarray(human[k], np.float32))
+        if obj is not None:
+            iou = []
+            for a in range(0, t_frames, RESULT_CHUNK):
+                sl = slice(a, min(a + RESULT_CHUNK, t_frames))
+                v = np.einsum("...ij,nj->...ni", R[sl], p.astype(np.float64))
+                pts = (np.asarray(scale[sl])[..., None, None] * v + np.asarray(t[sl])[..., None, :]).astype(np.float32)
+                m_obj, m_hum, _ = seq.masks(range(sl.start, sl.stop))
+                iou.append(object_mask_iou(pts, crop_masks(m_obj, m_hum, seq.camera.K, 112)))
+            w.add("object_confidence_mask", np.nan_to_num(np.concatenate(iou), nan=0.0).astype(np.float32))
+    return path
+
+
 def depth_source(points: PointsSeq, human: dict) -> str:
     """What sets the track's distance from the camera: a known height (``--person-height``), else
     the per-frame points' depth (HDM's learned or GT depth; noisy-gt's GT-based one). The image
@@ -74,13 +135,13 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
                   joint: dict | None, *, overlay: bool = True, recording: bool = True,
                   eval_samples: int | None = None, protocols: tuple[str, ...] = PROTOCOLS) -> dict:  # fmt: skip
     """Write result.npz (+ metrics.json with GT, overlay, recording); returns the metrics."""
+    from intertrack.data.npz_stream import open_npz
     from intertrack.eval.protocols import Part
     from intertrack.eval.track import evaluate_track
+    from intertrack.viz.result import TrackResult
 
-    result = build_result(human, obj, joint)
-    if result.has_object:
-        result.extra["object_confidence_mask"] = object_mask_agreement(seq, result.object_points_cam())
-    result.save(out / "result.npz")
+    path = write_result(seq, out / "result.npz", human, obj, joint)
+    result = TrackResult.from_arrays(open_npz(path), str(path))  # a long sequence's per-frame arrays mapped, not read
     metrics: dict = {"sequence": str(seq.root), "num_frames": len(seq), "recon": points.source,
                      "stage_seconds": _stage_seconds(out)}  # fmt: skip
     metrics["depth_source"] = depth_source(points, human)

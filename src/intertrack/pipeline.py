@@ -21,6 +21,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,7 +30,8 @@ from typing import Literal
 
 import numpy as np
 
-from intertrack.data.files import write_json_atomic, write_npz_atomic
+from intertrack.data.files import write_json_atomic
+from intertrack.data.npz_stream import clear_windows, open_npz, write_npz_stored_atomic
 from intertrack.data.sequence import read_sequence
 from intertrack.errors import UserError
 from intertrack.human.optimize import DEFAULT_STEPS
@@ -43,6 +45,7 @@ from intertrack.human.stage import (
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.models.weights import file_id, packaged_weights
 from intertrack.object.stage import ObjectStageConfig, run_object_stage, topnet_weights_id
+from intertrack.ops.windows import WindowConfig
 from intertrack.recon.depthmaps import DepthMapsConfig, depthmap_points, depthmaps_weights_ids
 from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
@@ -81,6 +84,11 @@ class TrackConfig:
     protocols: tuple[str, ...] = ("normalized",)
     """evaluation protocols of metrics.json when the sequence has GT (each costs a scoring pass of the
     track and of the input points; ``intertrack eval RUN --protocol all`` scores the others later)."""
+    window: WindowConfig = field(default_factory=WindowConfig)
+    """long sequences: the human, object and joint stages run in overlapping windows of this many
+    frames and the recon stage in chunks of them, each kept as it finishes (bounded memory; a stopped
+    run continues with the first unfinished one). A sequence no longer than one window runs as one
+    piece, exactly as with windows off."""
     redo: bool = False
     """recompute the listed stages even if cached."""
     person_height: float | Literal["gt"] | None = None
@@ -180,27 +188,87 @@ def _stage(out: Path, name: str, fp: str, run: bool, redo: bool, compute: Callab
             cached = False
     if cached:
         log.info("%s: cached (%s)", name, d / file)
-        with np.load(d / file) as z:
-            return {k: z[k] for k in z.files}, False
+        return open_npz(d / file), False  # large arrays mapped, not read (a long sequence's points)
     if not run:
         if (d / file).is_file():
             log.warning("%s: the cached result was made with other settings or inputs and the stage is not in "
                         "--stages; it and the stages after it are not used", name)  # fmt: skip
         return None, False
+    if redo:
+        clear_windows(d / "windows")  # the finished windows of an earlier try
     t0 = time.time()
     arrays = compute()
-    write_npz_atomic(d / file, **arrays)
+    if isinstance(arrays, Path):  # written already (a long sequence's chunks streamed into it)
+        os.replace(arrays, d / file)
+        arrays = open_npz(d / file)
+    else:
+        write_npz_stored_atomic(d / file, **arrays)
     write_json_atomic(meta, {"fingerprint": fp, "seconds": time.time() - t0})
+    clear_windows(d / "windows")
     return arrays, True
 
 
+def _merge_info(infos: list[dict], frames: list[int]) -> dict:
+    """One info dict of a recon made in chunks: per-frame lists joined, numbers that differ averaged
+    over the chunks' frames, anything else the first chunk's."""
+    out = {}
+    for k, v in infos[0].items():
+        vals = [i.get(k) for i in infos]
+        if all(isinstance(x, list) for x in vals):
+            out[k] = [y for x in vals for y in x]
+        elif all(isinstance(x, float) for x in vals):
+            out[k] = float(np.average(vals, weights=frames))
+        else:
+            out[k] = v
+    return out
+
+
+def _recon_in_chunks(out: Path, reconstruct: Callable[[list[int]], PointsSeq], num_frames: int, window: WindowConfig,
+                     key: str) -> Path:  # fmt: skip
+    """The recon of a long sequence in chunks of ``window.size`` frames, each kept as it finishes
+    (RUN/recon/windows/; a rerun under the same ``key`` continues after the last one kept), then
+    streamed into one points file; returns its path (not yet under its final name)."""
+    from intertrack.data.npz_stream import NpzStreamWriter, WindowStore
+
+    store = WindowStore(out / "recon" / "windows", key)
+    chunks = [(a, min(a + window.size, num_frames)) for a in range(0, num_frames, window.size)]
+    for k, (a, b) in enumerate(chunks):
+        kept = store.load(k)
+        if kept is None or not np.array_equal(kept["window"], [a, b]):
+            store.save(k, {**reconstruct(list(range(a, b))).to_arrays(), "window": np.array([a, b])})
+    first = store.load(0)
+    n_h, n_o = first["human_points"].shape[1], first["object_points"].shape[1]
+    infos = []
+    path = out / "recon" / "windows" / "points.npz"
+    with NpzStreamWriter(path) as w:
+        for name, n in (("human_points", n_h), ("object_points", n_o)):
+            rows = w.begin(name, (num_frames, n, 3), np.float32)
+            for k in range(len(chunks)):
+                part = store.load(k)
+                rows.write(part[name])
+                if name == "human_points":
+                    infos.append(json.loads(str(part["info"])))
+            w.end()
+        w.add("source", first["source"])
+        w.add("info", np.array(json.dumps(_merge_info(infos, [b - a for a, b in chunks]))))
+    return path
+
+
+def _recon_chunked(cfg: TrackConfig, num_frames: int) -> bool:
+    """Whether the recon runs in chunks of the windows (per-frame sources only: noisy-gt draws from one
+    generator over all frames)."""
+    return cfg.window.applies(num_frames) and cfg.recon != "noisy-gt"
+
+
 def recon_fingerprint(sequence: str | Path, cfg: TrackConfig) -> str:
-    """The fingerprint of the recon stage of ``sequence`` under ``cfg`` (source, its settings, its weights)."""
+    """The fingerprint of the recon stage of ``sequence`` under ``cfg`` (source, its settings, its
+    weights; the chunks of a long sequence)."""
     asd, where = dataclasses.asdict, str(Path(sequence).resolve())
+    chunks = (asd(cfg.window),) if _recon_chunked(cfg, read_sequence(sequence, validate=False).meta.num_frames) else ()
     if cfg.recon == "hdm":
-        return _fingerprint(where, cfg.recon, asd(cfg.hdm), hdm_weights_ids(cfg.hdm))
+        return _fingerprint(where, cfg.recon, asd(cfg.hdm), hdm_weights_ids(cfg.hdm), *chunks)
     if cfg.recon == "depthmaps":
-        return _fingerprint(where, cfg.recon, asd(cfg.depthmaps), depthmaps_weights_ids(cfg.depthmaps))
+        return _fingerprint(where, cfg.recon, asd(cfg.depthmaps), depthmaps_weights_ids(cfg.depthmaps), *chunks)
     if cfg.recon == "noisy-gt":
         return _fingerprint(where, cfg.recon, asd(cfg.noisy))
     raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")
@@ -212,7 +280,7 @@ def write_recon_stage(out: str | Path, sequence: str | Path, cfg: TrackConfig, p
     what ``cfg``'s source computes, such as a learned-depth recon moved to the GT depth with
     :meth:`~intertrack.recon.points.PointsSeq.at_depths` (the benchmarks' GT-depth runs)."""
     d = Path(out) / "recon"
-    write_npz_atomic(d / "points.npz", **points.to_arrays())
+    write_npz_stored_atomic(d / "points.npz", **points.to_arrays())
     write_json_atomic(d / "stage.json", {"fingerprint": recon_fingerprint(sequence, cfg), "seconds": 0.0, "written_by": "write_recon_stage"})
     return d / "points.npz"
 
@@ -231,14 +299,15 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     asd = dataclasses.asdict
 
     fp = recon_fingerprint(sequence, cfg)
+    chunked = _recon_chunked(cfg, len(seq))
     if cfg.recon == "hdm":
-        reconstruct = lambda: hdm_points(seq, cfg.hdm, progress=True)  # noqa: E731
+        reconstruct = lambda frames=None: hdm_points(seq, cfg.hdm, frames=frames, progress=True)  # noqa: E731
     elif cfg.recon == "depthmaps":
-        reconstruct = lambda: depthmap_points(seq, cfg.depthmaps, progress=True)  # noqa: E731
+        reconstruct = lambda frames=None: depthmap_points(seq, cfg.depthmaps, frames=frames, progress=True)  # noqa: E731
     else:
         reconstruct = lambda: noisy_gt_points(seq, cfg.noisy, progress=True)  # noqa: E731
-    recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"], lambda: reconstruct().to_arrays(),
-                          file="points.npz")  # fmt: skip
+    compute = (lambda: _recon_in_chunks(out, reconstruct, len(seq), cfg.window, fp)) if chunked else (lambda: reconstruct().to_arrays())
+    recon, fresh = _stage(out, "recon", fp, "recon" in cfg.stages, redo["recon"], compute, file="points.npz")
     if recon is None:
         raise FileNotFoundError(f"{out / 'recon/points.npz'} missing: run the recon stage first")
     points = PointsSeq.from_arrays(recon, str(out / "recon/points.npz"))
@@ -256,9 +325,12 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
         fresh = fresh or pose_fresh
         fp = _fingerprint(fp, pose_fp)
     weights = corrae_weights_id(cfg.human.corrae_weights) if cfg.human.method != "nicp" else None
-    fp = _fingerprint(fp, asd(cfg.human), weights)
+    # the windows are part of a stage's settings only where they cut the sequence (older caches hold)
+    win = (asd(cfg.window),) if cfg.window.applies(len(seq)) else ()
+    fp = _fingerprint(fp, asd(cfg.human), weights, *win)
     human, fresh = _stage(out, "human", fp, "human" in cfg.stages, redo["human"] or fresh,
-                          lambda: run_human_stage(cfg.human, points, seq=seq, landmarks=landmarks))  # fmt: skip
+                          lambda: run_human_stage(cfg.human, points, seq=seq, landmarks=landmarks, window=cfg.window,
+                                                  cache=out / "human" / "windows", key=fp))  # fmt: skip
     obj = joint = None
     scene = points  # the points the later stages see: rescaled with the body for a known height
     height = None
@@ -274,14 +346,16 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
         known = () if height is None else (("person_height", height),)  # absent when unset: older caches hold
         fp = _fingerprint(fp, asd(cfg.object), tn, file_id(tmpl) if tmpl and Path(tmpl).is_file() else tmpl, *known)
         obj, fresh = _stage(out, "object", fp, "object" in cfg.stages, redo["object"] or fresh,
-                            lambda: run_object_stage(cfg.object, seq, scene, human))  # fmt: skip
+                            lambda: run_object_stage(cfg.object, seq, scene, human, window=cfg.window,
+                                                     cache=out / "object" / "windows", key=fp))  # fmt: skip
     if obj is not None:
         from intertrack.joint.stage import run_joint_stage
 
         fp = _fingerprint(fp, asd(cfg.joint))
         joint, _ = _stage(out, "joint", fp, "joint" in cfg.stages, redo["joint"] or fresh,
                           lambda: run_joint_stage(cfg.joint, seq, scene, human, obj, human_cfg=cfg.human.opt,
-                                                  object_cfg=cfg.object.opt))  # fmt: skip
+                                                  object_cfg=cfg.object.opt, window=cfg.window,
+                                                  cache=out / "joint" / "windows", key=fp))  # fmt: skip
     if human is None:
         return {}
     from intertrack.outputs import write_outputs

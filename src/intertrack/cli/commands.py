@@ -21,6 +21,7 @@ from intertrack.human.optimize import HumanOptConfig
 from intertrack.joint.optimize import JointOptConfig
 from intertrack.models.training import LoopConfig
 from intertrack.object.optimize import ObjectOptConfig
+from intertrack.ops.windows import WindowConfig
 from intertrack.pipeline import TrackConfig, with_source_defaults
 from intertrack.recon.depthmaps import DepthMapsConfig
 from intertrack.recon.hdm import HDMConfig
@@ -483,6 +484,10 @@ class TrackOptions:
     """object shape + pose optimisation (paper weights by default)."""
     joint: JointOptConfig = dataclasses.field(default_factory=JointOptConfig)
     """contact-aware joint refinement."""
+    window: WindowConfig = dataclasses.field(default_factory=WindowConfig)
+    """long sequences (docs/tracking.md, "Long videos"): the stages run in overlapping windows of
+    --window.size frames (0: never cut), each kept as it finishes, so memory stays bounded and a
+    stopped run continues where it stopped; a sequence no longer than one window is unchanged."""
     corrae_weights: Path | None = None
     """CorrAE weights file (default: the packaged corrae_anny)."""
     topnet_weights: Path | None = None
@@ -530,7 +535,7 @@ class TrackOptions:
                    human=cfg.human.opt,
                    object=cfg.object.opt, joint=cfg.joint, corrae_weights=cfg.human.corrae_weights,
                    topnet_weights=cfg.object.topnet_weights, overlay=cfg.overlay, recording=cfg.recording,
-                   redo=cfg.redo, person_height=cfg.person_height,
+                   redo=cfg.redo, person_height=cfg.person_height, window=cfg.window,
                    protocols="all" if set(cfg.protocols) == set(PROTOCOLS) else ",".join(cfg.protocols))  # fmt: skip
 
     def config(self) -> TrackConfig:
@@ -559,7 +564,7 @@ class TrackOptions:
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),
                           joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo,
-                          person_height=self.person_height, protocols=self._protocols())  # fmt: skip
+                          person_height=self.person_height, protocols=self._protocols(), window=self.window)  # fmt: skip
 
     def _protocols(self) -> tuple[str, ...]:
         from intertrack.errors import UserError

@@ -256,11 +256,16 @@ class IntertrackSequence:
     def __iter__(self):
         return (self.frame(i) for i in range(len(self)))
 
-    def masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def masks(self, frames: Sequence[int] | range | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(object (T, H, W), human (T, H, W), object_full (T, H, W) or None) bool masks of every
-        frame; only the mask files are read. ``object_full`` is None unless every frame has one."""
+        frame, or of the listed ``frames`` in that order (a window of a long sequence: only its
+        files are read); only the mask files are read. ``object_full`` is None unless every frame
+        read has one."""
+        frames = range(len(self)) if frames is None else frames
+        if len(frames) == 0 or min(frames) < 0 or max(frames) >= len(self):
+            raise IndexError(f"masks: frames must be a non-empty list of indices in [0, {len(self)})")
         obj, hum, full = [], [], []
-        for i in range(len(self)):
+        for i in frames:
             d = self.frame_dir(i)
             obj.append(read_mask(d / "object_mask.png"))
             hum.append(read_mask(d / "human_mask.png"))

@@ -47,6 +47,7 @@ from intertrack.ops.plateau import Plateau
 from intertrack.ops.splat import silhouette_loss, soft_silhouette
 from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
+from intertrack.ops.windows import freeze_rows
 from intertrack.structures.body import BodyParams
 
 __all__ = ["DEFAULT_REPROJECTION", "DEFAULT_STEPS", "HumanLosses", "HumanOptConfig", "LandmarkTerms", "adam_body_fit",
@@ -207,16 +208,21 @@ def adam_body_fit(
     progress: bool = False,
     desc: str = "body fit",
     plateau: Plateau | None = None,
+    frozen: int = 0,
 ) -> BodyParams:
     """Adam over per-frame pose, translation and log-scale (``shape`` fixed) from ``p0``, with the
     learning rate decayed linearly to 10%; ``objective(params, step)`` returns the scalar loss.
-    ``plateau``: fed every step's loss, it ends the loop early when the loss has flattened."""
+    ``plateau``: fed every step's loss, it ends the loop early when the loss has flattened.
+    ``frozen``: the first this many frames keep ``p0``'s values exactly (their gradients are zeroed,
+    so Adam never moves them): a long sequence's window seam (:mod:`intertrack.ops.windows`)."""
     from tqdm import tqdm
 
     go = p0.global_orient.detach().clone().requires_grad_(True)
     pose = p0.body_pose.detach().clone().requires_grad_(True)
     transl = p0.transl.detach().clone().requires_grad_(True)
     log_s = p0.scale.detach().clamp_min(1e-6).log().requires_grad_(True)
+    if frozen > 0:
+        freeze_rows([go, pose, transl, log_s], frozen)
     opt = torch.optim.Adam([go, pose, transl, log_s], lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps, 1))
     for step in tqdm(range(steps), desc=desc, disable=not progress, unit="step"):
@@ -311,8 +317,10 @@ def optimize_human(
     heading_cue: np.ndarray | None = None,
     landmarks: LandmarkTerms | None = None,
     progress: bool = False,
+    frozen: int = 0,
 ) -> tuple[BodyParams, dict]:
-    """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape);
+    """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape), the
+    first ``frozen`` frames held at ``init`` (a window's seam with the previous one);
     ``masks``: :func:`human_mask_crops` of the sequence, for the silhouette term (no masks or
     ``silhouette_weight=0``: no term); ``heading_cue`` (T, 3; NaN rows: none): the torso direction
     of :mod:`intertrack.human.heading`, for the heading term; ``landmarks``: the image landmarks'
@@ -340,7 +348,7 @@ def optimize_human(
     plateau = Plateau(cfg.stop_tol, window=cfg.stop_window, min_steps=2 * cfg.stop_window)
     steps = DEFAULT_STEPS if cfg.steps is None else cfg.steps
     out = adam_body_fit(body, p, shape, objective, steps=steps, lr=cfg.lr, progress=progress, desc="human optimisation",
-                        plateau=plateau)  # fmt: skip
+                        plateau=plateau, frozen=frozen)  # fmt: skip
     with torch.no_grad():
         history["end"] = {k: float(v) for k, v in losses(out, None).items()}
     history["steps"] = plateau.stopped_at or steps

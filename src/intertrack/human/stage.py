@@ -11,15 +11,17 @@ from typing import Literal
 import numpy as np
 import torch
 
+from intertrack.data.npz_stream import WindowStore
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.errors import UserError
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.ops.crop import mask_box
+from intertrack.ops.windows import WindowConfig, head_rows, stitch
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
 __all__ = ["HumanMethod", "HumanStageConfig", "anny_height", "corrae_weights_id", "full_mesh", "image_size_ratio",
-           "rescale_to_height", "run_human_stage", "tracked_height"]
+           "rescale_to_height", "run_human_stage", "run_human_windows", "sequence_shape", "tracked_height"]
 
 HumanMethod = Literal["corrae", "nicp", "latent"]
 
@@ -68,7 +70,8 @@ def corrae_weights_id(path: Path | None) -> str:
 
 
 def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: IntertrackSequence | None = None,
-                    landmarks: dict[str, np.ndarray] | None = None, progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
+                    landmarks: dict[str, np.ndarray] | None = None, progress: bool = True,
+                    window: WindowConfig | None = None, cache: Path | None = None, key: str = "") -> dict[str, np.ndarray]:  # fmt: skip
     """Tracked body: ``vertices_tracking`` (T, V, 3), ``faces_tracking``, ``param_*`` (tracking
     topology, camera space), ``heading_cue`` (T, 3; NaN rows where MediaPipe gave none; with
     ``cfg.heading``), with ``cfg.landmarks`` the evidence ``lm_*`` (:class:`~intertrack.human.landmarks.LandmarkEvidence`'s
@@ -77,7 +80,11 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     with the person mask, object pixels left out; 0 where both are empty), ``timings`` and ``log``
     (JSON). ``seq`` gives the masks of the silhouette term (``cfg.opt.silhouette_weight``) and the
     frames of the image cues; ``landmarks``: MediaPipe's arrays (the pipeline's RUN/pose/; None: read
-    or computed from ``seq``)."""
+    or computed from ``seq``). A sequence longer than ``window`` runs window by window
+    (:func:`run_human_windows`; finished windows kept in ``cache`` under ``key``); a shorter one
+    exactly as without windows."""
+    if window is not None and window.applies(len(points)):
+        return run_human_windows(cfg, points, window, seq=seq, landmarks=landmarks, cache=cache, key=key, progress=progress)
     from intertrack.body import load_body_model
     from intertrack.human.prior import GaussianPosePrior
     from intertrack.human.track import nicp_fit, optimize_latent, refine_fit, track_human
@@ -158,6 +165,149 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
         out.update(params.to_numpy("param_"))
     out["timings"] = np.array(json.dumps(timings))
     out["log"] = np.array(json.dumps(log, default=float))
+    return out
+
+
+def sequence_shape(body, model, points, frames: int = 8) -> torch.Tensor:
+    """The body shape (S,) of a whole sequence: CorrAE on ``frames`` frames spread evenly over it,
+    the body fitted to each (unknown shape), the shapes averaged (what :func:`~intertrack.human.track.track_human`
+    does on the frames of one piece). ``points`` (T, N, 3), read only at those frames."""
+    from intertrack.body.fitting import fit_to_vertices
+    from intertrack.human.track import corrae_vertices
+
+    pick = np.unique(np.linspace(0, len(points) - 1, min(frames, len(points))).round().astype(int))
+    corr = corrae_vertices(model, torch.as_tensor(np.asarray(points[pick])))
+    return fit_to_vertices(body, corr).params.shape.mean(0)
+
+
+_PER_FRAME_LANDMARKS = ("image", "world", "found", "R_world_to_cam", "t_hips_cam")
+
+
+def run_human_windows(cfg: HumanStageConfig, points: PointsSeq, window: WindowConfig, *,
+                      seq: IntertrackSequence | None = None, landmarks: dict[str, np.ndarray] | None = None,
+                      cache: Path | None = None, key: str = "", progress: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
+    """:func:`run_human_stage` of a long sequence in the overlapping windows of ``window``
+    (:mod:`intertrack.ops.windows`): one body shape for the whole sequence (:func:`sequence_shape`),
+    then per window the per-frame fits and the temporal optimisation of its frames, its first two
+    frames the previous window's results held fixed so that the acceleration term runs across the
+    seam, the rest of the overlap optimised again and taken from this window. Only one window's
+    points, masks and optimisation are in memory at a time;
+    each finished window is kept in ``cache`` (:class:`~intertrack.data.npz_stream.WindowStore`) and
+    a rerun under the same ``key`` starts after the last one kept. Same arrays as
+    :func:`run_human_stage`; ``log`` holds each window's."""
+    from intertrack.body import load_body_model
+    from intertrack.human.prior import GaussianPosePrior
+    from intertrack.models.corrae import load_corrae
+
+    if cfg.method == "latent":
+        raise UserError("--human.method latent has no windowed mode (CorrAE's codes have no seam to hold); "
+                        "track the whole sequence at once with --window.size 0")  # fmt: skip
+    t0 = time.time()
+    t_frames = len(points)
+    wins = window.windows(t_frames)
+    store = WindowStore(cache, key)
+    body = load_body_model("anny", topology="tracking")
+    prior = GaussianPosePrior.fit(body)
+    log: dict = {"windows": [list(w) for w in wins], "overlap": window.overlap}
+    if cfg.uses_landmarks and landmarks is None:
+        if seq is None:
+            raise ValueError("--heading / --landmarks mediapipe need the sequence's frames (pass seq), or set them off")
+        from intertrack.human.landmarks import sequence_landmarks
+
+        landmarks = sequence_landmarks(seq, progress=progress)
+    cue = None
+    if cfg.heading == "mediapipe":
+        from intertrack.human.heading import landmark_forward
+
+        cue = landmark_forward(landmarks).astype(np.float32)
+    lmap = None
+    if cfg.landmarks == "mediapipe":
+        if seq is None:
+            raise ValueError("--landmarks mediapipe needs the sequence's intrinsics (pass seq)")
+        from intertrack.body.landmarks import landmark_map
+
+        lmap = landmark_map(body)
+        log["landmark_map"] = dict(zip(lmap.names, lmap.kinds, strict=True))
+    if (cfg.opt.silhouette_weight > 0 or lmap is not None) and seq is None:
+        raise ValueError("--human.silhouette-weight > 0 needs the sequence's masks (pass seq)")
+    model = load_corrae(cfg.corrae_weights) if cfg.method == "corrae" else None
+    shape = None
+    if model is not None:
+        kept = store.load(0, "shape")
+        if kept is None:
+            shape = sequence_shape(body, model, points.human_points)
+            store.save(0, {"shape": shape.numpy()}, "shape")
+        else:
+            shape = torch.as_tensor(kept["shape"], dtype=body.dtype)
+    pieces, head = [], None
+    for k, (a, b) in enumerate(wins):
+        arrays = store.load(k)
+        if arrays is None or not np.array_equal(arrays["window"], [a, b]):
+            arrays = _human_window(cfg, body, prior, model, points, seq, landmarks, lmap, cue, a, b, shape, head, progress)
+            store.save(k, arrays)
+        pieces.append(arrays)
+        if k + 1 < len(wins):
+            head = BodyParams.from_numpy(arrays, "param_", dtype=body.dtype)[head_rows(wins, k)]
+    out = stitch(pieces, wins, [name for name in pieces[0] if name not in ("window", "log", "timings")])
+    out["faces_tracking"] = body.faces.numpy()
+    if cue is not None:
+        out["heading_cue"] = cue
+    timings: dict[str, float] = {}
+    for p in pieces:
+        for name, v in json.loads(str(p["timings"])).items():
+            timings[name] = timings.get(name, 0.0) + v
+    timings["total"] = time.time() - t0
+    log["window_logs"] = [json.loads(str(p["log"])) for p in pieces]
+    out["timings"] = np.array(json.dumps(timings))
+    out["log"] = np.array(json.dumps(log, default=float))
+    return out
+
+
+def _human_window(cfg: HumanStageConfig, body, prior, model, points: PointsSeq, seq, landmarks, lmap, cue, a: int, b: int,
+                  shape, head: BodyParams | None, progress: bool) -> dict[str, np.ndarray]:  # fmt: skip
+    """One window ``[a, b)`` of :func:`run_human_windows`: the arrays of its free frames (those after ``head``)."""
+    from intertrack.human.optimize import human_mask_crops, silhouette_iou
+    from intertrack.human.track import nicp_fit, refine_fit, track_human
+
+    t0 = time.time()
+    hp = torch.as_tensor(np.array(points.human_points[a:b]))
+    out: dict[str, np.ndarray] = {}
+    crops = m_hum = None
+    if seq is not None:
+        m_obj, m_hum, _ = seq.masks(range(a, b))
+        crops = human_mask_crops(m_hum, m_obj, seq.camera.K, cfg.opt.silhouette_size)
+        del m_obj
+    masks = crops if cfg.opt.silhouette_weight > 0 else None
+    terms = None
+    if lmap is not None:
+        from intertrack.human.landmarks import landmark_evidence
+        from intertrack.human.optimize import LandmarkTerms
+
+        lm = {name: np.asarray(landmarks[name])[a:b] for name in _PER_FRAME_LANDMARKS}
+        ev = landmark_evidence(lm, lmap, min_visibility=cfg.min_visibility, human_masks=m_hum, mask_margin=cfg.mask_margin)
+        terms = LandmarkTerms(lmap, ev, seq.camera.K, cfg.opt.reprojection_sigma, body.dtype)
+        out.update({f"lm_{k}": np.asarray(getattr(ev, k)) for k in ("uv", "conf", "world_cam", "size_px", "reliable", "t_hips_cam")})
+        out["confidence_landmarks"] = ev.conf.mean(1).astype(np.float32)
+    del m_hum
+    kw = {"opt": cfg.opt, "prior": prior, "masks": masks, "heading_cue": None if cue is None else cue[a:b],
+          "heading_threshold_deg": cfg.heading_threshold_deg, "landmarks": terms, "progress": progress, "head": head}  # fmt: skip
+    if model is not None:
+        res = track_human(body, model, hp, shape=shape, **kw)
+        res.timings["correspondence"] = res.timings["corrae"] + res.timings["fit"]
+    else:
+        t1 = time.time()
+        res = refine_fit(body, hp, nicp_fit(body, hp, prior=prior), **kw)
+        res.timings["correspondence"] = time.time() - t1
+    if crops is not None:
+        out["confidence_mask"] = np.nan_to_num(silhouette_iou(body, res.vertices, crops, cfg.opt)).astype(np.float32)
+    out["vertices_tracking"] = res.vertices.detach().float().numpy()
+    out.update(res.params.to_numpy("param_"))
+    h = 0 if head is None else head.batch_size
+    out = {name: v[h:] for name, v in out.items()}
+    res.timings["total"] = time.time() - t0
+    out["window"] = np.array([a, b])
+    out["timings"] = np.array(json.dumps(res.timings))
+    out["log"] = np.array(json.dumps({"window": [a, b], "held": h, **res.log}, default=float))
     return out
 
 

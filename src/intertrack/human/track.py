@@ -79,24 +79,29 @@ def track_human(
     heading_threshold_deg: float = 45.0,
     landmarks: LandmarkTerms | None = None,
     progress: bool = False,
+    shape: Tensor | None = None,
+    head: BodyParams | None = None,
 ) -> HumanResult:
     """Ours: CorrAE -> body shape fitted on ``shape_frames`` evenly spaced frames and averaged ->
     every frame fitted with that shape (``fit_iterations`` L-BFGS iterations) -> with a
     ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
     (:func:`~intertrack.human.heading.correct_headings`) -> with ``landmarks``, the detected frames
-    started from the image landmarks instead (:func:`refine_fit`) -> temporal optimisation."""
+    started from the image landmarks instead (:func:`refine_fit`) -> temporal optimisation.
+    A window of a long sequence passes the sequence's ``shape`` (S,) (:func:`sequence_shape`) and
+    its ``head``, the previous window's last frames, held fixed (:func:`refine_fit`)."""
     timings = {}
     t0 = time.time()
     corr = corrae_vertices(model, points)
     timings["corrae"] = time.time() - t0
     t0 = time.time()
-    # the sequence's shape from a few frames (unknown shape: the slow fit), then every frame with it
-    pick = torch.linspace(0, corr.shape[0] - 1, min(shape_frames, corr.shape[0])).round().long().unique()
-    mean_shape = fit_to_vertices(body, corr[pick]).params.shape.mean(0)
-    fit2 = fit_to_vertices(body, corr, shape=mean_shape, fit_scale=True, iterations=fit_iterations)
+    if shape is None:  # the sequence's shape from a few frames (unknown shape: the slow fit), then every frame with it
+        pick = torch.linspace(0, corr.shape[0] - 1, min(shape_frames, corr.shape[0])).round().long().unique()
+        shape = fit_to_vertices(body, corr[pick]).params.shape.mean(0)
+    fit2 = fit_to_vertices(body, corr, shape=shape, fit_scale=True, iterations=fit_iterations)
     timings["fit"] = time.time() - t0
     res = refine_fit(body, points, fit2.params, opt=opt, prior=prior, masks=masks, heading_cue=heading_cue,
-                     heading_threshold_deg=heading_threshold_deg, landmarks=landmarks, progress=progress)  # fmt: skip
+                     heading_threshold_deg=heading_threshold_deg, landmarks=landmarks, progress=progress,
+                     head=head)  # fmt: skip
     res.timings = {**timings, **res.timings}
     res.log = {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100), **res.log}
     return res
@@ -114,13 +119,15 @@ def refine_fit(
     heading_threshold_deg: float = 45.0,
     landmarks: LandmarkTerms | None = None,
     progress: bool = False,
+    head: BodyParams | None = None,
 ) -> HumanResult:
     """What follows a per-frame body fit ``init`` (ours and the ``nicp`` baseline alike): with a
     ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
     (:func:`~intertrack.human.heading.correct_headings`); with ``landmarks``, every frame with a
     reliable detection started from them instead (:func:`~intertrack.human.landmarks.init_from_landmarks`,
     at the depth of its points' centroid, with ``init``'s mean shape); then the temporal optimisation
-    against ``points`` (and the landmarks). Timings: ``landmark_init``, ``optimise``; log: ``heading``
+    against ``points`` (and the landmarks). ``head`` (H frames, a window's seam): the first H frames
+    start from it instead and stay there. Timings: ``landmark_init``, ``optimise``; log: ``heading``
     (with a cue), ``landmarks`` and ``optimisation``."""
     log: dict = {}
     timings: dict = {}
@@ -135,8 +142,14 @@ def refine_fit(
         timings["landmark_init"] = time.time() - t0
     if heading_cue is not None:
         init, log["heading"] = correct_headings(body, init, heading_cue, threshold_deg=heading_threshold_deg)
+    frozen = 0
+    if head is not None:
+        frozen = head.batch_size
+        if not 0 < frozen < init.batch_size:
+            raise ValueError(f"refine_fit: a head of {frozen} frames for {init.batch_size} frames")
+        init = BodyParams.cat([head.to(dtype=init.body_pose.dtype), init[frozen:]])
     params, hist = optimize_human(body, points, init, opt, prior=prior, masks=masks, heading_cue=heading_cue,
-                                  landmarks=landmarks, progress=progress)  # fmt: skip
+                                  landmarks=landmarks, progress=progress, frozen=frozen)  # fmt: skip
     with torch.no_grad():
         verts = body(params).vertices
     log["optimisation"] = hist

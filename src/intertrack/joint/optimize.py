@@ -36,6 +36,7 @@ from intertrack.object.optimize import (
     warmup_cosine,
 )
 from intertrack.ops.subset import random_subset
+from intertrack.ops.windows import freeze_rows
 from intertrack.structures.body import BodyParams
 
 __all__ = ["JointOptConfig", "JointResult", "optimize_joint"]
@@ -85,19 +86,30 @@ def optimize_joint(
     heading_cue: np.ndarray | None = None,
     landmarks: LandmarkTerms | None = None,
     progress: bool = False,
+    normalisation: tuple[np.ndarray, float] | None = None,
+    gate: float | None = None,
+    head: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> JointResult:
     """Refine ``params`` (the tracked body, T frames) and ``obj``'s rotations with the contacts;
     ``human_masks`` (:func:`~intertrack.human.optimize.human_mask_crops`), ``heading_cue`` and
-    ``landmarks`` keep the human stage's silhouette, heading and image-landmark terms when it has them."""
+    ``landmarks`` keep the human stage's silhouette, heading and image-landmark terms when it has them.
+    A window of a long sequence passes the sequence's ``normalisation`` (centre, size) and visibility
+    ``gate``, and its ``head``: (global_orient (H, 3), body_pose (H, P, 3), object R (H, 3, 3)) of the
+    previous window's last H frames, which the first H frames take and keep."""
     from tqdm import tqdm
 
     cfg, hcfg, ocfg = cfg or JointOptConfig(), human_cfg or HumanOptConfig(), object_cfg or ObjectOptConfig()
     t0 = time.time()
     t_frames = human_points.shape[0]
     dt = DTYPE
-    centre, D = normalising_frame(human_points, object_points)
+    centre, D = normalising_frame(human_points, object_points) if normalisation is None else normalisation
     vis = np.asarray(visibility, dtype=np.float64)
-    gate = ocfg.visibility_gate if (vis > ocfg.visibility_gate).any() else vis.max() - 1e-9
+    if gate is None:
+        gate = ocfg.visibility_gate if (vis > ocfg.visibility_gate).any() else vis.max() - 1e-9
+    h = 0 if head is None else len(head[0])
+    R_obj = np.array(obj.R)
+    if h:
+        R_obj[:h] = head[2]
     rng = np.random.default_rng(ocfg.seed)
     target_n = (random_subset(object_points, ocfg.target_points, rng) - centre) / D
     olosses = ObjectLosses(target_n, masks, ocfg, centre, D, frame_weight=vis, chamfer_frame_weight=(vis > gate).astype(np.float64))
@@ -109,12 +121,17 @@ def optimize_joint(
     sub = canonical[torch.as_tensor(np.sort(rng.choice(len(canonical), ocfg.num_points, replace=False)))] \
         if len(canonical) > ocfg.num_points else canonical
     pose = ObjectPose(sub, w, torch.as_tensor((obj.t - centre) / D, dtype=dt), torch.as_tensor(np.log(obj.scale), dtype=dt),
-                      torch.as_tensor(obj.R, dtype=dt), recentre=False)  # fmt: skip
+                      torch.as_tensor(R_obj, dtype=dt), recentre=False)  # fmt: skip
     hlosses = HumanLosses(body, torch.as_tensor(human_points), hcfg, prior=prior, masks=human_masks,
                           heading_cue=heading_cue, landmarks=landmarks)  # fmt: skip
     p = params.to(dtype=body.dtype)
     go = p.global_orient.detach().clone().requires_grad_(True)
     bp = p.body_pose.detach().clone().requires_grad_(True)
+    if h:
+        with torch.no_grad():
+            go[:h] = torch.as_tensor(np.asarray(head[0]), dtype=go.dtype)
+            bp[:h] = torch.as_tensor(np.asarray(head[1]), dtype=bp.dtype)
+        freeze_rows([go, bp, w], h)
     fixed = {"shape": p.shape.mean(0, keepdim=True).expand(t_frames, -1).detach(), "transl": p.transl.detach(),
              "scale": p.scale.detach()}  # fmt: skip
     opt = torch.optim.Adam([{"params": [go, bp], "lr": cfg.lr_human}, {"params": [w], "lr": cfg.lr_object}])

@@ -48,6 +48,7 @@ from intertrack.ops.splat import (
 )
 from intertrack.ops.subset import random_subset
 from intertrack.ops.temporal import acceleration
+from intertrack.ops.windows import freeze_rows
 
 __all__ = [
     "MaskCrops",
@@ -58,6 +59,7 @@ __all__ = [
     "carry_points",
     "crop_masks",
     "normalising_frame",
+    "normalising_frame_chunked",
     "object_mask_iou",
     "optimize_object",
     "random_subset",
@@ -141,6 +143,9 @@ class ObjectTrack:
     scale: np.ndarray
     canonical_frame: int
     log: dict
+    shape: np.ndarray | None = None
+    """the optimised canonical points (``num_points``, metres; ``canonical`` is a denser output):
+    a long sequence's windows hold them fixed."""
 
     def points_cam(self) -> np.ndarray:
         return self.scale[:, None, None] * np.einsum("tij,nj->tni", self.R, self.canonical) + self.t[:, None]
@@ -260,6 +265,18 @@ def normalising_frame(human_points: np.ndarray, object_points: np.ndarray) -> tu
     c = allp.mean(1)
     r = np.linalg.norm(allp - c[:, None], axis=-1).max(1)
     return c.mean(0), float(2 * r.mean())
+
+
+def normalising_frame_chunked(human_points: np.ndarray, object_points: np.ndarray, chunk: int = 128) -> tuple[np.ndarray, float]:
+    """:func:`normalising_frame` computed ``chunk`` frames at a time (arrays mapped from disk are read
+    a chunk at a time); the same centre and size."""
+    cs, rs = [], []
+    for a in range(0, len(human_points), chunk):
+        allp = np.concatenate([np.asarray(human_points[a : a + chunk]), np.asarray(object_points[a : a + chunk])], axis=1)
+        c = allp.mean(1)
+        cs.append(c)
+        rs.append(np.linalg.norm(allp - c[:, None], axis=-1).max(1))
+    return np.concatenate(cs).mean(0), float(2 * np.concatenate(rs).mean())
 
 
 def remove_outliers(points: np.ndarray, *, k: int = 50, std: float = 3.0) -> np.ndarray:
@@ -408,10 +425,18 @@ def optimize_object(
     *,
     template: np.ndarray | None = None,
     progress: bool = False,
+    normalisation: tuple[np.ndarray, float] | None = None,
+    gate: float | None = None,
+    head: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> ObjectTrack:
     """Fit the canonical shape (or the fixed ``template`` samples (N, 3), metres, canonical frame)
     and per-frame poses. ``object_points`` / ``human_points`` (T, M, 3) camera space; ``R_pred``
-    (T, 3, 3); ``visibility`` (T,); ``masks`` from :func:`crop_masks` (None: no 2D terms)."""
+    (T, 3, 3); ``visibility`` (T,); ``masks`` from :func:`crop_masks` (None: no 2D terms).
+
+    A window of a long sequence passes the sequence's ``normalisation`` (centre, size; default:
+    :func:`normalising_frame` of these frames) and visibility ``gate`` (default: from these frames),
+    and its ``head``: (R (H, 3, 3), t (H, 3), scale (H,)) of the previous window's last H frames,
+    which the first H frames take and keep (the acceleration terms then run across the seam)."""
     from tqdm import tqdm
 
     cfg = cfg or ObjectOptConfig()
@@ -423,17 +448,28 @@ def optimize_object(
     t0 = time.time()
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)
-    centre, D = normalising_frame(human_points, object_points)
+    centre, D = normalising_frame(human_points, object_points) if normalisation is None else normalisation
     target_n = (random_subset(object_points, cfg.target_points, rng) - centre) / D
     vis = np.asarray(visibility, dtype=np.float64)
-    gate = cfg.visibility_gate if (vis > cfg.visibility_gate).any() else vis.max() - 1e-9
+    if gate is None:
+        gate = cfg.visibility_gate if (vis > cfg.visibility_gate).any() else vis.max() - 1e-9
     good = vis > gate
     k = int(np.argmax(vis))
     cents = target_n.mean(1)
-    t_init = _interp_translations(cents, good)
+    h = 0 if head is None else len(head[0])
+    if h:  # the held frames anchor the interpolation too
+        cents = cents.copy()
+        cents[:h] = (np.asarray(head[1], np.float64) - centre) / D
+        anchors = good.copy()
+        anchors[:h] = True
+        t_init = _interp_translations(cents, anchors)
+    else:
+        t_init = _interp_translations(cents, good) if good.any() else cents
 
     dt = DTYPE
-    Rp = torch.as_tensor(R_pred, dtype=dt)
+    Rp = torch.as_tensor(np.array(R_pred), dtype=dt)
+    if h:
+        Rp[:h] = torch.as_tensor(np.asarray(head[0]), dtype=dt)
     if template is None:
         p = target_n[k] - cents[k]
         p = p[rng.choice(len(p), cfg.num_points, replace=len(p) < cfg.num_points)]
@@ -448,10 +484,15 @@ def optimize_object(
             can = shape - shape.mean(0) if template is None else shape
             x0 = (can @ Rp.transpose(1, 2) + torch.as_tensor(t_init, dtype=dt)[:, None]).double().numpy() * D + centre
         shifts, reinit = reinit_missing_frames(x0, masks, good, cfg.reinit_miss)
+        shifts[:h] = 0.0
         t_init = t_init + shifts / D
     w = torch.zeros(t_frames, 3, dtype=dt, requires_grad=True)
     tr = torch.as_tensor(t_init, dtype=dt).clone().requires_grad_(True)
     log_s = torch.zeros(t_frames, dtype=dt, requires_grad=True)
+    if h:
+        with torch.no_grad():
+            log_s[:h] = torch.as_tensor(np.log(np.asarray(head[2], np.float64)), dtype=dt)
+        freeze_rows([w, tr, log_s], h)
     params = [w, tr, log_s] + ([shape] if template is None else [])
     opt = torch.optim.Adam(params, lr=cfg.lr)
     losses = ObjectLosses(target_n, masks, cfg, centre, D, frame_weight=good.astype(np.float64))
@@ -482,4 +523,8 @@ def optimize_object(
         o = remove_outliers(o)
     history.update(seconds=time.time() - t0, canonical_frame=k, gate=float(gate), frames_gated=int(good.sum()), reinitialised=reinit,
                    normalising_size_m=D)  # fmt: skip
-    return ObjectTrack(o.astype(np.float32), R.astype(np.float32), t_m.astype(np.float32), s.astype(np.float32), k, history)
+    optimised = None if template is None else np.asarray(template, np.float32)
+    if template is None:
+        optimised = ((shape.detach() - shape.detach().mean(0)).double().numpy() * D).astype(np.float32)
+    return ObjectTrack(o.astype(np.float32), R.astype(np.float32), t_m.astype(np.float32), s.astype(np.float32), k, history,
+                       optimised)  # fmt: skip
