@@ -29,7 +29,8 @@ in front of the ball count as ball); and frames 528-579 of ``vtest.avi`` (768x57
 leaflet; no GT: the checks that fire and the keyframe's flag).
 
 Run: ``python benchmarks/bench_prepare.py --dataset DS/test [--per-category 1] [--alternatives]
-[--stops] [--record]``. ``--record`` writes the means into docs/results.md (benchmarks/common.py).
+[--stops] [--keep DIR] [--record]``; ``--keep DIR`` keeps each prepared clip and the pose model's
+raw output (``pose_frames.npz``: probability, landmarks, found) for looking at. ``--record`` writes the means into docs/results.md (benchmarks/common.py).
 
 ``--track RUNS`` goes on from the clip to the tracked result: each prepared sequence (the clip's
 masks, the GT K) gets the GT of its source for scoring and is tracked by ``intertrack track``
@@ -216,6 +217,14 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
         row["alternatives"] = alt
     if args.track:
         row["tracked"] = _track_both(d, out / "warn", args.track / d.name)
+    if args.keep:  # the prepared clip and the pose model's raw output, for looking at
+        dest = args.keep / d.name
+        if dest.exists():
+            shutil.rmtree(dest)
+        shutil.copytree(out / "warn", dest)
+        np.savez_compressed(dest / "pose_frames.npz", prob=np.stack([f.prob for f in seg.frames]),
+                            landmarks=np.stack([f.landmarks for f in seg.frames]),
+                            found=np.array([f.found for f in seg.frames]))  # fmt: skip
     return row
 
 
@@ -297,6 +306,7 @@ def main() -> None:
     ap.add_argument("--alternatives", action="store_true", help="the keyframe IoU of each box alternative alone")
     ap.add_argument("--real", type=Path, default=OPENCV_DATA, help="folder with basketball1/2.png and vtest.avi")
     ap.add_argument("--record", action="store_true", help="write the means into docs/results.md")
+    ap.add_argument("--keep", type=Path, default=None, help="keep each prepared clip and the raw pose output here")
     ap.add_argument("--track", type=Path, default=None, help="also track each prepared clip and its source into this folder")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)

@@ -508,3 +508,88 @@ def test_grey_clip_end_to_end(tmp_path):
     assert r.num_frames == 6
     for i in range(6):
         assert _iou(seq.frame(i).object_mask, gts[i]) > 0.8, i
+
+
+# ---------------------------------------------------------------- person masks with occluders
+
+
+PLANT_TOP = 80
+
+
+def _occluded_person(leg_visibility=0.3, rng_seed=0):
+    """A person (red shirt, dark trousers) behind a plant (textured green, wider than the person)
+    that hides the legs from y = PLANT_TOP down; the pose model's mask covers the whole body, plant
+    included (as MediaPipe's does). Returns (rgb, prob, landmarks, visible person)."""
+    rng = np.random.default_rng(rng_seed)
+    im = np.clip(_background(rng_seed).astype(int) // 4 + (90, 50, 30), 0, 255).astype(np.uint8)  # brown floor
+    im[:70] = np.clip(im[:70].astype(int) // 3 + (150, 160, 190), 0, 255)  # pale wall
+    person = np.zeros((H, W), bool)
+    person[20:60, 62:90] = True  # torso
+    person[60:112, 64:74] = person[60:112, 78:88] = True  # legs
+    yy, xx = np.mgrid[:H, :W]
+    person |= (xx - 76) ** 2 + (yy - 13) ** 2 <= 36  # head
+    im[person] = (200, 40, 50)
+    im[60:112][person[60:112]] = (40, 40, 70)
+    im[(xx - 76) ** 2 + (yy - 13) ** 2 <= 36] = (210, 160, 130)
+    plant = (yy >= PLANT_TOP) & (np.abs(xx - 76) < 50)
+    leaves = rng.integers(0, 2, (H, W)).astype(bool) | ~(((yy + xx) // 3) % 3 == 0)
+    im[plant & leaves] = np.clip(np.array((40, 140, 40)) + rng.integers(-25, 26, (int((plant & leaves).sum()), 3)), 0, 255)
+    im[plant & ~leaves] = (20, 80, 25)
+    prob = np.zeros((H, W), np.float32)
+    prob[person] = 1.0
+    prob[(yy >= PLANT_TOP) & (yy < 114) & (xx >= 62) & (xx < 90)] = 1.0  # the pose mask spread over the plant
+    lm = np.ones((33, 5), np.float32)
+    pts = {0: (76, 13), 11: (64, 22), 12: (88, 22), 13: (60, 40), 14: (92, 40), 15: (62, 56), 16: (90, 56),
+           23: (68, 60), 24: (84, 60), 25: (69, 86), 26: (83, 86), 27: (69, 108), 28: (83, 108)}  # fmt: skip
+    for j in range(33):
+        x, y = pts.get(j, pts[0] if j < 11 else pts[15] if j in (17, 19, 21) else pts[16] if j in (18, 20, 22)
+                       else pts[27] if j in (29, 31) else pts[28])  # fmt: skip
+        lm[j, :2] = x / W, y / H
+    lm[25:33, 3] = leg_visibility
+    return im, prob, lm, person & ~plant
+
+
+def test_person_mask_behind_an_occluder():
+    from intertrack.prepare.masks_human import refine_person
+
+    rgb, prob, lm, visible = _occluded_person()
+    base = prob > 0.5
+    assert _iou(base, visible) < 0.65
+    mask, zone = refine_person(rgb, prob, lm)
+    assert zone.any() and _iou(mask, visible) > 0.85
+    assert mask[25:55, 65:88].all()  # the torso (visible, inside the mask's core) is kept
+    # every landmark visible: nothing is re-decided
+    mask, zone = refine_person(rgb, prob, _occluded_person(leg_visibility=0.95)[2])
+    assert not zone.any() and (mask == base).all()
+    # the hidden legs are behind the object (a big box carried low): its mask takes them out, nothing else
+    obj = np.zeros((H, W), bool)
+    obj[40:116, 40:112] = True
+    mask, zone = refine_person(rgb, prob, lm, obj)
+    assert not zone.any() and (mask == (base & ~obj)).all()
+    # no landmarks: the pose mask as it is
+    assert (refine_person(rgb, prob, None)[0] == base).all()
+
+
+class OccludedSegmenter(FakeSegmenter):
+    """The pose model of :func:`_occluded_person` on every frame."""
+
+    def submit(self, rgb):
+        _, prob, lm, _ = _occluded_person()
+        self.queue.append(PoseFrame(True, (prob * 255).astype(np.uint8), lm, np.ones((33, 4), np.float32)))
+
+
+def test_prepare_keeps_the_plant_out_of_the_person_mask(tmp_path):
+    rgb, _, _, visible = _occluded_person()
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i in range(3):
+        im = rgb.copy()
+        im[5:25, 120 + i:140 + i] = (250, 220, 0)  # the object: a yellow box at the top right
+        Image.fromarray(im).save(clip / f"{i}.png")
+    for occluders, lo, hi in ((True, 0.85, 1.0), (False, 0.0, 0.65)):
+        out = tmp_path / f"seq{occluders}"
+        prepare_video(clip, out, box="116,2,28,26", segmenter=OccludedSegmenter(), progress=False,
+                      config=PrepareConfig(qc="warn", person_occluders=occluders))  # fmt: skip
+        seq = read_sequence(out)
+        for i in range(3):
+            assert lo < _iou(seq.frame(i).human_mask, visible) <= hi, (occluders, i)

@@ -32,6 +32,7 @@ def prepare(
     qc: Literal["stop", "warn"] = "stop",
     preview_frames: int = 8,
     person_confidence: float = 0.1,
+    person_occluders: bool = True,
     interactive: bool = False,
     port: int = 0,
     setup: bool = False,
@@ -65,6 +66,9 @@ def prepare(
         preview_frames: frames on the contact sheet.
         person_confidence: minimum person-detection confidence of the pose model (raise it if it
             finds a person where there is none).
+        person_occluders: where the pose model calls a body part hidden away from the object,
+            re-decide the person mask there by the frame's colours and edges (its mask spreads over
+            a plant or furniture in front of the body); --no-person-occluders keeps it as it is.
         interactive: after preparing, serve a page on 127.0.0.1 (the URL is printed) that shows
             every frame with its masks and takes clicks (shift-click or the toggle: negative); the
             clicks of a frame rerun the preparation as --click does, from that frame on; "done"
@@ -93,9 +97,10 @@ def prepare(
 
     save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                 checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
-                max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence)  # fmt: skip
+                max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence,
+                person_occluders=person_occluders)  # fmt: skip
     cfg = PrepareConfig(max_side=max_side, qc="warn" if interactive else qc, preview_frames=preview_frames,
-                        person_confidence=person_confidence)  # fmt: skip
+                        person_confidence=person_confidence, person_occluders=person_occluders)  # fmt: skip
     kwargs = dict(box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard, board=(cols, rows),
                   exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg)  # fmt: skip
     if interactive:
@@ -111,7 +116,8 @@ def prepare(
         r, click = server.result, server.click_strings()
         save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                     checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
-                    max_side=max_side, qc="warn", preview_frames=preview_frames, person_confidence=person_confidence)  # fmt: skip
+                    max_side=max_side, qc="warn", preview_frames=preview_frames, person_confidence=person_confidence,
+                    person_occluders=person_occluders)  # fmt: skip
         if click:
             print("the same masks headless: the command without --interactive, with --qc warn and " + server.click_flags)
     else:

@@ -46,6 +46,7 @@ from intertrack.prepare.masks_human import (
     HumanSegmenter,
     landmarks_to_pixels,
     pnp_hips,
+    refine_person,
 )
 from intertrack.prepare.masks_object import (
     ObjectPropagator,
@@ -76,6 +77,10 @@ class PrepareConfig:
     person_confidence: float = 0.1
     """MediaPipe's minimum person-detection confidence (its default 0.5 misses 10-70% of the frames
     of ProciGen-Video clips with a carried object in front of the body; 0.1 misses under 10%)."""
+    person_occluders: bool = True
+    """re-decide the person mask by colour where the pose model calls a body part hidden away from
+    the object (:func:`~intertrack.prepare.masks_human.refine_person`): its mask spreads over what
+    stands in front of the body there."""
 
 
 class PrepareQCError(UserError):
@@ -104,6 +109,20 @@ def _box_json(mask: np.ndarray) -> str:
     if not len(xs):
         return "?"
     return f"{xs.min()},{ys.min()},{xs.max() - xs.min() + 1},{ys.max() - ys.min() + 1}"
+
+
+def _write_frame(writer: SequenceWriter, i: int, rgb: np.ndarray, human: np.ndarray, obj: np.ndarray,
+                 refine: tuple | None) -> None:  # fmt: skip
+    """Write frame ``i``; with ``refine`` (the processing-size frame, person probability,
+    landmarks and object mask) the person mask is first re-decided where the pose model calls the
+    body hidden (:func:`~intertrack.prepare.masks_human.refine_person`). On the writer thread: the
+    refinement runs beside the next frame's object work."""
+    if refine is not None:
+        refined, zone = refine_person(*refine)
+        if zone.any():
+            size = (human.shape[1], human.shape[0])
+            human = np.where(resize_mask(zone, size), resize_mask(refined, size), human) & ~obj
+    writer.write_frame(i, rgb, human, obj)
 
 
 def _hint_flag(h: Hint) -> str:
@@ -216,7 +235,7 @@ def prepare_video(
     s = pw / W
     state = _State(out, {"video": str(Path(video).resolve()), "size": [W, H], "processing": [pw, ph],
                          "propagation": dataclasses.asdict(cfg.propagation),
-                         "person_confidence": cfg.person_confidence})  # fmt: skip
+                         "person_confidence": cfg.person_confidence, "person_occluders": cfg.person_occluders})  # fmt: skip
     start = state.start_frame(hints)
     prev_obj_full = None
     needs_prev = start not in hints or (hints[start].box is None and hints[start].mask is None)  # clicks alone
@@ -363,7 +382,8 @@ def prepare_video(
                     log.warning("frame %d: object mask check failed: %s (going on: --qc warn)", i, qc.reason)
                 while len(pending) >= 4:
                     pending.popleft().result()
-                pending.append(pool.submit(writer.write_frame, i, rgb, human_full, obj_full))
+                refine = (proc, prob, pose.landmarks, m) if cfg.person_occluders and pose.found else None
+                pending.append(pool.submit(_write_frame, writer, i, rgb, human_full, obj_full, refine))
                 t4 = time.perf_counter()
                 times["pose_wait"] += t1 - t0
                 times["object"] += t2 - t1
