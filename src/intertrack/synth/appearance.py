@@ -13,12 +13,13 @@ import numpy as np
 import torch
 
 from intertrack.body.base import BodyModel
+from intertrack.synth import texture as tx
 from intertrack.synth.shading import SurfaceTexture
+from intertrack.synth.texture import SKIN_TONES
 
 __all__ = ["CLOTH_ROUGHNESS", "OBJECT_ROUGHNESS", "SHOE_ROUGHNESS", "SKIN_ROUGHNESS", "SKIN_TONES", "BodyAppearance",
            "body_appearance", "object_roughness"]  # fmt: skip
 
-SKIN_TONES = np.array([[255, 224, 196], [241, 194, 125], [224, 172, 105], [198, 134, 66], [141, 85, 36], [92, 56, 30]])
 SKIN_ROUGHNESS = 0.55
 """Skin: a soft sheen (the usual PBR value for skin is 0.5-0.6)."""
 CLOTH_ROUGHNESS = 0.9
@@ -45,13 +46,11 @@ def body_appearance(model: BodyModel, rng: np.random.Generator, *, textured: boo
     the UV rasterisation once per model and size a few seconds more); the vertex colours are then
     the texture's average around each vertex and the regions also give hair (from the texture's
     layout). Without it the draws and the result are those of the flat look."""
-    from intertrack.synth import texture as tx
-
     with torch.no_grad():
         out = model(model.rest_params(1))
     v, j = out.vertices[0].numpy(), out.joints[0].numpy()
     J = {n: j[i] for i, n in enumerate(model.joint_names)}
-    skin = np.clip(SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.9, 1.05), 0, 255)
+    skin = tx.random_skin(rng)
     if textured:
         atlas = tx.uv_atlas(model, size)
         layout = tx.ClothingLayout.random(rng)

@@ -39,11 +39,13 @@ __all__ = [
     "SHIRT",
     "SHOES",
     "SKIN",
+    "SKIN_TONES",
     "ClothingLayout",
     "UVAtlas",
     "anny_data_dir",
     "body_texture",
     "paint_body_texture",
+    "random_skin",
     "region_labels",
     "uv_atlas",
     "vertex_colors",
@@ -51,6 +53,8 @@ __all__ = [
 
 SKIN, SHIRT, LEGS, SHOES, HAIR = 0, 1, 2, 3, 4
 """Region labels."""
+SKIN_TONES = np.array([[255, 224, 196], [241, 194, 125], [224, 172, 105], [198, 134, 66], [141, 85, 36], [92, 56, 30]])
+"""sRGB skin tones the synthetic people are drawn from (light to dark)."""
 _EYE, _MOUTH = 1, 2  # parts of the mesh other than the skin (texel ``part``)
 
 SH3D_DIR = Path("/usr/share/sweethome3d/furniture")
@@ -536,15 +540,18 @@ def vertex_colors(atlas: UVAtlas, image: np.ndarray, *, blur: int = 16) -> np.nd
     return np.clip(np.round(acc / np.maximum(cnt, 1)), 0, 255).astype(np.uint8)
 
 
+def random_skin(rng: np.random.Generator) -> np.ndarray:
+    """A skin colour (3,) in sRGB 0-255: one of :data:`SKIN_TONES`, brightened or darkened a little."""
+    return np.clip(SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.9, 1.05), 0, 255)
+
+
 def body_texture(model: BodyModel, rng: np.random.Generator, size: int = 1024, *, layout: ClothingLayout | None = None,
                  skin: np.ndarray | None = None) -> SurfaceTexture:  # fmt: skip
     """A painted ``size`` x ``size`` texture for Anny's full topology (``model``): random clothing
     layout and skin tone unless given."""
-    from intertrack.synth.appearance import SKIN_TONES
-
     atlas = uv_atlas(model, size)
     if layout is None:
         layout = ClothingLayout.random(rng)
     if skin is None:
-        skin = np.clip(SKIN_TONES[rng.integers(len(SKIN_TONES))] * rng.uniform(0.9, 1.05), 0, 255)
+        skin = random_skin(rng)
     return paint_body_texture(atlas, rng, layout, skin)
