@@ -359,3 +359,25 @@ def test_chunked_recon_resumes_to_the_same_points(tmp_path, monkeypatch):
     assert frames == [list(range(16, 18))], "only the chunk after the last one kept"
     _assert_same(whole, _arrays(tmp_path / "stopped/recon/points.npz"))
     assert isinstance(open_npz(tmp_path / "stopped/recon/points.npz")["human_points"], np.memmap)
+
+
+def test_a_known_height_reads_the_masks_a_chunk_at_a_time():
+    """rescale_to_height with a function of frames (the pipeline's, for long sequences) gives the
+    scale of the whole mask array at once."""
+    from intertrack.body import load_body_model
+    from intertrack.human.stage import rescale_to_height
+
+    body = load_body_model("anny", topology="tracking")
+    t = 70
+    p = body.rest_params(t)
+    p.transl = p.transl + torch.tensor([0.0, 0.0, 3.0], dtype=p.transl.dtype) + 0.01 * torch.arange(t)[:, None]
+    with torch.no_grad():
+        arrays = {**p.to_numpy("param_"), "vertices_tracking": body(p).vertices.numpy()}
+    yy, xx = np.mgrid[:30, :40]
+    masks = np.stack([(np.abs(xx - 20) < 4 + i % 5) & (np.abs(yy - 15) < 10) for i in range(t)])
+    K = [[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]]
+    whole, k_whole = rescale_to_height(arrays, 1.7, K=K, human_masks=masks)
+    asked = []
+    parts, k_parts = rescale_to_height(arrays, 1.7, K=K, human_masks=lambda f: asked.append(f) or masks[list(f)])
+    assert asked == [range(0, 64), range(64, 70)]
+    assert k_parts == k_whole and float(parts["image_size_ratio"]) == float(whole["image_size_ratio"]) != 1.0

@@ -336,7 +336,7 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     height = None
     if human is not None and cfg.person_height is not None:
         height = gt_person_height(seq) if cfg.person_height == "gt" else float(cfg.person_height)
-        human, k = rescale_to_height(human, height, K=seq.meta.K, human_masks=seq.masks()[1])
+        human, k = rescale_to_height(human, height, K=seq.meta.K, human_masks=lambda frames: seq.masks(frames)[1])
         scene = points.scaled(k)
         log.info("person height %.3f m: scene scaled by %.4f about the camera (body / mask image size %.3f)", height, k,
                  float(human["image_size_ratio"]))  # fmt: skip

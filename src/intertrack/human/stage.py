@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -344,6 +345,12 @@ def image_size_ratio(vertices: np.ndarray, K: np.ndarray, human_masks: np.ndarra
     """How large the tracked body looks against the person mask: the median over frames (those with
     at least ``min_pixels`` mask pixels) of sqrt(area of the bounding box of the projected
     ``vertices`` (T, V, 3) / area of the mask's bounding box); 1 where none has enough pixels."""
+    ratios = _size_ratios(vertices, K, human_masks, min_pixels)
+    return float(np.median(ratios)) if ratios else 1.0
+
+
+def _size_ratios(vertices: np.ndarray, K: np.ndarray, human_masks: np.ndarray, min_pixels: int = 50) -> list[float]:
+    """The per-frame ratios of :func:`image_size_ratio` (frames without enough mask pixels left out)."""
     K = np.asarray(K, np.float64)
     ratios = []
     for v, m in zip(np.asarray(vertices, np.float64), human_masks, strict=True):
@@ -353,11 +360,11 @@ def image_size_ratio(vertices: np.ndarray, K: np.ndarray, human_masks: np.ndarra
         uv = (v @ K.T)[:, :2] / v[:, 2:]
         body = np.ptp(uv[:, 0]) * np.ptp(uv[:, 1])
         ratios.append(np.sqrt(body / ((box[2] - box[0]) * (box[3] - box[1]))))
-    return float(np.median(ratios)) if ratios else 1.0
+    return ratios
 
 
 def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K: np.ndarray | None = None,
-                      human_masks: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], float]:  # fmt: skip
+                      human_masks: np.ndarray | Callable[[range], np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], float]:  # fmt: skip
     """The human stage's ``arrays`` with the scene scaled by k about the camera centre (vertices,
     translations and per-frame scales times k: every projection unchanged), to the depth at which a
     person ``person_height`` metres tall, in the tracked pose, looks as large as the person mask:
@@ -365,8 +372,9 @@ def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K:
     ``human_masks`` (T, H, W) through ``K`` (left out without them: the body then stands exactly that
     tall). The body keeps its shape's proportions, so it stands ratio x ``person_height`` tall. A known
     height replaces the size prior that fixes the depth of a reconstruction from one image (docs/tracking.md,
-    "A known height"). Returns (arrays with ``scene_scale``, ``person_height`` and
-    ``image_size_ratio`` added, k)."""
+    "A known height"). ``human_masks`` may be a function of a range of frames returning their masks:
+    the body and the masks are then taken 64 frames at a time (a long sequence). Returns (arrays with
+    ``scene_scale``, ``person_height`` and ``image_size_ratio`` added, k)."""
     if not 0.3 < person_height < 3.0:
         raise UserError(f"person height must be in metres, between 0.3 and 3, got {person_height}")
     k = person_height / tracked_height(arrays)
@@ -374,7 +382,14 @@ def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K:
     if human_masks is not None:
         if K is None:
             raise ValueError("rescale_to_height: human_masks need K")
-        ratio = image_size_ratio(full_mesh(arrays)[0], K, human_masks)
+        if callable(human_masks):
+            t_frames, ratios = len(arrays["vertices_tracking"]), []
+            for a in range(0, t_frames, 64):
+                part = {name: v[a : a + 64] for name, v in arrays.items() if name.startswith("param_")}
+                ratios += _size_ratios(full_mesh(part)[0], K, human_masks(range(a, min(a + 64, t_frames))))
+            ratio = float(np.median(ratios)) if ratios else 1.0
+        else:
+            ratio = image_size_ratio(full_mesh(arrays)[0], K, human_masks)
     k *= ratio
     out = dict(arrays)
     for key in ("vertices_tracking", "param_transl", "param_scale"):
