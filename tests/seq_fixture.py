@@ -69,3 +69,23 @@ def tiny_track_weights(folder: Path) -> tuple[Path, Path]:
                         layers=1)  # fmt: skip
     topnet = save_state(folder / "topnet.safetensors", TOPNet(tcfg), {"model": "topnet", "config": tcfg.to_json()})
     return corrae, topnet
+
+
+def tiny_track_config(weights: tuple[Path, Path], *, seed: int = 0, eval_samples: int = 500, **kw):
+    """A :class:`~intertrack.pipeline.TrackConfig` that runs every stage in seconds on noisy-gt points
+    with :func:`tiny_track_weights`: a few steps and a few hundred points per stage; ``object`` and
+    ``human`` (stage configs) and any other TrackConfig field may be given."""
+    from intertrack.human.optimize import HumanOptConfig
+    from intertrack.human.stage import HumanStageConfig
+    from intertrack.joint.optimize import JointOptConfig
+    from intertrack.object.optimize import ObjectOptConfig
+    from intertrack.object.stage import ObjectStageConfig
+    from intertrack.pipeline import TrackConfig
+    from intertrack.recon.noisy_gt import NoisyGTConfig
+
+    corrae, topnet = weights
+    obj = kw.pop("object", ObjectStageConfig(opt=ObjectOptConfig(steps=4, num_points=200, target_points=200, render_size=32),
+                                             topnet_weights=topnet))  # fmt: skip
+    human = kw.pop("human", HumanStageConfig(opt=HumanOptConfig(steps=3, num_points=200), corrae_weights=corrae))
+    return TrackConfig(recon="noisy-gt", noisy=NoisyGTConfig(num_points=300, seed=seed), human=human, object=obj,
+                       joint=JointOptConfig(steps=2), eval_samples=eval_samples, **kw)  # fmt: skip

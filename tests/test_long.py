@@ -13,14 +13,12 @@ from intertrack.data.sequence import read_sequence
 from intertrack.errors import UserError
 from intertrack.human.optimize import HumanOptConfig, optimize_human
 from intertrack.human.stage import HumanStageConfig
-from intertrack.joint.optimize import JointOptConfig
 from intertrack.object.optimize import ObjectOptConfig
 from intertrack.object.stage import ObjectStageConfig
 from intertrack.ops.windows import WindowConfig, plan_windows
 from intertrack.pipeline import TrackConfig, run_track
-from intertrack.recon.noisy_gt import NoisyGTConfig
 
-from seq_fixture import tiny_track_weights, write_seq
+from seq_fixture import tiny_track_config, tiny_track_weights, write_seq
 
 WIN = WindowConfig(size=8, overlap=2)
 
@@ -31,12 +29,7 @@ def weights(tmp_path_factory):
 
 
 def _cfg(weights, **kw) -> TrackConfig:
-    corrae, topnet = weights
-    obj = kw.pop("object", ObjectStageConfig(opt=ObjectOptConfig(steps=4, num_points=200, target_points=200, render_size=32),
-                                             topnet_weights=topnet))  # fmt: skip
-    human = kw.pop("human", HumanStageConfig(opt=HumanOptConfig(steps=3, num_points=200), corrae_weights=corrae))
-    return TrackConfig(recon="noisy-gt", noisy=NoisyGTConfig(num_points=300), human=human, object=obj,
-                       joint=JointOptConfig(steps=2), eval_samples=300, overlay=False, recording=False, **kw)  # fmt: skip
+    return tiny_track_config(weights, eval_samples=300, overlay=False, recording=False, **kw)
 
 
 def _arrays(path) -> dict[str, np.ndarray]:

@@ -11,14 +11,12 @@ import pytest
 from intertrack.configs import apply_preset
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.human.stage import HumanStageConfig
-from intertrack.joint.optimize import JointOptConfig
 from intertrack.object.optimize import ObjectOptConfig
 from intertrack.object.stage import ObjectStageConfig
 from intertrack.pipeline import TrackConfig, run_track
-from intertrack.recon.noisy_gt import NoisyGTConfig
 from intertrack.viz.result import TrackResult
 
-from seq_fixture import tiny_track_weights, write_seq
+from seq_fixture import tiny_track_config, tiny_track_weights, write_seq
 
 
 @pytest.fixture(scope="module")
@@ -27,12 +25,7 @@ def weights(tmp_path_factory):
 
 
 def _cfg(weights, **kw) -> TrackConfig:
-    corrae, topnet = weights
-    obj = kw.pop("object", ObjectStageConfig(opt=ObjectOptConfig(steps=4, num_points=200, target_points=200, render_size=32),
-                                             topnet_weights=topnet))  # fmt: skip
-    return TrackConfig(recon="noisy-gt", noisy=NoisyGTConfig(num_points=300, seed=kw.pop("seed", 0)),
-                       human=HumanStageConfig(opt=HumanOptConfig(steps=3, num_points=200), corrae_weights=corrae),
-                       object=obj, joint=JointOptConfig(steps=2), eval_samples=500, **kw)  # fmt: skip
+    return tiny_track_config(weights, **kw)
 
 
 def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monkeypatch):

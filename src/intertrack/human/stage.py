@@ -92,7 +92,7 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     from intertrack.models.corrae import load_corrae
 
     body = load_body_model("anny", topology="tracking")
-    hp = torch.as_tensor(points.human_points)
+    hp = torch.as_tensor(np.array(points.human_points))  # a copy: the cached points may be a read-only memmap
     prior = GaussianPosePrior.fit(body)
     t0 = time.time()
     out: dict[str, np.ndarray] = {}

@@ -81,6 +81,32 @@ def load_template(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return v.astype(np.float32), np.asarray(mesh.faces, dtype=np.int64)
 
 
+def _chosen_visibility(cfg: ObjectStageConfig, seq: IntertrackSequence, vis_pts: np.ndarray,
+                       vis_masks: np.ndarray | None) -> np.ndarray:  # fmt: skip
+    """The per-frame visibility ``cfg.visibility`` names: from the points, or from the masks (which need
+    ``object_full_mask.png`` in every frame)."""
+    if cfg.visibility != "masks":
+        return vis_pts
+    if vis_masks is None:
+        raise UserError(f"{seq.root}: --visibility masks needs object_full_mask.png in every frame (synthetic data)")
+    return vis_masks
+
+
+def _initial_rotations(cfg: ObjectStageConfig, seq: IntertrackSequence, human: dict[str, np.ndarray], vis: np.ndarray,
+                       progress: bool) -> np.ndarray:  # fmt: skip
+    """The object's starting rotations (T, 3, 3): the GT's with ``--rotations gt``, else TOPNet's from the
+    frames, the tracked body and the visibility."""
+    if cfg.rotations == "gt":
+        gt = seq.gt_object()
+        if gt is None:
+            raise UserError(f"{seq.root}: --rotations gt needs gt/object.npz")
+        return gt.R.astype(np.float64)
+    from intertrack.object.rotation import estimate_rotations
+
+    return estimate_rotations(seq, BodyParams.from_numpy(human, "param_"), vis, weights=cfg.topnet_weights,
+                              window=cfg.topnet_window, progress=progress)  # fmt: skip
+
+
 def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: PointsSeq, human: dict[str, np.ndarray],
                      *, progress: bool = True, window: WindowConfig | None = None, cache: Path | None = None,
                      key: str = "") -> dict[str, np.ndarray]:  # fmt: skip
@@ -107,25 +133,10 @@ def run_object_stage(cfg: ObjectStageConfig, seq: IntertrackSequence, points: Po
     vis_masks = None
     if m_full is not None:  # the masks are already read: no second pass through the files
         vis_masks = np.array([visibility_from_masks(o, f) for o, f in zip(m_obj, m_full, strict=True)], dtype=np.float32)
-    if cfg.visibility == "masks":
-        if vis_masks is None:
-            raise UserError(f"{seq.root}: --visibility masks needs object_full_mask.png in every frame (synthetic data)")
-        vis = vis_masks
-    else:
-        vis = vis_pts
+    vis = _chosen_visibility(cfg, seq, vis_pts, vis_masks)
     timings["visibility"] = time.time() - t0
     t0 = time.time()
-    if cfg.rotations == "gt":
-        gt = seq.gt_object()
-        if gt is None:
-            raise UserError(f"{seq.root}: --rotations gt needs gt/object.npz")
-        R_init = gt.R.astype(np.float64)
-    else:
-        from intertrack.object.rotation import estimate_rotations
-
-        body_params = BodyParams.from_numpy(human, "param_")
-        R_init = estimate_rotations(seq, body_params, vis, weights=cfg.topnet_weights, window=cfg.topnet_window,
-                                    progress=progress)  # fmt: skip
+    R_init = _initial_rotations(cfg, seq, human, vis, progress)
     timings["rotations"] = time.time() - t0
     t0 = time.time()
     masks = crop_masks(m_obj, m_hum, seq.camera.K, cfg.opt.render_size)
@@ -200,24 +211,10 @@ def run_object_windows(cfg: ObjectStageConfig, seq: IntertrackSequence, points: 
         raise UserError(f"{seq.root}: object_mask.png is empty in every frame; the object stage needs object masks "
                         "(make them with `intertrack prepare`, or run --stages recon,human)")  # fmt: skip
     vis_masks = None if vis_masks is None else np.concatenate(vis_masks)
-    if cfg.visibility == "masks":
-        if vis_masks is None:
-            raise UserError(f"{seq.root}: --visibility masks needs object_full_mask.png in every frame (synthetic data)")
-        vis = vis_masks
-    else:
-        vis = np.concatenate(vis_pts)
+    vis = _chosen_visibility(cfg, seq, np.concatenate(vis_pts), vis_masks)
     timings["visibility"] = time.time() - t0
     t0 = time.time()
-    if cfg.rotations == "gt":
-        gt = seq.gt_object()
-        if gt is None:
-            raise UserError(f"{seq.root}: --rotations gt needs gt/object.npz")
-        R_init = gt.R.astype(np.float64)
-    else:
-        from intertrack.object.rotation import estimate_rotations
-
-        R_init = estimate_rotations(seq, BodyParams.from_numpy(human, "param_"), vis, weights=cfg.topnet_weights,
-                                    window=cfg.topnet_window, progress=progress)  # fmt: skip
+    R_init = _initial_rotations(cfg, seq, human, vis, progress)
     timings["rotations"] = time.time() - t0
     t0 = time.time()
     opt = cfg.opt
