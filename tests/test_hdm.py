@@ -478,13 +478,13 @@ def test_recon_command_without_gt(tmp_path, small_weights):
 
     root = write_seq(tmp_path / "s", t=3, synthetic=False)
     shutil.rmtree(root / "gt")
-    args = ["recon", str(root), "--out", str(tmp_path / "run"), "--steps", "2", "--hdm.stage2-steps", "2",
+    args = ["recon", str(root), "--out", str(tmp_path / "run"), "--recon", "hdm", "--steps", "2", "--hdm.stage2-steps", "2",
             "--hdm.stage1-points", "128", "--hdm.num-points", "32", "--hdm.weights-stage1", str(small_weights[0]),
             "--hdm.weights-stage2", str(small_weights[1])]  # fmt: skip
     assert main(args) == 0
     pts = PointsSeq.load(tmp_path / "run/recon/points.npz")
     assert len(pts) == 3 and pts.source == "hdm" and pts.info["config"]["steps"] == 2
-    assert main(["recon", str(root), "--out", str(tmp_path / "run2"), "--hdm.weights-stage1", str(tmp_path / "nope")]) == 2
+    assert main(["recon", str(root), "--out", str(tmp_path / "run2"), "--recon", "hdm", "--hdm.weights-stage1", str(tmp_path / "nope")]) == 2
 
 
 def test_track_runs_end_to_end_from_hdm_without_gt(tmp_path, small_weights):
