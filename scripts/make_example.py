@@ -2,11 +2,11 @@
 its frames as an H.264 video, its ground truth for scoring, and the box and intrinsics a user
 would give `intertrack prepare`.
 
-    intertrack synth --out DS --sequences 1 --categories box --frames 48 --seed 5
-    python scripts/make_example.py DS/train/00000_box_carry --out examples/box_carry \
-        --synth-command "intertrack synth --out DS --sequences 1 --categories box --frames 48 --seed 5"
+    intertrack synth --out DS --sequences 2 --categories box,backpack --frames 48 --seed 5
+    python scripts/make_example.py DS/train/00001_backpack_carry --out examples/backpack_carry \
+        --synth-command "intertrack synth --out DS --sequences 2 --categories box,backpack --frames 48 --seed 5"
 
-Writes OUT/clip.mp4, OUT/gt/*.npz (the sequence's GT, unchanged), OUT/example.json (box of the
+Writes OUT/clip.mp4, OUT/gt/*.npz (the sequence's GT arrays, compressed), OUT/example.json (box of the
 object's mask on frame 0 with a margin, K, fps, category, how it was made, licences).
 """
 
