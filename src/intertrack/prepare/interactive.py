@@ -43,6 +43,7 @@ __all__ = ["PAGE", "PrepareServer"]
 
 log = logging.getLogger(__name__)
 MAX_BODY = 1 << 20
+DISCARD_LIMIT = 64 << 20  # a refused body up to this size is read before the 413 is sent
 
 
 class _Problem(Exception):
@@ -227,6 +228,17 @@ class PrepareServer:
                 self.end_headers()
                 self.wfile.write(body)
 
+            def _discard(self, n: int) -> None:
+                """Read and drop up to DISCARD_LIMIT bytes of a refused body; past that, close the connection."""
+                left = min(n, DISCARD_LIMIT)
+                while left > 0:
+                    chunk = self.rfile.read(min(left, 1 << 16))
+                    if not chunk:
+                        break
+                    left -= len(chunk)
+                if n > DISCARD_LIMIT:
+                    self.close_connection = True
+
             def _json(self, obj: dict, status: HTTPStatus = HTTPStatus.OK) -> None:
                 self._send(status, json.dumps(obj).encode(), "application/json")
 
@@ -248,6 +260,7 @@ class PrepareServer:
                     if method == "POST" and path in ("/api/clicks", "/api/done"):
                         n = int(self.headers.get("Content-Length") or 0)
                         if n > MAX_BODY:
+                            self._discard(n)  # read it first: a client still sending gets the 413, not a broken pipe
                             raise _Problem(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"request of {n} bytes (at most {MAX_BODY})")
                         body = self.rfile.read(n)
                         if path == "/api/done":
