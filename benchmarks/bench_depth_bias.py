@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from intertrack.data.result import TrackResult
 from intertrack.data.sequence import find_sequences, read_sequence
 from intertrack.eval import Part
 from intertrack.eval.track import evaluate_track
 from intertrack.recon.points import PointsSeq
-from intertrack.viz.result import TrackResult
 
 from common import record
 

@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 
 import intertrack.eval.track as eval_track
+from intertrack.data.result import TrackResult
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.eval.protocols import (
     DEFAULT_THRESHOLDS,
@@ -36,7 +37,6 @@ from intertrack.eval.protocols import (
 )
 from intertrack.ops.knn import nearest
 from intertrack.recon.points import PointsSeq
-from intertrack.viz.result import TrackResult
 
 from common import record
 

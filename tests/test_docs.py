@@ -210,7 +210,7 @@ intertrack synth --out DS --split test \\
 intertrack train hdm --data DS --val-data VAL --stage 1 --device cuda --debug
 ```
 
-and `intertrack.viz.result.TrackResult`, `pip install intertrack[video]`, `src/intertrack/weights`.
+and `intertrack.data.result.TrackResult`, `pip install intertrack[video]`, `src/intertrack/weights`.
 """
 
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from intertrack.body import load_body_model
+from intertrack.data.result import TrackResult
 from intertrack.human.stage import (
     anny_height,
     full_mesh,
@@ -17,7 +18,6 @@ from intertrack.human.stage import (
 )
 from intertrack.pipeline import run_track
 from intertrack.recon.points import PointsSeq
-from intertrack.viz.result import TrackResult
 from test_track import _cfg
 
 from seq_fixture import tiny_track_weights, write_seq

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from intertrack.configs import apply_preset
+from intertrack.data.result import TrackResult
 from intertrack.human.optimize import HumanOptConfig
 from intertrack.human.stage import HumanStageConfig
 from intertrack.object.optimize import ObjectOptConfig
 from intertrack.object.stage import ObjectStageConfig
 from intertrack.pipeline import TrackConfig, run_track
-from intertrack.viz.result import TrackResult
 
 from seq_fixture import tiny_track_config, tiny_track_weights, write_seq
 

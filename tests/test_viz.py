@@ -8,8 +8,8 @@ from PIL import Image
 
 from intertrack.data import read_sequence
 from intertrack.data.files import FormatError
+from intertrack.data.result import TrackResult
 from intertrack.structures import ObjectGT
-from intertrack.viz.result import TrackResult
 
 from seq_fixture import write_seq
 

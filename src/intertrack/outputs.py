@@ -22,9 +22,9 @@ RESULT_CHUNK = 64
 
 
 def build_result(human: dict, obj: dict | None, joint: dict | None):
-    """The :class:`~intertrack.viz.result.TrackResult` of a run from its stage arrays (the joint
+    """The :class:`~intertrack.data.result.TrackResult` of a run from its stage arrays (the joint
     stage's body and rotations when it ran)."""
-    from intertrack.viz.result import TrackResult
+    from intertrack.data.result import TrackResult
 
     body = joint if joint is not None else human
     verts, faces = full_mesh(body)
@@ -136,9 +136,9 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
                   eval_samples: int | None = None, protocols: tuple[str, ...] = PROTOCOLS) -> dict:  # fmt: skip
     """Write result.npz (+ metrics.json with GT, overlay, recording); returns the metrics."""
     from intertrack.data.npz_stream import open_npz
+    from intertrack.data.result import TrackResult
     from intertrack.eval.protocols import Part
     from intertrack.eval.track import evaluate_track
-    from intertrack.viz.result import TrackResult
 
     path = write_result(seq, out / "result.npz", human, obj, joint)
     result = TrackResult.from_arrays(open_npz(path), str(path))  # a long sequence's per-frame arrays mapped, not read

@@ -209,9 +209,9 @@ def evaluate(
     """
     from intertrack.data import FormatError, read_sequence
     from intertrack.data.files import write_json_atomic
+    from intertrack.data.result import TrackResult
     from intertrack.eval import PROTOCOLS, Part
     from intertrack.eval.track import evaluate_track
-    from intertrack.viz.result import TrackResult
 
     path = result / "result.npz" if result.is_dir() else result
     if not path.is_file():

@@ -1,8 +1,9 @@
-"""Readers and writers: the intertrack sequence format, BEHAVE, plain videos."""
+"""Readers and writers: the intertrack sequence format, BEHAVE, plain videos, the tracking result."""
 
 from intertrack.data.behave import BehaveSequence
 from intertrack.data.convert import export_sequence, open_sequence
 from intertrack.data.files import FormatError
+from intertrack.data.result import TrackResult
 from intertrack.data.sequence import (
     FORMAT,
     IntertrackSequence,
@@ -20,6 +21,7 @@ __all__ = [
     "IntertrackSequence",
     "SequenceMeta",
     "SequenceWriter",
+    "TrackResult",
     "VideoSequence",
     "export_sequence",
     "open_sequence",

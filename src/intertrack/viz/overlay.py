@@ -18,9 +18,9 @@ from PIL import Image, ImageDraw
 from tqdm import tqdm
 
 from intertrack.data.files import atomic_path
+from intertrack.data.result import TrackResult
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.structures.camera import Camera
-from intertrack.viz.result import TrackResult
 
 __all__ = ["BODY_COLOR", "OBJECT_COLOR", "OverlayRenderer", "write_overlay", "write_overlay_sheet"]
 

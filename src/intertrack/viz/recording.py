@@ -24,9 +24,9 @@ import numpy as np
 from tqdm import tqdm
 
 from intertrack.data.files import atomic_path
+from intertrack.data.result import TrackResult
 from intertrack.data.sequence import IntertrackSequence
 from intertrack.viz.overlay import BODY_COLOR, OBJECT_COLOR
-from intertrack.viz.result import TrackResult
 
 __all__ = ["ENTITIES", "write_recording"]
 
