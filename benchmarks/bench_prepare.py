@@ -65,10 +65,10 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 class RecordingSegmenter:
-    """The real pose worker, keeping each frame's :class:`~intertrack.prepare.toolenv.PoseFrame`."""
+    """The real pose worker, keeping each frame's :class:`~intertrack.body.mediapipe_pose.PoseFrame`."""
 
     def __init__(self, confidence: float = 0.1):
-        from intertrack.prepare.toolenv import PoseWorker
+        from intertrack.body.mediapipe_pose import PoseWorker
 
         self.worker = PoseWorker(min_detection_confidence=confidence)
         self.frames: list = []

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from intertrack.body.mediapipe_pose import PoseFrame
 from intertrack.data import FormatError, read_sequence
 from intertrack.prepare.hints import parse_box, parse_hints
 from intertrack.prepare.intrinsics import (
@@ -26,7 +27,6 @@ from intertrack.prepare.intrinsics import (
 )
 from intertrack.prepare.masks_object import ObjectPropagator, segment_box, segment_from_box
 from intertrack.prepare.run import PrepareConfig, PrepareQCError, prepare_video
-from intertrack.prepare.toolenv import PoseFrame
 
 cv2 = pytest.importorskip("cv2")
 

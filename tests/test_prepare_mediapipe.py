@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from intertrack.body.mediapipe_pose import PoseWorker, ToolEnvMissing, find_tool_env
 from intertrack.data import read_sequence
 from intertrack.prepare.run import PrepareConfig, prepare_video
-from intertrack.prepare.toolenv import PoseWorker, ToolEnvMissing, find_tool_env
 
 CLIP = Path(__file__).parent / "data" / "prepare_clip"
 

@@ -335,9 +335,9 @@ def test_no_room_keeps_the_old_backgrounds(tmp_path):
 def test_mediapipe_sees_the_rendered_person_facing_the_gt_bodys_way(dataset):
     """The heading cue of ``--heading mediapipe`` on the renders: MediaPipe Pose finds the person
     and its torso faces the way the GT body does (the tool environment of `intertrack prepare --setup`)."""
+    from intertrack.body.mediapipe_pose import ToolEnvMissing, find_tool_env
     from intertrack.human.heading import body_forward, heading_angles, landmark_forward
     from intertrack.human.landmarks import sequence_landmarks
-    from intertrack.prepare.toolenv import ToolEnvMissing, find_tool_env
 
     try:
         find_tool_env()

@@ -80,7 +80,7 @@ def prepare(
     """
     import logging
 
-    from intertrack.prepare.toolenv import setup_tool_env
+    from intertrack.body.mediapipe_pose import setup_tool_env
 
     if setup:
         py = setup_tool_env(python)

@@ -313,8 +313,7 @@ def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
     (person crops made its landmarks worse on two test sequences: 3.9 -> 4.5 and 15.9 -> 17.0 px)."""
     from tqdm import tqdm
 
-    from intertrack.prepare.masks_human import landmarks_to_pixels, pnp_hips
-    from intertrack.prepare.toolenv import PoseWorker
+    from intertrack.body.mediapipe_pose import PoseWorker, landmarks_to_pixels, pnp_hips
 
     path = seq.root / "pose" / "mediapipe.npz"
     if path.is_file():

@@ -29,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 
+from intertrack.body.mediapipe_pose import landmarks_to_pixels, pnp_hips
 from intertrack.data.files import read_mask, write_json_atomic, write_npz_atomic, write_png_atomic
 from intertrack.data.sequence import SequenceMeta, SequenceWriter
 from intertrack.errors import UserError
@@ -44,8 +45,6 @@ from intertrack.prepare.intrinsics import Intrinsics, assumed_warning, resolve_i
 from intertrack.prepare.masks_human import (
     LANDMARK_NAMES,
     HumanSegmenter,
-    landmarks_to_pixels,
-    pnp_hips,
     refine_person,
 )
 from intertrack.prepare.masks_object import (

@@ -1,5 +1,5 @@
 """MediaPipe pose worker: runs inside the *tool* environment (mediapipe 0.10.21, numpy < 2),
-never imported by intertrack itself. Started by :class:`intertrack.prepare.toolenv.PoseWorker`.
+never imported by intertrack itself. Started by :class:`intertrack.body.mediapipe_pose.PoseWorker`.
 
 Protocol (binary pipes; frames are answered in order, and the caller may send the next frame before
 reading an answer, since frames are read on their own thread):
