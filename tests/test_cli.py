@@ -185,7 +185,7 @@ def test_the_parser_shows_the_presets_values_as_defaults(capsys):
 
 
 def test_track_dataset_takes_the_preset_the_same_way(tmp_path, monkeypatch):
-    import intertrack.eval.dataset
+    import intertrack.dataset_track
 
     seen = {}
 
@@ -195,7 +195,7 @@ def test_track_dataset_takes_the_preset_the_same_way(tmp_path, monkeypatch):
         (out / "summary.md").write_text("")
         return {"failed": [], "rows": []}
 
-    monkeypatch.setattr(intertrack.eval.dataset, "track_dataset", track_dataset)
+    monkeypatch.setattr(intertrack.dataset_track, "track_dataset", track_dataset)
     assert main(["track-dataset", "DS", "--out", str(tmp_path / "runs"), "--preset", "paper", "--object.steps", "300",
                  "--sequences", "2"]) == 0  # fmt: skip
     assert seen["cfg"].object.opt.steps == 300 and seen["cfg"].joint.steps == 2500 and seen["sequences"] == 2

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from intertrack.eval.dataset import (
+from intertrack.dataset_track import (
     METRIC_COLUMNS,
     dataset_sequences,
     metrics_row,

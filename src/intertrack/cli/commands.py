@@ -677,8 +677,8 @@ def track_dataset(
         workers: sequences tracked at once (default: 1 with --engine local, every CPU Ray has with
             --engine ray; 0: one per CPU).
     """
+    from intertrack.dataset_track import track_dataset as run
     from intertrack.errors import UserError
-    from intertrack.eval.dataset import track_dataset as run
 
     if sequences is not None and sequences < 1:
         raise UserError(f"--sequences must be at least 1, got {sequences}")
