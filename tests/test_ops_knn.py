@@ -27,18 +27,37 @@ def test_nearest_shapes_and_exact_hit(gen):
     assert torch.all(r.dists == 0)
 
 
+def _chamfer_loop(x: torch.Tensor, y: torch.Tensor, squared: bool) -> torch.Tensor:
+    """The documented Chamfer distance spelled out with Python loops (nothing shared with
+    intertrack.ops.knn): per frame, the mean over x of the distance to its nearest y plus the mean
+    over y of the distance to its nearest x (squared distances with ``squared``)."""
+    out = []
+    for xb, yb in zip(x, y, strict=True):
+        def nn(a, b):
+            return torch.stack([min(((p - q) ** 2).sum() for q in b) for p in a])
+
+        d_xy, d_yx = nn(xb, yb), nn(yb, xb)  # squared nearest distances
+        if not squared:
+            d_xy, d_yx = d_xy.sqrt(), d_yx.sqrt()
+        out.append(d_xy.mean() + d_yx.mean())
+    return torch.stack(out)
+
+
 @pytest.mark.parametrize("squared", [False, True])
-def test_chamfer_matches_naive_forward_and_backward(squared, gen):
+def test_chamfer_matches_a_loop_forward_and_backward(squared, gen):
     x = torch.randn(2, 40, 3, generator=gen, dtype=torch.float64, requires_grad=True)
     y = torch.randn(2, 60, 3, generator=gen, dtype=torch.float64, requires_grad=True)
     a = chamfer_distance(x, y, squared=squared)
-    b = chamfer_distance_naive(x, y, squared=squared)
+    b = _chamfer_loop(x, y, squared)
     assert a.shape == (2,)
     assert_close(a, b)
     ga = torch.autograd.grad(a.sum(), (x, y))
     gb = torch.autograd.grad(b.sum(), (x, y))
     for u, v in zip(ga, gb, strict=True):
         assert_close(u, v)
+        assert u.abs().sum() > 0
+    # the dense reference the other tests use agrees with the loop
+    assert_close(chamfer_distance_naive(x, y, squared=squared), b)
 
 
 def test_chamfer_gradcheck(gen):

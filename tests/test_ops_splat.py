@@ -30,15 +30,38 @@ def scene(gen, b=3, n=40, dtype=torch.float64):
     return p
 
 
+def _splat_loop(points: np.ndarray, K: list, radius: float) -> np.ndarray:
+    """The documented splat written out point by point (its own pinhole projection, nothing shared
+    with intertrack.ops.splat): a point in front of the camera covers the pixels (centres at integer
+    coordinates) within ``radius`` of its projection with alpha = 1 - d^2 / r^2, and the silhouette
+    is 1 - prod(1 - alpha (1 - 1e-6))."""
+    (fx, s, cx), (_, fy, cy) = K[0], K[1]
+    yy, xx = np.mgrid[:H, :W].astype(np.float64)
+    out = []
+    for frame in points:
+        transmittance = np.ones((H, W))
+        for x, y, z in frame:
+            if z <= 0:
+                continue
+            u, v = fx * x / z + s * y / z + cx, fy * y / z + cy
+            d2 = (xx - u) ** 2 + (yy - v) ** 2
+            alpha = np.where(d2 < radius**2, 1 - d2 / radius**2, 0.0)
+            transmittance *= 1 - alpha * (1 - 1e-6)
+        out.append(1 - transmittance)
+    return np.stack(out)
+
+
 @pytest.mark.parametrize("radius", [0.5, 0.96, 1.0, 1.7, 3.2])
-def test_soft_silhouette_matches_naive(radius, gen):
+def test_soft_silhouette_matches_a_per_point_loop(radius, gen):
     p = scene(gen)
     Kt = torch.tensor(K, dtype=torch.float64)
     fast = soft_silhouette(p, Kt, (H, W), radius_px=radius)
-    ref = soft_silhouette_naive(p, Kt, (H, W), radius_px=radius)
     assert fast.shape == (3, H, W) and fast.dtype == torch.float64
-    assert_close(fast, ref, atol=1e-12, rtol=0)
-    assert fast.min() >= 0 and fast.max() < 1 and fast.max() > 0.5
+    np.testing.assert_allclose(fast.numpy(), _splat_loop(p.numpy(), K, radius), atol=1e-12, rtol=0)
+    assert fast.max() > 0.5  # the scene covers pixels (not an empty image matched by an empty one)
+    # and the dense reference the other tests use agrees with the loop
+    np.testing.assert_allclose(soft_silhouette_naive(p, Kt, (H, W), radius_px=radius).numpy(),
+                               _splat_loop(p.numpy(), K, radius), atol=1e-12, rtol=0)  # fmt: skip
 
 
 def test_soft_silhouette_batch_dims_per_frame_K_and_valid(gen):
