@@ -409,11 +409,27 @@ def test_weights_error_paths(tmp_path, monkeypatch):
 
 
 PACKAGED = ["topnet", "topnet_nohuman", "topnet_frame"]
+# 32 frames each of a chair and a box sequence of the ProciGen-Video val split (tests/test_topnet_heldout.py)
+HELD_OUT = Path(__file__).parent / "data" / "topnet_heldout.npz"
+
+
+def _held_out_degrees(model: TOPNet | torch.Tensor, category: str) -> float:
+    """Mean rotation error (degrees) against the GT of the bundled held-out frames of ``category``
+    of a model's rotations, or of one constant (3, 3) rotation for every frame."""
+    with np.load(HELD_OUT) as d:
+        inp = TOPNetInputs(d[f"{category}_rgb"], d[f"{category}_mask"], d[f"{category}_human"].astype(np.float32),
+                           d[f"{category}_visibility"], category, context=float(d[f"{category}_context"]))  # fmt: skip
+        R_gt = torch.from_numpy(d[f"{category}_R"]).double()
+    R = model.expand_as(R_gt) if isinstance(model, torch.Tensor) else predict_rotations(model, inp).double()
+    return float(torch.rad2deg(geodesic_distance(R, R_gt)).mean())
 
 
 @pytest.mark.parametrize("name", PACKAGED)
 def test_packaged_weights_load_and_beat_the_constant_predictor(name, tmp_path):
-    from intertrack.models.weights import WEIGHTS_DIR, load_state
+    """Each packaged variant, run now on held-out frames, beats the per-category constant rotation
+    it was trained beside, and a variant that reads the body beats the one without it (the numbers
+    its training recorded in the file are not what is checked)."""
+    from intertrack.models.weights import WEIGHTS_DIR
 
     path = WEIGHTS_DIR / f"{name}.safetensors"
     if not path.is_file():
@@ -421,11 +437,15 @@ def test_packaged_weights_load_and_beat_the_constant_predictor(name, tmp_path):
     assert path.stat().st_size < 5e6
     m = load_topnet(path)
     _, meta = load_state(path)
-    # recorded at training time on the held-out val split: well below the per-category constant
-    assert meta["val"]["chamfer_cm"] < 0.8 * meta["val_constant"]["chamfer_cm"]
-    assert meta["val"]["deg"] < 0.8 * meta["val_constant"]["deg"]
-    if m.config.use_human:  # and below the body-heading rule (R_body @ a per-category offset, no image)
-        assert meta["val"]["deg"] < meta["val_body_heading"]["deg"]
+    nohuman = WEIGHTS_DIR / "topnet_nohuman.safetensors"
+    for category in ("chair", "box"):
+        err = _held_out_degrees(m, category)
+        err_const = _held_out_degrees(torch.tensor(meta["category_mean_rotation"][category], dtype=torch.float64), category)
+        # measured: with the body 2.3-4.6 deg, without it 14-15 deg; the constant 38-49 deg
+        assert err < 0.5 * err_const, (category, err, err_const)
+        if m.config.use_human and nohuman.is_file():
+            err_blind = _held_out_degrees(load_topnet(nohuman), category)
+            assert err < 10.0 and err < 0.6 * err_blind, (category, err, err_blind)
     root = write_seq(tmp_path / "s", t=3)
     rest = human_features(torch.zeros(3, 25, 3), torch.zeros(3, 3), torch.zeros(3, 35, 3), 15.0)  # a valid (rest) body
     inp = sequence_inputs(root, rest, np.ones(3), image_size=m.config.image_size)
