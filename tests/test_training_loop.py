@@ -54,9 +54,19 @@ def _cfg(**kw):
 
 
 def test_training_learns_resumes_and_errors(tmp_path):
-    full = run_training(_Regression(), _cfg(), tmp_path / "a", progress=False)
+    task = _Regression()
+    full = run_training(task, _cfg(), tmp_path / "a", progress=False)
     state_full, meta = load_state(full)
-    assert meta["step"] == 30 and meta["val"]["mse"] < _Regression().validate(_Regression().build_model(), "cpu")["mse"]
+    assert meta["step"] == 30
+    # the written weights, evaluated here, fit the data better than the weights the run started from
+    # (seed 0) and than the best constant (the mean of y); measured 0.377 against 0.663 and 0.485
+    trained = task.build_model()
+    trained.load_state_dict(state_full)
+    torch.manual_seed(0)
+    start = task.build_model()
+    mse = task.validate(trained, "cpu")["mse"]
+    assert mse < 0.7 * task.validate(start, "cpu")["mse"] and mse < 0.9 * float(np.var(task.y, axis=0).mean()), mse
+    assert meta["val"]["mse"] == pytest.approx(mse, rel=1e-3)  # what the run recorded is what the weights give
     # 12 steps, then the same command to 30: the same weights as one run (the checkpoint holds everything)
     with pytest.raises(_Stop):  # killed after step 12 (its last checkpoint: step 11)
         run_training(_Regression(), _cfg(save_every=1), tmp_path / "b", progress=False,
