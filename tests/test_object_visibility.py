@@ -38,9 +38,15 @@ def test_human_beside_or_behind_hides_nothing():
     assert visibility_from_points(human(-0.4, 0.4, z=3.0), OBJECT, K, (W, H)) == 1.0
 
 
-def test_human_half_covering():
-    v = visibility_from_points(human(-0.5, 0.0), OBJECT, K, (W, H))
-    assert 0.4 < v < 0.6
+@pytest.mark.parametrize("edge", [-0.1, -0.05, 0.0, 0.05, 0.1])
+def test_human_covering_part_of_the_object_leaves_the_rest_visible(edge):
+    """A human slab from x = -0.5 to ``edge`` at z = 1.5 in front of the object (z = 2): the visible
+    share is that of the object's points whose projection lies right of the projected edge (the pinhole
+    geometry worked out here; measured within 0.005 of it)."""
+    fx, cx = K[0, 0], K[0, 2]
+    expected = float((cx + fx * OBJECT[:, 0] / 2.0 > cx + fx * edge / 1.5).mean())  # 5/6, 2/3, 1/2, 1/3, 1/6
+    v = visibility_from_points(human(-0.5, edge), OBJECT, K, (W, H))
+    assert v == pytest.approx(expected, abs=0.02)
 
 
 def test_degenerate_cases_give_one():
