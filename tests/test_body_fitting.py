@@ -71,3 +71,36 @@ def test_fit_errors(tracking):
     bad[0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         fit_to_vertices(tracking, bad)
+
+
+def test_adult_bounds_hold_the_age_and_leave_adults_alone(tracking):
+    lo, hi = tracking.fit_bounds("adult")
+    k = tracking.shape_names.index("age")
+    # the adult range is the one random_shape draws from (18-65 years), the rest [0, 1]
+    drawn = tracking.random_shape(200, generator=torch.Generator().manual_seed(3))
+    assert lo[k] <= drawn[:, k].min() and drawn[:, k].max() <= hi[k]
+    assert 0.7 < lo[k] < hi[k] < 0.9
+    others = [i for i in range(len(tracking.shape_names)) if i != k]
+    assert (lo[others] == 0).all() and (hi[others] == 1).all()
+    assert tracking.fit_bounds("any")[0][k] == 0 and tracking.fit_bounds("any")[1][k] == 1
+    with pytest.raises(ValueError, match="population"):
+        tracking.fit_bounds("children")
+    # a child's body: free, the fit finds the child; adult-bounded, the age stays adult
+    p, _ = _bodies(tracking, 2, seed=4)
+    p.shape[:, k] = 0.2
+    with torch.no_grad():
+        v = tracking(p).vertices
+    free = fit_to_vertices(tracking, v, init=p)
+    adult = fit_to_vertices(tracking, v, init=p, bounds=(lo, hi))
+    assert (free.params.shape[:, k] - 0.2).abs().max() < 0.05
+    assert (adult.params.shape[:, k] >= lo[k] - 1e-6).all() and (adult.params.shape[:, k] <= hi[k] + 1e-6).all()
+    assert adult.v2v.mean() > 2 * free.v2v.mean()
+    # an adult's body fits as well inside the adult range as without it
+    p, v = _bodies(tracking, 4, seed=5)
+    fit = fit_to_vertices(tracking, v, bounds=(lo, hi))
+    assert fit.v2v.mean() < 0.008
+
+
+def test_unbounded_model_has_no_fit_bounds(tmp_path):
+    body = load_body_model("smpl", model_path=make_smpl_file(tmp_path / "SMPL_NEUTRAL.pkl"))
+    assert body.fit_bounds("adult") is None and body.fit_bounds("any") is None

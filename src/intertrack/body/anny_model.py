@@ -164,20 +164,37 @@ class AnnyBody(BodyModel):
     def mean_shape(self, batch_size: int) -> Tensor:
         return torch.full((batch_size, len(self.shape_names)), 0.5, dtype=self.dtype, device=self.device)
 
-    def random_shape(self, batch_size: int, *, generator: torch.Generator | None) -> Tensor:
-        """Anny's calibrated phenotype distribution (WHO height/weight statistics) for adults of
-        18 to 65 years, seeded from ``generator``."""
+    ADULT_AGES = (18.0, 65.0)
+    """the ages (years) of ``random_shape``'s bodies and of ``fit_bounds("adult")``."""
+
+    def _distribution(self):
         from anny.shape_distribution import SimpleShapeDistribution
 
         if self._shape_dist is None:
             f64 = torch.float64
-            ages = torch.distributions.Uniform(torch.tensor(18.0, dtype=f64), torch.tensor(65.0, dtype=f64))
+            ages = torch.distributions.Uniform(torch.tensor(self.ADULT_AGES[0], dtype=f64), torch.tensor(self.ADULT_AGES[1], dtype=f64))
             spec = SimpleNamespace(dtype=f64, device=torch.device("cpu"), phenotype_labels=list(self.shape_names))
             self._shape_dist = SimpleShapeDistribution(spec, morphological_age_distribution=ages)
+        return self._shape_dist
+
+    def fit_bounds(self, population: str = "any") -> tuple[Tensor, Tensor] | None:
+        """``adult``: Anny's age phenotype held to ``ADULT_AGES`` (through Anny's morphological age
+        mapping: about 0.77 to 0.83); the other phenotypes free in [0, 1]."""
+        bounds = super().fit_bounds(population)
+        if population == "adult":
+            years = torch.tensor(self.ADULT_AGES, dtype=torch.float64)
+            lo_hi = self._distribution().morphological_age_mapping.morphological_to_anny_age(years)
+            k = self.shape_names.index("age")
+            bounds[0][k], bounds[1][k] = float(lo_hi[0]), float(lo_hi[1])
+        return bounds
+
+    def random_shape(self, batch_size: int, *, generator: torch.Generator | None) -> Tensor:
+        """Anny's calibrated phenotype distribution (WHO height/weight statistics) for adults of
+        ``ADULT_AGES``, seeded from ``generator``."""
         seed = int(torch.randint(0, 2**62, (1,), generator=generator))
         with torch.random.fork_rng(devices=[]):  # the distribution samples from the global RNG
             torch.manual_seed(seed)
-            _, sample = self._shape_dist.sample(batch_size)
+            _, sample = self._distribution().sample(batch_size)
         cols = [torch.as_tensor(sample[n], dtype=torch.float64).reshape(batch_size) for n in self.shape_names]
         return torch.stack(cols, dim=-1).clamp(0, 1).to(self.dtype)
 

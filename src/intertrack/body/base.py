@@ -52,6 +52,18 @@ class BodyModel(nn.Module, abc.ABC):
     def random_shape(self, batch_size: int, *, generator: torch.Generator | None) -> Tensor:
         """Plausible adult body shapes (B, S)."""
 
+    def fit_bounds(self, population: Literal["adult", "any"] = "any") -> tuple[Tensor, Tensor] | None:
+        """Per-value (lo (S,), hi (S,)) range a shape fit may use: ``any``, the model's valid range
+        (``shape_bounds``; None when unbounded); ``adult``, the shapes of adults where the model's
+        shape says how old the body is (Anny's age), else the same as ``any``."""
+        if population not in ("adult", "any"):
+            raise ValueError(f"population must be 'adult' or 'any', not {population!r}")
+        if self.shape_bounds is None:
+            return None
+        n = len(self.shape_names)
+        lo, hi = self.shape_bounds
+        return torch.full((n,), float(lo), dtype=self.dtype), torch.full((n,), float(hi), dtype=self.dtype)
+
     @abc.abstractmethod
     def _pose_targets(self) -> dict[str, list[int]]:
         """For each range-of-motion entry in ``poses.RANGES``, the pose joints it drives."""

@@ -143,9 +143,10 @@ def _from_free(z: Tensor, bounds: tuple[float, float] | None) -> Tensor:
 
 
 @torch.no_grad()
-def _gauss_newton_shape(body: BodyModel, params: BodyParams, target: Tensor, *, steps: int = 2, eps: float = 1e-3) -> Tensor:
+def _gauss_newton_shape(body: BodyModel, params: BodyParams, target: Tensor, *, steps: int = 2, eps: float = 1e-3,
+                        bounds: tuple[Tensor, Tensor] | None = None) -> Tensor:  # fmt: skip
     """Per-frame Gauss-Newton steps on the shape alone (pose fixed), Jacobian by finite differences
-    (S + 1 forward passes); returns the new shape (B, S), kept inside the model's bounds."""
+    (S + 1 forward passes); returns the new shape (B, S), kept inside ``bounds`` (lo (S,), hi (S,))."""
     b, ns = params.shape.shape
     shape = params.shape.clone()
     eye = torch.eye(ns, dtype=shape.dtype, device=shape.device)
@@ -157,8 +158,8 @@ def _gauss_newton_shape(body: BodyModel, params: BodyParams, target: Tensor, *, 
         rhs = jac.transpose(1, 2) @ (target - base).reshape(b, -1, 1)
         step = torch.linalg.solve(jac.transpose(1, 2) @ jac + 1e-6 * eye, rhs)[..., 0]
         shape = shape + step
-        if body.shape_bounds is not None:
-            shape = shape.clamp(*body.shape_bounds)
+        if bounds is not None:
+            shape = shape.clamp(*bounds)
     return shape
 
 
@@ -170,9 +171,9 @@ def _lbfgs(
     iterations: int,
     fit_shape: bool,
     fit_scale: bool,
+    bounds: tuple[Tensor, Tensor] | None = None,
 ) -> BodyParams:
-    """L-BFGS on the summed per-frame mean squared vertex error."""
-    bounds = body.shape_bounds
+    """L-BFGS on the summed per-frame mean squared vertex error; a fitted shape stays inside ``bounds``."""
     go = p0.global_orient.clone().requires_grad_(True)
     pose = p0.body_pose.clone().requires_grad_(True)
     transl = p0.transl.clone().requires_grad_(True)
@@ -210,6 +211,7 @@ def fit_to_vertices(
     iterations: int = 30,
     fit_scale: bool = False,
     shape_candidates: int = 8,
+    bounds: tuple[Tensor, Tensor] | None = None,
 ) -> VertexFit:
     """Body parameters whose vertices match ``vertices`` (B, V, 3) one to one.
 
@@ -217,21 +219,29 @@ def fit_to_vertices(
     and translation (and scale with ``fit_scale``) are fitted by L-BFGS. Otherwise the shape is
     fitted per frame: ``rounds`` alternations of L-BFGS on the pose and Gauss-Newton on the shape,
     then ``iterations`` L-BFGS iterations on everything. ``init`` replaces the closed-form start.
+    ``bounds`` (lo (S,), hi (S,)) the range a fitted shape keeps to (default: the model's
+    ``shape_bounds``; :meth:`~intertrack.body.base.BodyModel.fit_bounds` gives the adult one).
     """
     _check(body, vertices)
     target = vertices.to(body.dtype)
+    if bounds is None and body.shape_bounds is not None:
+        bounds = body.fit_bounds("any")
+    if bounds is not None:
+        bounds = (bounds[0].to(body.dtype), bounds[1].to(body.dtype))
     if init is not None:
         p = init.to(dtype=body.dtype, device=body.device)
     else:
         p = init_from_vertices(body, target, shape=shape, shape_candidates=shape_candidates)
+    if shape is None and bounds is not None:
+        p.shape = p.shape.clamp(*bounds)
     if shape is not None:
         p.shape = shape.to(body.dtype).reshape(-1, len(body.shape_names)).expand(target.shape[0], -1).clone()
         p = _lbfgs(body, target, p, iterations=iterations, fit_shape=False, fit_scale=fit_scale)
     else:
         for _ in range(rounds):
             p = _lbfgs(body, target, p, iterations=10, fit_shape=False, fit_scale=fit_scale)
-            p.shape = _gauss_newton_shape(body, p, target)
-        p = _lbfgs(body, target, p, iterations=iterations, fit_shape=True, fit_scale=fit_scale)
+            p.shape = _gauss_newton_shape(body, p, target, bounds=bounds)
+        p = _lbfgs(body, target, p, iterations=iterations, fit_shape=True, fit_scale=fit_scale, bounds=bounds)
     with torch.no_grad():
         v2v = (body(p).vertices - target).norm(dim=-1).mean(-1)
     return VertexFit(p, v2v)

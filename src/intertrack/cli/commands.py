@@ -465,6 +465,9 @@ class TrackOptions:
     every frame, RUN/pose/, start each detected frame's body and hold it with a robust 2-D
     reprojection term; the per-frame cloud becomes a trimmed Chamfer term and sets the depth) or off
     (the points alone: the paper's human stage, as --preset paper)."""
+    population: Literal["adult", "any"] = "adult"
+    """the body shapes the person is fitted among: adult (the default: 18 to 65 years; a person seen
+    only in part, behind a counter, otherwise comes out child-sized) or any (children too)."""
     rotations: Literal["topnet", "gt"] = "topnet"
     """initial object rotations: topnet, or gt (an upper bound; needs GT)."""
     visibility: Literal["points", "masks"] = "points"
@@ -530,7 +533,7 @@ class TrackOptions:
 
         return cls(stages=",".join(cfg.stages), recon=cfg.recon, object_template=cfg.object.template,
                    human_method=cfg.human.method, heading=cfg.human.heading, landmarks=cfg.human.landmarks,
-                   rotations=cfg.object.rotations, visibility=cfg.object.visibility,
+                   population=cfg.human.population, rotations=cfg.object.rotations, visibility=cfg.object.visibility,
                    topnet_window=cfg.object.topnet_window, hdm=cfg.hdm, depthmaps=cfg.depthmaps, noisy=cfg.noisy,
                    human=cfg.human.opt,
                    object=cfg.object.opt, joint=cfg.joint, corrae_weights=cfg.human.corrae_weights,
@@ -559,7 +562,7 @@ class TrackOptions:
                           hdm=self.hdm, depthmaps=self.depthmaps, noisy=self.noisy,
                           human=HumanStageConfig(method=self.human_method, opt=self.human,
                                                  corrae_weights=self.corrae_weights, heading=self.heading,
-                                                 landmarks=self.landmarks),
+                                                 landmarks=self.landmarks, population=self.population),
                           object=ObjectStageConfig(opt=self.object, rotations=self.rotations,
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),

@@ -55,6 +55,10 @@ class HumanStageConfig:
     mask_margin: float = 0.03
     """a landmark farther than this fraction of the person's extent outside the person mask is not used
     (MediaPipe guesses the joints an object hides and reports them visible)."""
+    population: Literal["adult", "any"] = "adult"
+    """the body shapes the sequence's shape is fitted among: adult (Anny's ages 18 to 65, the people
+    of BEHAVE and of ProciGen-Video; a cloud that shows only part of the body, a person behind a
+    counter, otherwise fits a small child) or any (children too)."""
 
     @property
     def uses_landmarks(self) -> bool:
@@ -169,7 +173,7 @@ def run_human_stage(cfg: HumanStageConfig, points: PointsSeq, *, seq: Intertrack
     return out
 
 
-def sequence_shape(body, model, points, frames: int = 8) -> torch.Tensor:
+def sequence_shape(body, model, points, frames: int = 8, population: str = "adult") -> torch.Tensor:
     """The body shape (S,) of a whole sequence: CorrAE on ``frames`` frames spread evenly over it,
     the body fitted to each (unknown shape), the shapes averaged (what :func:`~intertrack.human.track.track_human`
     does on the frames of one piece). ``points`` (T, N, 3), read only at those frames."""
@@ -178,7 +182,7 @@ def sequence_shape(body, model, points, frames: int = 8) -> torch.Tensor:
 
     pick = np.unique(np.linspace(0, len(points) - 1, min(frames, len(points))).round().astype(int))
     corr = corrae_vertices(model, torch.as_tensor(np.asarray(points[pick])))
-    return fit_to_vertices(body, corr).params.shape.mean(0)
+    return fit_to_vertices(body, corr, bounds=body.fit_bounds(population)).params.shape.mean(0)
 
 
 _PER_FRAME_LANDMARKS = ("image", "world", "found", "R_world_to_cam", "t_hips_cam")
@@ -236,7 +240,7 @@ def run_human_windows(cfg: HumanStageConfig, points: PointsSeq, window: WindowCo
     if model is not None:
         kept = store.load(0, "shape")
         if kept is None:
-            shape = sequence_shape(body, model, points.human_points)
+            shape = sequence_shape(body, model, points.human_points, population=cfg.population)
             store.save(0, {"shape": shape.numpy()}, "shape")
         else:
             shape = torch.as_tensor(kept["shape"], dtype=body.dtype)
@@ -293,7 +297,7 @@ def _human_window(cfg: HumanStageConfig, body, prior, model, points: PointsSeq, 
     kw = {"opt": cfg.opt, "prior": prior, "masks": masks, "heading_cue": None if cue is None else cue[a:b],
           "heading_threshold_deg": cfg.heading_threshold_deg, "landmarks": terms, "progress": progress, "head": head}  # fmt: skip
     if model is not None:
-        res = track_human(body, model, hp, shape=shape, **kw)
+        res = track_human(body, model, hp, shape=shape, population=cfg.population, **kw)
         res.timings["correspondence"] = res.timings["corrae"] + res.timings["fit"]
     else:
         t1 = time.time()

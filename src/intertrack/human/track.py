@@ -81,8 +81,10 @@ def track_human(
     progress: bool = False,
     shape: Tensor | None = None,
     head: BodyParams | None = None,
+    population: str = "adult",
 ) -> HumanResult:
-    """Ours: CorrAE -> body shape fitted on ``shape_frames`` evenly spaced frames and averaged ->
+    """Ours: CorrAE -> body shape fitted on ``shape_frames`` evenly spaced frames and averaged (within
+    ``population``'s shapes, :meth:`~intertrack.body.base.BodyModel.fit_bounds`) ->
     every frame fitted with that shape (``fit_iterations`` L-BFGS iterations) -> with a
     ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
     (:func:`~intertrack.human.heading.correct_headings`) -> with ``landmarks``, the detected frames
@@ -96,7 +98,7 @@ def track_human(
     t0 = time.time()
     if shape is None:  # the sequence's shape from a few frames (unknown shape: the slow fit), then every frame with it
         pick = torch.linspace(0, corr.shape[0] - 1, min(shape_frames, corr.shape[0])).round().long().unique()
-        shape = fit_to_vertices(body, corr[pick]).params.shape.mean(0)
+        shape = fit_to_vertices(body, corr[pick], bounds=body.fit_bounds(population)).params.shape.mean(0)
     fit2 = fit_to_vertices(body, corr, shape=shape, fit_scale=True, iterations=fit_iterations)
     timings["fit"] = time.time() - t0
     res = refine_fit(body, points, fit2.params, opt=opt, prior=prior, masks=masks, heading_cue=heading_cue,
