@@ -163,7 +163,7 @@ def test_cli_interactive(tmp_path, capsys, monkeypatch):
     the --click flags that repeat it and records them in config.yaml; a port in use is one line."""
     import yaml
 
-    import intertrack.prepare.toolenv as toolenv
+    import intertrack.body.mediapipe_pose as toolenv
     from intertrack.cli.main import main
 
     monkeypatch.setattr(toolenv, "PoseWorker", lambda **kw: FakeSegmenter())

@@ -4,14 +4,14 @@ Per-frame points leave a body's heading open where they are poor: HDM's human cl
 sequence put the fitted body 80 degrees off (docs/tracking.md), and no
 Chamfer or silhouette term turns it back (a silhouette seen from the front and from the back is the
 same). MediaPipe's 3-D landmarks of the same frames, placed in the camera by PnP
-(:func:`intertrack.prepare.masks_human.pnp_hips`), face the right way: on two ProciGen-Video test
+(:func:`intertrack.body.mediapipe_pose.pnp_hips`), face the right way: on two ProciGen-Video test
 sequences their torso heading was 7-10 degrees from the GT body's (median; 16 at most).
 
 The cue (:func:`landmark_forward`): per frame the torso's forward direction in camera space, the
 cross product of its left-pointing hip + shoulder axis and its up axis (hips to shoulders), from
 ``<seq>/pose/mediapipe.npz`` (written by ``intertrack prepare``) or, for any other sequence,
 MediaPipe run on its frames (:func:`intertrack.human.landmarks.sequence_landmarks`, in the tool environment of
-:mod:`intertrack.prepare.toolenv`). The human stage uses it twice (``--heading mediapipe``;
+:mod:`intertrack.body.mediapipe_pose`). The human stage uses it twice (``--heading mediapipe``;
 off by default: see docs/tracking.md for what it gave on HDM's points):
 
 1. :func:`correct_headings`: frames whose fitted body faces more than ``threshold`` degrees away

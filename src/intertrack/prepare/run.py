@@ -224,7 +224,7 @@ def prepare_video(
     if src.exact_count and max(hints) >= len(src):
         raise UserError(f"{_hint_flag(hints[max(hints)])} {max(hints)}: the clip has {len(src)} frames (0-{len(src) - 1})")
     if segmenter is None:
-        from intertrack.prepare.toolenv import PoseWorker
+        from intertrack.body.mediapipe_pose import PoseWorker
 
         segmenter = PoseWorker(min_detection_confidence=cfg.person_confidence)  # finds the tool environment now, or says how to make it
     intr = resolve_intrinsics(W, H, K=K, calib=calib, checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov)
