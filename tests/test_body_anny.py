@@ -132,3 +132,21 @@ def test_errors(full):
     p.shape = torch.zeros(1, 3)
     with pytest.raises(ValueError, match="shape"):
         full(p)
+
+
+def test_one_shape_for_every_frame_matches_per_frame_bodies(tracking):
+    # a sequence's shape repeated over its frames takes Anny's one-rest-model path; each frame must
+    # equal that frame posed alone (batch 1, the model's own path), and per-frame shape gradients
+    # must stay per frame
+    g = torch.Generator().manual_seed(7)
+    p = tracking.random_params(6, generator=g, orientation="any")
+    p.shape = p.shape[:1].expand(6, -1).clone()
+    with torch.no_grad():
+        batch = tracking(p).vertices
+        alone = torch.cat([tracking(p[i : i + 1]).vertices for i in range(6)])
+    torch.testing.assert_close(batch, alone, atol=1e-5, rtol=0)
+    q = p[0:6]
+    q.shape = q.shape.clone().requires_grad_(True)
+    tracking(q).vertices[2].sum().backward()
+    rows = (q.shape.grad.abs().sum(1) > 0).nonzero().flatten().tolist()
+    assert rows == [2]

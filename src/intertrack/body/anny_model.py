@@ -152,7 +152,9 @@ class AnnyBody(BodyModel):
         delta = torch.zeros(b, self._num_bones, 4, 4, dtype=C.dtype, device=C.device)
         delta = delta + torch.nn.functional.pad(rots, (0, 1, 0, 1))
         delta[..., 3, 3] = 1.0
-        return self.anny(delta, shape.expand(b, -1))
+        if shape.shape[0] > 1 and not shape.requires_grad and torch.equal(shape, shape[:1].expand_as(shape)):
+            shape = shape[:1]  # one body shape for every frame (a sequence's): Anny builds its rest model once
+        return self.anny(delta, shape.expand(b, -1) if shape.shape[0] > 1 else shape)
 
     def _canonical(self, root_R: Tensor, pose_R: Tensor, shape: Tensor) -> tuple[Tensor, Tensor]:
         out = self._anny_forward(root_R, pose_R, shape)
