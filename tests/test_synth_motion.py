@@ -286,16 +286,20 @@ def test_motion_quality_measures_accelerations_and_flags():
     assert not any(f.startswith("object acceleration") for f in q["flags"]) and BOUNDS.object_max == pytest.approx(0.045 * 225)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("frames", [16, 64, pytest.param(200, marks=pytest.mark.xfail(
-    reason="the 200-frame window (the whole carry, held before and after) peaks at 6.2 cm/frame^2 at a wrist"))])
+@pytest.mark.parametrize("frames", [16, 64, pytest.param(200, marks=[pytest.mark.slow, pytest.mark.xfail(strict=True,
+    reason="the 200-frame window (the whole carry, held before and after) peaks at 6.2 cm/frame^2 at a wrist")])])  # fmt: skip
 def test_generated_motion_is_smooth_and_in_contact_at_any_length(tmp_path, frames):
     """The generator's ground-truth motion (:func:`~intertrack.synth.generate.interaction_motion`: the
     optimised interaction, no rendering) of a backpack carry keeps the motion bounds at 15 fps for
     16, 64 and 200 frames: object acceleration median <= 1 and peak <= 4.5 cm/frame^2, wrists' peak
     <= 6 cm/frame^2, the hands on the object in 95% of their contact frames, the body at most 1 cm
     inside it in 95% of the frames and 2 cm in all. (Before the spline trajectories: a 64-frame
-    backpack carry of the test split peaked at 8.8 cm/frame^2 for the object and 33.8 for the wrists.)"""
+    backpack carry of the test split peaked at 8.8 cm/frame^2 for the object and 33.8 for the wrists.)
+
+    The 200-frame case is a known failure (strict xfail: it fails the suite once it passes) and is
+    opt-in, marked ``slow`` (deselected by the ``-m "not slow"`` of pyproject.toml's addopts; about
+    two minutes): run it with
+    ``pytest -m slow "tests/test_synth_motion.py::test_generated_motion_is_smooth_and_in_contact_at_any_length"``."""
     from intertrack.synth.generate import SynthConfig, interaction_motion
     from intertrack.synth.motion.quality import world_motion_quality
 
