@@ -77,7 +77,9 @@ def test_solver_keeps_the_rendered_hands_on_and_out_of_a_thin_top():
     with torch.no_grad():
         v = full(sol.params).vertices
     R, t = torch.tensor(sol.R_obj, dtype=torch.float32), torch.tensor(sol.t_obj, dtype=torch.float32)
-    d, sd, _ = signed_distance(v, R, t, ObjectSDF(obj.mesh, num_samples=100_000, seed=1), radius=2.0)
+    # max_distance: vertices more than 10 cm outside the object are not searched (distance FAR = 1 m):
+    # the bounds below are all under 4 cm, so every comparison comes out as with the full search (1.2 -> 0.2 s)
+    d, sd, _ = signed_distance(v, R, t, ObjectSDF(obj.mesh, num_samples=100_000, seed=1), radius=2.0, max_distance=0.1)
     # (the solve is sensitive to float summation order: 1 and 2 torch threads give 1.2 / 1.9 cm deepest
     # points and 2.7 / 1.3 cm worst gaps here, so the bounds hold per frame for most frames)
     assert float((-sd).clamp_min(0).max()) < 0.025
