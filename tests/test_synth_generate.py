@@ -143,7 +143,10 @@ def test_body_does_not_penetrate_the_object(dataset):
     for s in _seqs(dataset):
         h, o = s.gt_human(), s.gt_object()
         sdf = ObjectSDF(_mesh(o), num_samples=100_000, seed=1)
-        _, sd, _ = signed_distance(torch.tensor(h.vertices), torch.tensor(o.R), torch.tensor(o.t), sdf, radius=2.0)
+        # max_distance: vertices more than 10 cm outside the object are not searched (its signed distance
+        # FAR > 0: no depth), inside ones always are: the same depths (13.5 -> 0.6 s for the chair)
+        _, sd, _ = signed_distance(torch.tensor(h.vertices), torch.tensor(o.R), torch.tensor(o.t), sdf, radius=2.0,
+                                   max_distance=0.1)  # fmt: skip
         depth = (-sd).clamp_min(0).amax(-1).numpy()
         assert (depth < 0.01).mean() >= 0.7 and depth.max() < 0.03, (s.meta.category, np.round(100 * depth, 2))
 
