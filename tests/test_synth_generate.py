@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -176,22 +177,28 @@ def test_objects_do_not_teleport(dataset):
         assert speed.max() < 2.0 and acc.max() < 40  # m/s and m/s^2: a brisk lift at real speed, no jumps
 
 
+def _files(root):
+    return sorted(p.relative_to(root) for p in root.glob("train/*/**/*") if p.is_file())
+
+
 def test_same_seed_same_bytes_and_resume(tmp_path, dataset):
-    cfg = SynthConfig(out=tmp_path, **CFG)
-    generate_dataset(cfg, progress=False)
-    for p in sorted(dataset.glob("train/*/**/*")):
-        if p.is_file():
-            q = tmp_path / p.relative_to(dataset)
-            assert q.read_bytes() == p.read_bytes(), p
-    # resume: a finished sequence is kept, an unfinished one is redone
-    seqs = sorted(tmp_path.glob("train/*"))
-    keep, redo = seqs
+    """Resume: a finished sequence is kept, an unfinished one is redone; and the same seed gives the
+    same bytes: the redone sequence is the module dataset's, byte for byte. (On a copy of that
+    dataset, so that only the chair's interaction is generated again, not the whole dataset twice;
+    test_views_resume_per_view generates a box interaction again and compares it byte for byte.)"""
+    out = tmp_path / "synth"
+    shutil.copytree(dataset, out)
+    keep, redo = sorted(out.glob("train/*"))
+    assert "_box_" in keep.name and "_chair_" in redo.name
     mtime = (keep / "frames/000000/rgb.png").stat().st_mtime_ns
     (redo / "sequence.json").unlink()
     (redo / "frames/000003/rgb.png").unlink()
-    generate_dataset(cfg, progress=False)
+    generate_dataset(SynthConfig(out=out, **CFG), progress=False)
     assert (keep / "frames/000000/rgb.png").stat().st_mtime_ns == mtime
     assert (redo / "sequence.json").is_file() and (redo / "frames/000003/rgb.png").is_file()
+    assert _files(out) == _files(dataset)
+    for q in _files(dataset):
+        assert (out / q).read_bytes() == (dataset / q).read_bytes(), q
     read_sequence(redo)
 
 
