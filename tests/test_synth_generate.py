@@ -252,17 +252,21 @@ def test_views_render_one_interaction_from_several_cameras(views_dataset):
 
 
 def test_views_resume_per_view(tmp_path, views_dataset):
-    cfg = SynthConfig(out=tmp_path, **VIEWS_CFG)
-    generate_dataset(cfg, progress=False)
-    keep, redo = sorted(tmp_path.glob("train/*"))
+    """On a copy of views_dataset with view 1 unfinished: the interaction is optimised again and view 1
+    redone, with the bytes of the first run; the finished view 0 is kept."""
+    out = tmp_path / "synth_views"
+    shutil.copytree(views_dataset, out)
+    keep, redo = sorted(out.glob("train/*"))
     mtime = (keep / "frames/000000/rgb.png").stat().st_mtime_ns
     (redo / "sequence.json").unlink()
-    generate_dataset(cfg, progress=False)
+    (redo / "frames/000003/rgb.png").unlink()
+    generate_dataset(SynthConfig(out=out, **VIEWS_CFG), progress=False)
     assert (keep / "frames/000000/rgb.png").stat().st_mtime_ns == mtime  # the finished view was skipped
-    for p in sorted(views_dataset.glob("train/*/**/*")):  # and the redone one has the same bytes
-        if p.is_file():
-            assert (tmp_path / p.relative_to(views_dataset)).read_bytes() == p.read_bytes(), p
-    assert len(json.loads((tmp_path / "index.json").read_text())["sequences"]) == 2
+    assert (redo / "sequence.json").is_file() and (redo / "frames/000003/rgb.png").is_file()
+    assert _files(out) == _files(views_dataset)
+    for q in _files(views_dataset):  # and the redone one has the same bytes
+        assert (out / q).read_bytes() == (views_dataset / q).read_bytes(), q
+    assert len(json.loads((out / "index.json").read_text())["sequences"]) == 2
 
 
 def test_handheld_views_move_every_frame_and_their_gt_follows_the_camera(tmp_path, views_dataset):
