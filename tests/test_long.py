@@ -134,6 +134,8 @@ def test_held_frames_do_not_move_and_keep_the_seam_smooth():
     init = dataclasses.replace(p, transl=p.transl + 0.05 * torch.randn(t, 3, generator=g, dtype=body.dtype))
     cfg = HumanOptConfig(steps=100, num_points=400, silhouette_weight=0.0, stop_tol=0.0, lr=0.01)
     wins = plan_windows(t, 8, 2)
+    a0, b0 = wins[0]
+    first, _ = optimize_human(body, points[a0:b0], init[a0:b0], cfg)  # window 0 holds nothing: the same either way
 
     def stitched(hold: bool) -> torch.Tensor:
         """Each window from the per-frame starts; with ``hold`` its first two frames the results so far,
@@ -142,7 +144,7 @@ def test_held_frames_do_not_move_and_keep_the_seam_smooth():
         for k, (a, b) in enumerate(wins):
             h = 2 if k > 0 and hold else 0
             start = init[a:b] if not h else type(p).cat([done[a : a + h], init[a + h : b]])
-            fit, _ = optimize_human(body, points[a:b], start, cfg, frozen=h)
+            fit = first if k == 0 else optimize_human(body, points[a:b], start, cfg, frozen=h)[0]
             if h:  # held frames are exactly the results so far
                 for f in ("global_orient", "body_pose", "transl", "scale"):
                     assert torch.equal(getattr(fit, f)[:h], getattr(done, f)[a : a + h].to(getattr(fit, f).dtype)), f
