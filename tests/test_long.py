@@ -32,6 +32,16 @@ def _cfg(weights, **kw) -> TrackConfig:
     return tiny_track_config(weights, eval_samples=300, overlay=False, recording=False, **kw)
 
 
+@pytest.fixture(scope="module")
+def windowed_run(tmp_path_factory, weights):
+    """An 18-frame sequence tracked in windows of 8 (WIN), every stage: (sequence, run folder). The
+    tests only read the run (a stopped run of the same sequence goes to a folder of its own)."""
+    root = tmp_path_factory.mktemp("windowed")
+    seq = write_seq(root / "seq", t=18)
+    run_track(seq, root / "whole", _cfg(weights, window=WIN))
+    return seq, root / "whole"
+
+
 def _arrays(path) -> dict[str, np.ndarray]:
     with np.load(path) as z:
         return {k: z[k] for k in z.files if k not in ("log", "timings")}
@@ -255,16 +265,15 @@ class _Stop(RuntimeError):
     pass
 
 
-def test_a_windowed_run_stopped_after_a_window_continues_to_the_same_result(tmp_path, weights, monkeypatch):
-    seq = write_seq(tmp_path / "seq", t=18)
+def test_a_windowed_run_stopped_after_a_window_continues_to_the_same_result(tmp_path, weights, windowed_run, monkeypatch):
+    seq, done = windowed_run  # the uninterrupted run
     cfg = _cfg(weights, window=WIN)
-    run_track(seq, tmp_path / "whole", cfg)
-    whole = {s: _arrays(tmp_path / "whole" / s / "track.npz") for s in ("human", "object", "joint")}
-    whole["result"] = _arrays(tmp_path / "whole/result.npz")
+    whole = {s: _arrays(done / s / "track.npz") for s in ("human", "object", "joint")}
+    whole["result"] = _arrays(done / "result.npz")
     assert whole["human"]["vertices_tracking"].shape[0] == 18 and whole["result"]["human_vertices"].shape[0] == 18
-    hlog = json.loads(str(np.load(tmp_path / "whole/human/track.npz")["log"]))
+    hlog = json.loads(str(np.load(done / "human/track.npz")["log"]))
     assert hlog["windows"] == [[0, 8], [6, 14], [12, 18]] and [w["held"] for w in hlog["window_logs"]] == [0, 2, 2]
-    assert not (tmp_path / "whole/human/windows").exists()  # the stage's result written: its windows removed
+    assert not (done / "human/windows").exists()  # the stage's result written: its windows removed
 
     import intertrack.human.stage as hs
 
@@ -303,10 +312,9 @@ def test_a_windowed_run_stopped_after_a_window_continues_to_the_same_result(tmp_
     assert calls[3:] == [0, 7, 14]
 
 
-def test_object_and_joint_windows_share_one_shape_and_hold_their_seams(tmp_path, weights):
-    seq = write_seq(tmp_path / "seq", t=18)
-    run_track(seq, tmp_path / "run", _cfg(weights, window=WIN, stages=("recon", "pose", "human", "object")))
-    with np.load(tmp_path / "run/object/track.npz") as z:
+def test_object_and_joint_windows_share_one_shape_and_hold_their_seams(windowed_run):
+    _, run = windowed_run  # its object stage's result is that of a run of the stages up to the object's
+    with np.load(run / "object/track.npz") as z:
         log = json.loads(str(z["log"]))
         canonical = z["canonical"]
     # the shape from frames spread over the whole sequence, then every window with it fixed
