@@ -36,26 +36,33 @@ def held_out():
     return HDMCache(DATA)
 
 
-def test_packaged_stage1_beats_an_untrained_model(held_out):
+@pytest.fixture(scope="module")
+def packaged_stage1(held_out):
+    """The packaged stage 1's weights header and its samples of every held-out frame (:func:`_stage1`:
+    seeded), which both tests score: sampled once."""
+    model, meta = load_hdm(None, 1)
+    return meta, _stage1(model, held_out, np.arange(len(held_out)))
+
+
+def test_packaged_stage1_beats_an_untrained_model(held_out, packaged_stage1):
     idx = np.arange(len(held_out))
-    trained, meta = load_hdm(None, 1)
+    meta, trained = packaged_stage1
     torch.manual_seed(0)
     untrained = HDMStage1(HDMNetConfig.from_dict(meta["net"])).eval()
     scores = {}
-    for name, model in (("trained", trained), ("untrained", untrained)):
-        _, (ph, po), d, (gh, go) = _stage1(model, held_out, idx)
+    for name, run in (("trained", trained), ("untrained", _stage1(untrained, held_out, idx))):
+        _, (ph, po), d, (gh, go) = run
         scores[name] = _fscores(ph * d, po * d, gh, go)
     assert scores["trained"]["combined"] > scores["untrained"]["combined"] + 0.05, scores
     assert scores["trained"]["human"] > scores["untrained"]["human"] + 0.03, scores
 
 
-def test_packaged_stage2_improves_on_an_untrained_one(held_out):
+def test_packaged_stage2_improves_on_an_untrained_one(held_out, packaged_stage1):
     idx = np.arange(len(held_out))
-    s1, _ = load_hdm(None, 1)
     trained, meta = load_hdm(None, 2)
     torch.manual_seed(0)
     untrained = HDMStage2(HDMNetConfig.from_dict(meta["net"])).eval()
-    view, parts, d, (gh, go) = _stage1(s1, held_out, idx)
+    view, parts, d, (gh, go) = packaged_stage1[1]
     views = (held_out.view(idx, "human"), held_out.view(idx, "object"))
     # the mean of three sampler seeds: one seed's combined F scatters by ~0.0035 on these 8 frames
     # (0.102-0.119 over ten seeds; trained ~0.11, untrained ~0.06), too much for one draw against a
