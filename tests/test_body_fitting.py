@@ -80,7 +80,11 @@ def test_adult_bounds_hold_the_age_and_leave_adults_alone(tracking):
     drawn = tracking.random_shape(200, generator=torch.Generator().manual_seed(3))
     assert lo[k] <= drawn[:, k].min() and drawn[:, k].max() <= hi[k]
     assert 0.7 < lo[k] < hi[k] < 0.9
-    others = [i for i in range(len(tracking.shape_names)) if i != k]
+    # the height phenotype: the central 99% of the adults random_shape draws
+    kh = tracking.shape_names.index("height")
+    inside = ((drawn[:, kh] >= lo[kh]) & (drawn[:, kh] <= hi[kh])).float().mean()
+    assert 0.1 < lo[kh] < 0.3 and 0.45 < hi[kh] < 0.7 and inside >= 0.97
+    others = [i for i in range(len(tracking.shape_names)) if i not in (k, kh)]
     assert (lo[others] == 0).all() and (hi[others] == 1).all()
     assert tracking.fit_bounds("any")[0][k] == 0 and tracking.fit_bounds("any")[1][k] == 1
     with pytest.raises(ValueError, match="population"):
@@ -90,8 +94,8 @@ def test_adult_bounds_hold_the_age_and_leave_adults_alone(tracking):
     p.shape[:, k] = 0.2
     with torch.no_grad():
         v = tracking(p).vertices
-    free = fit_to_vertices(tracking, v, init=p)
-    adult = fit_to_vertices(tracking, v, init=p, bounds=(lo, hi))
+    free = fit_to_vertices(tracking, v, init=p, rounds=1, iterations=10)
+    adult = fit_to_vertices(tracking, v, init=p, bounds=(lo, hi), rounds=1, iterations=10)
     assert (free.params.shape[:, k] - 0.2).abs().max() < 0.05
     assert (adult.params.shape[:, k] >= lo[k] - 1e-6).all() and (adult.params.shape[:, k] <= hi[k] + 1e-6).all()
     assert adult.v2v.mean() > 2 * free.v2v.mean()

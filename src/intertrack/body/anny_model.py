@@ -109,6 +109,10 @@ def _build_anny(anny_topology: str):
         return anny.Anny(topology=anny_topology, pose_parameterization="local-ref")
 
 
+ADULT_QUANTILE = 0.005
+"""``fit_bounds("adult")`` holds the height phenotype between this quantile of adults and its complement."""
+
+
 class AnnyBody(BodyModel):
     """Anny in the shared ``BodyModel`` interface. ``shape``: Anny's phenotypes in [0, 1]."""
 
@@ -133,6 +137,7 @@ class AnnyBody(BodyModel):
             "_joint_bones", torch.tensor([labels.index(_JOINT_BONES[n]) for n in JOINT_NAMES[:-1]]), persistent=False
         )
         self._shape_dist = None
+        self._adult_bounds: dict[str, tuple[float, float]] | None = None
         self._targets = {k: [POSE_BONES.index(b) for b in v] for k, v in _POSE_TARGETS.items()}
         self._anchor = self._anchor.to(dtype)
         with torch.no_grad():
@@ -181,13 +186,21 @@ class AnnyBody(BodyModel):
 
     def fit_bounds(self, population: str = "any") -> tuple[Tensor, Tensor] | None:
         """``adult``: Anny's age phenotype held to ``ADULT_AGES`` (through Anny's morphological age
-        mapping: about 0.77 to 0.83); the other phenotypes free in [0, 1]."""
+        mapping: about 0.77 to 0.83) and its height phenotype to the central 99% of adults' (the
+        0.5% and 99.5% quantiles of ``random_shape``: about 0.18 to 0.58, 1.48 to 1.91 m at the mean
+        phenotype); the other phenotypes free in [0, 1]."""
         bounds = super().fit_bounds(population)
         if population == "adult":
-            years = torch.tensor(self.ADULT_AGES, dtype=torch.float64)
-            lo_hi = self._distribution().morphological_age_mapping.morphological_to_anny_age(years)
-            k = self.shape_names.index("age")
-            bounds[0][k], bounds[1][k] = float(lo_hi[0]), float(lo_hi[1])
+            if self._adult_bounds is None:
+                years = torch.tensor(self.ADULT_AGES, dtype=torch.float64)
+                age = self._distribution().morphological_age_mapping.morphological_to_anny_age(years)
+                drawn = self.random_shape(20000, generator=torch.Generator().manual_seed(0)).double()
+                k = self.shape_names.index("height")
+                height = torch.quantile(drawn[:, k], torch.tensor([ADULT_QUANTILE, 1 - ADULT_QUANTILE], dtype=torch.float64))
+                self._adult_bounds = {"age": (float(age[0]), float(age[1])), "height": (float(height[0]), float(height[1]))}
+            for name, (lo, hi) in self._adult_bounds.items():
+                k = self.shape_names.index(name)
+                bounds[0][k], bounds[1][k] = lo, hi
         return bounds
 
     def random_shape(self, batch_size: int, *, generator: torch.Generator | None) -> Tensor:
