@@ -145,6 +145,12 @@ def test_one_shape_for_every_frame_matches_per_frame_bodies(tracking):
         batch = tracking(p).vertices
         alone = torch.cat([tracking(p[i : i + 1]).vertices for i in range(6)])
     torch.testing.assert_close(batch, alone, atol=1e-5, rtol=0)
+    tracking.share_rest_model = False  # the generator's setting: one rest model per frame, the same bodies
+    try:
+        with torch.no_grad():
+            torch.testing.assert_close(tracking(p).vertices, batch, atol=1e-5, rtol=0)
+    finally:
+        tracking.share_rest_model = True
     q = p[0:6]
     q.shape = q.shape.clone().requires_grad_(True)
     tracking(q).vertices[2].sum().backward()

@@ -118,6 +118,10 @@ class AnnyBody(BodyModel):
 
     name = "anny"
     shape_bounds = (0.0, 1.0)
+    share_rest_model = True
+    """build the rest model once per pass when every frame has the same shape (no gradient to it):
+    the same bodies to ~1e-7 m, faster; ProciGen-Video's generator turns it off, so that its output
+    stays bit-identical to what the generator made before (its motion solve amplifies 1e-7)."""
 
     def __init__(self, topology: str = "full", *, dtype: torch.dtype = torch.float32):
         super().__init__()
@@ -157,7 +161,8 @@ class AnnyBody(BodyModel):
         delta = torch.zeros(b, self._num_bones, 4, 4, dtype=C.dtype, device=C.device)
         delta = delta + torch.nn.functional.pad(rots, (0, 1, 0, 1))
         delta[..., 3, 3] = 1.0
-        if shape.shape[0] > 1 and not shape.requires_grad and torch.equal(shape, shape[:1].expand_as(shape)):
+        if (self.share_rest_model and shape.shape[0] > 1 and not shape.requires_grad
+                and torch.equal(shape, shape[:1].expand_as(shape))):  # fmt: skip
             shape = shape[:1]  # one body shape for every frame (a sequence's): Anny builds its rest model once
         return self.anny(delta, shape.expand(b, -1) if shape.shape[0] > 1 else shape)
 

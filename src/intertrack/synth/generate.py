@@ -170,6 +170,8 @@ class _Context:
         from intertrack.synth.objects.library import ObjectLibrary, load_user_mesh
         self.tracking = load_body_model("anny", topology="tracking")
         self.full = load_body_model("anny", topology="full")
+        for body in (self.tracking, self.full):  # the generator's bytes stay those of its version
+            body.share_rest_model = False
         self.library = ObjectLibrary(procedural_per_category=cfg.procedural_per_category)
         if cfg.object_mesh is not None:
             if not cfg.object_category:
