@@ -115,6 +115,10 @@ def main() -> None:
                          "(tests/test_recon.py checks it), instead of reconstructing again")  # fmt: skip
     ap.add_argument("--person-height", default=None,
                     help="a known person height for every sequence: gt (each GT body's) or metres (docs/tracking.md, 'A known height')")
+    ap.add_argument("--height-prior-weight", type=float, default=TrackConfig.height_prior_weight,
+                    help="with no --person-height and a learned depth: the population height prior's weight (0: off)")
+    ap.add_argument("--human-opt", action="append", default=[], metavar="FIELD=VALUE",
+                    help="set a field of the human optimisation's settings (HumanOptConfig), e.g. fit_shape=true; repeatable")
     args = ap.parse_args()
     height = None if args.person_height is None else (args.person_height if args.person_height == "gt" else float(args.person_height))
     seqs = find_sequences(args.dataset, args.split)[: args.sequences][args.skip :]
@@ -124,18 +128,38 @@ def main() -> None:
     t_start = time.time()
     base = TrackConfig(recon=args.recon, overlay=False, recording=False, hdm=HDMConfig(depth=args.hdm_depth),
                        depthmaps=DepthMapsConfig(depth=args.hdm_depth), person_height=height,
+                       height_prior_weight=args.height_prior_weight,
                        protocols=tuple(p for p in args.protocols.split(",") if p))  # fmt: skip
     if args.human_steps is not None:
         base = dataclasses.replace(base, human=dataclasses.replace(base.human, opt=dataclasses.replace(base.human.opt, steps=args.human_steps)))
+    human_opt = {}
+    for item in args.human_opt:
+        key, _, value = item.partition("=")
+        field = {f.name: f for f in dataclasses.fields(base.human.opt)}.get(key)
+        if field is None:
+            raise SystemExit(f"--human-opt: HumanOptConfig has no field {key!r}")
+        default = getattr(base.human.opt, key)
+        human_opt[key] = (value.lower() in ("1", "true", "yes") if isinstance(default, bool)
+                          else int(value) if isinstance(default, int) else float(value))  # fmt: skip
+    if human_opt:
+        base = dataclasses.replace(base, human=dataclasses.replace(base.human, opt=dataclasses.replace(base.human.opt, **human_opt)))
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
     run_name += "" if args.human_steps is None else f"-human{args.human_steps}"
+    run_name += "".join(f"-{k}-{v}" for k, v in human_opt.items())
+    plain_name = run_name  # the run without a height: its recon, pose and human stages are the same
     run_name += "" if height is None else f"-height-{height}"
+    prior = height is None and args.recon != "noisy-gt" and args.hdm_depth == "learned"  # the height prior applies
+    run_name += f"-hpw{args.height_prior_weight:g}" if prior and args.height_prior_weight != TrackConfig.height_prior_weight else ""
     if args.rescale_from and (args.hdm_depth != "gt" or args.recon == "noisy-gt"):
         raise SystemExit("--rescale-from needs --depth gt and --recon hdm or depthmaps")
     for seq in seqs:
         run = args.out / seq.name / run_name
         if args.rescale_from and not (run / "recon" / "points.npz").is_file():
             _rescaled_recon(seq, args.out / seq.name / args.rescale_from, run, base)
+        plain = args.out / seq.name / plain_name
+        for stage in ("recon", "pose", "human") if run != plain and (plain / "human" / "stage.json").is_file() else ():
+            if not (run / stage).exists():  # the same settings up to the height: the cached stages serve
+                shutil.copytree(plain / stage, run / stage)
         m = _run(seq, run, base, args.reuse)
         row = {"seq": seq.name, "category": read_sequence(seq).meta.category, "metrics": m}
         if not args.no_template:
@@ -160,6 +184,7 @@ def main() -> None:
     source = args.recon + (" (GT depth)" if args.recon != "noisy-gt" and args.hdm_depth == "gt" else "")
     source += "" if args.human_steps is None else f", {args.human_steps} human steps"
     source += "" if height is None else f", person height {height}"
+    source += f", height prior weight {args.height_prior_weight:g}" if prior else ""
     lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {source} points (F@1cm, normalized protocol)", "",
              "| sequence | object input | object track | combined input | combined track | human input | human track |"
              + (" object template | combined template |" if not args.no_template else ""),
@@ -198,7 +223,7 @@ def main() -> None:
     lines += ["", "Seconds per stage (mean per sequence): " + ", ".join(f"{s} {secs[s]:.1f}" for s in stages)
               + f", total {sum(secs.values()):.1f}"]  # fmt: skip
     nf = rows[0]["metrics"]["num_frames"]
-    rec = [(f"track stage {s}", f"{nf} frames, {source}, default preset, mean of {len(rows)} test seqs", secs[s] * 1000, None)
+    rec = [(f"track stage {s}", f"{nf} frames, {source}, default preset, mean of {len(rows)} {args.split} seqs", secs[s] * 1000, None)
            for s in stages]  # fmt: skip
     if args.preset_sequence:
         seq = next(s for s in seqs if s.name == args.preset_sequence)

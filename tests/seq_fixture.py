@@ -72,7 +72,7 @@ def tiny_track_weights(folder: Path) -> tuple[Path, Path]:
 
 
 def tiny_track_config(weights: tuple[Path, Path], *, seed: int = 0, eval_samples: int = 500, **kw):
-    """A :class:`~intertrack.pipeline.TrackConfig` that runs every stage in seconds on noisy-gt points
+    """A :class:`~intertrack.pipeline.TrackConfig` that runs every stage in seconds on noisy-gt points (or ``recon``'s)
     with :func:`tiny_track_weights`: a few steps and a few hundred points per stage; ``object`` and
     ``human`` (stage configs) and any other TrackConfig field may be given."""
     from intertrack.human.optimize import HumanOptConfig
@@ -87,5 +87,6 @@ def tiny_track_config(weights: tuple[Path, Path], *, seed: int = 0, eval_samples
     obj = kw.pop("object", ObjectStageConfig(opt=ObjectOptConfig(steps=4, num_points=200, target_points=200, render_size=32),
                                              topnet_weights=topnet))  # fmt: skip
     human = kw.pop("human", HumanStageConfig(opt=HumanOptConfig(steps=3, num_points=200), corrae_weights=corrae))
-    return TrackConfig(recon="noisy-gt", noisy=NoisyGTConfig(num_points=300, seed=seed), human=human, object=obj,
+    recon = kw.pop("recon", "noisy-gt")
+    return TrackConfig(recon=recon, noisy=NoisyGTConfig(num_points=300, seed=seed), human=human, object=obj,
                        joint=JointOptConfig(steps=2), eval_samples=eval_samples, **kw)  # fmt: skip

@@ -156,3 +156,24 @@ def test_one_shape_for_every_frame_matches_per_frame_bodies(tracking):
     tracking(q).vertices[2].sum().backward()
     rows = (q.shape.grad.abs().sum(1) > 0).nonzero().flatten().tolist()
     assert rows == [2]
+
+
+def test_an_expanded_shape_with_a_gradient_takes_the_one_rest_model_path(tracking):
+    # the human optimisation's free shape: one row expanded over the frames, with a gradient; the
+    # bodies and the row's gradient equal the per-frame path's (one rest model per frame)
+    g = torch.Generator().manual_seed(3)
+    p = tracking.random_params(4, generator=g, orientation="any")
+    results = []
+    for share in (True, False):
+        tracking.share_rest_model = share
+        try:
+            row = p.shape[:1].clone().requires_grad_(True)
+            q = p[0:4]
+            q.shape = row.expand(4, -1)
+            v = tracking(q).vertices
+            (v * torch.linspace(0, 1, v.numel()).reshape(v.shape)).sum().backward()
+            results.append((v.detach(), row.grad.clone()))
+        finally:
+            tracking.share_rest_model = True
+    torch.testing.assert_close(results[0][0], results[1][0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(results[0][1], results[1][1], atol=1e-3, rtol=1e-3)

@@ -54,13 +54,13 @@ def test_temporal_optimisation_recovers_perturbed_bodies(tracking, prior):
                       p.shape, p.transl + 0.05 * torch.randn(12, 3, generator=g), p.scale)  # fmt: skip
     with torch.no_grad():
         e0 = (tracking(init).vertices - v).norm(dim=-1).mean()
-    out, hist = optimize_human(tracking, pts, init, HumanOptConfig(steps=60), prior=prior)
+    out, hist = optimize_human(tracking, pts, init, HumanOptConfig(steps=60, fit_shape=False), prior=prior)
     with torch.no_grad():
         e1 = (tracking(out).vertices - v).norm(dim=-1).mean()
     assert e1 < 0.35 * e0, (e0, e1)
     assert hist["end"]["chamfer"] < hist["start"]["chamfer"]
     assert hist["end"]["acc"] < hist["start"]["acc"]
-    torch.testing.assert_close(out.shape, p.shape)  # the shape stays the mean of the init
+    torch.testing.assert_close(out.shape, p.shape)  # without fit_shape the shape stays the mean of the init
     with pytest.raises(ValueError, match="frames"):
         optimize_human(tracking, pts[:3], init, HumanOptConfig(steps=1), prior=prior)
 
@@ -150,3 +150,57 @@ def test_the_optimisation_stops_when_its_loss_flattens(tracking, prior):
     _, hist = optimize_human(tracking, pts, p, HumanOptConfig(steps=30, stop_tol=0.0, stop_window=10, silhouette_weight=0.0),
                              prior=prior)  # fmt: skip
     assert hist["steps"] == 30  # stop_tol 0: every step
+
+
+def test_a_free_shape_grows_the_body_to_a_taller_persons_points(tracking, prior):
+    """Points of a taller person (height phenotype 0.5 -> 0.75), the bodies started at the right
+    poses with the shorter shape and the scale held near 1: with ``fit_shape`` the one shared shape
+    moves to the taller one (and stays inside its bounds), without it the shape stays."""
+    from intertrack.human.optimize import adam_body_fit
+
+    p, _ = _smooth_motion(tracking, t=6)
+    p.shape = tracking.mean_shape(6)
+    tall = BodyParams(p.global_orient, p.body_pose, p.shape.clone(), p.transl, p.scale)
+    k = tracking.shape_names.index("height")
+    tall.shape[:, k] = 0.75
+    with torch.no_grad():
+        v = tracking(tall).vertices
+    pts = sample_surface(v, tracking.faces, 2048, generator=torch.Generator().manual_seed(0)).points
+    h = {n: float(tracking.standing_height(x.shape[:1])) for n, x in (("short", p), ("tall", tall))}
+    lo, hi = tracking.fit_bounds("adult")
+    cfg = HumanOptConfig(steps=80, silhouette_weight=0.0, scale_weight=100.0, stop_tol=0.0, fit_shape=False)
+    fixed, _ = optimize_human(tracking, pts, p, cfg, prior=prior, shape_bounds=(lo, hi))
+    free, hist = optimize_human(tracking, pts, p, HumanOptConfig(**{**cfg.__dict__, "fit_shape": True}), prior=prior,
+                                shape_bounds=(lo, hi))  # fmt: skip
+    torch.testing.assert_close(fixed.shape, p.shape)
+    assert torch.equal(free.shape, free.shape[:1].expand_as(free.shape))  # one shape for every frame
+    assert ((free.shape[0] >= lo - 1e-6) & (free.shape[0] <= hi + 1e-6)).all()
+    h_free = float(tracking.standing_height(free.shape[:1]) * free.scale.mean())
+    h_fixed = float(tracking.standing_height(fixed.shape[:1]) * fixed.scale.mean())
+    assert abs(h_free - h["tall"]) < 0.4 * abs(h_fixed - h["tall"]), (h, h_free, h_fixed)
+    assert hist["shape_change"] > 0.05
+    with torch.no_grad():
+        e_free = (tracking(free).vertices - v).norm(dim=-1).mean()
+        e_fixed = (tracking(fixed).vertices - v).norm(dim=-1).mean()
+    assert e_free < 0.7 * e_fixed, (e_free, e_fixed)
+    with pytest.raises(ValueError, match="frozen"):
+        adam_body_fit(tracking, p, p.shape, lambda q, s: q.transl.sum(), steps=1, lr=0.01, frozen=2, free_shape=True)
+
+
+def test_the_free_shape_map_stays_in_its_box_and_passes_gradients():
+    from intertrack.human.optimize import _ShapeMap
+
+    lo, hi = torch.tensor([0.0, 0.2]), torch.tensor([1.0, 0.6])
+    m = _ShapeMap(torch.tensor([0.5, 0.3]), (lo, hi), 4)
+    torch.testing.assert_close(m()[0], torch.tensor([0.5, 0.3]))
+    assert m().shape == (4, 2) and m().stride(0) == 0
+    m.u.data += torch.tensor([50.0, -50.0])  # far outside: the map saturates at the box's faces
+    torch.testing.assert_close(m()[0], torch.tensor([1.0, 0.2]))
+    m = _ShapeMap(torch.tensor([0.9, 0.6]), (lo, hi), 3)  # a start on a face is moved just inside
+    start = m().detach()[0]
+    assert float(start[0]) == pytest.approx(0.9) and 0.6 - 1e-3 < float(start[1]) < 0.6
+    m()[:, 0].sum().backward()
+    s = torch.sigmoid(m.u.detach()[0, 0])
+    torch.testing.assert_close(m.u.grad[0, 0], 3 * (hi[0] - lo[0]) * s * (1 - s))  # 3 frames, one shared row
+    free = _ShapeMap(torch.tensor([3.0, -2.0]), None, 2)  # unbounded (SMPL's betas): the identity
+    torch.testing.assert_close(free()[1], torch.tensor([3.0, -2.0]))

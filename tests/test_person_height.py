@@ -155,3 +155,69 @@ def test_track_with_a_known_height_keeps_the_human_stage_and_scales_the_rest(tmp
     # GT without Anny body parameters: no GT height
     with pytest.raises(ValueError, match="needs Anny GT body parameters"):
         run_track(seq, run, _cfg(weights, overlay=False, recording=False, person_height="gt"))
+
+
+def test_population_height_is_the_geometric_mean_of_the_adults_the_model_draws():
+    body = load_body_model("anny")
+    mean, sd = body.population_height(samples=300)
+    assert body.population_height(samples=300) == (mean, sd)  # cached, and the same draw
+    # a naive reference: each drawn adult posed at rest alone, its height the vertical extent
+    shapes = body.random_shape(300, generator=torch.Generator().manual_seed(0))
+    heights = []
+    for s in shapes[:: 10]:
+        p = body.rest_params(1)
+        p.shape = s[None]
+        with torch.no_grad():
+            y = body(p).vertices[0, :, 1].double().numpy()
+        heights.append(y.max() - y.min())
+    every_tenth = body.standing_height(shapes[::10]).double().numpy()
+    np.testing.assert_allclose(every_tenth, heights, rtol=1e-6)
+    logs = np.log(body.standing_height(shapes).double().numpy())
+    assert mean == pytest.approx(np.exp(logs.mean()), rel=1e-9) and sd == pytest.approx(logs.std(ddof=1), rel=1e-9)
+    assert 1.6 < mean < 1.78 and 0.03 < sd < 0.1  # adults: WHO statistics through Anny's calibration
+
+
+def test_a_weighted_height_moves_the_scene_part_of_the_way():
+    a = _tracked_arrays()
+    full, k1 = rescale_to_height(a, 1.82)
+    half, k = rescale_to_height(a, 1.82, weight=0.5)
+    assert k == pytest.approx(k1**0.5) and float(half["height_weight"]) == 0.5 and float(full["height_weight"]) == 1.0
+    assert tracked_height(half) == pytest.approx(tracked_height(a) * k1**0.5, rel=1e-5)
+    np.testing.assert_allclose(_project(half["vertices_tracking"]), _project(a["vertices_tracking"]), atol=1e-6)
+    for bad in (0.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match="weight"):
+            rescale_to_height(a, 1.82, weight=bad)
+
+
+def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
+    from intertrack.data.sequence import read_sequence
+    from intertrack.outputs import depth_source
+    from intertrack.pipeline import TrackConfig, person_height_and_weight
+    from intertrack.recon.depthmaps import DepthMapsConfig
+
+    weights = tiny_track_weights(tmp_path / "weights")
+    seq = write_seq(tmp_path / "seq", t=3)
+    s = read_sequence(seq)
+    pop = load_body_model("anny").population_height()[0]
+    # which depth takes the prior: a learned one without a given height, at the configured weight
+    assert person_height_and_weight(TrackConfig(), s) == (pytest.approx(pop), 0.5)
+    assert person_height_and_weight(TrackConfig(recon="hdm", height_prior_weight=0.3), s) == (pytest.approx(pop), 0.3)
+    assert person_height_and_weight(TrackConfig(height_prior_weight=0.0), s) is None
+    assert person_height_and_weight(TrackConfig(depthmaps=DepthMapsConfig(depth="gt")), s) is None
+    assert person_height_and_weight(TrackConfig(recon="noisy-gt"), s) is None
+    assert person_height_and_weight(TrackConfig(person_height=1.7, height_prior_weight=0.3), s) == (1.7, 1.0)
+    # end to end on the depth maps' points (learned depth): the prior's move, part of the whole one
+    dm = DepthMapsConfig(num_points=300)
+    run = tmp_path / "run"
+    m1 = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False, person_height=1.7))
+    assert m1["person_height"]["weight"] == 1.0 and m1["depth_source"] == "person height 1.700 m"
+    m = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False))
+    ph = m["person_height"]
+    assert ph["height_m"] == pytest.approx(pop) and ph["weight"] == 0.5
+    k_full = pop / 1.7 * m1["person_height"]["scene_scale"]  # the whole move for the population's height
+    assert ph["scene_scale"] == pytest.approx(k_full**0.5, rel=1e-4)
+    assert m["depth_source"] == f"depthmaps points (learned depth) and a person height {pop:.3f} m prior, weight 0.5"
+    off = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False, height_prior_weight=0.0))
+    assert "person_height" not in off and off["depth_source"] == "depthmaps points (learned depth)"
+    pts = PointsSeq(np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), "noisy-gt", {})
+    assert depth_source(pts, {}) == "noisy-gt points"

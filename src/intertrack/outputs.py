@@ -114,10 +114,13 @@ def depth_source(points: PointsSeq, human: dict) -> str:
     """What sets the track's distance from the camera: a known height (``--person-height``), else
     the per-frame points' depth (HDM's learned or GT depth; noisy-gt's GT-based one). The image
     landmarks, when on, fix only where the body is in the image and how it is posed."""
-    if "scene_scale" in human:
-        return f"person height {float(human['person_height']):.3f} m"
     depth = points.info.get("config", {}).get("depth") if points.source.startswith(("hdm", "depthmaps")) else None
-    return f"{points.source} points ({depth} depth)" if depth else f"{points.source} points"
+    own = f"{points.source} points ({depth} depth)" if depth else f"{points.source} points"
+    if "scene_scale" in human:
+        height = f"person height {float(human['person_height']):.3f} m"
+        weight = float(human.get("height_weight", 1.0))
+        return height if weight == 1.0 else f"{own} and a {height} prior, weight {weight:g}"
+    return own
 
 
 def _stage_seconds(out: Path) -> dict[str, float]:
@@ -147,7 +150,8 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
     metrics["depth_source"] = depth_source(points, human)
     if "scene_scale" in human:
         metrics["person_height"] = {"height_m": float(human["person_height"]), "scene_scale": float(human["scene_scale"]),
-                                    "image_size_ratio": float(human["image_size_ratio"])}  # fmt: skip
+                                    "image_size_ratio": float(human["image_size_ratio"]),
+                                    "weight": float(human.get("height_weight", 1.0))}  # fmt: skip
     if joint is not None:
         jl = json.loads(str(joint["log"]))
         metrics["contacts"] = {k: jl.get(k) for k in ("pairs", "frames_with_contact", "contact_distance_cm_before",

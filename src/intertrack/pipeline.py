@@ -96,9 +96,16 @@ class TrackConfig:
     after the human stage the whole scene (body and per-frame points) is scaled about the camera to
     the depth at which a person this tall, in the tracked pose, is as large as the person mask
     (:func:`intertrack.human.stage.rescale_to_height`), which every projection allows; the object and
-    joint stages and the result then have that scale. A reconstruction from one image otherwise takes
-    its depth from a size prior (HDM's learned depth, about 5% off per sequence). The human stage's
-    own cache is kept: another height reruns the object and joint stages only."""
+    joint stages and the result then have that scale. Without it a learned depth is combined with
+    the population's height (``height_prior_weight``). The human stage's own cache is kept: another
+    height reruns the object and joint stages only."""
+    height_prior_weight: float = 0.5
+    """with no ``person_height`` and a learned depth (``--recon depthmaps`` or ``hdm`` at
+    ``depth=learned``): the scene is scaled as for a known height, to the body model's adult
+    population's geometric-mean height (about 1.70 m for Anny), but only part of the way, k ** weight
+    (the weighted geometric mean of the learned depth and the height's); 0: the learned depth alone
+    (``--preset paper``); 1: the population's height as if known. 0.5 was the best of 0 / 0.5 / 1
+    on six val sequences (docs/tracking.md, "A known height")."""
 
 
 DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "depthmaps": "topnet_nohuman", "noisy-gt": "topnet"}
@@ -160,6 +167,24 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
         return cfg
     weights = packaged_weights(DEFAULT_TOPNET[cfg.recon])
     return dataclasses.replace(cfg, object=dataclasses.replace(cfg.object, topnet_weights=weights))
+
+
+def person_height_and_weight(cfg: TrackConfig, seq) -> tuple[float, float] | None:
+    """The height (metres) the scene is scaled to after the human stage and the weight of that move
+    (``TrackConfig.person_height``, ``height_prior_weight``): a given height or the GT's with weight 1;
+    with neither and a learned depth, the body model's adult population's geometric-mean height
+    (:meth:`~intertrack.body.base.BodyModel.population_height`) with ``height_prior_weight``; None
+    when the scene keeps its depth."""
+    if cfg.person_height == "gt":
+        return gt_person_height(seq), 1.0
+    if cfg.person_height is not None:
+        return float(cfg.person_height), 1.0
+    depth = {"hdm": cfg.hdm.depth, "depthmaps": cfg.depthmaps.depth}.get(cfg.recon)
+    if depth != "learned" or cfg.height_prior_weight == 0:
+        return None
+    from intertrack.body import load_body_model
+
+    return load_body_model("anny").population_height()[0], float(cfg.height_prior_weight)
 
 
 def gt_person_height(seq) -> float:
@@ -333,17 +358,22 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
                                                   cache=out / "human" / "windows", key=fp))  # fmt: skip
     obj = joint = None
     scene = points  # the points the later stages see: rescaled with the body for a known height
-    height = None
-    if human is not None and cfg.person_height is not None:
-        height = gt_person_height(seq) if cfg.person_height == "gt" else float(cfg.person_height)
-        human, k = rescale_to_height(human, height, K=seq.meta.K, human_masks=lambda frames: seq.masks(frames)[1])
+    height, weight = None, 1.0
+    target = person_height_and_weight(cfg, seq) if human is not None else None
+    if target is not None and cfg.person_height is None and "param_shape" not in human:
+        target = None  # the prior needs a body with a height (not --human.method latent's): the learned depth stays
+    if target is not None:
+        height, weight = target
+        human, k = rescale_to_height(human, height, K=seq.meta.K, human_masks=lambda frames: seq.masks(frames)[1],
+                                     weight=weight)  # fmt: skip
         scene = points.scaled(k)
-        log.info("person height %.3f m: scene scaled by %.4f about the camera (body / mask image size %.3f)", height, k,
-                 float(human["image_size_ratio"]))  # fmt: skip
+        log.info("person height %.3f m (weight %.2f): scene scaled by %.4f about the camera (body / mask image size %.3f)",
+                 height, weight, k, float(human["image_size_ratio"]))  # fmt: skip
     if human is not None:
         tn = topnet_weights_id(cfg.object.topnet_weights) if cfg.object.rotations == "topnet" else None
         tmpl = cfg.object.template
-        known = () if height is None else (("person_height", height),)  # absent when unset: older caches hold
+        # absent when unset (and the weight when 1): older caches hold
+        known = () if height is None else (("person_height", height),) + ((("height_weight", weight),) if weight != 1.0 else ())
         fp = _fingerprint(fp, asd(cfg.object), tn, file_id(tmpl) if tmpl and Path(tmpl).is_file() else tmpl, *known)
         obj, fresh = _stage(out, "object", fp, "object" in cfg.stages, redo["object"] or fresh,
                             lambda: run_object_stage(cfg.object, seq, scene, human, window=cfg.window,

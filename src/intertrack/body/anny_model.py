@@ -161,9 +161,11 @@ class AnnyBody(BodyModel):
         delta = torch.zeros(b, self._num_bones, 4, 4, dtype=C.dtype, device=C.device)
         delta = delta + torch.nn.functional.pad(rots, (0, 1, 0, 1))
         delta[..., 3, 3] = 1.0
-        if (self.share_rest_model and shape.shape[0] > 1 and not shape.requires_grad
-                and torch.equal(shape, shape[:1].expand_as(shape))):  # fmt: skip
-            shape = shape[:1]  # one body shape for every frame (a sequence's): Anny builds its rest model once
+        if self.share_rest_model and shape.shape[0] > 1 and (
+                shape.stride(0) == 0 or (not shape.requires_grad and torch.equal(shape, shape[:1].expand_as(shape)))):  # fmt: skip
+            # one body shape for every frame (a sequence's; an expanded view of one row is one by
+            # construction, with or without a gradient): Anny builds its rest model once
+            shape = shape[:1]
         return self.anny(delta, shape.expand(b, -1) if shape.shape[0] > 1 else shape)
 
     def _canonical(self, root_R: Tensor, pose_R: Tensor, shape: Tensor) -> tuple[Tensor, Tensor]:

@@ -124,6 +124,20 @@ class BodyModel(nn.Module, abc.ABC):
             y = self(p).vertices[..., 1]
         return (y.amax(1) - y.amin(1)) * torch.as_tensor(scale, dtype=self.dtype)
 
+    def population_height(self, samples: int = 1000) -> tuple[float, float]:
+        """The standing heights of the model's adults (``random_shape``, seeded with 0): their
+        geometric mean (metres) and the standard deviation of their natural log. Computed once per
+        model instance, 250 bodies at a time."""
+        cached = getattr(self, "_population_height", None)
+        if cached is not None and cached[0] == samples:
+            return cached[1]
+        g = torch.Generator().manual_seed(0)
+        shapes = self.random_shape(samples, generator=g)
+        logs = torch.cat([self.standing_height(shapes[a : a + 250]).double().log() for a in range(0, samples, 250)])
+        stats = (float(logs.mean().exp()), float(logs.std()))
+        self._population_height = (samples, stats)
+        return stats
+
     def keypoint_weights(self) -> dict[str, Tensor] | None:
         """Named surface keypoints (COCO-WholeBody-style: ``nose``, ``left_eye``, ``left_ear``,
         ``left_shoulder`` ... ``left_big_toe``, ``left_heel``) as weights (V,) over this topology's

@@ -509,9 +509,13 @@ class TrackOptions:
     person_height: float | Literal["gt"] | None = None
     """the person's standing height in metres, if you know it (gt: the GT body's, for benchmarks):
     the scene is scaled about the camera to the depth at which a person this tall, in the tracked
-    pose, is as large as the person mask (projections unchanged), replacing the size prior that sets
-    the depth of a reconstruction from one image (docs/tracking.md, "A known height"); reruns the object and
-    joint stages only."""
+    pose, is as large as the person mask (projections unchanged), in place of the learned depth and
+    its population height prior (docs/tracking.md, "A known height"); reruns the object and joint
+    stages only."""
+    height_prior_weight: float = 0.5
+    """with no --person-height and a learned depth: how far the scene moves from the learned depth
+    towards the depth of a person of the adult population's mean height (about 1.70 m), k ** weight;
+    0 keeps the learned depth, 1 takes the population's height as known."""
 
     @classmethod
     def from_preset(cls, name: str) -> TrackOptions:
@@ -538,7 +542,8 @@ class TrackOptions:
                    human=cfg.human.opt,
                    object=cfg.object.opt, joint=cfg.joint, corrae_weights=cfg.human.corrae_weights,
                    topnet_weights=cfg.object.topnet_weights, overlay=cfg.overlay, recording=cfg.recording,
-                   redo=cfg.redo, person_height=cfg.person_height, window=cfg.window,
+                   redo=cfg.redo, person_height=cfg.person_height, height_prior_weight=cfg.height_prior_weight,
+                   window=cfg.window,
                    protocols="all" if set(cfg.protocols) == set(PROTOCOLS) else ",".join(cfg.protocols))  # fmt: skip
 
     def config(self) -> TrackConfig:
@@ -567,7 +572,8 @@ class TrackOptions:
                                                    topnet_weights=self.topnet_weights, topnet_window=self.topnet_window,
                                                    visibility=self.visibility, template=self.object_template),
                           joint=self.joint, overlay=self.overlay, recording=self.recording, redo=self.redo,
-                          person_height=self.person_height, protocols=self._protocols(), window=self.window)  # fmt: skip
+                          person_height=self.person_height, height_prior_weight=self.height_prior_weight,
+                          protocols=self._protocols(), window=self.window)  # fmt: skip
 
     def _protocols(self) -> tuple[str, ...]:
         from intertrack.errors import UserError

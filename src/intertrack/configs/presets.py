@@ -14,6 +14,8 @@ counts, batch sizes and learning rates: hours on a CPU, as the paper's take hour
 | ours, not in the paper: human scale prior (``pipeline.DEFAULT_SCALE_WEIGHT``) | 100 on HDM's points, 0 on noisy-gt's | 0 |
 | ours, not in the paper: MediaPipe heading cue (``--heading mediapipe``) | off | off |
 | ours, not in the paper: MediaPipe body landmarks (``--landmarks``) | mediapipe | off |
+| ours, not in the paper: the body shape optimised with the poses (``--human.fit-shape``) | on | off |
+| ours, not in the paper: population height prior on a learned depth (``--height-prior-weight``) | 0.5 | 0 |
 
 A preset applies first and every option given explicitly wins over it, an option set to the fast
 preset's value too: ``intertrack track SEQ --out RUN --preset paper --object.steps 300`` runs 300
@@ -33,9 +35,9 @@ __all__ = ["PRESETS", "apply_preset"]
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "fast": {},
     "paper": {
-        "": {"recon": "hdm"},
+        "": {"recon": "hdm", "height_prior_weight": 0.0},
         "human": {"landmarks": "off"},
-        "human.opt": {"steps": 5000, "stop_tol": 0.0, "silhouette_weight": 0.0, "scale_weight": 0.0},
+        "human.opt": {"steps": 5000, "stop_tol": 0.0, "silhouette_weight": 0.0, "scale_weight": 0.0, "fit_shape": False},
         "hdm": {"snap": False},
         "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,
                        "render_size": 224},

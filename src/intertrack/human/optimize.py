@@ -132,6 +132,13 @@ class HumanOptConfig:
     """weight of the world landmarks' skeleton-shape term (:func:`~intertrack.human.landmarks.pose3d_loss`, m^2)
     when the stage has landmarks; 0 (off): at 100 it changed nothing measurable on HDM's points (MediaPipe's
     3-D skeleton is an estimate of an average person's)."""
+    fit_shape: bool = True
+    """optimise the sequence's one body shape too (within the stage's population bounds), not only
+    the per-frame pose, translation and scale, so that the image landmarks and the silhouette at the
+    points' depth set the body's size (``--preset paper``: off, the shape fixed to the per-frame
+    fits' mean). The whole tracker on the ten test sequences, human F@1cm: GT depth 0.356 -> 0.361;
+    learned depth unchanged alone, and with the population height prior the body's size is what the
+    prior reads (docs/tracking.md). A long sequence's windows keep the shape of the whole sequence."""
     chamfer_trim: float | None = None
     """fraction of the largest point distances of each Chamfer direction left out (trimmed ICP), so that
     cloud points in the wrong place do not drag the body. None: 0.2 on HDM's points with landmarks, else
@@ -209,12 +216,16 @@ def adam_body_fit(
     desc: str = "body fit",
     plateau: Plateau | None = None,
     frozen: int = 0,
+    shape_bounds: tuple[Tensor, Tensor] | None = None,
+    free_shape: bool = False,
 ) -> BodyParams:
     """Adam over per-frame pose, translation and log-scale (``shape`` fixed) from ``p0``, with the
     learning rate decayed linearly to 10%; ``objective(params, step)`` returns the scalar loss.
     ``plateau``: fed every step's loss, it ends the loop early when the loss has flattened.
     ``frozen``: the first this many frames keep ``p0``'s values exactly (their gradients are zeroed,
-    so Adam never moves them): a long sequence's window seam (:mod:`intertrack.ops.windows`)."""
+    so Adam never moves them): a long sequence's window seam (:mod:`intertrack.ops.windows`).
+    ``free_shape``: one shape for every frame is optimised too, from ``shape``'s first row, inside
+    ``shape_bounds`` (lo (S,), hi (S,); a logistic map onto the box) where given, else unbounded."""
     from tqdm import tqdm
 
     go = p0.global_orient.detach().clone().requires_grad_(True)
@@ -222,18 +233,48 @@ def adam_body_fit(
     transl = p0.transl.detach().clone().requires_grad_(True)
     log_s = p0.scale.detach().clamp_min(1e-6).log().requires_grad_(True)
     if frozen > 0:
+        if free_shape:
+            raise ValueError("adam_body_fit: frozen frames keep their bodies, so the shape cannot be free")
         freeze_rows([go, pose, transl, log_s], frozen)
-    opt = torch.optim.Adam([go, pose, transl, log_s], lr=lr)
+    variables = [go, pose, transl, log_s]
+    shape_of = None
+    if free_shape:
+        shape_of = _ShapeMap(shape[0].detach(), shape_bounds, len(shape))
+        variables.append(shape_of.u)
+    opt = torch.optim.Adam(variables, lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps, 1))
     for step in tqdm(range(steps), desc=desc, disable=not progress, unit="step"):
-        loss = objective(BodyParams(go, pose, shape, transl, log_s.exp()), step)
+        loss = objective(BodyParams(go, pose, shape if shape_of is None else shape_of(), transl, log_s.exp()), step)
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         if plateau is not None and plateau.update(float(loss.detach())):
             break
+    if shape_of is not None:
+        with torch.no_grad():
+            shape = shape_of()
     return BodyParams(go.detach(), pose.detach(), shape.detach().clone(), transl.detach(), log_s.detach().exp())
+
+
+class _ShapeMap:
+    """One free body shape for T frames: ``u`` (1, S) the variable, ``()`` the shape (T, S) as an
+    expanded view of one row (the body model can build one rest model for all frames), mapped into
+    the box (lo, hi) by lo + (hi - lo) * sigmoid(u) when ``bounds`` are given."""
+
+    def __init__(self, start: Tensor, bounds: tuple[Tensor, Tensor] | None, frames: int):
+        self.frames = frames
+        self.bounds = None
+        if bounds is not None:
+            lo, hi = (torch.as_tensor(b, dtype=start.dtype, device=start.device) for b in bounds)
+            self.bounds = (lo, hi - lo)
+            frac = ((start - lo) / (hi - lo).clamp_min(1e-12)).clamp(1e-4, 1 - 1e-4)
+            start = torch.logit(frac)
+        self.u = start[None].clone().requires_grad_(True)
+
+    def __call__(self) -> Tensor:
+        row = self.u if self.bounds is None else self.bounds[0] + self.bounds[1] * torch.sigmoid(self.u)
+        return row.expand(self.frames, -1)
 
 
 class HumanLosses:
@@ -318,8 +359,11 @@ def optimize_human(
     landmarks: LandmarkTerms | None = None,
     progress: bool = False,
     frozen: int = 0,
+    shape_bounds: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[BodyParams, dict]:
-    """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape), the
+    """Optimise per-frame pose, translation and scale (shape fixed to ``init``'s mean shape; with
+    ``cfg.fit_shape`` and no ``frozen`` frames one shape for all frames too, inside ``shape_bounds``,
+    by default the model's valid range), the
     first ``frozen`` frames held at ``init`` (a window's seam with the previous one);
     ``masks``: :func:`human_mask_crops` of the sequence, for the silhouette term (no masks or
     ``silhouette_weight=0``: no term); ``heading_cue`` (T, 3; NaN rows: none): the torso direction
@@ -347,10 +391,15 @@ def optimize_human(
 
     plateau = Plateau(cfg.stop_tol, window=cfg.stop_window, min_steps=2 * cfg.stop_window)
     steps = DEFAULT_STEPS if cfg.steps is None else cfg.steps
+    free = cfg.fit_shape and frozen == 0
+    if free and shape_bounds is None:
+        shape_bounds = body.fit_bounds("any")  # the model's valid range (None: unbounded, SMPL's betas)
     out = adam_body_fit(body, p, shape, objective, steps=steps, lr=cfg.lr, progress=progress, desc="human optimisation",
-                        plateau=plateau, frozen=frozen)  # fmt: skip
+                        plateau=plateau, frozen=frozen, shape_bounds=shape_bounds, free_shape=free)  # fmt: skip
     with torch.no_grad():
         history["end"] = {k: float(v) for k, v in losses(out, None).items()}
     history["steps"] = plateau.stopped_at or steps
+    if free:
+        history["shape_change"] = float((out.shape[0] - shape[0]).abs().max())
     history["seconds"] = time.time() - t0
     return out, history

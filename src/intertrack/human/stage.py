@@ -368,7 +368,8 @@ def _size_ratios(vertices: np.ndarray, K: np.ndarray, human_masks: np.ndarray, m
 
 
 def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K: np.ndarray | None = None,
-                      human_masks: np.ndarray | Callable[[range], np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], float]:  # fmt: skip
+                      human_masks: np.ndarray | Callable[[range], np.ndarray] | None = None,
+                      weight: float = 1.0) -> tuple[dict[str, np.ndarray], float]:  # fmt: skip
     """The human stage's ``arrays`` with the scene scaled by k about the camera centre (vertices,
     translations and per-frame scales times k: every projection unchanged), to the depth at which a
     person ``person_height`` metres tall, in the tracked pose, looks as large as the person mask:
@@ -377,10 +378,14 @@ def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K:
     tall). The body keeps its shape's proportions, so it stands ratio x ``person_height`` tall. A known
     height replaces the size prior that fixes the depth of a reconstruction from one image (docs/tracking.md,
     "A known height"). ``human_masks`` may be a function of a range of frames returning their masks:
-    the body and the masks are then taken 64 frames at a time (a long sequence). Returns (arrays with
-    ``scene_scale``, ``person_height`` and ``image_size_ratio`` added, k)."""
+    the body and the masks are then taken 64 frames at a time (a long sequence). ``weight`` in (0, 1]
+    moves the scene only part of the way, k ** ``weight`` (a height prior combined with the depth the
+    scene has: their weighted geometric mean). Returns (arrays with ``scene_scale``, ``person_height``,
+    ``height_weight`` and ``image_size_ratio`` added, k)."""
     if not 0.3 < person_height < 3.0:
         raise UserError(f"person height must be in metres, between 0.3 and 3, got {person_height}")
+    if not 0.0 < weight <= 1.0:
+        raise UserError(f"the height's weight must be in (0, 1], got {weight}")
     k = person_height / tracked_height(arrays)
     ratio = 1.0
     if human_masks is not None:
@@ -394,9 +399,10 @@ def rescale_to_height(arrays: dict[str, np.ndarray], person_height: float, *, K:
             ratio = float(np.median(ratios)) if ratios else 1.0
         else:
             ratio = image_size_ratio(full_mesh(arrays)[0], K, human_masks)
-    k *= ratio
+    k = (k * ratio) ** weight
     out = dict(arrays)
     for key in ("vertices_tracking", "param_transl", "param_scale"):
         out[key] = (np.asarray(arrays[key]) * k).astype(np.asarray(arrays[key]).dtype)
     out["scene_scale"], out["person_height"], out["image_size_ratio"] = np.array(k), np.array(float(person_height)), np.array(ratio)
+    out["height_weight"] = np.array(float(weight))
     return out, k

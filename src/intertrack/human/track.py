@@ -103,7 +103,7 @@ def track_human(
     timings["fit"] = time.time() - t0
     res = refine_fit(body, points, fit2.params, opt=opt, prior=prior, masks=masks, heading_cue=heading_cue,
                      heading_threshold_deg=heading_threshold_deg, landmarks=landmarks, progress=progress,
-                     head=head)  # fmt: skip
+                     head=head, shape_bounds=body.fit_bounds(population))  # fmt: skip
     res.timings = {**timings, **res.timings}
     res.log = {"fit_v2v_to_corrae_cm": float(fit2.v2v.mean() * 100), **res.log}
     return res
@@ -122,14 +122,16 @@ def refine_fit(
     landmarks: LandmarkTerms | None = None,
     progress: bool = False,
     head: BodyParams | None = None,
+    shape_bounds: tuple[Tensor, Tensor] | None = None,
 ) -> HumanResult:
     """What follows a per-frame body fit ``init`` (ours and the ``nicp`` baseline alike): with a
     ``heading_cue`` (T, 3), frames facing more than ``heading_threshold_deg`` away from it turned
     (:func:`~intertrack.human.heading.correct_headings`); with ``landmarks``, every frame with a
     reliable detection started from them instead (:func:`~intertrack.human.landmarks.init_from_landmarks`,
     at the depth of its points' centroid, with ``init``'s mean shape); then the temporal optimisation
-    against ``points`` (and the landmarks). ``head`` (H frames, a window's seam): the first H frames
-    start from it instead and stay there. Timings: ``landmark_init``, ``optimise``; log: ``heading``
+    against ``points`` (and the landmarks), the shape too with ``opt.fit_shape`` (inside
+    ``shape_bounds``). ``head`` (H frames, a window's seam): the first H frames
+    start from it instead and stay there (the shape then stays too). Timings: ``landmark_init``, ``optimise``; log: ``heading``
     (with a cue), ``landmarks`` and ``optimisation``."""
     log: dict = {}
     timings: dict = {}
@@ -151,7 +153,8 @@ def refine_fit(
             raise ValueError(f"refine_fit: a head of {frozen} frames for {init.batch_size} frames")
         init = BodyParams.cat([head.to(dtype=init.body_pose.dtype), init[frozen:]])
     params, hist = optimize_human(body, points, init, opt, prior=prior, masks=masks, heading_cue=heading_cue,
-                                  landmarks=landmarks, progress=progress, frozen=frozen)  # fmt: skip
+                                  landmarks=landmarks, progress=progress, frozen=frozen,
+                                  shape_bounds=shape_bounds)  # fmt: skip
     with torch.no_grad():
         verts = body(params).vertices
     log["optimisation"] = hist
