@@ -112,8 +112,9 @@ def write_result(seq: IntertrackSequence, path: Path, human: dict, obj: dict | N
 
 def depth_source(points: PointsSeq, human: dict) -> str:
     """What sets the track's distance from the camera: a known height (``--person-height``), else
-    the per-frame points' depth (HDM's learned or GT depth; noisy-gt's GT-based one). The image
-    landmarks, when on, fix only where the body is in the image and how it is posed."""
+    the per-frame points' depth (a learned or the GT depth; noisy-gt's GT-based one), a learned one
+    combined with the population height prior (``--height-prior-weight``). The image landmarks, when
+    on, fix only where the body is in the image and how it is posed."""
     depth = points.info.get("config", {}).get("depth") if points.source.startswith(("hdm", "depthmaps")) else None
     own = f"{points.source} points ({depth} depth)" if depth else f"{points.source} points"
     if "scene_scale" in human:
