@@ -18,7 +18,7 @@ from intertrack.human.stage import (
 )
 from intertrack.pipeline import run_track
 from intertrack.recon.points import PointsSeq
-from test_track import _cfg
+from test_track import _cfg, _spy_stages
 
 from seq_fixture import tiny_track_weights, write_seq
 
@@ -124,17 +124,10 @@ def test_track_with_a_known_height_keeps_the_human_stage_and_scales_the_rest(tmp
     run = tmp_path / "run"
     m0 = run_track(seq, run, _cfg(weights, overlay=False, recording=False))
     before = TrackResult.load(run / "result.npz")
-    stamps = {s: (run / s / "track.npz").stat().st_mtime_ns for s in ("human", "object")}
-    import intertrack.pipeline as pl
-
-    def boom(*a, **k):
-        raise AssertionError("the human stage was recomputed")
-
-    monkeypatch.setattr(pl, "run_human_stage", boom)
+    calls = _spy_stages(monkeypatch)
     metrics = run_track(seq, run, _cfg(weights, overlay=False, recording=False, person_height=1.75))
     monkeypatch.undo()
-    assert (run / "human/track.npz").stat().st_mtime_ns == stamps["human"]
-    assert (run / "object/track.npz").stat().st_mtime_ns != stamps["object"]
+    assert calls == ["object", "joint"]  # the human stage's cache is kept
     res = TrackResult.load(run / "result.npz")
     k = metrics["person_height"]["scene_scale"]
     assert abs(k - 1) > 0.1, k  # (the untrained CorrAE gives a body far from 1.75 m: the checks below can tell)

@@ -17,6 +17,19 @@ CFG = dict(sequences=2, frames=32, categories=("box", "chair"), width=320, heigh
            seed=3, procedural_per_category=4)  # fmt: skip
 
 
+def _mark(path):
+    """Overwrite a finished file with a marker; the returned check asserts that nothing wrote it
+    since (a run that redid the file would have replaced the marker) and puts its bytes back."""
+    original = path.read_bytes()
+    path.write_bytes(b"kept by the resume")
+
+    def check():
+        assert path.read_bytes() == b"kept by the resume", f"{path} was written again"
+        path.write_bytes(original)
+
+    return check
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
@@ -190,11 +203,11 @@ def test_same_seed_same_bytes_and_resume(tmp_path, dataset):
     shutil.copytree(dataset, out)
     keep, redo = sorted(out.glob("train/*"))
     assert "_box_" in keep.name and "_chair_" in redo.name
-    mtime = (keep / "frames/000000/rgb.png").stat().st_mtime_ns
+    kept = _mark(keep / "frames/000000/rgb.png")
     (redo / "sequence.json").unlink()
     (redo / "frames/000003/rgb.png").unlink()
     generate_dataset(SynthConfig(out=out, **CFG), progress=False)
-    assert (keep / "frames/000000/rgb.png").stat().st_mtime_ns == mtime
+    kept()  # the finished sequence was not written again
     assert (redo / "sequence.json").is_file() and (redo / "frames/000003/rgb.png").is_file()
     assert _files(out) == _files(dataset)
     for q in _files(dataset):
@@ -257,11 +270,11 @@ def test_views_resume_per_view(tmp_path, views_dataset):
     out = tmp_path / "synth_views"
     shutil.copytree(views_dataset, out)
     keep, redo = sorted(out.glob("train/*"))
-    mtime = (keep / "frames/000000/rgb.png").stat().st_mtime_ns
+    kept = _mark(keep / "frames/000000/rgb.png")
     (redo / "sequence.json").unlink()
     (redo / "frames/000003/rgb.png").unlink()
     generate_dataset(SynthConfig(out=out, **VIEWS_CFG), progress=False)
-    assert (keep / "frames/000000/rgb.png").stat().st_mtime_ns == mtime  # the finished view was skipped
+    kept()  # the finished view was skipped
     assert (redo / "sequence.json").is_file() and (redo / "frames/000003/rgb.png").is_file()
     assert _files(out) == _files(views_dataset)
     for q in _files(views_dataset):  # and the redone one has the same bytes

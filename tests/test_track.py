@@ -64,18 +64,42 @@ def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monk
     run_track(seq, run, _cfg(weights, overlay=False, recording=False))
     monkeypatch.undo()
     # new object settings: object and joint are recomputed, recon and human are not
-    stamps = {s: (run / s / "track.npz").stat().st_mtime_ns for s in ("human", "object", "joint")}
+    calls = _spy_stages(monkeypatch)
     obj = ObjectStageConfig(opt=ObjectOptConfig(steps=5, num_points=200, target_points=200, render_size=32),
                             topnet_weights=weights[1])  # fmt: skip
     run_track(seq, run, _cfg(weights, object=obj, overlay=False, recording=False))
-    assert (run / "human/track.npz").stat().st_mtime_ns == stamps["human"]
-    assert (run / "object/track.npz").stat().st_mtime_ns != stamps["object"]
-    assert (run / "joint/track.npz").stat().st_mtime_ns != stamps["joint"]
-    # retrained TOPNet weights at the same path: the object stage is recomputed
-    before = (run / "object/track.npz").stat().st_mtime_ns
-    os.utime(weights[1], ns=(before + 10**9, before + 10**9))
+    assert calls == ["object", "joint"]
+    # retrained TOPNet weights at the same path: the object stage (and so the joint one) is recomputed
+    calls.clear()
+    st = weights[1].stat()
+    os.utime(weights[1], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     run_track(seq, run, _cfg(weights, object=obj, overlay=False, recording=False))
-    assert (run / "object/track.npz").stat().st_mtime_ns != before
+    assert calls == ["object", "joint"]
+    calls.clear()
+    run_track(seq, run, _cfg(weights, object=obj, overlay=False, recording=False))
+    assert calls == []
+    monkeypatch.undo()
+
+
+def _spy_stages(monkeypatch) -> list[str]:
+    """The names of the stages that run from now on, in order (recon, human, object, joint): each
+    stage function wrapped to record its call and then run as before."""
+    import intertrack.joint.stage as js
+    import intertrack.pipeline as pl
+
+    calls: list[str] = []
+
+    def spy(name, fn):
+        def wrapped(*a, **k):
+            calls.append(name)
+            return fn(*a, **k)
+
+        return wrapped
+
+    for mod, attr, name in ((pl, "noisy_gt_points", "recon"), (pl, "run_human_stage", "human"),
+                            (pl, "run_object_stage", "object"), (js, "optimize_joint", "joint")):  # fmt: skip
+        monkeypatch.setattr(mod, attr, spy(name, getattr(mod, attr)))
+    return calls
 
 
 def test_template_mode(tmp_path, weights):
