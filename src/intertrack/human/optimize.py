@@ -136,7 +136,8 @@ class HumanOptConfig:
     """optimise the sequence's one body shape too (within the stage's population bounds), not only
     the per-frame pose, translation and scale, so that the image landmarks and the silhouette at the
     points' depth set the body's size (``--preset paper``: off, the shape fixed to the per-frame
-    fits' mean). The whole tracker on the ten test sequences, human F@1cm: GT depth 0.356 -> 0.361;
+    fits' mean). The whole tracker on the ten test sequences, human F@1cm: GT depth 0.356 -> 0.361,
+    noisy-gt's points 0.590 -> 0.608;
     learned depth unchanged alone, and with the population height prior the body's size is what the
     prior reads (docs/tracking.md). A long sequence's windows keep the shape of the whole sequence."""
     chamfer_trim: float | None = None
