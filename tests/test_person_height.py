@@ -210,6 +210,10 @@ def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
     k_full = pop / 1.7 * m1["person_height"]["scene_scale"]  # the whole move for the population's height
     assert ph["scene_scale"] == pytest.approx(k_full**0.5, rel=1e-4)
     assert m["depth_source"] == f"depthmaps points (learned depth) and a person height {pop:.3f} m prior, weight 0.5"
+    for bad in (-0.1, 2.0):
+        with pytest.raises(ValueError, match="--height-prior-weight must be between 0"):
+            run_track(seq, tmp_path / "never", _cfg(weights, height_prior_weight=bad))
+    assert not (tmp_path / "never").exists()  # refused before any stage ran
     off = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False, height_prior_weight=0.0))
     assert "person_height" not in off and off["depth_source"] == "depthmaps points (learned depth)"
     pts = PointsSeq(np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), "noisy-gt", {})

@@ -317,6 +317,8 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     bad = [s for s in cfg.stages if s not in STAGES]
     if bad:
         raise ValueError(f"unknown stage(s) {', '.join(bad)}; available: {', '.join(STAGES)}")
+    if not 0.0 <= cfg.height_prior_weight <= 1.0:  # before any work, not after the human stage
+        raise UserError(f"--height-prior-weight must be between 0 (off) and 1, got {cfg.height_prior_weight}")
     seq = read_sequence(sequence)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
