@@ -139,8 +139,9 @@ def main() -> None:
         if field is None:
             raise SystemExit(f"--human-opt: HumanOptConfig has no field {key!r}")
         default = getattr(base.human.opt, key)
+        integral = isinstance(default, int) or (default is None and value.lstrip("-").isdigit())  # e.g. steps
         human_opt[key] = (value.lower() in ("1", "true", "yes") if isinstance(default, bool)
-                          else int(value) if isinstance(default, int) else float(value))  # fmt: skip
+                          else int(value) if integral else float(value))  # fmt: skip
     if human_opt:
         base = dataclasses.replace(base, human=dataclasses.replace(base.human, opt=dataclasses.replace(base.human.opt, **human_opt)))
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")

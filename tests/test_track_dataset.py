@@ -126,6 +126,7 @@ def test_track_dataset_summary_and_resume(tmp_path, weights, monkeypatch):
     fp = run_fingerprint(seq, cfg)
     assert run_fingerprint(seq, cfg) == fp
     assert run_fingerprint(seq, _cfg(weights, joint=JointOptConfig(steps=3))) != fp
+    assert run_fingerprint(seq, _cfg(weights, height_prior_weight=0.2)) != fp
     import os
 
     st = (seq / "sequence.json").stat()

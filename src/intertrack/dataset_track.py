@@ -104,8 +104,6 @@ def run_fingerprint(sequence: Path, cfg: TrackConfig) -> str:
     settings = _plain(dataclasses.asdict(dataclasses.replace(cfg, redo=False)))
     if settings.get("person_height") is None:  # absent when unset, so runs finished before the option stay finished
         settings.pop("person_height", None)
-    if settings.get("person_height") != "prior":  # the weight matters to the prior only
-        settings.pop("height_prior_weight", None)
     files = [_file_id(sequence / f) for f in ("sequence.json", "gt/human.npz", "gt/object.npz")]
     weights: list = []
     if cfg.recon == "hdm":
