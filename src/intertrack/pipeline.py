@@ -18,6 +18,7 @@ inputs). A cached stage is skipped; a recomputed one invalidates every later sta
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -182,9 +183,16 @@ def person_height_and_weight(cfg: TrackConfig, seq) -> tuple[float, float] | Non
     depth = {"hdm": cfg.hdm.depth, "depthmaps": cfg.depthmaps.depth}.get(cfg.recon)
     if depth != "learned" or cfg.height_prior_weight == 0:
         return None
+    return _anny_population_height(), float(cfg.height_prior_weight)
+
+
+@functools.lru_cache(maxsize=1)
+def _anny_population_height() -> float:
+    """Anny's adult geometric-mean height (:meth:`~intertrack.body.base.BodyModel.population_height`),
+    once per process: each track run would otherwise build the full model and pose 1,000 bodies."""
     from intertrack.body import load_body_model
 
-    return load_body_model("anny").population_height()[0], float(cfg.height_prior_weight)
+    return load_body_model("anny").population_height()[0]
 
 
 def gt_person_height(seq) -> float:
