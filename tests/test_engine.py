@@ -17,32 +17,79 @@ from intertrack.engine import TaskError, check_engine, map_tasks
 # sys.path), Ray workers through PYTHONPATH (the fixture below).
 
 _STATE: dict = {}
+_WAIT = 60.0  # seconds a task waits for the event it needs before the test fails (never reached when it works)
 
 
-def _init(log_path: str, tag: str) -> None:
+def _wait_for(cond, what: str) -> None:
+    """Poll ``cond()`` until it holds; a task that waits longer than _WAIT fails the test."""
+    t0 = time.time()
+    while not cond():
+        if time.time() - t0 > _WAIT:
+            raise TimeoutError(f"waited {_WAIT:.0f} s for {what}")
+        time.sleep(0.01)
+
+
+def _init(log_path: str, tag: str, meet: int = 1) -> None:
     with open(log_path, "a") as f:
         f.write(f"{os.getpid()}\n")
-    _STATE["tag"] = tag
+    _STATE.update(tag=tag, log=log_path, meet=meet)
 
 
 def _task(x: int) -> tuple[int, int, str | None]:
-    time.sleep(0.05)  # long enough for both workers to get tasks
+    # every task waits until `meet` processes have been initialised: with two workers both processes
+    # are running a task at once before any result comes back (a barrier, not a sleep)
+    log_path, meet = _STATE.get("log"), _STATE.get("meet", 1)
+    _wait_for(lambda: len(Path(log_path).read_text().split()) >= meet, f"{meet} task processes")
     return x * x, os.getpid(), _STATE.get("tag")
 
 
+def _events(folder: str, wait: bool) -> None:
+    _STATE.update(events=Path(folder), wait=wait)
+
+
 def _fail_on_3(x: int) -> int:
-    if x == 3:  # fails at once, while the task started with it (2) still runs
+    if x == 3:
         raise ValueError(f"no threes please ({x})")
-    time.sleep(0.3)
+    if x == 2 and _STATE["wait"]:  # item 2 returns only once the caller has seen item 3 fail beside it
+        _wait_for((_STATE["events"] / "seen").exists, "the caller to see item 3 fail")
     return x
 
 
+class _SeenFailure(logging.Handler):
+    """Touches ``folder/seen`` when the engine says it waits for the tasks still running after a failure."""
+
+    def __init__(self, folder: Path):
+        super().__init__(logging.WARNING)
+        self.folder = folder
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if "failed; waiting for the" in record.getMessage():
+            (self.folder / "seen").touch()
+
+
+@contextlib.contextmanager
+def _seen_failure(folder: Path):
+    handler = _SeenFailure(folder)
+    logging.getLogger("intertrack.engine").addHandler(handler)
+    try:
+        yield
+    finally:
+        logging.getLogger("intertrack.engine").removeHandler(handler)
+
+
 def _die_on_1(x: int) -> int:
+    events = _STATE["events"]
+    died = events / "1"
     if x == 1:
+        died.write_text(str(os.getpid()))
         os._exit(3)  # a worker killed mid-task (out of memory, a crash in native code)
-    # long enough that the pool notices the death while the task beside item 1 still runs (with 0.05 s
-    # a loaded machine noticed it only two tasks later, and item 3 failed with it)
-    time.sleep(0.5)
+    if x == 0:
+        # item 0 runs beside item 1 and comes back only once item 1's process is gone (its result wakes
+        # Python's executor, which then sees the dead worker)
+        _wait_for(lambda: died.is_file() and died.read_text() and not _alive(int(died.read_text())), "item 1 to die")
+    else:
+        # later items return only in the restarted pool: one handed to the broken pool is stopped with it
+        _wait_for((events / "restarted").exists, "the pool to restart")
     return x
 
 
@@ -84,36 +131,61 @@ def test_local_in_process(tmp_path):
 
 def test_local_pool_two_processes(tmp_path):
     log = str(tmp_path / "init.txt")
-    out = dict(map_tasks(_task, range(8), workers=2, init=_init, init_args=(log, "b"), progress=False))
+    out = dict(map_tasks(_task, range(8), workers=2, init=_init, init_args=(log, "b", 2), progress=False))
     pids = _check_run(out, _init_log(tmp_path), 8, "b")
-    assert os.getpid() not in pids and len(_init_log(tmp_path)) <= 2
+    assert os.getpid() not in pids and len(pids) == 2 and len(_init_log(tmp_path)) == 2
     # one torch thread per task process
     assert {t for _, t in map_tasks(_threads, range(2), workers=2, progress=False)} == {1}
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_local_error_names_the_item_and_keeps_the_finished(workers):
+def test_local_error_names_the_item_and_keeps_the_finished(workers, tmp_path):
     got = []
-    with pytest.raises(TaskError, match=r"numbers 3: ValueError: no threes please \(3\)") as e:
-        for _, r in map_tasks(_fail_on_3, range(8), workers=workers, desc="numbers", label=str, progress=False):
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    with _seen_failure(tmp_path / "a"), pytest.raises(TaskError, match=r"numbers 3: ValueError: no threes please \(3\)") as e:
+        for _, r in map_tasks(_fail_on_3, range(8), workers=workers, desc="numbers", label=str, progress=False,
+                              init=_events, init_args=(str(tmp_path / "a"), workers > 1)):  # fmt: skip
             got.append(r)
     assert e.value.index == 3 and e.value.item == 3 and e.value.error_type == "ValueError"
     assert isinstance(e.value.__cause__, ValueError) and "_fail_on_3" in e.value.remote_traceback
-    # every task started before the failure finished and came back; nothing after it was started
-    assert {0, 1, 2} <= set(got) and 3 not in got and set(got) <= set(range(3 + workers))
+    # every task started before the failure (2 ran beside 3) finished and came back; nothing after it started
+    assert sorted(got) == [0, 1, 2]
     # on_error="return": the failure is one result among the others
-    res = dict(map_tasks(_fail_on_3, range(6), workers=workers, on_error="return", progress=False))
+    res = dict(map_tasks(_fail_on_3, range(6), workers=workers, on_error="return", progress=False,
+                         init=_events, init_args=(str(tmp_path / "b"), False)))  # fmt: skip
     assert sorted(res) == list(range(6)) and isinstance(res[3], TaskError)
     assert all(res[i] == i for i in range(6) if i != 3)
 
 
-def test_a_dead_worker_fails_its_task_and_the_pool_goes_on():
-    res = dict(map_tasks(_die_on_1, range(5), workers=2, on_error="return", progress=False))
-    assert sorted(res) == list(range(5))
+def test_a_dead_worker_fails_its_task_and_the_pool_goes_on(tmp_path, monkeypatch):
+    import intertrack.engine as engine
+
+    pools, submitted, folder = [], {}, [tmp_path / "a"]  # which pool (0: first, 1: restarted) got each item
+    new, submit = engine._Pool._new, engine._Pool.submit
+
+    def tracked_new(self):
+        pools.append(1)
+        if len(pools) % 2 == 0:  # each map below starts one pool and restarts it once
+            (folder[0] / "restarted").touch()
+        return new(self)
+
+    monkeypatch.setattr(engine._Pool, "_new", tracked_new)
+    monkeypatch.setattr(engine._Pool, "submit", lambda self, item, name: submitted.setdefault(item, len(pools) - 1)
+                        is None or submit(self, item, name))  # fmt: skip
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    res = dict(map_tasks(_die_on_1, range(6), workers=2, on_error="return", progress=False,
+                         init=_events, init_args=(str(tmp_path / "a"), True)))  # fmt: skip
+    assert sorted(res) == list(range(6)) and len(pools) == 2
     assert isinstance(res[1], TaskError) and res[1].error_type == "WorkerDied" and "item 1" in str(res[1])
-    assert res[3] == 3 and res[4] == 4  # run by the restarted pool (a task running beside 1 may fail with it)
+    # item 0 ran beside item 1 and item 2 may have been handed to the pool before it noticed the death:
+    # each comes back or fails with it; the items after them ran in the restarted pool
+    died = lambda r: isinstance(r, TaskError) and r.error_type == "WorkerDied"  # noqa: E731
+    assert all(res[i] == i or died(res[i]) for i in (0, 2))
+    assert set(i for i in range(6) if submitted[i] == 0) <= {0, 1, 2}
+    assert [res[i] for i in range(3, 6)] == [3, 4, 5]
+    folder[0] = tmp_path / "b"
     with pytest.raises(TaskError, match="WorkerDied"):
-        list(map_tasks(_die_on_1, range(3), workers=2, progress=False))
+        list(map_tasks(_die_on_1, range(3), workers=2, progress=False, init=_events, init_args=(str(tmp_path / "b"), True)))
 
 
 def test_initialiser_failure_is_a_task_error():
@@ -176,22 +248,24 @@ def ray_2cpu():
 
 def test_ray_results_and_initialiser_once_per_worker(ray_2cpu, tmp_path):
     log = str(tmp_path / "init.txt")
-    out = dict(map_tasks(_task, range(8), engine="ray", workers=2, init=_init, init_args=(log, "r"), progress=False))
+    out = dict(map_tasks(_task, range(8), engine="ray", workers=2, init=_init, init_args=(log, "r", 2), progress=False))
     pids = _check_run(out, _init_log(tmp_path), 8, "r")
-    assert os.getpid() not in pids
+    assert os.getpid() not in pids and len(pids) == 2
     assert {t for _, t in map_tasks(_threads, range(2), engine="ray", workers=2, progress=False)} == {1}
     assert ray_2cpu.is_initialized()  # a Ray this process started is left running
 
 
-def test_ray_error_names_the_item_and_keeps_the_finished(ray_2cpu):
+def test_ray_error_names_the_item_and_keeps_the_finished(ray_2cpu, tmp_path):
     got = []
-    with pytest.raises(TaskError, match=r"numbers 3: ValueError: no threes please") as e:
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    with _seen_failure(tmp_path / "a"), pytest.raises(TaskError, match=r"numbers 3: ValueError: no threes please") as e:
         for _, r in map_tasks(_fail_on_3, range(8), engine="ray", workers=2, desc="numbers", label=str,
-                              progress=False):  # fmt: skip
+                              progress=False, init=_events, init_args=(str(tmp_path / "a"), True)):  # fmt: skip
             got.append(r)
     assert e.value.index == 3 and isinstance(e.value.__cause__, ValueError)
-    assert {0, 1, 2} <= set(got) and 3 not in got and set(got) <= set(range(5))
-    res = dict(map_tasks(_fail_on_3, range(6), engine="ray", workers=2, on_error="return", progress=False))
+    assert sorted(got) == [0, 1, 2]
+    res = dict(map_tasks(_fail_on_3, range(6), engine="ray", workers=2, on_error="return", progress=False,
+                         init=_events, init_args=(str(tmp_path / "b"), False)))  # fmt: skip
     assert sorted(res) == list(range(6)) and isinstance(res[3], TaskError) and res[5] == 5
 
 
@@ -295,7 +369,6 @@ def test_a_killed_callers_pool_processes_exit(tmp_path):
         caller.send_signal(signal.SIGKILL)
         caller.wait(10)
         assert _gone(pids, 10), "the pool processes outlived their caller"
-        time.sleep(1)
-        assert len(log.read_text().split()) == 2  # and started no further task
+        assert len(log.read_text().split()) == 2  # and started no further task (nothing is left to start one)
     finally:
         caller.kill()
