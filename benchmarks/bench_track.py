@@ -31,7 +31,6 @@ from intertrack.data.sequence import find_sequences, read_sequence
 from intertrack.eval.protocols import PROTOCOLS
 from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
-from intertrack.object.stage import ObjectStageConfig
 from intertrack.pipeline import TrackConfig, run_track, write_recon_stage
 from intertrack.recon.depthmaps import DepthMapsConfig
 from intertrack.recon.depthmaps import gt_depths as depthmaps_gt_depths
@@ -93,6 +92,22 @@ def _f(m: dict, run: str, part: str, protocol: str = "normalized") -> float:
     return m[run][protocol][part]["fscore@0.01"]
 
 
+def _overrides(settings, items: list[str], flag: str) -> dict:
+    """``FIELD=VALUE`` items as typed overrides of the dataclass ``settings`` (booleans, integers for
+    integer fields and for fields that default to None given an integer, floats otherwise)."""
+    out = {}
+    fields = {f.name for f in dataclasses.fields(settings)}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise SystemExit(f"{flag}: {type(settings).__name__} has no field {key!r}")
+        default = getattr(settings, key)
+        integral = (isinstance(default, int) and not isinstance(default, bool)) or (default is None and value.lstrip("-").isdigit())
+        out[key] = (value.lower() in ("1", "true", "yes") if isinstance(default, bool)
+                    else int(value) if integral else float(value))  # fmt: skip
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, required=True)
@@ -119,6 +134,9 @@ def main() -> None:
                     help="with no --person-height and a learned depth: the population height prior's weight (0: off)")
     ap.add_argument("--human-opt", action="append", default=[], metavar="FIELD=VALUE",
                     help="set a field of the human optimisation's settings (HumanOptConfig), e.g. fit_shape=true; repeatable")
+    ap.add_argument("--object-opt", action="append", default=[], metavar="FIELD=VALUE",
+                    help="set a field of the object optimisation's settings (ObjectOptConfig), e.g. silhouette_weight=0.01; "
+                         "repeatable (the plain run's recon, pose and human stages are reused)")  # fmt: skip
     args = ap.parse_args()
     height = None if args.person_height is None else (args.person_height if args.person_height == "gt" else float(args.person_height))
     seqs = find_sequences(args.dataset, args.split)[: args.sequences][args.skip :]
@@ -132,22 +150,17 @@ def main() -> None:
                        protocols=tuple(p for p in args.protocols.split(",") if p))  # fmt: skip
     if args.human_steps is not None:
         base = dataclasses.replace(base, human=dataclasses.replace(base.human, opt=dataclasses.replace(base.human.opt, steps=args.human_steps)))
-    human_opt = {}
-    for item in args.human_opt:
-        key, _, value = item.partition("=")
-        field = {f.name: f for f in dataclasses.fields(base.human.opt)}.get(key)
-        if field is None:
-            raise SystemExit(f"--human-opt: HumanOptConfig has no field {key!r}")
-        default = getattr(base.human.opt, key)
-        integral = isinstance(default, int) or (default is None and value.lstrip("-").isdigit())  # e.g. steps
-        human_opt[key] = (value.lower() in ("1", "true", "yes") if isinstance(default, bool)
-                          else int(value) if integral else float(value))  # fmt: skip
+    human_opt = _overrides(base.human.opt, args.human_opt, "--human-opt")
     if human_opt:
         base = dataclasses.replace(base, human=dataclasses.replace(base.human, opt=dataclasses.replace(base.human.opt, **human_opt)))
+    object_opt = _overrides(base.object.opt, args.object_opt, "--object-opt")
+    if object_opt:
+        base = dataclasses.replace(base, object=dataclasses.replace(base.object, opt=dataclasses.replace(base.object.opt, **object_opt)))
     run_name = "default" if args.recon == "noisy-gt" else args.recon + ("-gtdepth" if args.hdm_depth == "gt" else "")
     run_name += "" if args.human_steps is None else f"-human{args.human_steps}"
     run_name += "".join(f"-{k}-{v}" for k, v in human_opt.items())
-    plain_name = run_name  # the run without a height: its recon, pose and human stages are the same
+    plain_name = run_name  # the run without a height or object settings: its recon, pose and human stages are the same
+    run_name += "".join(f"-object-{k}-{v}" for k, v in object_opt.items())
     run_name += "" if height is None else f"-height-{height}"
     prior = height is None and args.recon != "noisy-gt" and args.hdm_depth == "learned"  # the height prior applies
     run_name += f"-hpw{args.height_prior_weight:g}" if prior and args.height_prior_weight != TrackConfig.height_prior_weight else ""
@@ -168,7 +181,7 @@ def main() -> None:
             for stage in ("recon", "human"):  # same settings: reuse the cached stages
                 if not (trun / stage).exists():
                     shutil.copytree(run / stage, trun / stage)
-            tcfg = dataclasses.replace(base, object=ObjectStageConfig(template=_template(seq, trun / "template.ply")),
+            tcfg = dataclasses.replace(base, object=dataclasses.replace(base.object, template=_template(seq, trun / "template.ply")),
                                        protocols=("normalized",))  # fmt: skip
             row["template"] = _run(seq, trun, tcfg, args.reuse)
         rows.append(row)
