@@ -210,11 +210,21 @@ def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
     k_full = pop / 1.7 * m1["person_height"]["scene_scale"]  # the whole move for the population's height
     assert ph["scene_scale"] == pytest.approx(k_full**0.5, rel=1e-4)
     assert m["depth_source"] == f"depthmaps points (learned depth) and a person height {pop:.3f} m prior, weight 0.5"
+    # the object moves with the person: its depth is relative to the person's, scaled by the same factor
+    assert m["object_depth_source"].startswith("depthmaps points at their depth relative to the person's (one crop, "
+                                               f"one learned depth for both), moved with the person by the scene scale "
+                                               f"{ph['scene_scale']:.3f}")  # fmt: skip
     for bad in (-0.1, 2.0):
         with pytest.raises(ValueError, match="--height-prior-weight must be between 0"):
             run_track(seq, tmp_path / "never", _cfg(weights, height_prior_weight=bad))
     assert not (tmp_path / "never").exists()  # refused before any stage ran
     off = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False, height_prior_weight=0.0))
     assert "person_height" not in off and off["depth_source"] == "depthmaps points (learned depth)"
+    assert "scene scale" not in off["object_depth_source"]
     pts = PointsSeq(np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), "noisy-gt", {})
     assert depth_source(pts, {}) == "noisy-gt points"
+    from intertrack.outputs import object_depth_source
+
+    joint = {"log": json.dumps({"frames_with_contact": 12})}
+    assert object_depth_source(pts, {}, joint, 64) == "noisy-gt points; contacts with the body in 12 of 64 frames"
+    assert object_depth_source(pts, {"scene_scale": 0.95}, {"log": "{}"}, 64) == "noisy-gt points, moved with the person by the scene scale 0.950"

@@ -36,6 +36,7 @@ def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monk
               "result.npz", "metrics.json", "overlay.mp4", "overlay.png", "result.rrd"):  # fmt: skip
         assert (run / f).is_file(), f
     assert metrics["depth_source"] == "noisy-gt points"
+    assert metrics["object_depth_source"].startswith("noisy-gt points")
     res = TrackResult.load(run / "result.npz")
     # the body landmarks' per-frame confidences (no person in the noise frames: no landmark counts)
     assert res.extra["human_confidence_landmarks"].shape == (3,) and res.extra["human_confidence_mask"].shape == (3,)

@@ -124,6 +124,25 @@ def depth_source(points: PointsSeq, human: dict) -> str:
     return own
 
 
+def object_depth_source(points: PointsSeq, human: dict, joint: dict | None, num_frames: int) -> str:
+    """What sets the object's distance from the camera: its per-frame points' depth, which the learned
+    sources give relative to the person's (one crop and one reference depth for both), moved with the
+    person when a height (known or the prior) rescales the scene, and the joint stage's contacts, which
+    pull it onto the body in the frames with a contact."""
+    depth = points.info.get("config", {}).get("depth") if points.source.startswith(("hdm", "depthmaps")) else None
+    if depth:
+        out = f"{points.source} points at their depth relative to the person's (one crop, one {depth} depth for both)"
+    else:
+        out = f"{points.source} points"
+    if "scene_scale" in human:
+        out += f", moved with the person by the scene scale {float(human['scene_scale']):.3f}"
+    if joint is not None:
+        frames = json.loads(str(joint["log"])).get("frames_with_contact")
+        if frames:
+            out += f"; contacts with the body in {int(frames)} of {num_frames} frames"
+    return out
+
+
 def _stage_seconds(out: Path) -> dict[str, float]:
     res = {}
     for s in ("recon", "pose", "human", "object", "joint"):
@@ -149,6 +168,8 @@ def write_outputs(seq: IntertrackSequence, out: Path, points: PointsSeq, human: 
     metrics: dict = {"sequence": str(seq.root), "num_frames": len(seq), "recon": points.source,
                      "stage_seconds": _stage_seconds(out)}  # fmt: skip
     metrics["depth_source"] = depth_source(points, human)
+    if obj is not None:
+        metrics["object_depth_source"] = object_depth_source(points, human, joint, len(seq))
     if "scene_scale" in human:
         metrics["person_height"] = {"height_m": float(human["person_height"]), "scene_scale": float(human["scene_scale"]),
                                     "image_size_ratio": float(human["image_size_ratio"]),
