@@ -192,6 +192,9 @@ def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
     seq = write_seq(tmp_path / "seq", t=3)
     s = read_sequence(seq)
     pop = load_body_model("anny").population_height()[0]
+    from intertrack.pipeline import ANNY_POPULATION_HEIGHT
+
+    assert ANNY_POPULATION_HEIGHT == pytest.approx(pop, rel=1e-6)  # the kept constant is the model's number
     # which depth takes the prior: a learned one without a given height, at the configured weight
     assert person_height_and_weight(TrackConfig(), s) == (pytest.approx(pop), 0.5)
     assert person_height_and_weight(TrackConfig(recon="hdm", height_prior_weight=0.3), s) == (pytest.approx(pop), 0.3)

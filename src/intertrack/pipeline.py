@@ -18,7 +18,6 @@ inputs). A cached stage is skipped; a recomputed one invalidates every later sta
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import logging
@@ -183,16 +182,13 @@ def person_height_and_weight(cfg: TrackConfig, seq) -> tuple[float, float] | Non
     depth = {"hdm": cfg.hdm.depth, "depthmaps": cfg.depthmaps.depth}.get(cfg.recon)
     if depth != "learned" or cfg.height_prior_weight == 0:
         return None
-    return _anny_population_height(), float(cfg.height_prior_weight)
+    return ANNY_POPULATION_HEIGHT, float(cfg.height_prior_weight)
 
 
-@functools.lru_cache(maxsize=1)
-def _anny_population_height() -> float:
-    """Anny's adult geometric-mean height (:meth:`~intertrack.body.base.BodyModel.population_height`),
-    once per process: each track run would otherwise build the full model and pose 1,000 bodies."""
-    from intertrack.body import load_body_model
-
-    return load_body_model("anny").population_height()[0]
+ANNY_POPULATION_HEIGHT = 1.6981594134120068
+"""Anny's adult geometric-mean standing height in metres, the population height prior's height:
+:meth:`~intertrack.body.base.BodyModel.population_height` of the packaged Anny (1,000 seeded adults;
+computing it builds the full model and poses them, 2-4 s, so it is kept here and a test recomputes it)."""
 
 
 def gt_person_height(seq) -> float:
