@@ -77,3 +77,21 @@ def test_noisy_gt_errors(tmp_path):
         noisy_gt_points(read_sequence(seq.root, validate=False))
     with pytest.raises(ValueError, match="frames"):
         PointsSeq(np.zeros((2, 5, 3)), np.zeros((3, 5, 3)), "x")
+
+
+def test_frame_indices_and_the_nearest_valid_copy():
+    from intertrack.recon.points import copy_nearest_valid, frame_indices
+
+    assert frame_indices(None, 3) == [0, 1, 2] and frame_indices([2, np.int64(0)], 3) == [2, 0]
+    for bad in ([], [3], [-1, 0]):
+        with pytest.raises(ValueError, match=r"non-empty list of indices in \[0, 3\)"):
+            frame_indices(bad, 3)
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(7, 4, 3)), rng.normal(size=7)
+    valid, empty = [1, 5], [0, 2, 3, 4, 6]
+    want_a, want_b = a.copy(), b.copy()
+    for i, j in zip(empty, [1, 1, 1, 5, 5], strict=True):  # by hand: 3 is as near 1 as 5, the earlier wins
+        want_a[i], want_b[i] = a[j], b[j]
+    copy_nearest_valid(valid, empty, a, b)
+    np.testing.assert_array_equal(a, want_a)
+    np.testing.assert_array_equal(b, want_b)

@@ -30,7 +30,7 @@ from intertrack.models.depthmaps import DepthMapNet, DepthMapNetConfig, DepthMap
 from intertrack.models.hdm import View
 from intertrack.models.weights import load_state, packaged_weights, weights_id
 from intertrack.recon.hdm_data import read_frame_views, views_to_torch
-from intertrack.recon.points import PointsSeq
+from intertrack.recon.points import PointsSeq, copy_nearest_valid, frame_indices
 
 __all__ = ["DepthMapsConfig", "backproject", "depthmap_points", "depthmaps_weights_ids", "gt_depths", "load_depthmaps", "maps_to_points"]
 
@@ -148,9 +148,7 @@ def depthmap_points(seq: IntertrackSequence, cfg: DepthMapsConfig | None = None,
     from tqdm import tqdm
 
     cfg = cfg or DepthMapsConfig()
-    frames = list(range(len(seq))) if frames is None else [int(i) for i in frames]
-    if not frames or min(frames) < 0 or max(frames) >= len(seq):
-        raise ValueError(f"frames must be a non-empty list of indices in [0, {len(seq)})")
+    frames = frame_indices(frames, len(seq))
     net, meta = load_depthmaps(cfg.weights)
     size = net.cfg.image_size
     views = [read_frame_views(seq, i, size) for i in frames]
@@ -172,9 +170,7 @@ def depthmap_points(seq: IntertrackSequence, cfg: DepthMapsConfig | None = None,
         h, o = maps_to_points(out, view, d, n, amodal=cfg.amodal, threshold=cfg.amodal_threshold, generator=g)
         hum[idx], obj[idx], depths[idx] = h.numpy(), o.numpy(), d.numpy()
     empty = [i for i, v in enumerate(views) if v is None]
-    for i in empty:
-        j = min(valid, key=lambda k: abs(k - i))
-        hum[i], obj[i], depths[i] = hum[j], obj[j], depths[j]
+    copy_nearest_valid(valid, empty, hum, obj, depths)
     info = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
             "weights_step": meta.get("step"), "empty_frames": [frames[i] for i in empty], "depth_m": depths.round(4).tolist()}  # fmt: skip
     return PointsSeq(hum, obj, "depthmaps", info)

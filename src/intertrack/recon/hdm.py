@@ -64,7 +64,7 @@ from intertrack.recon.hdm_sample import (
     snap_to_silhouette,
     split_parts,
 )
-from intertrack.recon.points import PointsSeq
+from intertrack.recon.points import PointsSeq, copy_nearest_valid, frame_indices
 
 __all__ = ["HDMConfig", "gt_depths", "hdm_points", "hdm_weights_ids", "load_hdm", "snap_to_silhouette"]
 
@@ -179,9 +179,7 @@ def hdm_points(seq: IntertrackSequence, cfg: HDMConfig | None = None, *, frames:
     from tqdm import tqdm
 
     cfg = cfg or HDMConfig()
-    frames = list(range(len(seq))) if frames is None else [int(i) for i in frames]
-    if not frames or min(frames) < 0 or max(frames) >= len(seq):
-        raise ValueError(f"frames must be a non-empty list of indices in [0, {len(seq)})")
+    frames = frame_indices(frames, len(seq))
     s1, meta1 = load_hdm(cfg.weights_stage1, 1)
     s2 = load_hdm(cfg.weights_stage2, 2)[0] if cfg.stage2 else None
     size = s1.cfg.image_size
@@ -221,9 +219,7 @@ def hdm_points(seq: IntertrackSequence, cfg: HDMConfig | None = None, *, frames:
             union = read_mask(d / "human_mask.png") | read_mask(d / "object_mask.png")
             (hum[i], a), (obj[i], b) = (snap_to_silhouette(p, K, union, cfg.snap_max) for p in (hum[i], obj[i]))
             snapped.append((a + b) / 2)
-    for i in empty:
-        j = min(valid, key=lambda k: abs(k - i))
-        hum[i], obj[i], depths[i] = hum[j], obj[j], depths[j]
+    copy_nearest_valid(valid, empty, hum, obj, depths)
     info = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
             "weights_step": meta1.get("step"), "empty_frames": [frames[i] for i in empty], "depth_m": depths.round(4).tolist(),
             "snapped_fraction": float(np.mean(snapped)) if snapped else 0.0}  # fmt: skip

@@ -89,3 +89,21 @@ class PointsSeq:
             raise FormatError(f"{path}: missing")
         with np.load(path) as d:
             return cls.from_arrays(d, str(path))
+
+
+def frame_indices(frames: list[int] | None, num_frames: int) -> list[int]:
+    """The frames a per-frame source reconstructs: every one of ``num_frames``, or the listed ones (in
+    that order), checked to be a non-empty list of valid indices."""
+    out = list(range(num_frames)) if frames is None else [int(i) for i in frames]
+    if not out or min(out) < 0 or max(out) >= num_frames:
+        raise ValueError(f"frames must be a non-empty list of indices in [0, {num_frames})")
+    return out
+
+
+def copy_nearest_valid(valid: list[int], empty: list[int], *arrays: np.ndarray) -> None:
+    """Each ``empty`` row of every array (frames without mask pixels) takes the nearest ``valid`` row's
+    values, in place (ties: the earlier frame)."""
+    for i in empty:
+        j = min(valid, key=lambda k: abs(k - i))
+        for a in arrays:
+            a[i] = a[j]
