@@ -168,6 +168,11 @@ def main() -> None:
             print(json.dumps(row), flush=True)
         shutil.move(seq / "gt_moved", seq / "gt")
     (args.out / "bench_long.json").write_text(json.dumps(rows, indent=1))
+    from common import record
+
+    record([("long video: ms a frame", f"{r['frames']} frames, windows {r['window'] or 'off'}: peak {r['peak_anon_mb']:.0f} MB, "
+             f"human / object / joint {r['stage_seconds']['human']:.0f} / {r['stage_seconds']['object']:.0f} / "
+             f"{r['stage_seconds']['joint']:.0f} s", 1000 * r["seconds"] / r["frames"], None) for r in rows])  # fmt: skip
 
 
 if __name__ == "__main__":
