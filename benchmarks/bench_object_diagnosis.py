@@ -39,6 +39,7 @@ from intertrack.object.visibility import visibility_sequence
 from intertrack.ops.align import Similarity, apply_similarity, icp_similarity
 from intertrack.ops.knn import chamfer_distance
 from intertrack.ops.mesh import sample_surface
+from intertrack.pipeline import DEFAULT_OBJECT_SILHOUETTE_WEIGHT
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
@@ -172,7 +173,7 @@ def main() -> None:
     cfg = ObjectOptConfig()
     for kv in args.opt:
         k, v = kv.split("=", 1)
-        cfg = replace(cfg, **{k: type(getattr(cfg, k))(v)})
+        cfg = replace(cfg, **{k: float(v) if getattr(cfg, k) is None else type(getattr(cfg, k))(v)})
     seqs = find_sequences(args.dataset, args.split)[: args.sequences]
     out = args.out / f"{args.runs.name}-{args.depth}{'-' + args.tag if args.tag else ''}"
     out.mkdir(parents=True, exist_ok=True)
@@ -182,7 +183,11 @@ def main() -> None:
         if sd.name in res:
             continue
         seq = read_sequence(sd)
-        res[sd.name] = run_sequence(seq, load_points(args.runs, seq, args.depth), cfg, args.stage_only)
+        pts = load_points(args.runs, seq, args.depth)
+        source = next((k for k in DEFAULT_OBJECT_SILHOUETTE_WEIGHT if pts.source.startswith(k)), None)
+        scfg = cfg if cfg.silhouette_weight is not None or source is None else \
+            replace(cfg, silhouette_weight=DEFAULT_OBJECT_SILHOUETTE_WEIGHT[source])  # as intertrack track does
+        res[sd.name] = run_sequence(seq, pts, scfg, args.stage_only)
         print(sd.name, json.dumps({k: round(v, 3) for k, v in res[sd.name].items()}), flush=True)
         res_path.write_text(json.dumps(res, indent=1))
     cols = [c for c in COLS if all(c[0] in r for r in res.values())]

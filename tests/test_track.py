@@ -177,7 +177,7 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     assert load_topnet(noisy.object.topnet_weights).config.use_human
     assert with_source_defaults(hdm) == hdm  # idempotent
     mine = TrackConfig(object=ObjectStageConfig(topnet_weights=tmp_path / "mine.safetensors"))
-    assert with_source_defaults(mine).object == mine.object
+    assert with_source_defaults(mine).object.topnet_weights == mine.object.topnet_weights
     gt = TrackConfig(object=ObjectStageConfig(rotations="gt"))
     assert with_source_defaults(gt).object.topnet_weights is None
     assert TrackOptions().config().object.topnet_weights == packaged_weights("topnet_nohuman")
@@ -199,6 +199,16 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     assert TrackOptions(human=HumanOptConfig(scale_weight=0.0)).config().human.opt.scale_weight == 0.0  # given: kept
     assert TrackOptions.from_preset("paper").config().human.opt.scale_weight == 0.0  # the paper's free scale
     assert TrackOptions(recon="noisy-gt", human=HumanOptConfig(scale_weight=30.0)).config().human.opt.scale_weight == 30.0
+    # the object silhouette: the mask wins over the depth maps' points, the paper's weight elsewhere
+    assert with_source_defaults(TrackConfig()).object.opt.silhouette_weight == 3e-2
+    assert (hdm.object.opt.silhouette_weight, noisy.object.opt.silhouette_weight) == (1e-3, 1e-3)
+    assert TrackOptions.from_preset("paper").config().object.opt.silhouette_weight == 1e-3
+    given = TrackConfig(object=ObjectStageConfig(opt=ObjectOptConfig(silhouette_weight=0.0)))
+    assert with_source_defaults(given).object.opt.silhouette_weight == 0.0  # given: kept
+    from intertrack.object.optimize import ObjectLosses
+
+    alone = ObjectLosses(np.zeros((2, 4, 3)), None, ObjectOptConfig(), np.zeros(3), 1.0, frame_weight=np.ones(2))
+    assert alone.silhouette_weight == alone.weights["silhouette"] == 1e-3  # the optimisation on its own: the paper's
     with pytest.raises(ValueError, match="unknown recon source"):
         with_source_defaults(TrackConfig(recon="mesh"))
 

@@ -51,7 +51,7 @@ from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["DEFAULT_HUMAN_STEPS", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "recon_fingerprint", "run_track", "with_source_defaults",
+__all__ = ["DEFAULT_HUMAN_STEPS", "DEFAULT_OBJECT_SILHOUETTE_WEIGHT", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "recon_fingerprint", "run_track", "with_source_defaults",
            "write_recon_stage"]
 
 log = logging.getLogger(__name__)
@@ -149,10 +149,19 @@ DEFAULT_CHAMFER_TRIM = {"hdm": 0.2, "depthmaps": 0.2, "noisy-gt": 0.0}
 """The Chamfer term's trimmed fraction (``--human.chamfer-trim``) per recon source when left at None
 and the stage has landmarks: HDM's clouds have points in the wrong place; noisy-gt's hardly any."""
 
+DEFAULT_OBJECT_SILHOUETTE_WEIGHT = {"hdm": 1e-3, "depthmaps": 3e-2, "noisy-gt": 1e-3}
+"""The weight of the object's occlusion-aware silhouette term (``--object.silhouette-weight``) per recon
+source when left at None. The paper's 1e-3 trusted its clouds; on the depth maps' points the mask is the
+better evidence: six val sequences, learned depth, the whole tracker's object / combined F@1cm
+(normalized) 1e-3 0.303 / 0.298, 1e-2 0.333 / 0.312, 3e-2 0.338 / 0.314, 1e-1 0.333 / 0.313
+(docs/tracking.md). HDM's and noisy-gt's keep the paper's weight (not swept)."""
+
+
 def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     """``cfg`` with the settings whose default depends on the recon source filled in where left at
     None: the TOPNet weights (:data:`DEFAULT_TOPNET`), the human optimisation's steps
-    (:data:`DEFAULT_HUMAN_STEPS`) and its scale prior (:data:`DEFAULT_SCALE_WEIGHT`)."""
+    (:data:`DEFAULT_HUMAN_STEPS`), its scale prior (:data:`DEFAULT_SCALE_WEIGHT`), reprojection
+    weight and Chamfer trim, and the object silhouette's weight (:data:`DEFAULT_OBJECT_SILHOUETTE_WEIGHT`)."""
     if cfg.recon not in DEFAULT_TOPNET:
         raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")
     landmarks = cfg.human.landmarks != "off"
@@ -163,6 +172,9 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     if fill:
         opt = dataclasses.replace(cfg.human.opt, **fill)
         cfg = dataclasses.replace(cfg, human=dataclasses.replace(cfg.human, opt=opt))
+    if cfg.object.opt.silhouette_weight is None:
+        opt = dataclasses.replace(cfg.object.opt, silhouette_weight=DEFAULT_OBJECT_SILHOUETTE_WEIGHT[cfg.recon])
+        cfg = dataclasses.replace(cfg, object=dataclasses.replace(cfg.object, opt=opt))
     if cfg.object.topnet_weights is not None or cfg.object.rotations != "topnet":
         return cfg
     weights = packaged_weights(DEFAULT_TOPNET[cfg.recon])

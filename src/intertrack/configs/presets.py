@@ -9,6 +9,7 @@ counts, batch sizes and learning rates: hours on a CPU, as the paper's take hour
 | human optimisation steps | at most 200 on the depth maps' and noisy-gt's points, 1,000 on HDM's (``pipeline.DEFAULT_HUMAN_STEPS``), fewer once the loss flattens (``stop_tol``) | 5,000 (release: main_humopt), all of them |
 | object steps / window / canonical points / lr | 300 / 64 / 2,048 / 3e-3 | 16,000 / 64 / 8,192 / 6e-4 |
 | object silhouette size | 112 px | 224 px (release: 224) |
+| object silhouette weight | 3e-2 on the depth maps' points, 1e-3 on HDM's and noisy-gt's (``pipeline.DEFAULT_OBJECT_SILHOUETTE_WEIGHT``) | 1e-3 |
 | joint steps / lr human / lr object | 100 / 3e-3 / 2e-3 | 2,500 / 1e-3 / 6e-4 |
 | ours, not in the paper: human silhouette term, HDM silhouette snapping | on | off |
 | ours, not in the paper: human scale prior (``pipeline.DEFAULT_SCALE_WEIGHT``) | 100 on HDM's points, 0 on noisy-gt's | 0 |
@@ -40,7 +41,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "human.opt": {"steps": 5000, "stop_tol": 0.0, "silhouette_weight": 0.0, "scale_weight": 0.0, "fit_shape": False},
         "hdm": {"snap": False},
         "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,
-                       "render_size": 224},
+                       "render_size": 224, "silhouette_weight": 1e-3},
         "joint": {"steps": 2500, "lr_human": 1e-3, "lr_object": 6e-4},
     },
 }

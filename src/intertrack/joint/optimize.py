@@ -113,7 +113,7 @@ def optimize_joint(
     rng = np.random.default_rng(ocfg.seed)
     target_n = (random_subset(object_points, ocfg.target_points, rng) - centre) / D
     olosses = ObjectLosses(target_n, masks, ocfg, centre, D, frame_weight=vis, chamfer_frame_weight=(vis > gate).astype(np.float64))
-    oweights = {"chamfer": ocfg.chamfer_weight, "silhouette": ocfg.silhouette_weight, "edge": ocfg.edge_weight,
+    oweights = {"chamfer": ocfg.chamfer_weight, "silhouette": olosses.silhouette_weight, "edge": ocfg.edge_weight,
                 "acc_rotation": ocfg.acc_rotation_weight}  # fmt: skip
     w = torch.zeros(t_frames, 3, dtype=dt, requires_grad=True)
     canonical = torch.as_tensor(obj.canonical / D, dtype=dt)

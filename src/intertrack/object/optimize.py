@@ -71,6 +71,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DTYPE = torch.float32  # float64 doubles the cost of every term for no measurable gain
+PAPER_SILHOUETTE_WEIGHT = 1e-3
+"""The object silhouette's weight in the paper and the official code (their clouds were good)."""
 
 
 @dataclass(frozen=True)
@@ -95,8 +97,11 @@ class ObjectOptConfig:
     """peak learning rate of points, rotations, translations and log-scales (release: 6e-4 over
     8,000 steps); 10% warm-up, cosine to 1.5x steps as the release."""
     chamfer_weight: float = 10.0
-    silhouette_weight: float = 1e-3
-    """occlusion-aware silhouette (sum over pixels at 224 px; rescaled to ``render_size``)."""
+    silhouette_weight: float | None = None
+    """occlusion-aware silhouette (sum over pixels at 224 px; rescaled to ``render_size``). None: the
+    recon source's (:data:`intertrack.pipeline.DEFAULT_OBJECT_SILHOUETTE_WEIGHT`: 3e-2 on the depth
+    maps' points, the paper's 1e-3 on HDM's and noisy-gt's); 1e-3 when the optimisation is called on
+    its own."""
     outside_weight: float = 0.0
     """the points' distance to the object and human masks in the object crop (squared, in 112-px
     crop pixels, mean over points; :func:`intertrack.ops.splat.outside_distance_loss`): points that
@@ -373,7 +378,8 @@ class ObjectLosses:
             self.outside = None if masks.outside is None else torch.as_tensor(masks.outside, dtype=dt) * (112 / cfg.render_size)
         self.sil_scale = (224 / cfg.render_size) ** 2
         self._chamfers: dict[tuple, CachedChamfer] = {}
-        self.weights = {"chamfer": cfg.chamfer_weight, "silhouette": cfg.silhouette_weight, "edge": cfg.edge_weight,
+        self.silhouette_weight = PAPER_SILHOUETTE_WEIGHT if cfg.silhouette_weight is None else cfg.silhouette_weight
+        self.weights = {"chamfer": cfg.chamfer_weight, "silhouette": self.silhouette_weight, "edge": cfg.edge_weight,
                         "outside": cfg.outside_weight,
                         "acc_points": cfg.acc_points_weight, "acc_rotation": cfg.acc_rotation_weight,
                         "acc_translation": cfg.acc_translation_weight, "acc_scale": cfg.acc_scale_weight}  # fmt: skip
@@ -391,7 +397,7 @@ class ObjectLosses:
             d = outside_distance_loss(x * self.D + self.centre, self.K[idx_all], self.outside[idx_all])
             fw = self.fw[idx_all]
             out["outside"] = (d * fw).sum() / fw.sum().clamp_min(1e-9)
-        if self.masks is not None and (self.cfg.silhouette_weight > 0 or self.cfg.edge_weight > 0):
+        if self.masks is not None and (self.silhouette_weight > 0 or self.cfg.edge_weight > 0):
             idx = torch.arange(sl.start or 0, (sl.start or 0) + x.shape[0])
             if step is not None and self.cfg.silhouette_frames < len(idx):
                 g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + step)
