@@ -12,6 +12,9 @@ size, and the parent has made the recon.)
 
     python benchmarks/bench_long.py --seq SEQ --out OUT --frames 64 128 256 512 [--window 64 --overlap 8]
 
+The peak of each stage is the largest anonymous memory from its start to its end (what the process
+held before it included).
+
 Seams: the mean vertex acceleration (cm/frame^2) of the tracked body at the frames whose
 acceleration spans a window seam, against the frames inside windows, and against the same frames
 of a run with windows off (``--reference FRAMES``).
@@ -88,17 +91,34 @@ def _anon_kb() -> int:
 
 
 def measure(seq: Path, run: Path, window: int, overlap: int) -> dict:
-    """In this process: the stages after the recon on ``seq`` (its recon already cached in ``run``)."""
+    """In this process: the stages after the recon on ``seq`` (its recon already cached in ``run``), with
+    the peak anonymous memory of the whole run and of each stage (from its start to its end)."""
+    import intertrack.joint.stage as joint_stage
+    import intertrack.pipeline as pipeline
     from intertrack.pipeline import run_track
 
-    peak = [_anon_kb()]
+    peak, overall, stage_peaks = [_anon_kb()], [_anon_kb()], {}
     stop = threading.Event()
 
     def sample():
         while not stop.is_set():
-            peak[0] = max(peak[0], _anon_kb())
+            now = _anon_kb()
+            peak[0], overall[0] = max(peak[0], now), max(overall[0], now)
             time.sleep(0.02)
 
+    def per_stage(name, fn):
+        def run(*a, **k):
+            peak[0] = _anon_kb()
+            try:
+                return fn(*a, **k)
+            finally:
+                stage_peaks[name] = max(peak[0], _anon_kb())
+
+        return run
+
+    pipeline.run_human_stage = per_stage("human", pipeline.run_human_stage)
+    pipeline.run_object_stage = per_stage("object", pipeline.run_object_stage)
+    joint_stage.run_joint_stage = per_stage("joint", joint_stage.run_joint_stage)
     th = threading.Thread(target=sample, daemon=True)
     th.start()
     t0 = time.time()
@@ -106,9 +126,11 @@ def measure(seq: Path, run: Path, window: int, overlap: int) -> dict:
     wall = time.time() - t0
     stop.set()
     th.join()
+    overall[0] = max(overall[0], peak[0])
     stages = {s: json.loads((run / s / "stage.json").read_text())["seconds"] for s in ("human", "object", "joint")}
     return {"frames": int(json.loads((seq / "sequence.json").read_text())["num_frames"]), "window": window,
-            "peak_anon_mb": round(peak[0] / 1024, 1), "vm_hwm_mb": round(_status_kb("VmHWM") / 1024, 1),
+            "peak_anon_mb": round(overall[0] / 1024, 1), "vm_hwm_mb": round(_status_kb("VmHWM") / 1024, 1),
+            "stage_peak_anon_mb": {k: round(v / 1024, 1) for k, v in stage_peaks.items()},
             "seconds": round(wall, 1), "stage_seconds": {k: round(v, 1) for k, v in stages.items()}}  # fmt: skip
 
 
@@ -170,7 +192,11 @@ def main() -> None:
     (args.out / "bench_long.json").write_text(json.dumps(rows, indent=1))
     from common import record
 
-    record([("long video: ms a frame", f"{r['frames']} frames, windows {r['window'] or 'off'}: peak {r['peak_anon_mb']:.0f} MB, "
+    def peaks(r: dict) -> str:
+        sp = r.get("stage_peak_anon_mb")
+        return f" ({sp['human']:.0f} / {sp['object']:.0f} / {sp['joint']:.0f})" if sp else ""
+
+    record([("long video: ms a frame", f"{r['frames']} frames, windows {r['window'] or 'off'}: peak {r['peak_anon_mb']:.0f} MB{peaks(r)}, "
              f"human / object / joint {r['stage_seconds']['human']:.0f} / {r['stage_seconds']['object']:.0f} / "
              f"{r['stage_seconds']['joint']:.0f} s", 1000 * r["seconds"] / r["frames"], None) for r in rows])  # fmt: skip
 
