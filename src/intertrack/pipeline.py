@@ -154,7 +154,9 @@ DEFAULT_OBJECT_SILHOUETTE_WEIGHT = {"hdm": 1e-3, "depthmaps": 3e-2, "noisy-gt": 
 source when left at None. The paper's 1e-3 trusted its clouds; on the depth maps' points the mask is the
 better evidence: six val sequences, learned depth, the whole tracker's object / combined F@1cm
 (normalized) 1e-3 0.303 / 0.298, 1e-2 0.333 / 0.312, 3e-2 0.338 / 0.314, 1e-1 0.333 / 0.313
-(docs/tracking.md). HDM's and noisy-gt's keep the paper's weight (not swept)."""
+(docs/tracking.md; the depth-map weights before their generator-3 fine-tuning). At the GT depth, where
+the points are placed right, the paper's 1e-3 scores higher on the test split (docs/results.md). HDM's
+and noisy-gt's keep the paper's weight (not swept)."""
 
 
 def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
