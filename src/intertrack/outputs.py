@@ -110,12 +110,17 @@ def write_result(seq: IntertrackSequence, path: Path, human: dict, obj: dict | N
     return path
 
 
+def _learned_source_depth(points: PointsSeq) -> str | None:
+    """The depth setting (learned / gt) of a learned source's points (HDM, the depth maps); None for noisy-gt."""
+    return points.info.get("config", {}).get("depth") if points.source.startswith(("hdm", "depthmaps")) else None
+
+
 def depth_source(points: PointsSeq, human: dict) -> str:
     """What sets the track's distance from the camera: a known height (``--person-height``), else
     the per-frame points' depth (a learned or the GT depth; noisy-gt's GT-based one), a learned one
     combined with the population height prior (``--height-prior-weight``). The image landmarks, when
     on, fix only where the body is in the image and how it is posed."""
-    depth = points.info.get("config", {}).get("depth") if points.source.startswith(("hdm", "depthmaps")) else None
+    depth = _learned_source_depth(points)
     own = f"{points.source} points ({depth} depth)" if depth else f"{points.source} points"
     if "scene_scale" in human:
         height = f"person height {float(human['person_height']):.3f} m"
@@ -129,7 +134,7 @@ def object_depth_source(points: PointsSeq, human: dict, joint: dict | None, num_
     sources give relative to the person's (one crop and one reference depth for both), moved with the
     person when a height (known or the prior) rescales the scene, and the joint stage's contacts, which
     pull it onto the body in the frames with a contact."""
-    depth = points.info.get("config", {}).get("depth") if points.source.startswith(("hdm", "depthmaps")) else None
+    depth = _learned_source_depth(points)
     if depth:
         out = f"{points.source} points at their depth relative to the person's (one crop, one {depth} depth for both)"
     else:
