@@ -267,6 +267,35 @@ def test_temporal_basis_and_object_envelope():
     assert (object_envelope(np.ones(8, bool), 15.0) == 1).all()
 
 
+def test_excess_acceleration_against_a_loop_and_its_gradient():
+    """The peak term: the mean over inner frames and points of max(0, |x[t+1] - 2 x[t] + x[t-1]| -
+    limit)^2, against loops written here; no gradient while every point stays under the limit, a
+    gradient that lowers the peak when one does not."""
+    from intertrack.synth.motion.solve import excess_acceleration
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(7, 4, 3, generator=g, dtype=torch.float64) * 0.05
+    limit = 0.06
+    want = 0.0
+    for t in range(1, 6):
+        for n in range(4):
+            a = sum(float(x[t + 1, n, k] - 2 * x[t, n, k] + x[t - 1, n, k]) ** 2 for k in range(3)) ** 0.5
+            want += max(0.0, a - limit) ** 2
+    want /= 5 * 4
+    assert want > 0 and float(excess_acceleration(x, limit)) == pytest.approx(want, rel=1e-12)
+    calm = (torch.linspace(0, 1, 7, dtype=torch.float64)[:, None, None] * torch.ones(7, 4, 3, dtype=torch.float64)).requires_grad_()
+    loss = excess_acceleration(calm, 1e-3)  # a straight line at constant speed: no acceleration
+    loss.backward()
+    assert float(loss.detach()) == 0 and float(calm.grad.abs().max()) == 0
+    y = x.clone().requires_grad_()
+    excess_acceleration(y, limit).backward()
+    stepped = (y - 0.1 * y.grad).detach()
+    peak = lambda z: float((z[2:] - 2 * z[1:-1] + z[:-2]).norm(dim=-1).max())  # noqa: E731
+    assert peak(stepped) < peak(x)
+    with pytest.raises(ValueError, match="at least 3"):
+        excess_acceleration(x[:2], limit)
+
+
 def test_motion_quality_measures_accelerations_and_flags():
     from intertrack.synth.motion.quality import BOUNDS, motion_quality
 
@@ -288,20 +317,16 @@ def test_motion_quality_measures_accelerations_and_flags():
     assert not any(f.startswith("object acceleration") for f in q["flags"]) and BOUNDS.object_max == pytest.approx(0.045 * 225)
 
 
-@pytest.mark.parametrize("frames", [16, 64, pytest.param(200, marks=[pytest.mark.slow, pytest.mark.xfail(strict=True,
-    reason="the 200-frame window (the whole carry, held before and after) peaks at 6.2 cm/frame^2 at a wrist")])])  # fmt: skip
+@pytest.mark.parametrize("frames", [16, 64, 200])
 def test_generated_motion_is_smooth_and_in_contact_at_any_length(tmp_path, frames):
     """The generator's ground-truth motion (:func:`~intertrack.synth.generate.interaction_motion`: the
     optimised interaction, no rendering) of a backpack carry keeps the motion bounds at 15 fps for
-    16, 64 and 200 frames: object acceleration median <= 1 and peak <= 4.5 cm/frame^2, wrists' peak
-    <= 6 cm/frame^2, the hands on the object in 95% of their contact frames, the body at most 1 cm
-    inside it in 95% of the frames and 2 cm in all. (Before the spline trajectories: a 64-frame
-    backpack carry of the test split peaked at 8.8 cm/frame^2 for the object and 33.8 for the wrists.)
-
-    The 200-frame case is a known failure (strict xfail: it fails the suite once it passes) and is
-    opt-in, marked ``slow`` (deselected by the ``-m "not slow"`` of pyproject.toml's addopts; about
-    two minutes): run it with
-    ``pytest -m slow "tests/test_synth_motion.py::test_generated_motion_is_smooth_and_in_contact_at_any_length"``."""
+    16, 64 and 200 frames (the whole carry, held before and after): object acceleration median <= 1
+    and peak <= 4.5 cm/frame^2, wrists' peak <= 6 cm/frame^2, the hands on the object in 95% of
+    their contact frames, the body at most 1 cm inside it in 95% of the frames and 2 cm in all.
+    (Before the spline trajectories: a 64-frame backpack carry of the test split peaked at 8.8
+    cm/frame^2 for the object and 33.8 for the wrists; before the peak term, the 200 frames' wrists
+    at 6.2.)"""
     from intertrack.synth.generate import SynthConfig, interaction_motion
     from intertrack.synth.motion.quality import world_motion_quality
 

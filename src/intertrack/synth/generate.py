@@ -125,10 +125,13 @@ window's first and last frames have neighbours (the acceleration term; mid-motio
 MOCAP_SMOOTH_S = 0.15
 """Seconds (a Gaussian's standard deviation) over which the mocap layer is low-passed: the packaged
 clips' per-frame retargeting and capture tremor would jerk the wrists by several cm/frame^2."""
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 """The motion generator's version, written to every ``sequence.json`` (``generator``) and to
-``index.json``: 3 pushes the body's skin out of the object where it still sinks in after the
-optimisation (:func:`~intertrack.synth.motion.solve.project_out`); 2 made the motion smooth (spline
+``index.json``: 4 carries at a person's pace with a load (the carry's whole motion over 6 s, not
+5) and holds each wrist and object corner under a peak acceleration in the interaction
+optimisation (:data:`~intertrack.synth.motion.solve.PEAK_ACCELERATION`); 3 pushes the body's skin
+out of the object where it still sinks in after the optimisation
+(:func:`~intertrack.synth.motion.solve.project_out`); 2 made the motion smooth (spline
 trajectories in the interaction optimisation, minimum-jerk scripts, a low-passed mocap layer, smooth
 releases); 1 (or none) is the one before."""
 MOCAP_GAIN = 0.5

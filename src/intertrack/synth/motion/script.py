@@ -29,9 +29,11 @@ FAMILIES: dict[str, tuple[str, ...]] = {
 }  # fmt: skip
 """Which interaction families each category performs."""
 
-DURATIONS: dict[str, float] = {"carry": 5.0, "hold": 4.0, "sit": 4.5, "push": 4.5}
-"""Seconds of each family's whole motion at real speed (carry: squat and lift in about 2 s, carry
-0.4-0.8 m in 1 s, put down; the peak speed of a carried object is about 1.2 m/s)."""
+DURATIONS: dict[str, float] = {"carry": 6.0, "hold": 4.0, "sit": 4.5, "push": 4.5}
+"""Seconds of each family's whole motion at real speed (carry: squat and lift in about 2.7 s, carry
+0.4-0.8 m in 1.2 s, put down; the peak speed of a carried object is about 1 m/s; over 5 s, the
+lift and the walk's minimum-jerk profiles alone kept a toolbox's median acceleration over 1
+cm/frame^2 at 15 fps)."""
 
 STAND = {"spine": (3, 0, 0), "left_shoulder": (5, 15, 0), "right_shoulder": (5, 15, 0),
          "left_elbow": (15, 0, 0), "right_elbow": (15, 0, 0), "left_hip": (2, 3, 0), "right_hip": (2, 3, 0),

@@ -11,7 +11,10 @@ the script's reference, the held object's correction) is a cubic B-spline with a
 :data:`KNOT_SPACING_S` seconds (:func:`temporal_basis`), whatever the frame rate and the frame count;
 the object's correction fades in and out over :data:`ENVELOPE_RAMP_S` where it is picked up and put
 down (:func:`object_envelope`), so it starts and stops with zero velocity; the floor placement and
-the release of the last penetrations are smoothed over :data:`FLOOR_SMOOTH_S`.
+the release of the last penetrations are smoothed over :data:`FLOOR_SMOOTH_S`. The acceleration
+term penalises the mean square of the joints' and the object's accelerations and, much more
+strongly, any wrist or object corner over :data:`PEAK_ACCELERATION` (:func:`excess_acceleration`),
+so that a few frames of one wrist cannot peak where the contacts pull.
 
 Distances come from :class:`~intertrack.synth.motion.sdf.ObjectSDF` (exact nearest-sample
 distance, sign from a filled voxel grid), which copes with non-watertight furniture meshes.
@@ -41,6 +44,7 @@ __all__ = [
     "InteractionWeights",
     "SolvedMotion",
     "body_part_vertices",
+    "excess_acceleration",
     "near_object",
     "object_envelope",
     "project_out",
@@ -112,6 +116,9 @@ class InteractionWeights:
     penetration: float = 9.0
     init: float = 100.0
     acceleration: float = 10.0
+    peak_acceleration: float = 1e6
+    """on the squared excess of each wrist's and each object corner's acceleration over
+    :data:`PEAK_ACCELERATION` (the mean-square acceleration term lets a few frames of one wrist peak)."""
     ground: float = 10000.0
     object_rotation_init: float = 10.0  # how much the held object's rotation may leave the script's
 
@@ -122,6 +129,13 @@ class SolvedMotion:
     R_obj: np.ndarray  # (T, 3, 3)
     t_obj: np.ndarray  # (T, 3)
     losses: dict[str, float]
+
+
+def excess_acceleration(x: Tensor, limit: float) -> Tensor:
+    """Mean over inner frames and points of the squared excess of each point's acceleration (the
+    norm of its second difference in time) over ``limit``: ``x`` (T, N, 3), ``limit`` in units per
+    frame^2. Zero, with zero gradient, while every acceleration stays under the limit."""
+    return torch.relu(acceleration(x).norm(dim=-1) - limit).square().mean()
 
 
 def body_part_vertices(model: BodyModel) -> dict[str, Tensor]:
@@ -208,6 +222,10 @@ def near_object(points: Tensor, t: Tensor, radius: float) -> Tensor:
     return (points.detach() - t.detach()[:, None]).norm(dim=-1) < radius
 
 
+PEAK_ACCELERATION = {"wrist": 4.5 * 0.01 * 15**2, "object": 3.5 * 0.01 * 15**2}
+"""m/s^2 above which a wrist's or an object corner's acceleration is penalised by
+:attr:`InteractionWeights.peak_acceleration` (4.5 and 3.5 cm/frame^2 at 15 fps: under the
+bounds of :data:`~intertrack.synth.motion.quality.BOUNDS`, 6 and 4.5)."""
 PEN_LINEAR = 50.0  # x penetration weight, per metre of each frame's deepest point (100 left gaps of 2.4 cm, 300 broke contacts)
 FOOT_SKATE = 1.0  # x ground weight, on squared sole steps (m per frame) of planted feet (10 tried: worse)
 GRASP_OFFSET = 0.02  # m: the hand joint (the middle finger's base) off its anchor, along the anchor's normal
@@ -270,6 +288,7 @@ class _Problem:
         lo, hi = v.min(0), v.max(0)
         self.obj_corners = torch.tensor(np.stack(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij"), -1).reshape(-1, 3), dtype=dt)
         self._queries: dict[str, SDFQuery] = {}  # the last nearest-sample search of each term
+        self.peak = {k: a / fps**2 for k, a in PEAK_ACCELERATION.items()}  # metres per frame^2
 
     def _sdf(self, key: str, points: Tensor, R: Tensor, t: Tensor, search: bool, **kw) -> tuple[Tensor, Tensor, Tensor]:
         reuse = None if search or key not in self._queries else self._queries[key]
@@ -351,6 +370,9 @@ class _Problem:
         corners = self.obj_corners @ R_obj.transpose(-1, -2) + t_obj[:, None]
         terms["acceleration"] = w.acceleration * 100 * (acceleration(out.joints).square().sum(-1).mean()
                                                         + acceleration(corners).square().sum(-1).mean())  # fmt: skip
+        wrists = out.joints[:, [model.joint_names.index(j) for j in ("left_wrist", "right_wrist")]]
+        terms["acceleration"] = terms["acceleration"] + w.peak_acceleration * (
+            excess_acceleration(wrists, self.peak["wrist"]) + excess_acceleration(corners, self.peak["object"]))
         low = v[:, parts["soles"], 1].min(dim=-1).values
         obj_low = ((self.obj_low @ R_obj.transpose(-1, -2))[..., 1] + t_obj[:, None, 1]).min(-1).values
         # seated, the seat carries the body: the feet only rest near the floor (a tenth of the weight)
