@@ -32,6 +32,11 @@ Run: ``python benchmarks/bench_prepare.py --dataset DS/test [--per-category 1] [
 [--stops] [--keep DIR] [--record]``; ``--keep DIR`` keeps each prepared clip and the pose model's
 raw output (``pose_frames.npz``: probability, landmarks, found) for looking at. ``--record`` writes the means into docs/results.md (benchmarks/common.py).
 
+``--clicks N`` adds a simulated user: up to N clicks a clip, one at a time, each on the worst
+frame (frame 0 while its IoU is under 0.9) at the pixel deepest inside the largest wrong region
+(positive on a missed part, negative on a wrongly taken one), kept only if the clip's mean object
+IoU rises; the clip is rerun from the click's frame each time, as ``--click`` does for a user.
+
 ``--track RUNS`` goes on from the clip to the tracked result: each prepared sequence (the clip's
 masks, the GT K) gets the GT of its source for scoring and is tracked by ``intertrack track``
 (HDM points, all stages) into ``RUNS/<name>/prepared``; the source with its GT masks is tracked
@@ -116,6 +121,55 @@ def _colour_overlap(rgb: np.ndarray, obj: np.ndarray, box: tuple[int, int, int, 
 def _grey(rgb: np.ndarray) -> np.ndarray:
     g = (0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]).round().astype(np.uint8)
     return np.repeat(g[..., None], 3, axis=2)
+
+
+def simulated_click(pred: np.ndarray, gt: np.ndarray) -> tuple[int, int, bool] | None:
+    """Where a user would click to fix ``pred`` against ``gt``: the pixel deepest inside (farthest
+    from its outline) the largest wrong region, positive where the object was missed, negative
+    where something else was taken; None when nothing is wrong."""
+    from scipy import ndimage
+
+    best = None
+    for wrong, positive in ((gt & ~pred, True), (pred & ~gt, False)):
+        lab, n = ndimage.label(wrong)
+        if not n:
+            continue
+        sizes = ndimage.sum(wrong, lab, range(1, n + 1))
+        k = int(np.argmax(sizes)) + 1
+        if best is None or sizes[k - 1] > best[0]:
+            depth = ndimage.distance_transform_edt(lab == k)
+            y, x = np.unravel_index(int(np.argmax(depth)), depth.shape)
+            best = (sizes[k - 1], (int(x), int(y), positive))
+    return None if best is None else best[1]
+
+
+def _with_clicks(d: Path, gt, out: Path, boxs: str, args, ious: list[float]) -> tuple[list[float], list[str]]:
+    """A user's clicks, one at a time up to ``--clicks``: each on the worst frame (frame 0 while the
+    keyframe is under 0.9), at :func:`simulated_click`, kept only if the clip's mean object IoU
+    rises (a user undoes a click that does not help). Returns the per-frame IoUs and the clicks."""
+    from intertrack.data import read_sequence
+    from intertrack.prepare.run import PrepareConfig, prepare_video
+
+    clicks: list[str] = []
+    for _ in range(args.clicks):
+        f = 0 if ious[0] < 0.9 else int(np.argmin(ious))
+        p = read_sequence(out, validate=False)
+        c = simulated_click(p.frame(f).object_mask, gt.frame(f).object_mask)
+        if c is None:
+            break
+        trial = [*clicks, f"{f}:{c[0]},{c[1]},{'+' if c[2] else '-'}"]
+        dest = out.parent / f"clicks{len(trial)}"
+        if dest.exists():
+            shutil.rmtree(dest)
+        shutil.copytree(out, dest)  # the run so far: the click's frame restarts it
+        prepare_video(f"{d}/frames/*/rgb.png", dest, box=boxs, click=tuple(trial), fps=gt.meta.fps, progress=False,
+                      K=gt.meta.K, config=PrepareConfig(qc="warn", max_side=args.max_side))  # fmt: skip
+        q = read_sequence(dest, validate=False)
+        new = [_iou(q.frame(i).object_mask, gt.frame(i).object_mask) for i in range(len(gt))]
+        if np.mean(new) <= np.mean(ious):
+            break
+        clicks, ious, out = trial, new, dest
+    return ious, clicks
 
 
 def _keyframe(rgb, box, pose, methods=None):
@@ -206,6 +260,9 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
            "person_iou": float(np.mean(hi)), "pose_iou": float(np.mean(raw)), "pose_extra": float(np.mean(extra)),
            "pose_missed": float(np.mean(missed)), "pose_on_obj": float(np.mean(on_obj)), "fps": r.fps,
            "fps_startup": len(gt) / wall, "frames": len(gt)}  # fmt: skip
+    if args.clicks:
+        ci, row["clicks"] = _with_clicks(d, gt, out / "warn", boxs, args, oi)
+        row["obj_iou_clicks"] = float(np.mean(ci))
     if args.alternatives:
         from intertrack.prepare.masks_object import BOX_METHODS
 
@@ -308,6 +365,7 @@ def main() -> None:
     ap.add_argument("--record", action="store_true", help="write the means into docs/results.md")
     ap.add_argument("--keep", type=Path, default=None, help="keep each prepared clip and the raw pose output here")
     ap.add_argument("--track", type=Path, default=None, help="also track each prepared clip and its source into this folder")
+    ap.add_argument("--clicks", type=int, default=0, help="a simulated user's clicks per clip, at most (each kept if it helps)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     from intertrack.data import read_sequence
@@ -348,6 +406,13 @@ def main() -> None:
     mean = {k: float(np.mean([r[k] for r in rows])) for k in ("key_iou", "key_grey_iou", "obj_iou", "pose_iou", "person_iou", "fps")}
     print(f"| **mean of {len(rows)}** | **{mean['key_iou']:.3f}** | **{mean['obj_iou']:.3f}** | | | | | "
           f"{mean['pose_iou']:.3f} | **{mean['person_iou']:.3f}** | | | | | {mean['fps']:.1f} |")
+    if args.clicks:
+        print(f"\nWith a simulated user's clicks (at most {args.clicks} a clip, each kept only if it helps):\n")
+        print("| sequence | object IoU, no click | with clicks | clicks |")
+        print("|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['name']} | {r['obj_iou']:.3f} | {r['obj_iou_clicks']:.3f} | {' '.join(r['clicks']) or '-'} |")
+        print(f"| **mean of {len(rows)}** | **{mean['obj_iou']:.3f}** | **{np.mean([r['obj_iou_clicks'] for r in rows]):.3f}** | |")
     if args.alternatives:
         from intertrack.prepare.masks_object import BOX_METHODS
 
@@ -391,7 +456,9 @@ def main() -> None:
         record([("prepare (ms per frame, whole benchmark)",
                  f"{len(rows)} seqs of {args.dataset.name}, one box: person {mean['person_iou']:.3f} / object "
                  f"{mean['obj_iou']:.3f}, keyframe {mean['key_iou']:.3f} (grey {mean['key_grey_iou']:.3f}), "
-                 f"{mean['fps']:.1f} frames/s" + (f"; basketball photos {bb}" if bb else ""), ms, None)])  # fmt: skip
+                 f"{mean['fps']:.1f} frames/s"
+                 + (f"; object with at most {args.clicks} clicks {np.mean([r['obj_iou_clicks'] for r in rows]):.3f}" if args.clicks else "")
+                 + (f"; basketball photos {bb}" if bb else ""), ms, None)])  # fmt: skip
 
 
 def _scores(metrics: dict) -> np.ndarray:

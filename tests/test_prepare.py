@@ -228,6 +228,85 @@ def test_grabcut_and_propagation_follow_the_object(tmp_path):
         assert _iou(m, gt) > 0.9
 
 
+def _leg_frame(x):
+    """A still green object and a red 'leg' (a pose mask 5 px wider) at column ``x``, in front of
+    it; returns the frame, the object's visible GT, the leg and the pose probability."""
+    im = _background().copy()
+    yy, xx = np.mgrid[40:80, 70:105]
+    im[40:80, 70:105] = np.where(((yy // 5 + xx // 5) % 2 == 0)[..., None], (30, 170, 40), (60, 210, 70))
+    leg = np.zeros((H, W), bool)
+    leg[20:115, x:x + 14] = True
+    yy, xx = np.mgrid[20:115, x:x + 14]
+    im[leg] = np.where(((yy // 4) % 2 == 0)[..., None], (200, 60, 60), (170, 40, 50)).reshape(-1, 3)
+    gt = np.zeros((H, W), bool)
+    gt[40:80, 70:105] = True
+    prob = np.zeros((H, W), np.float32)
+    prob[16:119, max(0, x - 5):x + 19] = 1.0
+    return im, gt & ~leg, leg, prob
+
+
+@pytest.mark.parametrize("with_colours", [True, False])
+def test_propagation_gives_a_leg_in_front_of_the_object_back_to_the_person(with_colours):
+    """The keyframe's colour models (object; the pose mask off the object) give back to the person
+    what a propagated mask took of a leg passing in front of the object: a mask carried onto the
+    leg loses it in the next step. Without the person's colours (no pose mask at the keyframe) the
+    leg's part under the warped mask's core stays sure object."""
+    import cv2
+
+    im0, gt0, _, p0 = _leg_frame(40)
+    prop = ObjectPropagator()
+    prop.reset(im0, gt0, p0 if with_colours else None)
+    assert ("person" in prop.colours) == with_colours
+    im1, gt1, leg1, p1 = _leg_frame(80)
+    # the state a step that carried the mask onto the leg leaves: the leg's rows over the object included
+    prop.prev_gray = cv2.cvtColor(im1, cv2.COLOR_RGB2GRAY)
+    prop.prev_mask = gt1 | (leg1 & (np.arange(H)[:, None] >= 40) & (np.arange(H)[:, None] < 80))
+    m, _ = prop.step(im1, p1)
+    if with_colours:
+        assert not (m & leg1).any() and _iou(m, gt1) > 0.98
+    else:
+        assert (m & leg1).sum() > 300 and _iou(m, gt1) < 0.7
+    # hands hold the object: near them the pose mask is not the person's, nothing is given back
+    hands = np.full((33, 4), np.nan)
+    hands[[15, 16, 17, 18, 19, 20, 21, 22], :2] = ((80 + 7) / W, 60 / H)
+    prop.prev_gray, prop.prev_mask = cv2.cvtColor(im1, cv2.COLOR_RGB2GRAY), gt1 | (leg1 & (np.arange(H)[:, None] >= 40) & (np.arange(H)[:, None] < 80))
+    m_hand, _ = prop.step(im1, p1, hands)
+    if with_colours:
+        assert (m_hand & leg1).sum() > (m & leg1).sum()
+
+
+def test_a_lost_object_is_found_again_between_the_hands(tmp_path):
+    """A held object that jumps 60 px between frames: the propagation loses it (its mask shrinks
+    under a quarter of the keyframe's), and a box of the keyframe mask's size between the hand
+    landmarks finds it again; without hands, or with the mask still whole, nothing is done."""
+    from intertrack.prepare.masks_object import hands_box
+    from intertrack.prepare.run import _refind_between_hands
+
+    gts = _clip(tmp_path / "c", n=3, jump_at=1)
+    frames = [np.asarray(Image.open(p)) for p in sorted((tmp_path / "c").glob("*.png"))]
+    cfg = PrepareConfig()
+    prop = ObjectPropagator(cfg.propagation)
+    prop.reset(frames[0], gts[0])
+    assert prop.key_area == gts[0].sum() and prop.key_size == (30, 30)
+    m, _ = prop.step(frames[1])
+    assert m.sum() < 0.25 * prop.key_area  # lost
+    lm = np.full((33, 5), np.nan, np.float32)
+    ys, xs = np.nonzero(gts[1])
+    lm[[15, 16, 17, 18, 19, 20, 21, 22], 0] = (xs.mean() + np.array([-14, 14, -14, 14, -14, 14, -14, 14])) / W
+    lm[[15, 16, 17, 18, 19, 20, 21, 22], 1] = ys.mean() / H
+    pose = PoseFrame(True, np.zeros((H, W), np.uint8), lm, np.ones((33, 4), np.float32))
+    found = _refind_between_hands(frames[1], m, np.zeros((H, W), np.float32), pose, prop, cfg)
+    assert found is not None and _iou(found[0], gts[1]) > 0.9
+    x, y, bw, bh = found[1]
+    assert (bw, bh) == (30, 30) and x <= xs.min() + 2 and x + bw >= xs.max() - 2 and y <= ys.min() + 2
+    # a whole mask is left alone; no hand landmarks: no box
+    assert _refind_between_hands(frames[0], gts[0], np.zeros((H, W), np.float32), pose, prop, cfg) is None
+    assert hands_box(np.full((33, 5), np.nan), (H, W), (30, 30)) is None
+    # the box stays inside the frame, at most the frame's size
+    lm[[15, 16, 17, 18, 19, 20, 21, 22], :2] = 0.99
+    assert hands_box(lm, (H, W), (500, 20)) == (0, H - 20, W, 20)
+
+
 def test_prepare_end_to_end_and_resume_from_a_keyframe(tmp_path):
     clip = tmp_path / "clip"
     gts = _clip(clip, n=8, jump_at=5)
@@ -568,6 +647,29 @@ def test_person_mask_behind_an_occluder():
     assert not zone.any() and (mask == (base & ~obj)).all()
     # no landmarks: the pose mask as it is
     assert (refine_person(rgb, prob, None)[0] == base).all()
+
+
+def test_person_mask_loses_what_the_background_colours_explain():
+    """The pose model unsure (0.7) where its mask spreads over the plant: those pixels go (the plant
+    beside the person is background), the person's own pixels stay, even where unsure; pixels it
+    is sure of are never dropped; too small a mask drops nothing."""
+    from intertrack.prepare.masks_human import drop_background
+
+    rgb, prob, _, visible = _occluded_person()
+    spread = (prob > 0.5) & ~visible
+    unsure = prob.copy()
+    unsure[spread] = 0.7
+    unsure[20:60, 62:64] = 0.7  # the torso's edge: unsure too, but coloured like the person
+    drop = drop_background(rgb, unsure)
+    assert _iou((unsure > 0.5) & ~drop, visible) > 0.9 and _iou(prob > 0.5, visible) < 0.65
+    assert drop[spread].mean() > 0.8 and not (drop & visible).any()
+    assert not drop_background(rgb, prob).any()  # sure everywhere: nothing goes
+    tiny = np.zeros_like(prob)
+    tiny[30:35, 70:75] = 0.7
+    assert not drop_background(rgb, tiny).any()
+    obj = np.zeros((H, W), bool)
+    obj[PLANT_TOP:, :] = True  # an object mask over the spread: not the person's, left to the object
+    assert not (drop_background(rgb, unsure, obj) & obj).any()
 
 
 class OccludedSegmenter(FakeSegmenter):

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from scipy import ndimage
 
 from intertrack.data import read_sequence
 from intertrack.prepare.interactive import PrepareServer
@@ -83,7 +84,8 @@ def test_endpoints_and_a_click_round_trip(tmp_path):
     assert code == 200 and ctype == "image/png" and im.shape == (120, 160, 3)
     rgb = np.asarray(Image.open(tmp_path / "s" / "frames" / "000005" / "rgb.png").convert("RGB"))
     obj = read_sequence(tmp_path / "s", validate=False).frame(5).object_mask
-    assert (im[obj][:, 1].astype(int) > rgb[obj][:, 1]).mean() > 0.8  # object tinted green
+    inner = ndimage.binary_erosion(obj)  # its outline is drawn blue
+    assert inner.any() and (im[inner][:, 1].astype(int) > rgb[inner][:, 1]).mean() > 0.95  # object tinted green
     assert (im[~obj & ~(im[..., 0] > rgb[..., 0])] == rgb[~obj & ~(im[..., 0] > rgb[..., 0])]).all()
     before = json.loads(_get(u + "api/frame/5.json")[1])
     assert _object_iou(tmp_path / "s", 5, gts[5]) < 0.5 and before["object_area"] > 0

@@ -68,7 +68,8 @@ def prepare(
             finds a person where there is none).
         person_occluders: where the pose model calls a body part hidden away from the object,
             re-decide the person mask there by the frame's colours and edges (its mask spreads over
-            a plant or furniture in front of the body); --no-person-occluders keeps it as it is.
+            a plant or furniture in front of the body), and drop the pixels it is unsure of that
+            the frame's background colours explain better; --no-person-occluders keeps it as it is.
         interactive: after preparing, serve a page on 127.0.0.1 (the URL is printed) that shows
             every frame with its masks and takes clicks (shift-click or the toggle: negative); the
             clicks of a frame rerun the preparation as --click does, from that frame on; "done"

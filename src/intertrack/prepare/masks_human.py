@@ -7,6 +7,8 @@ mask spreads onto held objects. Where the pose model says a body part is hidden 
 visibility under 0.7) away from the object, something else is in front of it (a plant, furniture)
 and its mask spreads over that too: there :func:`refine_person` re-decides the mask by GrabCut on
 the frame's colours and edges, the visible limbs and the mask's core kept (:func:`visible_skeleton`).
+Everywhere, the pixels the pose model is not sure of and whose colour the frame's background
+explains better than the person go (:func:`drop_background`).
 MediaPipe follows one person, the most prominent one.
 
 Landmarks kept per frame (``pose/mediapipe.npz`` in the sequence): ``image`` (T, 33, 4) [u, v in
@@ -26,7 +28,8 @@ import numpy as np
 from intertrack.body.landmarks import MEDIAPIPE_NAMES
 from intertrack.body.mediapipe_pose import PoseFrame
 
-__all__ = ["BONES", "LANDMARK_NAMES", "HumanSegmenter", "occluded_zone", "refine_person", "visible_skeleton"]
+__all__ = ["BONES", "LANDMARK_NAMES", "HumanSegmenter", "drop_background", "occluded_zone", "refine_person",
+           "visible_skeleton"]
 
 LANDMARK_NAMES = MEDIAPIPE_NAMES
 """MediaPipe Pose's 33 landmarks in its order (:data:`intertrack.body.landmarks.MEDIAPIPE_NAMES`)."""
@@ -77,6 +80,56 @@ def occluded_zone(landmarks: np.ndarray | None, shape: tuple[int, int], width: f
         if min(v[a], v[b]) <= visibility:
             cv2.line(m, tuple(map(int, p[a])), tuple(map(int, p[b])), 1, max(1, round(width)))
     return m.astype(bool)
+
+
+def drop_background(rgb: np.ndarray, prob: np.ndarray, obj: np.ndarray | None = None, *, threshold: float = 0.5,
+                    confident: float = 0.95, core: float = 0.9, margin: float = 2.0, ring: float = 0.04,
+                    surround: float = 0.15, samples: int = 2000) -> np.ndarray:  # fmt: skip
+    """(H, W) bool: the pixels of the pose model's mask (``prob > threshold``, off the object mask
+    ``obj``) that it is not sure of (``prob < confident``) and whose colour this frame's background
+    explains better than the person by a log-likelihood ``margin``: where the mask spreads onto
+    what stands in front of or beside the body (a counter, a table top, the floor between the legs).
+
+    Two of GrabCut's colour models (:func:`~intertrack.prepare.masks_object._colour_models`, of
+    ``samples`` pixels each, seeded), the person's from ``prob > core`` off the object, the
+    background's from the pixels more than ``ring`` x the person's height off the mask, within
+    its box grown by ``surround`` x the height. All False when either has under 100 pixels."""
+    import cv2
+
+    from intertrack.prepare.masks_object import _colour_models, _gmm_loglik
+
+    base = prob > threshold
+    obj = np.zeros_like(base) if obj is None else obj.astype(bool)
+    out = np.zeros_like(base)
+    ys, xs = np.nonzero(base)
+    if len(ys) < 50:
+        return out
+    h, w = base.shape
+    height = float(ys.max() - ys.min() + 1)
+    m = int(surround * height) + 4
+    y0, y1, x0, x1 = max(0, ys.min() - m), min(h, ys.max() + m + 1), max(0, xs.min() - m), min(w, xs.max() + m + 1)
+    sub, o, p, px = base[y0:y1, x0:x1], obj[y0:y1, x0:x1], prob[y0:y1, x0:x1], rgb[y0:y1, x0:x1]
+    r = max(2, round(ring * height))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    person = (p > core) & ~o
+    far = ~cv2.dilate(sub.astype(np.uint8), k).astype(bool) & ~o
+    if person.sum() < 100 or far.sum() < 100:
+        return out
+    rng = np.random.default_rng(0)
+
+    def pick(sel: np.ndarray) -> np.ndarray:
+        v = px[sel]
+        return v[rng.choice(len(v), min(len(v), samples), replace=False)]
+
+    fg, bg = _colour_models(pick(person), pick(far))
+    doubt = sub & ~o & (p < confident)
+    if not doubt.any():
+        return out
+    q = px[doubt][:, ::-1].astype(np.float64)  # OpenCV's models are of BGR
+    drop = _gmm_loglik(bg, q) - _gmm_loglik(fg, q) > margin
+    yy, xx = np.nonzero(doubt)
+    out[y0 + yy[drop], x0 + xx[drop]] = True
+    return out
 
 
 def refine_person(rgb: np.ndarray, prob: np.ndarray, landmarks: np.ndarray | None, obj: np.ndarray | None = None, *,

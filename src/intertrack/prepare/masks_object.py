@@ -3,7 +3,9 @@ plausible mask (:func:`segment_box`, :data:`BOX_METHODS`; an implausible one is 
 mask, on a keyframe, optionally corrected by clicks (:func:`refine_with_clicks`); then
 propagation frame to frame: DIS optical flow warps the last mask, GrabCut re-decides a band
 around the warped edge (person pixels only *probably* background, since the pose mask bleeds onto
-held objects), small fragments are dropped, and three checks flag a frame whose result should not
+held objects), the pixels the keyframe's colour models give to the person or the background
+rather than the object go back to them (against drift), small fragments are dropped, and three
+checks flag a frame whose result should not
 be trusted: an area jump, forward-backward flow inconsistency on the object, and low IoU between
 the warped and the refined mask.
 
@@ -16,9 +18,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["BOX_METHODS", "BoxSegmentation", "ObjectPropagator", "PropagationConfig", "QCResult", "check_fill",
-           "click_discs", "click_regions", "feature_image", "is_grayscale", "outline_contrast", "refine_with_clicks", "segment_box",
-           "segment_from_box"]
+__all__ = [
+    "BOX_METHODS",
+    "BoxSegmentation",
+    "ObjectPropagator",
+    "PropagationConfig",
+    "QCResult",
+    "check_fill",
+    "click_discs",
+    "click_regions",
+    "feature_image",
+    "hands_box",
+    "is_grayscale",
+    "outline_contrast",
+    "refine_with_clicks",
+    "segment_box",
+    "segment_from_box",
+]
 
 
 @dataclass
@@ -46,6 +62,16 @@ class PropagationConfig:
     """QC: at most this share of the warped object may fail the forward-backward flow check."""
     fb_tolerance: float = 1.5
     """forward-backward flow error (pixels) above which a pixel is inconsistent."""
+    lost_area: float = 0.25
+    """a propagated mask under this share of the keyframe's area has lost the object: a box of the
+    keyframe mask's size between the hands is segmented instead, and kept when plausible."""
+    person_colour_margin: float | None = 2.0
+    """log-likelihood margin by which the keyframe's person colour model must explain a pixel of
+    the propagated mask under the pose model's mask (away from the hands) better than its object
+    model for the pixel to go back to the person (None: never)."""
+    background_colour_margin: float | None = 2.0
+    """the same for the keyframe's background colour model (the object's surround off the person)
+    and the pixels off the pose model's mask: the propagation's drift onto the background."""
 
 
 @dataclass
@@ -101,6 +127,20 @@ def _grabcut(rgb: np.ndarray, trimap: np.ndarray, iterations: int, colour_margin
             ys, xs = np.nonzero(soft)
             fg[ys[drop], xs[drop]] = False
     return fg
+
+
+def _colour_models(fg: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """GrabCut's two colour models (OpenCV's layout, of BGR) learnt from the pixels ``fg`` and
+    ``bg`` (N, 3) RGB alone: no segmentation, only the models' initialisation."""
+    import cv2
+
+    px = np.concatenate([fg, bg])[:, None, ::-1].astype(np.uint8)
+    m = np.full(px.shape[:2], cv2.GC_BGD, np.uint8)
+    m[: len(fg)] = cv2.GC_FGD
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(0)
+    cv2.grabCut(np.ascontiguousarray(px), m, None, bgd, fgd, 0, cv2.GC_INIT_WITH_MASK)
+    return fgd, bgd
 
 
 def _clean(mask: np.ndarray, min_fragment: float) -> np.ndarray:
@@ -182,6 +222,19 @@ def feature_image(rgb: np.ndarray) -> np.ndarray:
         lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
         c0, c2 = lab[..., 0], 0.5 * (lab[..., 1] + lab[..., 2])
     return np.clip(np.stack([c0, 4.0 * tex, c2], axis=-1), 0, 255).astype(np.uint8)
+
+
+def hands_box(landmarks: np.ndarray | None, shape: tuple[int, int], size: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """A box (x, y, w, h) of ``size`` (w, h) pixels centred between the hand landmarks (normalised,
+    as MediaPipe gives them) and inside the frame of ``shape`` (H, W): where a held object is when
+    the propagation lost it. None without finite hand landmarks."""
+    if landmarks is None or not np.isfinite(landmarks[list(HAND_LANDMARKS), :2]).all():
+        return None
+    h, w = shape
+    bw, bh = min(int(size[0]), w), min(int(size[1]), h)
+    cx, cy = landmarks[list(HAND_LANDMARKS), 0].mean() * w, landmarks[list(HAND_LANDMARKS), 1].mean() * h
+    x, y = int(np.clip(round(cx - bw / 2), 0, w - bw)), int(np.clip(round(cy - bh / 2), 0, h - bh))
+    return (x, y, bw, bh) if bw >= 4 and bh >= 4 else None
 
 
 def hands_region(landmarks: np.ndarray | None, shape: tuple[int, int], radius: float) -> np.ndarray:
@@ -464,17 +517,65 @@ class ObjectPropagator:
         self.prev_gray: np.ndarray | None = None
         self.prev_mask: np.ndarray | None = None
         self.grayscale = False
+        self.colours: dict[str, np.ndarray] = {}  # the keyframe's object, person and background colour models
+        self.key_area, self.key_size = 0, (0, 0)  # the keyframe mask's area and box size
 
-    def reset(self, rgb: np.ndarray, mask: np.ndarray) -> None:
+    def reset(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None = None) -> None:
+        """Start again from ``mask`` on frame ``rgb``. The colours of the object, of the
+        background around it and, with ``person_prob`` (H, W) in [0, 1] on that frame, of the
+        person around it (the pose model's mask off the object) are kept as colour models, which
+        :meth:`step` uses against drift: what the propagation took of the person or of the
+        background goes back to them."""
         import cv2
 
         self.prev_gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         self.prev_mask = mask.astype(bool)
         self.grayscale = is_grayscale(rgb)  # colour does not separate anything: GrabCut on the feature image
+        ys_, xs_ = np.nonzero(self.prev_mask)
+        self.key_area = len(ys_)
+        self.key_size = (int(np.ptp(xs_)) + 1, int(np.ptp(ys_)) + 1) if len(ys_) else (0, 0)
+        self.colours = {}
+        if self.grayscale or self.prev_mask.sum() < 50:
+            return
+        ys, xs = _roi(self.prev_mask, self.cfg.roi_margin)
+        obj = self.prev_mask[ys, xs]
+        person = np.zeros_like(obj)
+        if person_prob is not None:
+            person = (person_prob[ys, xs] > self.cfg.person_threshold) & ~obj
+        ring = ~obj & ~person
+        px = rgb[ys, xs]
+        for name, other in (("person", person), ("background", ring)):
+            if other.sum() >= 100:
+                self.colours["object"], self.colours[name] = _colour_models(px[obj], px[other])
 
-    def step(self, rgb: np.ndarray, person_prob: np.ndarray | None = None) -> tuple[np.ndarray, QCResult]:
+    def _taken_back(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None, hands: np.ndarray) -> np.ndarray:
+        """The pixels of ``mask`` (away from ``hands``) that the keyframe's person model (under the
+        pose mask) or background model (elsewhere) explains better than its object model by the
+        configured margins."""
+        cfg, out = self.cfg, np.zeros_like(mask)
+        person = np.zeros_like(mask) if person_prob is None else person_prob > cfg.person_threshold
+        for name, where, margin in (("person", person, cfg.person_colour_margin),
+                                    ("background", ~person, cfg.background_colour_margin)):  # fmt: skip
+            sel = mask & where & ~hands
+            if name not in self.colours or margin is None or not sel.any():
+                continue
+            px = rgb[sel][:, ::-1].astype(np.float64)  # OpenCV's models are of BGR
+            worse = _gmm_loglik(self.colours[name], px) - _gmm_loglik(self.colours["object"], px) > margin
+            yy, xx = np.nonzero(sel)
+            out[yy[worse], xx[worse]] = True
+        return out
+
+    def step(self, rgb: np.ndarray, person_prob: np.ndarray | None = None,
+             landmarks: np.ndarray | None = None) -> tuple[np.ndarray, QCResult]:  # fmt: skip
         """The object mask of the next frame ``rgb`` (processing size) and its checks;
-        ``person_prob`` (H, W) float in [0, 1]."""
+        ``person_prob`` (H, W) float in [0, 1]; ``landmarks`` (33, >=2) normalised MediaPipe
+        landmarks. Pixels of the new mask away from the hands whose colour the keyframe's person
+        model (under the pose model's mask) or background model (elsewhere) explains better than
+        its object model (:attr:`PropagationConfig.person_colour_margin`,
+        :attr:`PropagationConfig.background_colour_margin`) go back to them: a leg or an arm that
+        passes in front of the object is not carried along with it, nor is the floor it drifts
+        onto (the pose model's mask itself often lies over an object near the body, so it cannot
+        decide alone)."""
         import cv2
 
         cfg = self.cfg
@@ -513,7 +614,10 @@ class ObjectPropagator:
                 if (person & warped).sum() < 0.6 * n_warp:
                     tri[person & warped & (tri != cv2.GC_FGD)] = cv2.GC_PR_BGD
             img = feature_image(rgb[ys, xs]) if self.grayscale else rgb[ys, xs]
-            new = _clean(_grabcut(img, tri, cfg.iterations), cfg.min_fragment)
+            new = _grabcut(img, tri, cfg.iterations)
+            new &= ~self._taken_back(rgb[ys, xs], new, None if person_prob is None else person_prob[ys, xs],
+                                     hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(n_warp)))[ys, xs])  # fmt: skip
+            new = _clean(new, cfg.min_fragment)
         full = np.zeros_like(self.prev_mask)
         full[ys, xs] = new
         a0, a1 = float(self.prev_mask.sum()), float(full.sum())

@@ -45,11 +45,13 @@ from intertrack.prepare.intrinsics import Intrinsics, assumed_warning, resolve_i
 from intertrack.prepare.masks_human import (
     LANDMARK_NAMES,
     HumanSegmenter,
+    drop_background,
     refine_person,
 )
 from intertrack.prepare.masks_object import (
     ObjectPropagator,
     PropagationConfig,
+    hands_box,
     refine_with_clicks,
     segment_box,
 )
@@ -79,7 +81,9 @@ class PrepareConfig:
     person_occluders: bool = True
     """re-decide the person mask by colour where the pose model calls a body part hidden away from
     the object (:func:`~intertrack.prepare.masks_human.refine_person`): its mask spreads over what
-    stands in front of the body there."""
+    stands in front of the body there; and drop, everywhere, the pixels it is not sure of that the
+    frame's background colours explain better than the person's
+    (:func:`~intertrack.prepare.masks_human.drop_background`)."""
 
 
 class PrepareQCError(UserError):
@@ -114,14 +118,33 @@ def _write_frame(writer: SequenceWriter, i: int, rgb: np.ndarray, human: np.ndar
                  refine: tuple | None) -> None:  # fmt: skip
     """Write frame ``i``; with ``refine`` (the processing-size frame, person probability,
     landmarks and object mask) the person mask is first re-decided where the pose model calls the
-    body hidden (:func:`~intertrack.prepare.masks_human.refine_person`). On the writer thread: the
-    refinement runs beside the next frame's object work."""
+    body hidden (:func:`~intertrack.prepare.masks_human.refine_person`) and loses what the frame's
+    background colours explain (:func:`~intertrack.prepare.masks_human.drop_background`). On the
+    writer thread: the refinement runs beside the next frame's object work."""
     if refine is not None:
+        size = (human.shape[1], human.shape[0])
         refined, zone = refine_person(*refine)
         if zone.any():
-            size = (human.shape[1], human.shape[0])
             human = np.where(resize_mask(zone, size), resize_mask(refined, size), human) & ~obj
+        rgb_p, prob, _, obj_p = refine
+        human = human & ~resize_mask(drop_background(rgb_p, prob, obj_p), size)
     writer.write_frame(i, rgb, human, obj)
+
+
+def _refind_between_hands(rgb: np.ndarray, mask: np.ndarray, prob: np.ndarray, pose, prop: ObjectPropagator,
+                          cfg: PrepareConfig) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:  # fmt: skip
+    """When the propagated ``mask`` has lost the object (under ``lost_area`` of the keyframe's area),
+    the box segmentation of a box of the keyframe mask's size between the hands, if plausible; with
+    the box. None when the mask is fine, there is no such box, or its segmentation is implausible."""
+    pc = cfg.propagation
+    if prop.key_area == 0 or mask.sum() >= pc.lost_area * prop.key_area:
+        return None
+    box = hands_box(pose.landmarks, rgb.shape[:2], prop.key_size)
+    if box is None:
+        return None
+    r = segment_box(rgb, box, prob, pose.landmarks, iterations=pc.init_iterations, person_threshold=pc.person_threshold,
+                    min_fragment=pc.min_fragment)  # fmt: skip
+    return None if r.flag or r.mask.sum() < pc.lost_area * prop.key_area else (r.mask, box)
 
 
 def _hint_flag(h: Hint) -> str:
@@ -324,7 +347,7 @@ def prepare_video(
                                                 "raise --max-side or paint a larger mask")  # fmt: skip
                             where = f"--mask {h.mask}"
                         else:  # clicks alone: they correct the mask propagated to this frame
-                            m, _ = prop.step(proc, prob)
+                            m, _ = prop.step(proc, prob, pose.landmarks if pose.found else None)
                             where = f"the mask propagated to frame {i}"
                         m = refine_with_clicks(proc, m, clicks) if clicks else m
                         fill = float(m.sum() / max(pw * ph, 1))
@@ -345,13 +368,20 @@ def prepare_video(
                                     "missed part of the object or --click %d:X,Y,- on a wrongly included part "
                                     "(repeatable; the run restarts at frame %d)", i, where, key_info["reason"], pic, i, i, i)  # fmt: skip
                     qc_all[i] = key_info
-                    prop.reset(proc, m)
+                    prop.reset(proc, m, prob)
                 else:
-                    m, qc = prop.step(proc, prob)
+                    m, qc = prop.step(proc, prob, pose.landmarks if pose.found else None)
+                    refound = _refind_between_hands(proc, m, prob, pose, prop, cfg) if pose.found else None
+                    if refound is not None:
+                        m, b = refound
+                        log.warning("frame %d: the object mask shrank under %.0f%% of the keyframe's (%s); the "
+                                    "object was found again in a box between the hands (%s at the processing size)",
+                                    i, 100 * cfg.propagation.lost_area, qc.reason or "no check failed", b)  # fmt: skip
+                        prop.reset(proc, m, prob)
                     if not m.any():
                         m = prop.prev_mask
                     obj_full = resize_mask(m, (W, H))
-                    qc_all[i] = qc.to_json()
+                    qc_all[i] = qc.to_json() | ({"refound_between_hands": list(refound[1])} if refound is not None else {})
                 t2 = time.perf_counter()
                 human_full = (resize_prob(pose.prob, (W, H)) > 127) & ~obj_full
                 if not pose.found or not human_full.any():
