@@ -215,3 +215,26 @@ def test_gt_depth_points_are_the_learned_ones_moved_to_the_gt_depth(tmp_path):
     moved = learned.at_depths(d)
     np.testing.assert_allclose(moved.human_points, gt.human_points, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(moved.object_points, gt.object_points, rtol=1e-4, atol=1e-5)
+
+
+def test_cache_keeps_two_datasets_whose_sequences_share_a_name(tmp_path, monkeypatch):
+    """`--data DS1 DS2` of two `intertrack synth` runs: their sequences have the same names (index,
+    category, family); each gets its own cache file (one file would hold each in turn, the other's
+    frames lost), a rerun builds nothing, and a name only one dataset has keeps its plain file."""
+    import intertrack.recon.depthmaps_data as dd
+
+    from seq_fixture import push_gt_in_front, write_seq
+
+    for ds, name, t in (("a", "00000_box_carry", 2), ("b", "00000_box_carry", 3), ("b", "00001_box_carry", 2)):
+        push_gt_in_front(write_seq(tmp_path / ds / "train" / name, t=t))
+    built = []
+    real = dd._sequence_arrays
+    monkeypatch.setattr(dd, "_sequence_arrays", lambda s, *a: built.append(s) or real(s, *a))
+    files = dd.build_cache([tmp_path / "a", tmp_path / "b"], "train", tmp_path / "cache", image_size=32, progress=False)
+    assert len(files) == len(set(files)) == 3 and len(built) == 3
+    assert files[2].name == "00001_box_carry.npz" and files[0].name.startswith("00000_box_carry-")
+    frames = [len(np.load(f)["frame"]) for f in files]
+    assert frames == [2, 3, 2]
+    built.clear()
+    assert dd.build_cache([tmp_path / "a", tmp_path / "b"], "train", tmp_path / "cache", image_size=32, progress=False) == files
+    assert built == []

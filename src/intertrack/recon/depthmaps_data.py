@@ -11,6 +11,7 @@ a few steps a minute on a CPU core (its maps are predicted at 56 px and upsample
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import os
@@ -95,9 +96,11 @@ def build_cache(dataset, split: str, out: str | os.PathLike, *, image_size: int 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = []
+    names = collections.Counter(s.name for s in seqs)
     for s in tqdm(seqs, desc=f"depthmaps cache {split}", disable=not progress, unit="seq"):
         key = hashlib.sha1(json.dumps({"sequence": str(s.resolve()), **settings}, sort_keys=True).encode()).hexdigest()[:12]
-        f = out / f"{s.name}.npz"
+        # a name two datasets share gets the key too: one file would hold each of them in turn
+        f = out / (f"{s.name}.npz" if names[s.name] == 1 else f"{s.name}-{key}.npz")
         if f.is_file():
             with np.load(f) as z:
                 if "key" in z.files and str(z["key"]) == key:
