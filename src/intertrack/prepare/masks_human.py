@@ -96,7 +96,7 @@ def drop_background(rgb: np.ndarray, prob: np.ndarray, obj: np.ndarray | None = 
     its box grown by ``surround`` x the height. All False when either has under 100 pixels."""
     import cv2
 
-    from intertrack.prepare.masks_object import _colour_models, _gmm_loglik
+    from intertrack.prepare.masks_object import _colour_models, better_explained
 
     base = prob > threshold
     obj = np.zeros_like(base) if obj is None else obj.astype(bool)
@@ -122,13 +122,7 @@ def drop_background(rgb: np.ndarray, prob: np.ndarray, obj: np.ndarray | None = 
         return v[rng.choice(len(v), min(len(v), samples), replace=False)]
 
     fg, bg = _colour_models(pick(person), pick(far))
-    doubt = sub & ~o & (p < confident)
-    if not doubt.any():
-        return out
-    q = px[doubt][:, ::-1].astype(np.float64)  # OpenCV's models are of BGR
-    drop = _gmm_loglik(bg, q) - _gmm_loglik(fg, q) > margin
-    yy, xx = np.nonzero(doubt)
-    out[y0 + yy[drop], x0 + xx[drop]] = True
+    out[y0:y1, x0:x1] = better_explained(px, sub & ~o & (p < confident), bg, fg, margin)
     return out
 
 

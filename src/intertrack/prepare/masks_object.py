@@ -24,6 +24,7 @@ __all__ = [
     "ObjectPropagator",
     "PropagationConfig",
     "QCResult",
+    "better_explained",
     "check_fill",
     "click_discs",
     "click_regions",
@@ -120,13 +121,18 @@ def _grabcut(rgb: np.ndarray, trimap: np.ndarray, iterations: int, colour_margin
     cv2.grabCut(bgr, m, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     fg = (m == cv2.GC_FGD) | (m == cv2.GC_PR_FGD)
     if colour_margin is not None:
-        soft = fg & (m == cv2.GC_PR_FGD)
-        if soft.any():
-            px = bgr[soft].astype(np.float64)
-            drop = _gmm_loglik(bgd, px) - _gmm_loglik(fgd, px) > colour_margin
-            ys, xs = np.nonzero(soft)
-            fg[ys[drop], xs[drop]] = False
+        fg &= ~better_explained(rgb, fg & (m == cv2.GC_PR_FGD), bgd, fgd, colour_margin)
     return fg
+
+
+def better_explained(rgb: np.ndarray, where: np.ndarray, model: np.ndarray, rival: np.ndarray, margin: float) -> np.ndarray:
+    """(H, W) bool: the pixels of ``where`` whose colour in ``rgb`` the GrabCut colour model ``model``
+    explains better than ``rival`` (OpenCV's layout, of BGR) by a log-likelihood ``margin``."""
+    out = np.zeros(where.shape, bool)
+    if where.any():
+        px = rgb[where][:, ::-1].astype(np.float64)  # OpenCV's models are of BGR
+        out[where] = _gmm_loglik(model, px) - _gmm_loglik(rival, px) > margin
+    return out
 
 
 def _colour_models(fg: np.ndarray, bg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -556,13 +562,8 @@ class ObjectPropagator:
         person = np.zeros_like(mask) if person_prob is None else person_prob > cfg.person_threshold
         for name, where, margin in (("person", person, cfg.person_colour_margin),
                                     ("background", ~person, cfg.background_colour_margin)):  # fmt: skip
-            sel = mask & where & ~hands
-            if name not in self.colours or margin is None or not sel.any():
-                continue
-            px = rgb[sel][:, ::-1].astype(np.float64)  # OpenCV's models are of BGR
-            worse = _gmm_loglik(self.colours[name], px) - _gmm_loglik(self.colours["object"], px) > margin
-            yy, xx = np.nonzero(sel)
-            out[yy[worse], xx[worse]] = True
+            if name in self.colours and margin is not None:
+                out |= better_explained(rgb, mask & where & ~hands, self.colours[name], self.colours["object"], margin)
         return out
 
     def step(self, rgb: np.ndarray, person_prob: np.ndarray | None = None,
@@ -615,8 +616,9 @@ class ObjectPropagator:
                     tri[person & warped & (tri != cv2.GC_FGD)] = cv2.GC_PR_BGD
             img = feature_image(rgb[ys, xs]) if self.grayscale else rgb[ys, xs]
             new = _grabcut(img, tri, cfg.iterations)
-            new &= ~self._taken_back(rgb[ys, xs], new, None if person_prob is None else person_prob[ys, xs],
-                                     hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(n_warp)))[ys, xs])  # fmt: skip
+            if self.colours:
+                hands = hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(n_warp)))[ys, xs]
+                new &= ~self._taken_back(rgb[ys, xs], new, None if person_prob is None else person_prob[ys, xs], hands)
             new = _clean(new, cfg.min_fragment)
         full = np.zeros_like(self.prev_mask)
         full[ys, xs] = new
