@@ -31,7 +31,7 @@ from intertrack.data.sequence import find_sequences, read_sequence
 from intertrack.eval.protocols import PROTOCOLS
 from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
-from intertrack.pipeline import TrackConfig, run_track, write_recon_stage
+from intertrack.pipeline import TrackConfig, height_prior_weight, run_track, write_recon_stage
 from intertrack.recon.depthmaps import DepthMapsConfig
 from intertrack.recon.depthmaps import gt_depths as depthmaps_gt_depths
 from intertrack.recon.hdm import HDMConfig
@@ -131,7 +131,8 @@ def main() -> None:
     ap.add_argument("--person-height", default=None,
                     help="a known person height for every sequence: gt (each GT body's) or metres (docs/tracking.md, 'A known height')")
     ap.add_argument("--height-prior-weight", type=float, default=TrackConfig.height_prior_weight,
-                    help="with no --person-height and a learned depth: the population height prior's weight (0: off)")
+                    help="with no --person-height and a learned depth: the population height prior's weight (0: off; "
+                         "default: the recon source's, intertrack.pipeline.DEFAULT_HEIGHT_PRIOR_WEIGHT)")
     ap.add_argument("--human-opt", action="append", default=[], metavar="FIELD=VALUE",
                     help="set a field of the human optimisation's settings (HumanOptConfig), e.g. fit_shape=true; repeatable")
     ap.add_argument("--object-opt", action="append", default=[], metavar="FIELD=VALUE",
@@ -163,7 +164,7 @@ def main() -> None:
     run_name += "".join(f"-object-{k}-{v}" for k, v in object_opt.items())
     run_name += "" if height is None else f"-height-{height}"
     prior = height is None and args.recon != "noisy-gt" and args.hdm_depth == "learned"  # the height prior applies
-    run_name += f"-hpw{args.height_prior_weight:g}" if prior and args.height_prior_weight != TrackConfig.height_prior_weight else ""
+    run_name += f"-hpw{args.height_prior_weight:g}" if prior and args.height_prior_weight is not None else ""
     if args.rescale_from and (args.hdm_depth != "gt" or args.recon == "noisy-gt"):
         raise SystemExit("--rescale-from needs --depth gt and --recon hdm or depthmaps")
     for seq in seqs:
@@ -198,7 +199,7 @@ def main() -> None:
     source = args.recon + (" (GT depth)" if args.recon != "noisy-gt" and args.hdm_depth == "gt" else "")
     source += "" if args.human_steps is None else f", {args.human_steps} human steps"
     source += "" if height is None else f", person height {height}"
-    source += f", height prior weight {args.height_prior_weight:g}" if prior else ""
+    source += f", height prior weight {height_prior_weight(base):g}" if prior else ""
     lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {source} points (F@1cm, normalized protocol)", "",
              "| sequence | object input | object track | combined input | combined track | human input | human track |"
              + (" object template | combined template |" if not args.no_template else ""),

@@ -185,7 +185,7 @@ def test_a_weighted_height_moves_the_scene_part_of_the_way():
 def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
     from intertrack.data.sequence import read_sequence
     from intertrack.outputs import depth_source
-    from intertrack.pipeline import TrackConfig, person_height_and_weight
+    from intertrack.pipeline import TrackConfig, person_height_and_weight, with_source_defaults
     from intertrack.recon.depthmaps import DepthMapsConfig
 
     weights = tiny_track_weights(tmp_path / "weights")
@@ -195,8 +195,15 @@ def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
     from intertrack.pipeline import ANNY_POPULATION_HEIGHT
 
     assert ANNY_POPULATION_HEIGHT == pytest.approx(pop, rel=1e-6)  # the kept constant is the model's number
-    # which depth takes the prior: a learned one without a given height, at the configured weight
-    assert person_height_and_weight(TrackConfig(), s) == (pytest.approx(pop), 0.5)
+    # which depth takes the prior: a learned one without a given height, at the configured weight or
+    # the source's (DEFAULT_HEIGHT_PRIOR_WEIGHT: HDM's 0.5, the depth maps' 0)
+    assert person_height_and_weight(TrackConfig(recon="hdm"), s) == (pytest.approx(pop), 0.5)
+    assert person_height_and_weight(TrackConfig(), s) is None
+    assert person_height_and_weight(TrackConfig(height_prior_weight=0.5), s) == (pytest.approx(pop), 0.5)
+    assert with_source_defaults(TrackConfig()).height_prior_weight == 0.0
+    assert with_source_defaults(TrackConfig(recon="hdm")).height_prior_weight == 0.5
+    assert with_source_defaults(TrackConfig(recon="noisy-gt")).height_prior_weight == 0.0
+    assert with_source_defaults(TrackConfig(height_prior_weight=0.25)).height_prior_weight == 0.25
     assert person_height_and_weight(TrackConfig(recon="hdm", height_prior_weight=0.3), s) == (pytest.approx(pop), 0.3)
     assert person_height_and_weight(TrackConfig(height_prior_weight=0.0), s) is None
     assert person_height_and_weight(TrackConfig(depthmaps=DepthMapsConfig(depth="gt")), s) is None
@@ -207,7 +214,7 @@ def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
     run = tmp_path / "run"
     m1 = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False, person_height=1.7))
     assert m1["person_height"]["weight"] == 1.0 and m1["depth_source"] == "person height 1.700 m"
-    m = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False))
+    m = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False, height_prior_weight=0.5))
     ph = m["person_height"]
     assert ph["height_m"] == pytest.approx(pop) and ph["weight"] == 0.5
     k_full = pop / 1.7 * m1["person_height"]["scene_scale"]  # the whole move for the population's height
@@ -221,7 +228,7 @@ def test_a_learned_depth_takes_the_population_height_prior(tmp_path):
         with pytest.raises(ValueError, match="--height-prior-weight must be between 0"):
             run_track(seq, tmp_path / "never", _cfg(weights, height_prior_weight=bad))
     assert not (tmp_path / "never").exists()  # refused before any stage ran
-    off = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False, height_prior_weight=0.0))
+    off = run_track(seq, run, _cfg(weights, recon="depthmaps", depthmaps=dm, overlay=False, recording=False))  # the depth maps: off by default
     assert "person_height" not in off and off["depth_source"] == "depthmaps points (learned depth)"
     assert "scene scale" not in off["object_depth_source"]
     pts = PointsSeq(np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), "noisy-gt", {})

@@ -51,7 +51,7 @@ from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["DEFAULT_HUMAN_STEPS", "DEFAULT_OBJECT_SILHOUETTE_WEIGHT", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "recon_fingerprint", "run_track", "with_source_defaults",
+__all__ = ["DEFAULT_HEIGHT_PRIOR_WEIGHT", "DEFAULT_HUMAN_STEPS", "DEFAULT_OBJECT_SILHOUETTE_WEIGHT", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "height_prior_weight", "recon_fingerprint", "run_track", "with_source_defaults",
            "write_recon_stage"]
 
 log = logging.getLogger(__name__)
@@ -99,13 +99,13 @@ class TrackConfig:
     joint stages and the result then have that scale. Without it a learned depth is combined with
     the population's height (``height_prior_weight``). The human stage's own cache is kept: another
     height reruns the object and joint stages only."""
-    height_prior_weight: float = 0.5
+    height_prior_weight: float | None = None
     """with no ``person_height`` and a learned depth (``--recon depthmaps`` or ``hdm`` at
     ``depth=learned``): the scene is scaled as for a known height, to the body model's adult
     population's geometric-mean height (about 1.70 m for Anny), but only part of the way, k ** weight
     (the weighted geometric mean of the learned depth and the height's); 0: the learned depth alone
-    (``--preset paper``); 1: the population's height as if known. 0.5 was the best of 0 / 0.5 / 1
-    on six val sequences (docs/tracking.md, "A known height")."""
+    (``--preset paper``); 1: the population's height as if known. None: the recon source's
+    (:data:`DEFAULT_HEIGHT_PRIOR_WEIGHT`)."""
 
 
 DEFAULT_TOPNET = {"hdm": "topnet_nohuman", "depthmaps": "topnet_nohuman", "noisy-gt": "topnet"}
@@ -149,6 +149,14 @@ DEFAULT_CHAMFER_TRIM = {"hdm": 0.2, "depthmaps": 0.2, "noisy-gt": 0.0}
 """The Chamfer term's trimmed fraction (``--human.chamfer-trim``) per recon source when left at None
 and the stage has landmarks: HDM's clouds have points in the wrong place; noisy-gt's hardly any."""
 
+DEFAULT_HEIGHT_PRIOR_WEIGHT = {"hdm": 0.5, "depthmaps": 0.0}
+"""The population height prior's weight (``--height-prior-weight``) per learned-depth source when left
+at None. Six val sequences, the whole tracker at the learned depth, human / object / combined F@1cm
+(normalized): with the depth maps' current weights 0 scores 0.283 / 0.411 / 0.359 against 0.5's
+0.264 / 0.397 / 0.343 (the human stage draws the body about 5% shorter than the person, so the prior
+moves the scene too far; docs/tracking.md); with their weights before the last fine-tuning, and on
+HDM's points, 0.5 was the best of 0 / 0.5 / 1."""
+
 DEFAULT_OBJECT_SILHOUETTE_WEIGHT = {"hdm": 1e-3, "depthmaps": 3e-2, "noisy-gt": 1e-3}
 """The weight of the object's occlusion-aware silhouette term (``--object.silhouette-weight``) per recon
 source when left at None. The paper's 1e-3 trusted its clouds; on the depth maps' points the mask is the
@@ -163,7 +171,8 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     """``cfg`` with the settings whose default depends on the recon source filled in where left at
     None: the TOPNet weights (:data:`DEFAULT_TOPNET`), the human optimisation's steps
     (:data:`DEFAULT_HUMAN_STEPS`), its scale prior (:data:`DEFAULT_SCALE_WEIGHT`), reprojection
-    weight and Chamfer trim, and the object silhouette's weight (:data:`DEFAULT_OBJECT_SILHOUETTE_WEIGHT`)."""
+    weight and Chamfer trim, the object silhouette's weight (:data:`DEFAULT_OBJECT_SILHOUETTE_WEIGHT`)
+    and the population height prior's (:data:`DEFAULT_HEIGHT_PRIOR_WEIGHT`)."""
     if cfg.recon not in DEFAULT_TOPNET:
         raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")
     landmarks = cfg.human.landmarks != "off"
@@ -177,6 +186,8 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     if cfg.object.opt.silhouette_weight is None:
         opt = dataclasses.replace(cfg.object.opt, silhouette_weight=DEFAULT_OBJECT_SILHOUETTE_WEIGHT[cfg.recon])
         cfg = dataclasses.replace(cfg, object=dataclasses.replace(cfg.object, opt=opt))
+    if cfg.height_prior_weight is None:
+        cfg = dataclasses.replace(cfg, height_prior_weight=height_prior_weight(cfg))
     if cfg.object.topnet_weights is not None or cfg.object.rotations != "topnet":
         return cfg
     weights = packaged_weights(DEFAULT_TOPNET[cfg.recon])
@@ -194,9 +205,18 @@ def person_height_and_weight(cfg: TrackConfig, seq) -> tuple[float, float] | Non
     if cfg.person_height is not None:
         return float(cfg.person_height), 1.0
     depth = {"hdm": cfg.hdm.depth, "depthmaps": cfg.depthmaps.depth}.get(cfg.recon)
-    if depth != "learned" or cfg.height_prior_weight == 0:
+    weight = height_prior_weight(cfg)
+    if depth != "learned" or weight == 0:
         return None
-    return ANNY_POPULATION_HEIGHT, float(cfg.height_prior_weight)
+    return ANNY_POPULATION_HEIGHT, weight
+
+
+def height_prior_weight(cfg: TrackConfig) -> float:
+    """The population height prior's weight of a run: ``cfg.height_prior_weight``, or where None the
+    recon source's default (:data:`DEFAULT_HEIGHT_PRIOR_WEIGHT`; 0 for sources without a learned depth)."""
+    if cfg.height_prior_weight is not None:
+        return float(cfg.height_prior_weight)
+    return DEFAULT_HEIGHT_PRIOR_WEIGHT.get(cfg.recon, 0.0)
 
 
 ANNY_POPULATION_HEIGHT = 1.6981594134120068
@@ -335,7 +355,7 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
     bad = [s for s in cfg.stages if s not in STAGES]
     if bad:
         raise ValueError(f"unknown stage(s) {', '.join(bad)}; available: {', '.join(STAGES)}")
-    if not 0.0 <= cfg.height_prior_weight <= 1.0:  # before any work, not after the human stage
+    if cfg.height_prior_weight is not None and not 0.0 <= cfg.height_prior_weight <= 1.0:  # before any work
         raise UserError(f"--height-prior-weight must be between 0 (off) and 1, got {cfg.height_prior_weight}")
     seq = read_sequence(sequence)
     out = Path(out)

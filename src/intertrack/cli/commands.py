@@ -512,10 +512,11 @@ class TrackOptions:
     pose, is as large as the person mask (projections unchanged), in place of the learned depth and
     its population height prior (docs/tracking.md, "A known height"); reruns the object and joint
     stages only."""
-    height_prior_weight: float = 0.5
+    height_prior_weight: float | None = None
     """with no --person-height and a learned depth: how far the scene moves from the learned depth
     towards the depth of a person of the adult population's mean height (about 1.70 m), k ** weight;
-    0 keeps the learned depth, 1 takes the population's height as known."""
+    0 keeps the learned depth, 1 takes the population's height as known. Default: 0 on the depth
+    maps' points (their learned depth scored higher alone on val), 0.5 on HDM's."""
 
     @classmethod
     def from_preset(cls, name: str) -> TrackOptions:
