@@ -11,8 +11,9 @@ source's per-frame points (``--runs RUNS``: ``RUNS/<seq>/recon/points.npz``, e.g
 
 Object F@1cm per frame (normalized protocol, the tracker's), rotation error (the paper's, cm), and
 the mean IoU of the tracked object's projection with its mask where visible (outside the human
-mask; ``object_mask_iou``). ``--depth gt`` scales each frame's points about the camera to the GT
-depth first (the shape-and-layout setting of HDM's numbers). Resumable (``--out``/results.json per
+mask; ``object_mask_iou``). ``--depth gt`` scales each frame's points about the camera from the
+source's learned depth to its GT reference depth first, which is what the source's ``depth="gt"``
+gives (the shape-and-layout setting of HDM's numbers). Resumable (``--out``/results.json per
 sequence); writes results.md and the mean rows into docs/results.md.
 
 Run: ``python benchmarks/bench_object_diagnosis.py --dataset DS --runs RUNS [--depth learned|gt]``
@@ -43,18 +44,15 @@ from intertrack.pipeline import DEFAULT_OBJECT_SILHOUETTE_WEIGHT
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
-from common import record
+from common import gt_reference_depths, record
 
 
 def load_points(runs: Path, seq, depth: str) -> PointsSeq:
     p = PointsSeq.load(runs / seq.root.name / "recon" / "points.npz")
     if depth == "learned":
         return p
-    gh, go = seq.gt_human(), seq.gt_object()
-    gt = np.concatenate([gh.vertices, go.vertices_cam()], axis=1)[..., 2].mean(1)
-    have = np.concatenate([p.human_points, p.object_points], axis=1)[..., 2].mean(1)
-    k = (gt / have).astype(np.float32)[:, None, None]
-    return PointsSeq(p.human_points * k, p.object_points * k, p.source + "-gt-depth", p.info)
+    q = p.at_depths(gt_reference_depths(p.source, seq))  # what the source's depth="gt" gives
+    return PointsSeq(q.human_points, q.object_points, p.source + "-gt-depth", q.info)
 
 
 def object_fscore(seq, human: np.ndarray, obj: np.ndarray) -> float:

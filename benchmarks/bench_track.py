@@ -33,12 +33,10 @@ from intertrack.eval.track import rotation_errors
 from intertrack.models.weights import WEIGHTS_DIR
 from intertrack.pipeline import TrackConfig, height_prior_weight, run_track, write_recon_stage
 from intertrack.recon.depthmaps import DepthMapsConfig
-from intertrack.recon.depthmaps import gt_depths as depthmaps_gt_depths
 from intertrack.recon.hdm import HDMConfig
-from intertrack.recon.hdm import gt_depths as hdm_gt_depths
 from intertrack.recon.points import PointsSeq
 
-from common import record
+from common import gt_reference_depths, record
 
 ABLATION = {"per-frame (window 1, no attention)": ("topnet_frame", 1), "w/o human features": ("topnet_nohuman", 64),
             "TOPNet": ("topnet", 64)}  # fmt: skip
@@ -78,8 +76,7 @@ def _rescaled_recon(seq: Path, learned_run: Path, run: Path, cfg: TrackConfig) -
         raise SystemExit(f"--rescale-from: {src} missing (run the learned-depth benchmark first)")
     points = PointsSeq.load(src)
     s = read_sequence(seq)
-    depths = hdm_gt_depths(s) if cfg.recon == "hdm" else depthmaps_gt_depths(s)
-    write_recon_stage(run, seq, cfg, points.at_depths(depths))
+    write_recon_stage(run, seq, cfg, points.at_depths(gt_reference_depths(cfg.recon, s)))
 
 
 def _run(seq: Path, run: Path, cfg: TrackConfig, reuse: bool) -> dict:

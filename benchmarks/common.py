@@ -153,3 +153,15 @@ def record(rows: list[tuple[str, str, float, float | None]], *, path: Path | Non
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(merge_rows(text, new))
     tmp.replace(path)
+
+
+def gt_reference_depths(recon: str, seq):
+    """The per-frame GT reference depths (T,) at which a learned source (``hdm`` or ``depthmaps``)
+    places its points with ``depth="gt"``: rescaling a learned-depth run's points to them
+    (``PointsSeq.at_depths``) gives that source's GT-depth points (tests/test_recon.py checks it)."""
+    from intertrack.recon.depthmaps import gt_depths as depthmaps_gt_depths
+    from intertrack.recon.hdm import gt_depths as hdm_gt_depths
+
+    if recon not in ("hdm", "depthmaps"):
+        raise ValueError(f"{recon} points have no learned depth to replace")
+    return hdm_gt_depths(seq) if recon == "hdm" else depthmaps_gt_depths(seq)
