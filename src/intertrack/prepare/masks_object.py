@@ -234,11 +234,12 @@ def hands_box(landmarks: np.ndarray | None, shape: tuple[int, int], size: tuple[
     """A box (x, y, w, h) of ``size`` (w, h) pixels centred between the hand landmarks (normalised,
     as MediaPipe gives them) and inside the frame of ``shape`` (H, W): where a held object is when
     the propagation lost it. None without finite hand landmarks."""
-    if landmarks is None or not np.isfinite(landmarks[list(HAND_LANDMARKS), :2]).all():
+    uv = _hand_pixels(landmarks, shape)
+    if uv is None:
         return None
     h, w = shape
     bw, bh = min(int(size[0]), w), min(int(size[1]), h)
-    cx, cy = landmarks[list(HAND_LANDMARKS), 0].mean() * w, landmarks[list(HAND_LANDMARKS), 1].mean() * h
+    cx, cy = uv.mean(0)
     x, y = int(np.clip(round(cx - bw / 2), 0, w - bw)), int(np.clip(round(cy - bh / 2), 0, h - bh))
     return (x, y, bw, bh) if bw >= 4 and bh >= 4 else None
 
@@ -248,13 +249,24 @@ def hands_region(landmarks: np.ndarray | None, shape: tuple[int, int], radius: f
     gives them); all False without landmarks."""
     h, w = shape
     out = np.zeros((h, w), bool)
-    if landmarks is None or not np.isfinite(landmarks[list(HAND_LANDMARKS), :2]).all():
+    uv = _hand_pixels(landmarks, shape)
+    if uv is None:
         return out
     yy, xx = np.ogrid[:h, :w]
-    for j in HAND_LANDMARKS:
-        u, v = landmarks[j, 0] * w, landmarks[j, 1] * h
+    for u, v in uv:
         out |= (xx - u) ** 2 + (yy - v) ** 2 <= radius * radius
     return out
+
+
+def _hand_pixels(landmarks: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
+    """(8, 2) pixel positions (x, y) in a frame of ``shape`` (H, W) of the hand landmarks
+    (:data:`HAND_LANDMARKS`, normalised as MediaPipe gives them); None unless all are finite."""
+    if landmarks is None:
+        return None
+    uv = np.asarray(landmarks, np.float64)[list(HAND_LANDMARKS), :2]
+    if not np.isfinite(uv).all():
+        return None
+    return uv * (shape[1], shape[0])
 
 
 def check_fill(mask: np.ndarray, box: tuple[int, int, int, int], *, min_fill: float = 0.08, max_fill: float = 0.95,
