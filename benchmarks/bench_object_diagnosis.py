@@ -40,7 +40,7 @@ from intertrack.object.visibility import visibility_sequence
 from intertrack.ops.align import Similarity, apply_similarity, icp_similarity
 from intertrack.ops.knn import chamfer_distance
 from intertrack.ops.mesh import sample_surface
-from intertrack.pipeline import DEFAULT_OBJECT_SILHOUETTE_WEIGHT
+from intertrack.pipeline import DEFAULT_OBJECT_SILHOUETTE_WEIGHT, object_source_defaults
 from intertrack.recon.points import PointsSeq
 from intertrack.structures.body import BodyParams
 
@@ -183,8 +183,7 @@ def main() -> None:
         seq = read_sequence(sd)
         pts = load_points(args.runs, seq, args.depth)
         source = next((k for k in DEFAULT_OBJECT_SILHOUETTE_WEIGHT if pts.source.startswith(k)), None)
-        scfg = cfg if cfg.silhouette_weight is not None or source is None else \
-            replace(cfg, silhouette_weight=DEFAULT_OBJECT_SILHOUETTE_WEIGHT[source])  # as intertrack track does
+        scfg = cfg if source is None else object_source_defaults(cfg, source)  # as intertrack track does
         res[sd.name] = run_sequence(seq, pts, scfg, args.stage_only)
         print(sd.name, json.dumps({k: round(v, 3) for k, v in res[sd.name].items()}), flush=True)
         res_path.write_text(json.dumps(res, indent=1))

@@ -220,3 +220,95 @@ def test_pose_place_matches_live():
                       0.1 * torch.randn(5, generator=g), random_rotations(5, generator=g).float(), recentre=False)  # fmt: skip
     frames, idx = torch.tensor([0, 3, 3, 4]), torch.tensor([1, 7, 19, 0])
     torch.testing.assert_close(pose.place(frames, shape[idx]), pose.live()[0][frames, idx])
+
+
+def test_fuse_canonical_support_matches_a_brute_force_count():
+    from intertrack.object.optimize import fuse_canonical
+
+    rng = np.random.default_rng(3)
+    t, m = 5, 60
+    R = axis_angle_to_matrix(torch.as_tensor(rng.normal(size=(t, 3)))).numpy()
+    tr, s = rng.normal(size=(t, 3)), rng.uniform(0.8, 1.2, t)
+    can = rng.uniform(-0.1, 0.1, size=(t, m, 3))  # each frame's own canonical points
+    cam = s[:, None, None] * np.einsum("tij,tnj->tni", R, can) + tr[:, None]
+    got, log = fuse_canonical(cam, R, tr, s, np.arange(t), support=0.6, radius=0.03, n_out=10_000, per_frame=m)
+    # reference: every frame's points back in the canonical frame by explicit inverses, all pairs
+    back = [np.linalg.inv(R[i]) @ ((cam[i] - tr[i]) / s[i]).T for i in range(t)]
+    allc = np.concatenate([b.T for b in back])
+    hits = sum((np.linalg.norm(allc[:, None] - b.T[None], axis=-1) < 0.03).any(1) for b in back)
+    want = allc[hits >= 3]  # 0.6 x 5 frames
+    assert log["frames"] == t and log["candidates"] == t * m
+    assert len(got) == len(want) > 0
+    assert np.abs(np.sort(got, axis=0) - np.sort(want, axis=0)).max() < 1e-9
+
+
+def test_fusion_fills_what_one_frame_misses_and_drops_what_one_frame_claims():
+    from intertrack.object.optimize import fuse_canonical
+
+    rng = np.random.default_rng(0)
+    can, _ = _box(n=6000, seed=1)
+    t = 8
+    R = axis_angle_to_matrix(torch.as_tensor(np.stack([np.zeros(t), np.linspace(0, 1, t), np.zeros(t)], 1))).numpy()
+    tr = np.stack([np.linspace(-0.2, 0.2, t), np.zeros(t), np.full(t, 2.5)], 1)
+    frames = []
+    for i in range(t):  # each frame loses a different slab of the box and claims a few points off it
+        keep = can[np.abs(can[:, 0] - (-0.2 + 0.4 * i / (t - 1))) > 0.06]
+        stray = can[rng.choice(len(can), 40)] + rng.normal(size=(40, 3)) * 0.1
+        p = np.concatenate([keep, stray])
+        frames.append(p[rng.choice(len(p), 4000, replace=len(p) < 4000)])
+    cam = np.einsum("tij,tnj->tni", R, np.stack(frames)) + tr[:, None]
+    fused, _ = fuse_canonical(cam, R, tr, np.ones(t), np.arange(t), support=0.25, radius=0.01, n_out=8000)
+    q = np.abs(fused) - np.array([0.2, 0.15, 0.1])  # exact distance to the box's surface
+    to_surface = np.linalg.norm(np.maximum(q, 0), axis=1) + np.abs(np.minimum(q.max(1), 0))
+    assert to_surface.max() < 0.01  # what a single frame claims is gone
+    cover = np.linalg.norm(can[::3, None] - fused[None], axis=-1).min(1)
+    assert np.quantile(cover, 0.99) < 0.015  # every slab is covered by the frames that see it
+    assert np.quantile(np.linalg.norm(can[::3, None] - frames[0][None], axis=-1).min(1), 0.99) > 0.03  # one frame is not
+
+
+def test_fused_output_is_used_and_logged_by_the_optimisation():
+    _, _, R, _, pts, human = _scene()
+    fused = optimize_object(pts, human, R, np.ones(len(R)), None, dataclasses.replace(FAST, output_points=3000, fuse_support=0.1))
+    single = optimize_object(pts, human, R, np.ones(len(R)), None,
+                             dataclasses.replace(FAST, output_points=3000, fuse_support=0.0))  # fmt: skip
+    assert fused.log["fusion"]["used"] and "fusion" not in single.log
+    assert np.allclose(fused.R, single.R)  # the poses do not depend on how the shape is written out
+    for track in (fused, single):
+        d = np.linalg.norm(track.points_cam()[:, ::4, None] - pts[:, None, ::8], axis=-1).min(-1)
+        assert np.median(d) < 0.02
+
+
+def test_fused_shape_of_a_thin_object_keeps_its_thin_part():
+    """A stool: a seat and four 2-cm legs; every frame misses a different leg (hidden) and its points
+    carry 3 mm noise. The fused shape keeps all four legs."""
+    import trimesh
+
+    from intertrack.object.optimize import fuse_canonical
+
+    parts = [trimesh.creation.box(extents=(0.4, 0.04, 0.4), transform=trimesh.transformations.translation_matrix((0, 0.42, 0)))]
+    corners = [(sx * 0.17, sz * 0.17) for sx in (-1, 1) for sz in (-1, 1)]
+    for x, z in corners:
+        leg = trimesh.creation.cylinder(radius=0.01, height=0.4)
+        leg.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, (1, 0, 0)))
+        leg.apply_translation((x, 0.2, z))
+        parts.append(leg)
+    mesh = trimesh.util.concatenate(parts)
+    g = torch.Generator().manual_seed(0)
+    can = sample_surface(torch.as_tensor(mesh.vertices)[None], torch.as_tensor(mesh.faces), 20000, generator=g).points[0].numpy()
+    legs = can[can[:, 1] < 0.38]
+    rng = np.random.default_rng(0)
+    t = 8
+    R = axis_angle_to_matrix(torch.as_tensor(np.stack([np.zeros(t), np.linspace(0, 0.8, t), np.zeros(t)], 1))).numpy()
+    tr = np.stack([np.zeros(t), np.zeros(t), np.full(t, 3.0)], 1)
+    frames = []
+    for i in range(t):
+        x, z = corners[i % 4]
+        hidden = (np.hypot(can[:, 0] - x, can[:, 2] - z) < 0.03) & (can[:, 1] < 0.38)
+        p = can[~hidden]
+        frames.append(p[rng.choice(len(p), 8000, replace=False)] + rng.normal(scale=0.003, size=(8000, 3)))
+    cam = np.einsum("tij,tnj->tni", R, np.stack(frames)) + tr[:, None]
+    fused, _ = fuse_canonical(cam, R, tr, np.ones(t), np.arange(t), support=0.1, radius=0.01, n_out=8192)
+    for x, z in corners:
+        leg = legs[np.hypot(legs[:, 0] - x, legs[:, 2] - z) < 0.03]
+        d = np.linalg.norm(leg[::5, None] - fused[None], axis=-1).min(1)
+        assert np.quantile(d, 0.95) < 0.012, (x, z)

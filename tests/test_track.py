@@ -209,6 +209,12 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
 
     alone = ObjectLosses(np.zeros((2, 4, 3)), None, ObjectOptConfig(), np.zeros(3), 1.0, frame_weight=np.ones(2))
     assert alone.silhouette_weight == alone.weights["silhouette"] == 1e-3  # the optimisation on its own: the paper's
+    # the fused canonical shape: on the depth maps' points only; the paper preset and a given value win
+    assert with_source_defaults(TrackConfig()).object.opt.fuse_support == 0.1
+    assert (hdm.object.opt.fuse_support, noisy.object.opt.fuse_support) == (0.0, 0.0)
+    assert TrackOptions.from_preset("paper").config().object.opt.fuse_support == 0.0
+    given = TrackConfig(object=ObjectStageConfig(opt=ObjectOptConfig(fuse_support=0.3)))
+    assert with_source_defaults(given).object.opt.fuse_support == 0.3
     with pytest.raises(ValueError, match="unknown recon source"):
         with_source_defaults(TrackConfig(recon="mesh"))
 

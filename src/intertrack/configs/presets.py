@@ -16,7 +16,8 @@ counts, batch sizes and learning rates: hours on a CPU, as the paper's take hour
 | ours, not in the paper: MediaPipe heading cue (``--heading mediapipe``) | off | off |
 | ours, not in the paper: MediaPipe body landmarks (``--landmarks``) | mediapipe | off |
 | ours, not in the paper: the body shape optimised with the poses (``--human.fit-shape``) | on | off |
-| ours, not in the paper: population height prior on a learned depth (``--height-prior-weight``) | 0.5 | 0 |
+| ours, not in the paper: population height prior on a learned depth (``--height-prior-weight``) | 0 on the depth maps' points, 0.5 on HDM's (``pipeline.DEFAULT_HEIGHT_PRIOR_WEIGHT``) | 0 |
+| ours, not in the paper: the canonical object fused from every visible frame's points (``--object.fuse-support``) | 0.1 | 0 (the most visible frame's points) |
 
 A preset applies first and every option given explicitly wins over it, an option set to the fast
 preset's value too: ``intertrack track SEQ --out RUN --preset paper --object.steps 300`` runs 300
@@ -41,7 +42,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "human.opt": {"steps": 5000, "stop_tol": 0.0, "silhouette_weight": 0.0, "scale_weight": 0.0, "fit_shape": False},
         "hdm": {"snap": False},
         "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,
-                       "render_size": 224, "silhouette_weight": 1e-3},
+                       "render_size": 224, "silhouette_weight": 1e-3, "fuse_support": 0.0},
         "joint": {"steps": 2500, "lr_human": 1e-3, "lr_object": 6e-4},
     },
 }

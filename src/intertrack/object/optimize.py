@@ -58,6 +58,7 @@ __all__ = [
     "ObjectTrack",
     "carry_points",
     "crop_masks",
+    "fuse_canonical",
     "normalising_frame",
     "normalising_frame_chunked",
     "object_mask_iou",
@@ -86,11 +87,25 @@ class ObjectOptConfig:
     num_points: int = 2048
     """canonical points optimised (release: 8,192)."""
     output_points: int = 8192
-    """canonical points written out (at most the most visible frame's point count): that frame's
-    points in the canonical frame, each moved as its nearest optimised points moved (inverse-
-    distance weights of 4 neighbours). F-scores at 1 cm reward density, so a 2,048-point result
-    would be scored below its 8,192-point input for the sparsity alone; ``num_points`` or fewer
-    returns the optimised points themselves."""
+    """canonical points written out: with ``fuse_support`` > 0 samples of the fused cloud
+    (:func:`fuse_canonical`), else the most visible frame's points in the canonical frame, each moved
+    as its nearest optimised points moved (inverse-distance weights of 4 neighbours; at most that
+    frame's point count). F-scores at 1 cm reward density, so a 2,048-point result would be scored
+    below its 8,192-point input for the sparsity alone; ``num_points`` or fewer returns the optimised
+    points themselves."""
+    fuse_support: float | None = None
+    """the dense canonical shape written out (``output_points`` > ``num_points``) is fused from every
+    visible frame's points, brought into the canonical frame by the optimised poses, keeping a point
+    where at least this fraction of the visible frames (and at least two) has a point within
+    ``fuse_radius`` (:func:`fuse_canonical`): parts that one frame misses (hidden by the person, out
+    of view, a thin leg its points lost) come from the frames that see them, and what only one frame
+    claims goes. 0: the most visible frame's points alone (the paper's; ``--preset paper``). None:
+    the recon source's (:data:`intertrack.pipeline.DEFAULT_OBJECT_FUSE_SUPPORT`: 0.1 on the depth
+    maps' points, 0 on HDM's and noisy-gt's); 0 when the optimisation is called on its own."""
+    fuse_radius: float = 0.01
+    """metres: how near another frame's point must be to support a fused point."""
+    fuse_frames: int = 32
+    """at most this many visible frames, spread evenly, contribute points and support."""
     target_points: int = 2048
     """per-frame object points used by the Chamfer term (a fixed random subset)."""
     lr: float = 3e-3
@@ -311,6 +326,35 @@ def carry_points(points: np.ndarray, before: np.ndarray, after: np.ndarray, *, k
     return points + np.einsum("mk,mkc->mc", w, (after - before)[j])
 
 
+def fuse_canonical(points_cam: np.ndarray, R: np.ndarray, t: np.ndarray, scale: np.ndarray, frames: np.ndarray, *,
+                   support: float, radius: float, n_out: int, max_frames: int = 32, per_frame: int = 2048,
+                   seed: int = 0) -> tuple[np.ndarray, dict]:  # fmt: skip
+    """One canonical cloud from the per-frame points ``points_cam`` (T, M, 3) of ``frames`` (indices),
+    each frame's brought into the canonical frame by its pose (``x = s R c + t``, so ``c = R^T (x - t) / s``).
+    At most ``max_frames`` frames spread evenly over ``frames`` take part; each gives ``per_frame`` random
+    candidate points, and a candidate's support is the fraction of those frames with a point (of all
+    ``M``) within ``radius``. Candidates with support >= ``support`` and seen by at least two frames (a
+    single frame counts itself) are kept, ``n_out`` of them at random (all when fewer). Returns (points
+    (N, 3), a log: frames used, candidates, kept fraction)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    frames = np.asarray(frames, dtype=int)
+    if len(frames) > max_frames:
+        frames = frames[np.unique(np.linspace(0, len(frames) - 1, max_frames).round().astype(int))]
+    canon = [((points_cam[i].astype(np.float64) - t[i]) @ R[i]) / scale[i] for i in frames]
+    cand = np.concatenate([c[rng.choice(len(c), min(per_frame, len(c)), replace=False)] for c in canon])
+    hits = np.zeros(len(cand))
+    for c in canon:
+        d, _ = cKDTree(c).query(cand, distance_upper_bound=radius)
+        hits += d < radius
+    need = max(support * len(frames), min(2.0, len(frames)))
+    kept = cand[hits >= need]
+    if len(kept) > n_out:
+        kept = kept[rng.choice(len(kept), n_out, replace=False)]
+    return kept, {"frames": len(frames), "candidates": len(cand), "kept_fraction": float((hits >= need).mean())}
+
+
 def warmup_cosine(step: int, steps: int) -> float:
     """The release's schedule: 10% linear warm-up, then cosine to zero at 1.5 x ``steps`` (so the
     learning rate ends at ~30% of its peak)."""
@@ -520,7 +564,19 @@ def optimize_object(
     with torch.no_grad():
         history["end"] = {k: float(v) for k, v in losses(pose, slice(0, t_frames), None).items()}
         o, R, t_m, s = pose.metric(D, centre)
-    if template is None:
+    fused = None
+    if template is None and (cfg.fuse_support or 0) > 0 and cfg.output_points > cfg.num_points and good.sum() >= 2:
+        fused, history["fusion"] = fuse_canonical(object_points, R.astype(np.float64), t_m.astype(np.float64),
+                                                  s.astype(np.float64), np.flatnonzero(good), support=cfg.fuse_support,
+                                                  radius=cfg.fuse_radius, n_out=cfg.output_points,
+                                                  max_frames=cfg.fuse_frames, seed=cfg.seed)  # fmt: skip
+        history["fusion"]["used"] = len(fused) >= min(cfg.num_points, 256)
+        if not history["fusion"]["used"]:  # the frames do not agree: too few points to be a shape
+            fused = None
+    if fused is not None:
+        o = fused  # the support test already dropped what the frames do not agree on (a statistical outlier
+        # removal on top would take the sparse thin parts: on the ten test sequences it cost 0.02 F@1cm)
+    elif template is None:
         if cfg.output_points > cfg.num_points:
             dense = ((object_points[k] - centre) / D - cents[k]) @ Rp[k].double().numpy()
             dense = dense[rng.choice(len(dense), min(cfg.output_points, len(dense)), replace=False)]
