@@ -183,9 +183,15 @@ def object_source_defaults(opt, recon: str):
     """An :class:`~intertrack.object.optimize.ObjectOptConfig` with the settings whose default depends on
     the recon source filled in where left at None: the silhouette's weight
     (:data:`DEFAULT_OBJECT_SILHOUETTE_WEIGHT`) and the fused shape's support (:data:`DEFAULT_OBJECT_FUSE_SUPPORT`)."""
-    fill = {k: table[recon] for k, table in (("silhouette_weight", DEFAULT_OBJECT_SILHOUETTE_WEIGHT),
-                                             ("fuse_support", DEFAULT_OBJECT_FUSE_SUPPORT)) if getattr(opt, k) is None}  # fmt: skip
-    return dataclasses.replace(opt, **fill) if fill else opt
+    return _fill_unset(opt, [("silhouette_weight", DEFAULT_OBJECT_SILHOUETTE_WEIGHT), ("fuse_support", DEFAULT_OBJECT_FUSE_SUPPORT)],
+                       recon)  # fmt: skip
+
+
+def _fill_unset(settings, tables: list[tuple[str, dict]], recon: str):
+    """``settings`` (a dataclass) with each field named in ``tables`` that is None set to its table's
+    value for ``recon``; ``settings`` itself when none is None."""
+    fill = {k: table[recon] for k, table in tables if getattr(settings, k) is None}
+    return dataclasses.replace(settings, **fill) if fill else settings
 
 
 def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
@@ -200,9 +206,8 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     tables = [("steps", DEFAULT_HUMAN_STEPS), ("scale_weight", DEFAULT_SCALE_WEIGHT), ("reprojection_weight", DEFAULT_REPROJECTION_WEIGHT)]
     if landmarks:
         tables.append(("chamfer_trim", DEFAULT_CHAMFER_TRIM))
-    fill = {k: table[cfg.recon] for k, table in tables if getattr(cfg.human.opt, k) is None}
-    if fill:
-        opt = dataclasses.replace(cfg.human.opt, **fill)
+    opt = _fill_unset(cfg.human.opt, tables, cfg.recon)
+    if opt is not cfg.human.opt:
         cfg = dataclasses.replace(cfg, human=dataclasses.replace(cfg.human, opt=opt))
     opt = object_source_defaults(cfg.object.opt, cfg.recon)
     if opt is not cfg.object.opt:
