@@ -312,3 +312,119 @@ def test_fused_shape_of_a_thin_object_keeps_its_thin_part():
         leg = legs[np.hypot(legs[:, 0] - x, legs[:, 2] - z) < 0.03]
         d = np.linalg.norm(leg[::5, None] - fused[None], axis=-1).min(1)
         assert np.quantile(d, 0.95) < 0.012, (x, z)
+
+
+def _project_masks(points_cam, K, hw=(240, 320)):
+    """Full-frame masks of the projected points (closed), as the renders' masks of a surface."""
+    from scipy.ndimage import binary_closing
+
+    uvw = points_cam @ K.T
+    uv = uvw[..., :2] / uvw[..., 2:]
+    out = np.zeros((len(points_cam), *hw), bool)
+    for i in range(len(points_cam)):
+        u, v = np.rint(uv[i]).astype(int).T
+        ok = (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])
+        out[i, v[ok], u[ok]] = True
+    pad = 3  # closed with a margin, so that the frame's edge does not erode the mask
+    return np.stack([binary_closing(np.pad(o, pad), iterations=2)[pad:-pad, pad:-pad] for o in out])
+
+
+def test_carve_canonical_matches_a_naive_projection():
+    from intertrack.object.optimize import MaskCrops, carve_canonical
+
+    rng = np.random.default_rng(3)
+    t, size = 6, 40
+    can = rng.uniform(-0.2, 0.2, size=(500, 3))
+    R = axis_angle_to_matrix(torch.as_tensor(rng.normal(scale=0.5, size=(t, 3)))).numpy()
+    tr = np.stack([rng.uniform(-0.05, 0.05, t), rng.uniform(-0.05, 0.05, t), np.full(t, 1.5)], 1)
+    s = rng.uniform(0.9, 1.1, t)
+    K = np.tile(np.array([[60.0, 0, 19.5], [0, 60.0, 19.5], [0, 0, 1]]), (t, 1, 1))
+    obj = rng.random((t, size, size)) < 0.35
+    hum = rng.random((t, size, size)) < 0.15
+    obj[2] = False  # a frame without an object pixel says nothing
+    masks = MaskCrops(obj, hum, K, np.zeros((t, size, size), np.float32))
+    keep, log = carve_canonical(can, R, tr, s, masks, np.arange(t), max_outside=0.3)
+    want = []
+    for c in can:  # per point and frame, with the pinhole formula and the 4-neighbour dilation spelled out
+        seen = out = 0
+        for i in range(t):
+            if not obj[i].any():
+                continue
+            X, Y, Z = s[i] * (R[i] @ c) + tr[i]
+            u, v = int(round(60.0 * X / Z + 19.5)), int(round(60.0 * Y / Z + 19.5))
+            seen += 1
+            if not (0 <= u < size and 0 <= v < size):  # off the crop: off the mask (no frame size known)
+                out += 1
+                continue
+            near = [(v, u), (v - 1, u), (v + 1, u), (v, u - 1), (v, u + 1)]
+            out += not any(0 <= a < size and 0 <= b < size and (obj[i, a, b] or hum[i, a, b]) for a, b in near)
+        want.append(out <= 0.3 * seen)
+    assert log["frames"] == t - 1
+    assert np.array_equal(keep, np.array(want)) and 0 < keep.mean() < 1
+
+
+def test_carving_drops_what_the_masks_rule_out_and_keeps_the_object():
+    """Every frame's points of a box carry the same fin beside it (a consistent error of the per-frame
+    model, which fusion keeps as all frames agree); the masks show the box alone, so carving removes the
+    fin and keeps the box."""
+    can, _, R, tr, pts, human = _scene(t=8, noise=0.002)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    fin = np.stack([rng.uniform(0.2, 0.35, 800), rng.uniform(-0.15, 0.15, 800), np.zeros(800)], 1)  # canonical
+    box_cam = np.einsum("tij,nj->tni", R, can) + tr[:, None]
+    fin_cam = np.einsum("tij,nj->tni", R, fin) + tr[:, None]
+    pts = np.concatenate([pts, fin_cam], axis=1)
+    obj = _project_masks(box_cam, K)
+    masks = crop_masks(obj, np.zeros_like(obj), K, 112)
+    cfg = dataclasses.replace(FAST, output_points=3000, fuse_support=0.1, silhouette_weight=0.0)
+    carved = optimize_object(pts, human, R, np.ones(len(R)), masks, dataclasses.replace(cfg, carve_outside=0.1))
+    plain = optimize_object(pts, human, R, np.ones(len(R)), masks, dataclasses.replace(cfg, carve_outside=0.0))
+    assert carved.log["carving"]["used"] and "carving" not in plain.log
+    assert np.allclose(carved.R, plain.R)  # carving only edits the shape written out
+
+    def on_fin(track):  # fraction of the posed points on the fin and 3 cm or more off the box, in frame 0
+        x = track.points_cam()[0]
+        d_box = np.linalg.norm(x[:, None] - box_cam[0][None, ::4], axis=-1).min(1)
+        d_fin = np.linalg.norm(x[:, None] - fin_cam[0][None, ::4], axis=-1).min(1)
+        return float(((d_fin < d_box) & (d_box > 0.03)).mean())
+
+    assert on_fin(plain) > 0.05 and on_fin(carved) < 0.01
+    x = carved.points_cam()[0]
+    cover = np.linalg.norm(box_cam[0][::4, None] - x[None], axis=-1).min(1)
+    assert np.quantile(cover, 0.95) < 0.02  # the box itself survives
+    assert len(carved.canonical) == 3000  # fused twice as dense, so carving still writes output_points
+
+
+def test_carving_is_skipped_when_the_masks_disagree_with_everything():
+    from intertrack.object.optimize import carve_canonical
+
+    can, _, R, tr, pts, human = _scene(t=4, noise=0.0)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    obj = _project_masks(pts + np.array([0.6, 0.0, 0.0]), K)  # masks of a box 60 cm away from the points
+    masks = crop_masks(obj, np.zeros_like(obj), K, 112)
+    keep, _ = carve_canonical(can, R, tr, np.ones(4), masks, np.arange(4), max_outside=0.1)
+    assert keep.mean() < 0.25
+    res = optimize_object(pts, human, R, np.ones(4), masks,
+                          dataclasses.replace(FAST, output_points=3000, fuse_support=0.1, carve_outside=0.1, silhouette_weight=0.0))  # fmt: skip
+    assert not res.log["carving"]["used"] and len(res.canonical) == 3000
+
+
+def test_carving_keeps_what_lies_beyond_the_frame_edge():
+    """A box cut by the right edge of the frame: its mask ends at the edge, but the points beyond it are
+    unseen there, not outside, so they stay; points off the mask inside the frame go."""
+    from intertrack.object.optimize import carve_canonical
+
+    can, _, R, tr, _, _ = _scene(t=4, noise=0.0)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    tr[:, 0] = 1.2  # the box's centre projects to u = 304 of 320, its right part past the edge
+    pts = np.einsum("tij,nj->tni", R, can) + tr[:, None]
+    obj = _project_masks(pts, K)
+    masks = crop_masks(obj, np.zeros_like(obj), K, 112)
+    assert masks.frame_hw == (240, 320) and masks.boxes.shape == (4, 4)
+    stray = np.array([[0.0, 0.45, 0.0]])  # 45 cm below the box's centre, inside the frame
+    pts_can = np.concatenate([can, stray])
+    keep, _ = carve_canonical(pts_can, R, tr, np.ones(4), masks, np.arange(4), max_outside=0.1)
+    uvw = pts[0] @ K.T
+    beyond = uvw[:, 0] / uvw[:, 2] > 321  # box points past the frame's right edge in frame 0
+    assert beyond.sum() > 100 and keep[:-1][beyond].mean() > 0.95
+    assert keep[:-1].mean() > 0.95 and not keep[-1]

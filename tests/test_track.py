@@ -215,6 +215,12 @@ def test_topnet_and_human_defaults_follow_the_recon_source(tmp_path):
     assert TrackOptions.from_preset("paper").config().object.opt.fuse_support == 0.0
     given = TrackConfig(object=ObjectStageConfig(opt=ObjectOptConfig(fuse_support=0.3)))
     assert with_source_defaults(given).object.opt.fuse_support == 0.3
+    # carving of the written-out shape: likewise
+    assert with_source_defaults(TrackConfig()).object.opt.carve_outside == 0.1
+    assert (hdm.object.opt.carve_outside, noisy.object.opt.carve_outside) == (0.0, 0.0)
+    assert TrackOptions.from_preset("paper").config().object.opt.carve_outside == 0.0
+    given = TrackConfig(object=ObjectStageConfig(opt=ObjectOptConfig(carve_outside=0.25)))
+    assert with_source_defaults(given).object.opt.carve_outside == 0.25
     with pytest.raises(ValueError, match="unknown recon source"):
         with_source_defaults(TrackConfig(recon="mesh"))
 

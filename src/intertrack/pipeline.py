@@ -51,7 +51,7 @@ from intertrack.recon.hdm import HDMConfig, hdm_points, hdm_weights_ids
 from intertrack.recon.noisy_gt import NoisyGTConfig, noisy_gt_points
 from intertrack.recon.points import PointsSeq
 
-__all__ = ["DEFAULT_HEIGHT_PRIOR_WEIGHT", "DEFAULT_HUMAN_STEPS", "DEFAULT_OBJECT_FUSE_SUPPORT", "DEFAULT_OBJECT_SILHOUETTE_WEIGHT", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "height_prior_weight", "object_source_defaults", "recon_fingerprint", "run_track", "with_source_defaults",
+__all__ = ["DEFAULT_HEIGHT_PRIOR_WEIGHT", "DEFAULT_HUMAN_STEPS", "DEFAULT_OBJECT_CARVE_OUTSIDE", "DEFAULT_OBJECT_FUSE_SUPPORT", "DEFAULT_OBJECT_SILHOUETTE_WEIGHT", "DEFAULT_TOPNET", "STAGES", "TrackConfig", "height_prior_weight", "object_source_defaults", "recon_fingerprint", "run_track", "with_source_defaults",
            "write_recon_stage"]
 
 log = logging.getLogger(__name__)
@@ -178,13 +178,22 @@ support 0 / 0.05 / 0.1 / 0.2; on the ten test sequences the whole tracker's obje
 surface, fusing blurs it by the poses' errors: 0.715 -> 0.659 on the test split (with the outlier
 removal), so off there; HDM's keep the paper's (not measured)."""
 
+DEFAULT_OBJECT_CARVE_OUTSIDE = {"hdm": 0.0, "depthmaps": 0.1, "noisy-gt": 0.0}
+"""The fraction of its visible frames in which a canonical point may project off the object and human
+masks before carving drops it (``--object.carve-outside``; 0: no carving) per recon source when left at
+None. On the depth maps' points, fused: six val sequences, learned depth, object F@1cm of the tracked
+result with its canonical shape fused and carved 0.425 (not carved) -> 0.431 / 0.429 / 0.426 at 0.1 /
+0.2 / 0.4 (five of six better at 0.1). Off on noisy-gt's points (already on the surface) and HDM's
+(not measured)."""
+
 
 def object_source_defaults(opt, recon: str):
     """An :class:`~intertrack.object.optimize.ObjectOptConfig` with the settings whose default depends on
     the recon source filled in where left at None: the silhouette's weight
-    (:data:`DEFAULT_OBJECT_SILHOUETTE_WEIGHT`) and the fused shape's support (:data:`DEFAULT_OBJECT_FUSE_SUPPORT`)."""
-    return _fill_unset(opt, [("silhouette_weight", DEFAULT_OBJECT_SILHOUETTE_WEIGHT), ("fuse_support", DEFAULT_OBJECT_FUSE_SUPPORT)],
-                       recon)  # fmt: skip
+    (:data:`DEFAULT_OBJECT_SILHOUETTE_WEIGHT`), the fused shape's support (:data:`DEFAULT_OBJECT_FUSE_SUPPORT`)
+    and its carving (:data:`DEFAULT_OBJECT_CARVE_OUTSIDE`)."""
+    return _fill_unset(opt, [("silhouette_weight", DEFAULT_OBJECT_SILHOUETTE_WEIGHT), ("fuse_support", DEFAULT_OBJECT_FUSE_SUPPORT),
+                             ("carve_outside", DEFAULT_OBJECT_CARVE_OUTSIDE)], recon)  # fmt: skip
 
 
 def _fill_unset(settings, tables: list[tuple[str, dict]], recon: str):

@@ -42,7 +42,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "human.opt": {"steps": 5000, "stop_tol": 0.0, "silhouette_weight": 0.0, "scale_weight": 0.0, "fit_shape": False},
         "hdm": {"snap": False},
         "object.opt": {"steps": 16000, "window": 64, "num_points": 8192, "target_points": 8192, "lr": 6e-4,
-                       "render_size": 224, "silhouette_weight": 1e-3, "fuse_support": 0.0},
+                       "render_size": 224, "silhouette_weight": 1e-3, "fuse_support": 0.0, "carve_outside": 0.0},
         "joint": {"steps": 2500, "lr_human": 1e-3, "lr_object": 6e-4},
     },
 }

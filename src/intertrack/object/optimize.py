@@ -57,6 +57,7 @@ __all__ = [
     "ObjectPose",
     "ObjectTrack",
     "carry_points",
+    "carve_canonical",
     "crop_masks",
     "fuse_canonical",
     "normalising_frame",
@@ -106,6 +107,13 @@ class ObjectOptConfig:
     """metres: how near another frame's point must be to support a fused point."""
     fuse_frames: int = 32
     """at most this many visible frames, spread evenly, contribute points and support."""
+    carve_outside: float | None = None
+    """carving of the dense canonical shape written out (:func:`carve_canonical`): a point that, posed
+    in each visible frame, projects off that frame's object and human masks (dilated by a pixel; the
+    person may hide the object) in more than this fraction of the frames where it lands in the crop
+    goes; the masks are exact where the points are not. 0 or 1: no carving. None: the recon source's
+    (:data:`intertrack.pipeline.DEFAULT_OBJECT_CARVE_OUTSIDE`: 0.1 on the depth maps' points, off on
+    HDM's and noisy-gt's); off when the optimisation is called on its own or without masks."""
     target_points: int = 2048
     """per-frame object points used by the Chamfer term (a fixed random subset)."""
     lr: float = 3e-3
@@ -175,20 +183,35 @@ class ObjectTrack:
 class MaskCrops:
     """Per-frame object-crop masks at ``size`` px and the crop intrinsics: ``object`` / ``human``
     (T, S, S) bool, ``K`` (T, 3, 3), ``edge`` (T, S, S) float32 edge distance maps, ``outside``
-    (T, S, S) float32 distance (pixels) to the union of the two masks."""
+    (T, S, S) float32 distance (pixels) to the union of the two masks, ``boxes`` (T, 4) each crop's
+    box ``(x0, y0, x1, y1)`` in the frame and ``frame_hw`` the frame's (height, width)."""
 
     object: np.ndarray
     human: np.ndarray
     K: np.ndarray
     edge: np.ndarray
     outside: np.ndarray | None = None
+    boxes: np.ndarray | None = None
+    frame_hw: tuple[int, int] | None = None
+
+    def in_frame(self, i: int, uv: np.ndarray) -> np.ndarray:
+        """(N,) whether crop coordinates ``uv`` (N, 2) of frame ``i`` fall inside the frame (all True
+        when the crops' boxes are not known)."""
+        if self.boxes is None or self.frame_hw is None:
+            return np.ones(len(uv), bool)
+        x0, y0, x1, y1 = self.boxes[i]
+        size = self.object.shape[-1]
+        fx = x0 + (uv[:, 0] + 0.5) * (x1 - x0) / size - 0.5  # crop_intrinsics' map, inverted
+        fy = y0 + (uv[:, 1] + 0.5) * (y1 - y0) / size - 0.5
+        h, w = self.frame_hw
+        return (fx > -0.5) & (fx < w - 0.5) & (fy > -0.5) & (fy < h - 0.5)
 
 
 def crop_masks(object_masks: np.ndarray, human_masks: np.ndarray, K: np.ndarray, size: int) -> MaskCrops:
     """Object crops (object-mask box x 1.5; the union box when the object has < 30 pixels; the
     whole frame when both are empty) of every frame's masks."""
     t, h, w = object_masks.shape
-    obj, hum, Ks, edge, outside = [], [], [], [], []
+    obj, hum, Ks, edge, outside, boxes = [], [], [], [], [], []
     for i in range(t):
         box = mask_box(object_masks[i], min_pixels=30)
         box = square_box(box, scale=1.5) if box is not None else None
@@ -200,10 +223,11 @@ def crop_masks(object_masks: np.ndarray, human_masks: np.ndarray, K: np.ndarray,
         obj.append(om)
         hum.append(hm)
         Ks.append(crop_intrinsics(K, box, size))
+        boxes.append(box)
         edge.append(edge_distance_map(om))
         outside.append(outside_distance_map(om | hm) if om.any() else np.zeros(om.shape, np.float32))
     return MaskCrops(np.stack(obj), np.stack(hum), np.stack(Ks), np.stack(edge).astype(np.float32),
-                     np.stack(outside).astype(np.float32))  # fmt: skip
+                     np.stack(outside).astype(np.float32), np.asarray(boxes, np.float64), (h, w))  # fmt: skip
 
 
 @torch.no_grad()
@@ -353,6 +377,43 @@ def fuse_canonical(points_cam: np.ndarray, R: np.ndarray, t: np.ndarray, scale: 
     if len(kept) > n_out:
         kept = kept[rng.choice(len(kept), n_out, replace=False)]
     return kept, {"frames": len(frames), "candidates": len(cand), "kept_fraction": float((hits >= need).mean())}
+
+
+def carve_canonical(canonical: np.ndarray, R: np.ndarray, t: np.ndarray, scale: np.ndarray, masks: MaskCrops,
+                    frames: np.ndarray, *, max_outside: float, dilate: int = 1) -> tuple[np.ndarray, dict]:  # fmt: skip
+    """Which points of ``canonical`` (N, 3, metres) the masks keep: each point is posed in each frame
+    of ``frames`` (``x = s R c + t``) and projected by the frame's crop intrinsics ``masks.K``; where it
+    lands in front of the camera and inside the frame (:meth:`MaskCrops.in_frame`) it is *seen*, and
+    *outside* where the pixel it lands on is in neither the object nor the human mask (their union
+    dilated by ``dilate`` pixels: the projection of a surface point may fall a pixel off its
+    silhouette) or off the crop (the crop spans 1.5 times the object mask's box). Frames without an
+    object pixel in their crop say nothing and are skipped. A point is kept where it was outside in at
+    most ``max_outside`` of the frames that saw it (a point no frame saw is kept). Returns (keep (N,)
+    bool, a log: frames used, kept fraction)."""
+    from scipy.ndimage import binary_dilation
+
+    frames = np.asarray([i for i in np.asarray(frames, dtype=int) if masks.object[i].any()], dtype=int)
+    size = masks.object.shape[-1]
+    seen = np.zeros(len(canonical))
+    outside = np.zeros(len(canonical))
+    c = np.asarray(canonical, np.float64)
+    for i in frames:
+        allowed = masks.object[i] | masks.human[i]
+        if dilate > 0:
+            allowed = binary_dilation(allowed, iterations=dilate)
+        x = scale[i] * c @ np.asarray(R[i], np.float64).T + t[i]
+        front = x[:, 2] > 1e-6
+        uvw = x @ np.asarray(masks.K[i], np.float64).T
+        uv = uvw[:, :2] / np.where(front, uvw[:, 2], 1.0)[:, None]
+        px = np.rint(uv).astype(np.int64)  # pixel centres at integer coordinates (crop_intrinsics)
+        in_crop = front & (px >= 0).all(1) & (px < size).all(1)
+        ok = np.zeros(len(c), bool)
+        ok[in_crop] = allowed[px[in_crop, 1], px[in_crop, 0]]
+        seen_i = front & masks.in_frame(i, uv)
+        seen += seen_i
+        outside += seen_i & ~ok
+    keep = outside <= max_outside * seen
+    return keep, {"frames": int(len(frames)), "kept_fraction": float(keep.mean()) if len(keep) else 1.0}
 
 
 def warmup_cosine(step: int, steps: int) -> float:
@@ -564,11 +625,13 @@ def optimize_object(
     with torch.no_grad():
         history["end"] = {k: float(v) for k, v in losses(pose, slice(0, t_frames), None).items()}
         o, R, t_m, s = pose.metric(D, centre)
+    carve = cfg.carve_outside or 0.0
+    carving = template is None and masks is not None and 0 < carve < 1 and cfg.output_points > cfg.num_points
     fused = None
     if template is None and (cfg.fuse_support or 0) > 0 and cfg.output_points > cfg.num_points and good.sum() >= 2:
         fused, history["fusion"] = fuse_canonical(object_points, R.astype(np.float64), t_m.astype(np.float64),
                                                   s.astype(np.float64), np.flatnonzero(good), support=cfg.fuse_support,
-                                                  radius=cfg.fuse_radius, n_out=cfg.output_points,
+                                                  radius=cfg.fuse_radius, n_out=cfg.output_points * (2 if carving else 1),
                                                   max_frames=cfg.fuse_frames, seed=cfg.seed)  # fmt: skip
         history["fusion"]["used"] = len(fused) >= min(cfg.num_points, 256)
         if not history["fusion"]["used"]:  # the frames do not agree: too few points to be a shape
@@ -583,6 +646,13 @@ def optimize_object(
             moved = carry_points(dense, can_clean.double().numpy(), shape.detach().double().numpy())
             o = (moved - shape.detach().double().numpy().mean(0)) * D
         o = remove_outliers(o)
+    if carving:  # the fused cloud came twice as dense, so that what carving leaves still has output_points
+        keep, history["carving"] = carve_canonical(o, R, t_m, s, masks, np.flatnonzero(good), max_outside=carve)
+        history["carving"]["used"] = bool(keep.sum() >= max(min(cfg.num_points, 256), len(keep) // 4))
+        if history["carving"]["used"]:  # else the masks and the poses disagree too much to trust either
+            o = o[keep]
+        if len(o) > cfg.output_points:
+            o = o[rng.choice(len(o), cfg.output_points, replace=False)]
     history.update(seconds=time.time() - t0, canonical_frame=k, gate=float(gate), frames_gated=int(good.sum()), reinitialised=reinit,
                    normalising_size_m=D)  # fmt: skip
     optimised = None if template is None else np.asarray(template, np.float32)
