@@ -278,6 +278,17 @@ def test_fused_output_is_used_and_logged_by_the_optimisation():
         assert np.median(d) < 0.02
 
 
+def test_a_short_sequence_is_not_fused():
+    """Two or three frames cannot vote: each point would need every frame, and the poses' disagreement
+    leaves a rim. The most visible frame's points are written out instead, as many as asked for."""
+    _, _, R, _, pts, human = _scene(t=3)
+    res = optimize_object(pts, human, R, np.ones(3), None, dataclasses.replace(FAST, output_points=3000, fuse_support=0.1))
+    assert res.log["fusion"] == {"used": False, "frames": 3} and len(res.canonical) > 2900
+    more = optimize_object(pts, human, R, np.ones(3), None,
+                           dataclasses.replace(FAST, output_points=3000, fuse_support=0.1, fuse_min_frames=3))  # fmt: skip
+    assert more.log["fusion"]["used"] and more.log["fusion"]["frames"] == 3
+
+
 def test_fused_shape_of_a_thin_object_keeps_its_thin_part():
     """A stool: a seat and four 2-cm legs; every frame misses a different leg (hidden) and its points
     carry 3 mm noise. The fused shape keeps all four legs."""
@@ -398,13 +409,13 @@ def test_carving_drops_what_the_masks_rule_out_and_keeps_the_object():
 def test_carving_is_skipped_when_the_masks_disagree_with_everything():
     from intertrack.object.optimize import carve_canonical
 
-    can, _, R, tr, pts, human = _scene(t=4, noise=0.0)
+    can, _, R, tr, pts, human = _scene(t=6, noise=0.0)
     K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
     obj = _project_masks(pts + np.array([0.6, 0.0, 0.0]), K)  # masks of a box 60 cm away from the points
     masks = crop_masks(obj, np.zeros_like(obj), K, 112)
-    keep, _ = carve_canonical(can, R, tr, np.ones(4), masks, np.arange(4), max_outside=0.1)
+    keep, _ = carve_canonical(can, R, tr, np.ones(6), masks, np.arange(6), max_outside=0.1)
     assert keep.mean() < 0.25
-    res = optimize_object(pts, human, R, np.ones(4), masks,
+    res = optimize_object(pts, human, R, np.ones(6), masks,
                           dataclasses.replace(FAST, output_points=3000, fuse_support=0.1, carve_outside=0.1, silhouette_weight=0.0))  # fmt: skip
     assert not res.log["carving"]["used"] and len(res.canonical) == 3000
 

@@ -107,6 +107,10 @@ class ObjectOptConfig:
     """metres: how near another frame's point must be to support a fused point."""
     fuse_frames: int = 32
     """at most this many visible frames, spread evenly, contribute points and support."""
+    fuse_min_frames: int = 5
+    """fewer visible frames than this (a photo pair, a short clip) and the shape is not fused: with two
+    frames every point needs both, and their poses' disagreement leaves only a rim (a ball from two
+    photos came out a ring); the most visible frame's points are written out instead."""
     carve_outside: float | None = None
     """carving of the dense canonical shape written out (:func:`carve_canonical`): a point that, posed
     in each visible frame, projects off that frame's object and human masks (dilated by a pixel; the
@@ -628,11 +632,15 @@ def optimize_object(
     carve = cfg.carve_outside or 0.0
     carving = template is None and masks is not None and 0 < carve < 1 and cfg.output_points > cfg.num_points
     fused = None
-    if template is None and (cfg.fuse_support or 0) > 0 and cfg.output_points > cfg.num_points and good.sum() >= 2:
+    if template is None and (cfg.fuse_support or 0) > 0 and cfg.output_points > cfg.num_points:
+        history["fusion"] = {"used": False, "frames": int(good.sum())}
+    if "fusion" in history and good.sum() >= max(cfg.fuse_min_frames, 2):
+        n_out = cfg.output_points * (2 if carving else 1)
+        per_frame = max(2048, math.ceil(2 * n_out / min(int(good.sum()), cfg.fuse_frames)))  # enough candidates for n_out
         fused, history["fusion"] = fuse_canonical(object_points, R.astype(np.float64), t_m.astype(np.float64),
                                                   s.astype(np.float64), np.flatnonzero(good), support=cfg.fuse_support,
-                                                  radius=cfg.fuse_radius, n_out=cfg.output_points * (2 if carving else 1),
-                                                  max_frames=cfg.fuse_frames, seed=cfg.seed)  # fmt: skip
+                                                  radius=cfg.fuse_radius, n_out=n_out, max_frames=cfg.fuse_frames,
+                                                  per_frame=per_frame, seed=cfg.seed)  # fmt: skip
         history["fusion"]["used"] = len(fused) >= min(cfg.num_points, 256)
         if not history["fusion"]["used"]:  # the frames do not agree: too few points to be a shape
             fused = None
