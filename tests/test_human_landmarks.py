@@ -185,12 +185,6 @@ def test_trimmed_chamfer_matches_a_naive_sort_with_gradients():
     assert got.max() < 1.0 < chamfer_from_indices(x, y, ixy, iyx).min()  # the plain Chamfer sees the outliers
     xg = x.clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda a: chamfer_from_indices(a, y, ixy, iyx, trim=0.2), (xg,))
-    # each direction its own fraction: (x -> y, y -> x)
-    one = chamfer_from_indices(x, y, ixy, iyx, trim=(0.2, 0.0))
-    want = [torch.cdist(x[b], y[b]).min(1).values.sort().values[:32].mean() + torch.cdist(y[b], x[b]).min(1).values.mean()
-            for b in range(2)]  # fmt: skip
-    torch.testing.assert_close(one, torch.stack(want))
-    assert one.min() > 1.0  # the outliers of y count again in the direction left whole
     with pytest.raises(ValueError, match="trim"):
         CachedChamfer(y, trim=1.5)(x)
 

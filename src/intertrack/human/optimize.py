@@ -144,11 +144,6 @@ class HumanOptConfig:
     """fraction of the largest point distances of each Chamfer direction left out (trimmed ICP), so that
     cloud points in the wrong place do not drag the body. None: 0.2 on HDM's points with landmarks, else
     0, the paper's plain Chamfer (intertrack.pipeline.DEFAULT_CHAMFER_TRIM)."""
-    chamfer_trim_cloud: float | None = None
-    """the trimmed fraction of the other direction, the cloud's points to the body, where it differs
-    from ``chamfer_trim`` (None: the same). Trimming this direction drops the cloud's farthest points
-    from a body that is too small, which are its head, hands and feet: the very points that say how
-    big the body is."""
 
 
 DEFAULT_REPROJECTION = 1000.0
@@ -304,8 +299,6 @@ class HumanLosses:
         target = random_subset_torch(points.to(body.dtype), cfg.num_points, torch.Generator().manual_seed(cfg.seed))
         self.prior = prior or GaussianPosePrior.fit(body)
         trim = cfg.chamfer_trim or 0.0
-        if cfg.chamfer_trim_cloud is not None:
-            trim = (trim, cfg.chamfer_trim_cloud)  # (body -> cloud, cloud -> body)
         self.chamfer = CachedChamfer(target, every=cfg.search_every, trim=trim)
         self.last_vertices: Tensor | None = None
         self.masks = masks if cfg.silhouette_weight > 0 else None

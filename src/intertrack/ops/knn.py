@@ -142,11 +142,10 @@ def _trimmed(d: Tensor, trim: float) -> Tensor:
     return d.topk(k, dim=-1, largest=False).values
 
 
-def _chamfer_from(d_xy: Tensor, d_yx: Tensor, squared: bool, trim: float | tuple[float, float] = 0.0) -> Tensor:
+def _chamfer_from(d_xy: Tensor, d_yx: Tensor, squared: bool, trim: float = 0.0) -> Tensor:
     if squared:
         d_xy, d_yx = d_xy * d_xy, d_yx * d_yx
-    t_xy, t_yx = trim if isinstance(trim, tuple) else (trim, trim)
-    return _trimmed(d_xy, t_xy).mean(-1) + _trimmed(d_yx, t_yx).mean(-1)
+    return _trimmed(d_xy, trim).mean(-1) + _trimmed(d_yx, trim).mean(-1)
 
 
 def chamfer_distance(
@@ -219,14 +218,13 @@ def kd_trees(y: Float[Tensor, "B M D"]) -> list:
 
 def chamfer_from_indices(
     x: Float[Tensor, "B N D"], y: Float[Tensor, "B M D"], idx_xy: Tensor, idx_yx: Tensor, *, squared: bool = False,
-    trim: float | tuple[float, float] = 0.0,
+    trim: float = 0.0,
 ) -> Float[Tensor, " B"]:
     """Chamfer distance with given correspondences (``idx_xy`` (B, N) into ``y``, ``idx_yx``
     (B, M) into ``x``), e.g. from :func:`nearest_indices` computed a few steps earlier: iterative
     fits re-search neighbours only every few steps (as ICP does) and pay just a gather in between.
     ``trim``: the fraction of largest distances of each direction left out (trimmed ICP: points that
-    sit in the wrong place do not drag the fit; 0 = the plain Chamfer); a pair ``(x->y, y->x)`` trims
-    the two directions by different fractions."""
+    sit in the wrong place do not drag the fit; 0 = the plain Chamfer)."""
     return _chamfer_from(distances_at(x, y, idx_xy), distances_at(y, x, idx_yx), squared, trim)
 
 
@@ -241,7 +239,7 @@ class CachedChamfer:
     re-searches the nearest neighbours only when ``step % every == 0`` (or on the first call)
     and otherwise reuses them, paying just a gather; the target's KD-trees are built once."""
 
-    def __init__(self, target: Tensor, *, every: int = 5, squared: bool = False, trim: float | tuple[float, float] = 0.0):
+    def __init__(self, target: Tensor, *, every: int = 5, squared: bool = False, trim: float = 0.0):
         self.target, self.every, self.squared, self.trim = target, max(int(every), 1), squared, trim
         self._idx: tuple[Tensor, Tensor] | None = None
         self._trees: list | None = None  # the target's, built at the first search
