@@ -362,7 +362,7 @@ def test_carve_canonical_matches_a_naive_projection():
             if not obj[i].any():
                 continue
             X, Y, Z = s[i] * (R[i] @ c) + tr[i]
-            u, v = int(round(60.0 * X / Z + 19.5)), int(round(60.0 * Y / Z + 19.5))
+            u, v = int(np.rint(60.0 * X / Z + 19.5)), int(np.rint(60.0 * Y / Z + 19.5))
             seen += 1
             if not (0 <= u < size and 0 <= v < size):  # off the crop: off the mask (no frame size known)
                 out += 1

@@ -417,7 +417,7 @@ def carve_canonical(canonical: np.ndarray, R: np.ndarray, t: np.ndarray, scale: 
         seen += seen_i
         outside += seen_i & ~ok
     keep = outside <= max_outside * seen
-    return keep, {"frames": int(len(frames)), "kept_fraction": float(keep.mean()) if len(keep) else 1.0}
+    return keep, {"frames": len(frames), "kept_fraction": float(keep.mean()) if len(keep) else 1.0}
 
 
 def warmup_cosine(step: int, steps: int) -> float:
