@@ -182,9 +182,10 @@ DEFAULT_OBJECT_CARVE_OUTSIDE = {"hdm": 0.0, "depthmaps": 0.1, "noisy-gt": 0.0}
 """The fraction of its visible frames in which a canonical point may project off the object and human
 masks before carving drops it (``--object.carve-outside``; 0: no carving) per recon source when left at
 None. On the depth maps' points, fused: six val sequences, learned depth, object F@1cm of the tracked
-result with its canonical shape fused and carved 0.425 (not carved) -> 0.431 / 0.429 / 0.426 at 0.1 /
-0.2 / 0.4 (five of six better at 0.1). Off on noisy-gt's points (already on the surface) and HDM's
-(not measured)."""
+result with its canonical shape fused and carved 0.425 (not carved) -> 0.433 / 0.431 / 0.431 at 0.05 /
+0.1 / 0.2 (0.05 and 0.1 better on all six); on the ten test sequences the whole tracker's object
++0.005 (GT depth) and +0.004 (learned depth), its mask IoU 0.80 -> 0.86. Off on noisy-gt's points
+(already on the surface) and HDM's (not measured)."""
 
 
 def object_source_defaults(opt, recon: str):

@@ -114,8 +114,8 @@ class ObjectOptConfig:
     carve_outside: float | None = None
     """carving of the dense canonical shape written out (:func:`carve_canonical`): a point that, posed
     in each visible frame, projects off that frame's object and human masks (dilated by a pixel; the
-    person may hide the object) in more than this fraction of the frames where it lands in the crop
-    goes; the masks are exact where the points are not. 0 or 1: no carving. None: the recon source's
+    person may hide the object) or off its crop, in more than this fraction of the frames where it
+    lands inside the image, goes; the masks are exact where the points are not. 0 or 1: no carving. None: the recon source's
     (:data:`intertrack.pipeline.DEFAULT_OBJECT_CARVE_OUTSIDE`: 0.1 on the depth maps' points, off on
     HDM's and noisy-gt's); off when the optimisation is called on its own or without masks."""
     target_points: int = 2048
@@ -654,7 +654,7 @@ def optimize_object(
             moved = carry_points(dense, can_clean.double().numpy(), shape.detach().double().numpy())
             o = (moved - shape.detach().double().numpy().mean(0)) * D
         o = remove_outliers(o)
-    if carving:  # the fused cloud came twice as dense, so that what carving leaves still has output_points
+    if carving:  # a fused cloud came twice as dense, so that what carving leaves still has output_points
         keep, history["carving"] = carve_canonical(o, R, t_m, s, masks, np.flatnonzero(good), max_outside=carve)
         history["carving"]["used"] = bool(keep.sum() >= max(min(cfg.num_points, 256), len(keep) // 4))
         if history["carving"]["used"]:  # else the masks and the poses disagree too much to trust either
