@@ -208,7 +208,7 @@ def with_source_defaults(cfg: TrackConfig) -> TrackConfig:
     """``cfg`` with the settings whose default depends on the recon source filled in where left at
     None: the TOPNet weights (:data:`DEFAULT_TOPNET`), the human optimisation's steps
     (:data:`DEFAULT_HUMAN_STEPS`), its scale prior (:data:`DEFAULT_SCALE_WEIGHT`), reprojection
-    weight and Chamfer trim, the object silhouette's weight and fused shape's support
+    weight and Chamfer trim, the object silhouette's weight and the fused shape's support and carving
     (:func:`object_source_defaults`) and the population height prior's (:data:`DEFAULT_HEIGHT_PRIOR_WEIGHT`)."""
     if cfg.recon not in DEFAULT_TOPNET:
         raise ValueError(f"unknown recon source {cfg.recon!r}; choose hdm, depthmaps or noisy-gt")

@@ -18,6 +18,7 @@ counts, batch sizes and learning rates: hours on a CPU, as the paper's take hour
 | ours, not in the paper: the body shape optimised with the poses (``--human.fit-shape``) | on | off |
 | ours, not in the paper: population height prior on a learned depth (``--height-prior-weight``) | 0 on the depth maps' points, 0.5 on HDM's (``pipeline.DEFAULT_HEIGHT_PRIOR_WEIGHT``) | 0 |
 | ours, not in the paper: the canonical object fused from every visible frame's points (``--object.fuse-support``) | 0.1 | 0 (the most visible frame's points) |
+| ours, not in the paper: the canonical object carved by the masks (``--object.carve-outside``) | 0.1 | 0 |
 
 A preset applies first and every option given explicitly wins over it, an option set to the fast
 preset's value too: ``intertrack track SEQ --out RUN --preset paper --object.steps 300`` runs 300

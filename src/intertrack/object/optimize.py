@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from intertrack.ops.crop import crop_image, crop_intrinsics, mask_box, square_box
+from intertrack.ops.crop import crop_image, crop_intrinsics, crop_to_frame, mask_box, square_box
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.rotations import axis_angle_to_matrix
 from intertrack.ops.splat import (
@@ -115,9 +115,10 @@ class ObjectOptConfig:
     """carving of the dense canonical shape written out (:func:`carve_canonical`): a point that, posed
     in each visible frame, projects off that frame's object and human masks (dilated by a pixel; the
     person may hide the object) or off its crop, in more than this fraction of the frames where it
-    lands inside the image, goes; the masks are exact where the points are not. 0 or 1: no carving. None: the recon source's
-    (:data:`intertrack.pipeline.DEFAULT_OBJECT_CARVE_OUTSIDE`: 0.1 on the depth maps' points, off on
-    HDM's and noisy-gt's); off when the optimisation is called on its own or without masks."""
+    lands inside the image, goes; the masks are exact where the points are not. 0 or 1: no carving.
+    None: the recon source's (:data:`intertrack.pipeline.DEFAULT_OBJECT_CARVE_OUTSIDE`: 0.1 on the
+    depth maps' points, off on HDM's and noisy-gt's); off when the optimisation is called on its own
+    or without masks."""
     target_points: int = 2048
     """per-frame object points used by the Chamfer term (a fixed random subset)."""
     lr: float = 3e-3
@@ -203,10 +204,7 @@ class MaskCrops:
         when the crops' boxes are not known)."""
         if self.boxes is None or self.frame_hw is None:
             return np.ones(len(uv), bool)
-        x0, y0, x1, y1 = self.boxes[i]
-        size = self.object.shape[-1]
-        fx = x0 + (uv[:, 0] + 0.5) * (x1 - x0) / size - 0.5  # crop_intrinsics' map, inverted
-        fy = y0 + (uv[:, 1] + 0.5) * (y1 - y0) / size - 0.5
+        fx, fy = crop_to_frame(uv, tuple(self.boxes[i]), self.object.shape[-1]).T
         h, w = self.frame_hw
         return (fx > -0.5) & (fx < w - 0.5) & (fy > -0.5) & (fy < h - 0.5)
 
@@ -632,9 +630,10 @@ def optimize_object(
     carve = cfg.carve_outside or 0.0
     carving = template is None and masks is not None and 0 < carve < 1 and cfg.output_points > cfg.num_points
     fused = None
-    if template is None and (cfg.fuse_support or 0) > 0 and cfg.output_points > cfg.num_points:
+    fusing = template is None and (cfg.fuse_support or 0) > 0 and cfg.output_points > cfg.num_points
+    if fusing:
         history["fusion"] = {"used": False, "frames": int(good.sum())}
-    if "fusion" in history and good.sum() >= max(cfg.fuse_min_frames, 2):
+    if fusing and good.sum() >= max(cfg.fuse_min_frames, 2):
         n_out = cfg.output_points * (2 if carving else 1)
         per_frame = max(2048, math.ceil(2 * n_out / min(int(good.sum()), cfg.fuse_frames)))  # enough candidates for n_out
         fused, history["fusion"] = fuse_canonical(object_points, R.astype(np.float64), t_m.astype(np.float64),

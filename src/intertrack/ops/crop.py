@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from jaxtyping import Float
 
-__all__ = ["crop_image", "crop_intrinsics", "mask_box", "square_box"]
+__all__ = ["crop_image", "crop_intrinsics", "crop_to_frame", "mask_box", "square_box"]
 
 
 def mask_box(mask: np.ndarray, *, min_pixels: int = 1) -> tuple[float, float, float, float] | None:
@@ -43,15 +43,22 @@ def crop_intrinsics(K: Float[np.ndarray, "3 3"], box: tuple[float, float, float,
     return A @ np.asarray(K, dtype=np.float64)
 
 
+def crop_to_frame(uv: np.ndarray, box: tuple[float, float, float, float], size: int) -> np.ndarray:
+    """Frame pixel coordinates (..., 2) of crop coordinates ``uv`` (..., 2) of the ``size x size`` crop
+    of ``box``: crop pixel j has its centre at (j + 0.5) / size of the box, i.e. at frame coordinate
+    x0 + (j + 0.5) * width / size - 0.5 (the inverse of :func:`crop_intrinsics`' map)."""
+    x0, y0, x1, y1 = box
+    uv = np.asarray(uv, dtype=np.float64)
+    return np.stack([x0 + (uv[..., 0] + 0.5) * (x1 - x0) / size - 0.5, y0 + (uv[..., 1] + 0.5) * (y1 - y0) / size - 0.5], -1)
+
+
 def crop_image(image: np.ndarray, box: tuple[float, float, float, float], size: int, *, nearest: bool = False) -> np.ndarray:
     """``image`` (H, W[, C]) resampled to ``size x size`` over ``box`` (bilinear, or nearest for
     masks); pixels outside the frame are zero. Same dtype as the input."""
     img = np.asarray(image)
     h, w = img.shape[:2]
-    x0, y0, x1, y1 = box
-    # crop pixel j has centre (j + 0.5) / size of the box, i.e. frame coordinate x0 + (j + 0.5) * bw / size - 0.5
-    xs = x0 + (np.arange(size) + 0.5) * (x1 - x0) / size - 0.5
-    ys = y0 + (np.arange(size) + 0.5) * (y1 - y0) / size - 0.5
+    j = np.arange(size, dtype=np.float64)
+    xs, ys = crop_to_frame(np.stack([j, j], -1), box, size).T
     src = img.astype(np.float32)
     if src.ndim == 2:
         src = src[..., None]
