@@ -58,10 +58,20 @@ from pathlib import Path
 
 import numpy as np
 
+from intertrack.prepare.run import PERSON_MASK_MODELS, PrepareConfig, person_mask_models
+
 OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
 BALL_DISCS = {"basketball1.png": (151.0, 125.0, 29.5), "basketball2.png": (166.5, 110.5, 29.5)}
 """(x, y, radius) of the ball in each photo, fit by hand to its outline."""
 VTEST = {"frames": (528, 580), "box": "360,485,32,25"}
+
+
+PERSON_MASKS = PrepareConfig.person_masks
+"""``--person-masks``: the pose models of the person masks (``PrepareConfig.person_masks``)."""
+
+
+def _config(**kw) -> PrepareConfig:
+    return PrepareConfig(person_masks=PERSON_MASKS, **kw)
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -72,10 +82,10 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 class RecordingSegmenter:
     """The real pose worker, keeping each frame's :class:`~intertrack.body.mediapipe_pose.PoseFrame`."""
 
-    def __init__(self, confidence: float = 0.1):
+    def __init__(self, confidence: float = 0.1, masks: str = PrepareConfig.person_masks):
         from intertrack.body.mediapipe_pose import PoseWorker
 
-        self.worker = PoseWorker(min_detection_confidence=confidence)
+        self.worker = PoseWorker(min_detection_confidence=confidence, mask_models=person_mask_models(masks))
         self.frames: list = []
         self.info = self.worker.info if hasattr(self.worker, "info") else {}
 
@@ -148,7 +158,7 @@ def _with_clicks(d: Path, gt, out: Path, boxs: str, args, ious: list[float]) -> 
     keyframe is under 0.9), at :func:`simulated_click`, kept only if the clip's mean object IoU
     rises (a user undoes a click that does not help). Returns the per-frame IoUs and the clicks."""
     from intertrack.data import read_sequence
-    from intertrack.prepare.run import PrepareConfig, prepare_video
+    from intertrack.prepare.run import prepare_video
 
     clicks: list[str] = []
     for _ in range(args.clicks):
@@ -163,7 +173,7 @@ def _with_clicks(d: Path, gt, out: Path, boxs: str, args, ious: list[float]) -> 
             shutil.rmtree(dest)
         shutil.copytree(out, dest)  # the run so far: the click's frame restarts it
         prepare_video(f"{d}/frames/*/rgb.png", dest, box=boxs, click=tuple(trial), fps=gt.meta.fps, progress=False,
-                      K=gt.meta.K, config=PrepareConfig(qc="warn", max_side=args.max_side))  # fmt: skip
+                      K=gt.meta.K, config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
         q = read_sequence(dest, validate=False)
         new = [_iou(q.frame(i).object_mask, gt.frame(i).object_mask) for i in range(len(gt))]
         if np.mean(new) <= np.mean(ious):
@@ -215,7 +225,7 @@ def _why(row: dict) -> str:
 def _run_sequence(d: Path, args, tmp: Path) -> dict:
     from intertrack.data import read_sequence
     from intertrack.prepare.frames import resize_mask, resize_prob
-    from intertrack.prepare.run import PrepareConfig, PrepareQCError, prepare_video
+    from intertrack.prepare.run import PrepareQCError, prepare_video
 
     gt = read_sequence(d, validate=False)
     f0 = gt.frame(0)
@@ -226,13 +236,13 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
     if args.stops:
         try:
             prepare_video(f"{d}/frames/*/rgb.png", out / "stop", box=boxs, fps=gt.meta.fps, progress=False, K=gt.meta.K,
-                          config=PrepareConfig(max_side=args.max_side))  # fmt: skip
+                          config=_config(max_side=args.max_side))  # fmt: skip
         except PrepareQCError as e:
             stop = str(e.frame)
-    seg = RecordingSegmenter()
+    seg = RecordingSegmenter(masks=PERSON_MASKS)
     t0 = time.perf_counter()
     r = prepare_video(f"{d}/frames/*/rgb.png", out / "warn", box=boxs, fps=gt.meta.fps, progress=False, K=gt.meta.K,
-                      segmenter=seg, config=PrepareConfig(qc="warn", max_side=args.max_side))  # fmt: skip
+                      segmenter=seg, config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
     wall = time.perf_counter() - t0
     p = read_sequence(out / "warn")
     W, H = gt.meta.width, gt.meta.height
@@ -289,7 +299,7 @@ def _real_footage(folder: Path, tmp: Path, args) -> list[dict]:
     """The basketball photos as a two-frame clip (two boxes) and a stretch of vtest.avi."""
     from PIL import Image
 
-    from intertrack.prepare.run import PrepareConfig, PrepareQCError, prepare_video
+    from intertrack.prepare.run import PrepareQCError, prepare_video
 
     rows = []
     photos = [folder / n for n in BALL_DISCS]
@@ -308,7 +318,7 @@ def _real_footage(folder: Path, tmp: Path, args) -> list[dict]:
             t0 = time.perf_counter()
             try:
                 r = prepare_video(clip, tmp / f"bb{side}{len(click)}", box=box, click=click, fov=60.0, progress=False,
-                                  segmenter=RecordingSegmenter(), config=PrepareConfig(qc="warn", max_side=args.max_side))  # fmt: skip
+                                  segmenter=RecordingSegmenter(masks=PERSON_MASKS), config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
             except ValueError as e:
                 rows.append({"name": name, "error": str(e)})
                 continue
@@ -339,11 +349,11 @@ def _real_footage(folder: Path, tmp: Path, args) -> list[dict]:
         stop = "-"
         try:
             prepare_video(clip, tmp / "vt-stop", box=VTEST["box"], fov=60.0, fps=10.0, progress=False,
-                          config=PrepareConfig(max_side=args.max_side))  # fmt: skip
+                          config=_config(max_side=args.max_side))  # fmt: skip
         except PrepareQCError as e:
             stop = str(e.frame)
         r = prepare_video(clip, tmp / "vt", box=VTEST["box"], fov=60.0, fps=10.0, progress=False,
-                          config=PrepareConfig(qc="warn", max_side=args.max_side))  # fmt: skip
+                          config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
         from intertrack.data import read_sequence
 
         info = read_sequence(tmp / "vt").meta.extra["prepare"]
@@ -365,8 +375,12 @@ def main() -> None:
     ap.add_argument("--record", action="store_true", help="write the means into docs/results.md")
     ap.add_argument("--keep", type=Path, default=None, help="keep each prepared clip and the raw pose output here")
     ap.add_argument("--track", type=Path, default=None, help="also track each prepared clip and its source into this folder")
+    ap.add_argument("--person-masks", default=PrepareConfig.person_masks, choices=sorted(PERSON_MASK_MODELS),
+                    help="the pose models of the person masks (prepare --person-masks)")
     ap.add_argument("--clicks", type=int, default=0, help="a simulated user's clicks per clip, at most (each kept if it helps)")
     args = ap.parse_args()
+    global PERSON_MASKS
+    PERSON_MASKS = args.person_masks
     logging.basicConfig(level=logging.ERROR)
     from intertrack.data import read_sequence
 

@@ -45,6 +45,7 @@ def test_prepare_with_mediapipe(tmp_path):
     assert r.num_frames == 6 and not r.person_missing
     seq = read_sequence(tmp_path / "seq")
     assert seq.meta.extra["prepare"]["human_model"].startswith("mediapipe 0.10.21")
+    assert seq.meta.extra["prepare"]["human_model"].endswith("(full+heavy)")  # the default person masks
     for i in range(6):
         f = seq.frame(i)
         assert _iou(f.human_mask, gt_hum[i]) > 0.85, i
@@ -79,3 +80,49 @@ def test_worker_runs_with_no_network(tmp_path):
         a, b = w.result(), w.result()
     assert a.found and b.found and a.prob.shape == rgb.shape[:2]
     assert _iou(a.prob > 127, _mask(CLIP / "000_human.png")) > 0.85
+
+
+def test_heavy_masks_averaged_with_the_full_model(tmp_path):
+    """``mask_models=(1, 2)``: the landmarks stay the full model's, the probability is the mean of
+    both models' (so it differs from the full model's alone, and is as good a mask here)."""
+    frames = [np.asarray(Image.open(CLIP / f"{i:03d}.jpg").convert("RGB")) for i in range(2)]
+    out = {}
+    for models in ((1,), (1, 2)):
+        with PoseWorker(mask_models=models) as w:
+            assert w.info["mask_models"] == list(models)
+            for f in frames:
+                w.submit(f)
+            out[models] = [w.result() for _ in frames]
+    for a, b, i in zip(out[(1,)], out[(1, 2)], range(2), strict=True):
+        assert a.found and b.found
+        np.testing.assert_array_equal(a.landmarks, b.landmarks)
+        assert np.abs(a.prob.astype(int) - b.prob.astype(int)).max() > 20
+        assert _iou(b.prob > 127, _mask(CLIP / f"{i:03d}_human.png")) > 0.85
+
+
+def test_missing_heavy_model_refused_before_mediapipe_would_fetch_it(tmp_path):
+    """A tool environment without the heavy model (one made before it was part of the set-up):
+    asking for its masks stops with the set-up command and the flag that leaves it out, and
+    mediapipe is never asked to build the heavy graph (it would download the model)."""
+    site = next(TOOL_PYTHON.parent.parent.glob("lib/python3.*/site-packages"))
+    fake = tmp_path / "site"
+
+    def mirror(src: Path, dst: Path, skip: set[str]):
+        dst.mkdir(parents=True)
+        for p in src.iterdir():
+            if p.name not in skip:
+                (dst / p.name).symlink_to(p)
+
+    mirror(site / "mediapipe", fake / "mediapipe", {"modules"})
+    mirror(site / "mediapipe" / "modules", fake / "mediapipe" / "modules", {"pose_landmark"})
+    mirror(site / "mediapipe" / "modules" / "pose_landmark", fake / "mediapipe" / "modules" / "pose_landmark",
+           {"pose_landmark_heavy.tflite"})  # fmt: skip
+    wrapper = tmp_path / "python"
+    boot = f"import sys; sys.path.insert(0, {str(fake)!r}); exec(compile(open(sys.argv[-1]).read(), sys.argv[-1], 'exec'))"
+    wrapper.write_text(f'#!/bin/sh\nexec "{TOOL_PYTHON}" -I -c "{boot}" "$@"\n')
+    wrapper.chmod(0o755)
+    with PoseWorker(python=wrapper) as w:  # the full model alone still starts from that tree
+        assert "pose_landmark_heavy.tflite" not in w.info["models"]
+    with pytest.raises(ToolEnvMissing, match=r"pose_landmark_heavy.tflite not in .*prepare --setup.*--person-masks full"):
+        with PoseWorker(python=wrapper, mask_models=(1, 2)):
+            pass

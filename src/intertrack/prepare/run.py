@@ -78,12 +78,28 @@ class PrepareConfig:
     person_confidence: float = 0.1
     """MediaPipe's minimum person-detection confidence (its default 0.5 misses 10-70% of the frames
     of ProciGen-Video clips with a carried object in front of the body; 0.1 misses under 10%)."""
+    person_masks: Literal["full", "full+heavy"] = "full+heavy"
+    """the pose models whose person probabilities make the person mask: MediaPipe's "full" model
+    alone (the one whose landmarks are kept) or averaged with the "heavy" one (``prepare --setup``
+    installs it; about twice full's time a frame). On ten ProciGen-Video test clips used as videos,
+    person IoU 0.807 alone, 0.818 averaged (better on 9 of 10; docs/own-videos.md)."""
     person_occluders: bool = True
     """re-decide the person mask by colour where the pose model calls a body part hidden away from
     the object (:func:`~intertrack.prepare.masks_human.refine_person`): its mask spreads over what
     stands in front of the body there; and drop, everywhere, the pixels it is not sure of that the
     frame's background colours explain better than the person's
     (:func:`~intertrack.prepare.masks_human.drop_background`)."""
+
+
+PERSON_MASK_MODELS = {"full": (1,), "full+heavy": (1, 2)}
+"""The pose models (MediaPipe's model complexities) of each ``PrepareConfig.person_masks``."""
+
+
+def person_mask_models(name: str) -> tuple[int, ...]:
+    """The model complexities of ``person_masks`` ``name``, or a UserError naming the choices."""
+    if name not in PERSON_MASK_MODELS:
+        raise UserError(f"--person-masks {name!r}: choose one of {', '.join(PERSON_MASK_MODELS)}")
+    return PERSON_MASK_MODELS[name]
 
 
 class PrepareQCError(UserError):
@@ -152,8 +168,13 @@ def _hint_flag(h: Hint) -> str:
 
 
 def _model_name(segmenter: object) -> str:
-    v = (getattr(segmenter, "info", None) or {}).get("mediapipe")
-    return f"mediapipe {v} pose (full) with segmentation" if v else type(segmenter).__name__
+    info = getattr(segmenter, "info", None) or {}
+    v = info.get("mediapipe")
+    if not v:
+        return type(segmenter).__name__
+    names = {0: "lite", 1: "full", 2: "heavy"}
+    masks = "+".join(names.get(c, str(c)) for c in info.get("mask_models", [1]))
+    return f"mediapipe {v} pose (full) with segmentation ({masks})"
 
 
 def _hint_key(h: Hint) -> dict:
@@ -249,7 +270,8 @@ def prepare_video(
     if segmenter is None:
         from intertrack.body.mediapipe_pose import PoseWorker
 
-        segmenter = PoseWorker(min_detection_confidence=cfg.person_confidence)  # finds the tool environment now, or says how to make it
+        segmenter = PoseWorker(min_detection_confidence=cfg.person_confidence,  # finds the tool environment now, or says how to make it
+                               mask_models=person_mask_models(cfg.person_masks))  # fmt: skip
     intr = resolve_intrinsics(W, H, K=K, calib=calib, checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov)
     if intr.assumed:
         log.warning(assumed_warning(intr, W, H))
@@ -257,7 +279,8 @@ def prepare_video(
     s = pw / W
     state = _State(out, {"video": str(Path(video).resolve()), "size": [W, H], "processing": [pw, ph],
                          "propagation": dataclasses.asdict(cfg.propagation),
-                         "person_confidence": cfg.person_confidence, "person_occluders": cfg.person_occluders})  # fmt: skip
+                         "person_confidence": cfg.person_confidence, "person_occluders": cfg.person_occluders,
+                         "person_masks": cfg.person_masks})  # fmt: skip
     start = state.start_frame(hints)
     prev_obj_full = None
     needs_prev = start not in hints or (hints[start].box is None and hints[start].mask is None)  # clicks alone
