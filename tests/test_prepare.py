@@ -695,3 +695,60 @@ def test_prepare_keeps_the_plant_out_of_the_person_mask(tmp_path):
         seq = read_sequence(out)
         for i in range(3):
             assert lo < _iou(seq.frame(i).human_mask, visible) <= hi, (occluders, i)
+
+
+class TrackingSegmenter(FakeSegmenter):
+    """A pose model in video mode: it *detects* the person only in frames with a marker (a bright
+    top-left pixel), and once it has, follows them through the frames that come after in its
+    input, whatever they show; entering it again forgets the person."""
+
+    def __enter__(self):
+        self.tracking = False
+        return self
+
+    def submit(self, rgb):
+        self.tracking = self.tracking or bool(rgb[0, 0, 0] > 128)
+        super().submit(rgb)
+        if not self.tracking:
+            f = self.queue[-1]
+            self.queue[-1] = PoseFrame(False, np.zeros_like(f.prob), np.full((33, 5), np.nan, np.float32),
+                                       np.full((33, 4), np.nan, np.float32))  # fmt: skip
+
+
+def _marker_clip(tmp_path, detectable):
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i, on in enumerate(detectable):
+        im = np.full((H, W, 3), 90, np.uint8)
+        im[40:70, 100:130] = (250, 220, 0)  # the object
+        im[0, 0] = 255 if on else 0
+        Image.fromarray(im).save(clip / f"{i}.png")
+    return clip
+
+
+@pytest.mark.parametrize("track_back", [True, False])
+def test_person_found_later_is_followed_back(tmp_path, track_back):
+    """A person the detector finds only from frame 3 on: run backwards from frame 3, the pose model
+    follows them into frames 0-2 (their masks and landmarks come from that pass); without it those
+    frames are missing and copy frame 3's mask."""
+    clip = _marker_clip(tmp_path, [False, False, False, True, True])
+    out = tmp_path / "seq"
+    r = prepare_video(clip, out, box="96,36,38,38", segmenter=TrackingSegmenter(), progress=False,
+                      config=PrepareConfig(qc="warn", track_back=track_back))  # fmt: skip
+    pose = np.load(out / "pose" / "mediapipe.npz")
+    seq = read_sequence(out)
+    if track_back:
+        assert r.person_missing == [] and pose["found"].all()
+        assert np.isfinite(pose["t_hips_cam"]).all()
+    else:
+        assert r.person_missing == [0, 1, 2] and pose["found"].tolist() == [False, False, False, True, True]
+    for i in range(5):  # a person mask in every frame either way (copied where missing), off the object
+        m = seq.frame(i).human_mask
+        assert m.sum() > 100 and not (m & seq.frame(i).object_mask).any()
+
+
+def test_missing_runs_followed_by_a_found_frame():
+    from intertrack.prepare.run import _missing_runs
+
+    assert _missing_runs([0, 1, 2, 5, 7, 8, 9], 10) == [(0, 2), (5, 5)]  # 7-9 end the clip: nothing after
+    assert _missing_runs([], 4) == [] and _missing_runs([3, 1], 5) == [(1, 1), (3, 3)]

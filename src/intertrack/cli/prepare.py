@@ -34,6 +34,7 @@ def prepare(
     person_confidence: float = 0.1,
     person_occluders: bool = True,
     person_masks: Literal["full", "full+heavy"] = "full+heavy",
+    track_back: bool = True,
     interactive: bool = False,
     port: int = 0,
     setup: bool = False,
@@ -75,6 +76,9 @@ def prepare(
             (MediaPipe's full model alone, whose landmarks are kept) or "full+heavy" (averaged with
             the heavy model, which --setup installs; person IoU 0.807 -> 0.818 on ten synthetic
             clips, about 1.5x the time a frame).
+        track_back: where the pose model finds nobody, run it again backwards from the next frame
+            where it found the person (it follows a person it has found into poses its detector
+            misses); --no-track-back copies the nearest frame's mask instead.
         interactive: after preparing, serve a page on 127.0.0.1 (the URL is printed) that shows
             every frame with its masks and takes clicks (shift-click or the toggle: negative); the
             clicks of a frame rerun the preparation as --click does, from that frame on; "done"
@@ -104,10 +108,10 @@ def prepare(
     save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                 checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
                 max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence,
-                person_occluders=person_occluders, person_masks=person_masks)  # fmt: skip
+                person_occluders=person_occluders, person_masks=person_masks, track_back=track_back)  # fmt: skip
     cfg = PrepareConfig(max_side=max_side, qc="warn" if interactive else qc, preview_frames=preview_frames,
                         person_confidence=person_confidence, person_occluders=person_occluders,
-                        person_masks=person_masks)  # fmt: skip
+                        person_masks=person_masks, track_back=track_back)  # fmt: skip
     kwargs = dict(box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard, board=(cols, rows),
                   exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg)  # fmt: skip
     if interactive:
@@ -124,7 +128,7 @@ def prepare(
         save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                     checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
                     max_side=max_side, qc="warn", preview_frames=preview_frames, person_confidence=person_confidence,
-                    person_occluders=person_occluders, person_masks=person_masks)  # fmt: skip
+                    person_occluders=person_occluders, person_masks=person_masks, track_back=track_back)  # fmt: skip
         if click:
             print("the same masks headless: the command without --interactive, with --qc warn and " + server.click_flags)
     else:

@@ -30,7 +30,13 @@ from typing import Literal
 import numpy as np
 
 from intertrack.body.mediapipe_pose import landmarks_to_pixels, pnp_hips
-from intertrack.data.files import read_mask, write_json_atomic, write_npz_atomic, write_png_atomic
+from intertrack.data.files import (
+    read_mask,
+    read_rgb,
+    write_json_atomic,
+    write_npz_atomic,
+    write_png_atomic,
+)
 from intertrack.data.sequence import SequenceMeta, SequenceWriter
 from intertrack.errors import UserError
 from intertrack.prepare.frames import (
@@ -83,6 +89,10 @@ class PrepareConfig:
     alone (the one whose landmarks are kept) or averaged with the "heavy" one (``prepare --setup``
     installs it; about twice full's time a frame). On ten ProciGen-Video test clips used as videos,
     person IoU 0.807 alone, 0.818 averaged (better on 9 of 10; docs/own-videos.md)."""
+    track_back: bool = True
+    """where the pose model found no one, run it again backwards from the next frame where it did
+    (:func:`_track_back`): on the test split's backpack carry it recovers 20 of the first 24
+    frames (a bent-over person), mask IoU 0.8-0.9 there."""
     person_occluders: bool = True
     """re-decide the person mask by colour where the pose model calls a body part hidden away from
     the object (:func:`~intertrack.prepare.masks_human.refine_person`): its mask spreads over what
@@ -137,14 +147,69 @@ def _write_frame(writer: SequenceWriter, i: int, rgb: np.ndarray, human: np.ndar
     body hidden (:func:`~intertrack.prepare.masks_human.refine_person`) and loses what the frame's
     background colours explain (:func:`~intertrack.prepare.masks_human.drop_background`). On the
     writer thread: the refinement runs beside the next frame's object work."""
-    if refine is not None:
-        size = (human.shape[1], human.shape[0])
-        refined, zone = refine_person(*refine)
-        if zone.any():
-            human = np.where(resize_mask(zone, size), resize_mask(refined, size), human) & ~obj
-        rgb_p, prob, _, obj_p = refine
-        human = human & ~resize_mask(drop_background(rgb_p, prob, obj_p), size)
-    writer.write_frame(i, rgb, human, obj)
+    writer.write_frame(i, rgb, _person_mask(human, obj, refine), obj)
+
+
+def _person_mask(human: np.ndarray, obj: np.ndarray, refine: tuple | None) -> np.ndarray:
+    """The full-size person mask ``human`` (the pose model's, minus the object mask ``obj``) after the
+    occluder and background steps, with ``refine`` (see :func:`_write_frame`); as it is without."""
+    if refine is None:
+        return human
+    size = (human.shape[1], human.shape[0])
+    refined, zone = refine_person(*refine)
+    if zone.any():
+        human = np.where(resize_mask(zone, size), resize_mask(refined, size), human) & ~obj
+    rgb_p, prob, _, obj_p = refine
+    return human & ~resize_mask(drop_background(rgb_p, prob, obj_p), size)
+
+
+def _missing_runs(missing: list[int], n: int) -> list[tuple[int, int]]:
+    """(first, last) of each run of consecutive ``missing`` frames of ``n`` that a found frame follows."""
+    miss, runs = sorted(set(missing)), []
+    for i in miss:
+        if runs and runs[-1][1] == i - 1:
+            runs[-1] = (runs[-1][0], i)
+        else:
+            runs.append((i, i))
+    return [(a, b) for a, b in runs if b + 1 < n]
+
+
+def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tuple[int, int], arrays: dict,
+                cfg: PrepareConfig) -> list[int]:  # fmt: skip
+    """The pose model run again, backwards, over each run of frames where it found no one, starting
+    from the found frame after the run: MediaPipe follows a person it has found into poses its
+    detector misses (a person bent over an object at the start of a clip, found only once upright).
+    Each recovered frame gets its person mask (as the forward pass makes it, minus the object mask
+    written) and its landmarks in ``arrays``. The segmenter is entered again. Returns the frames recovered."""
+    runs = _missing_runs(missing, n)
+    if not runs:
+        return []
+    d, (pw, ph), got = out / "frames", proc_size, []
+    with segmenter as seg:
+        for a, b in reversed(runs):
+            order = list(range(b + 1, a - 1, -1))  # the found frame first: the model finds the person there
+            for i in order:
+                seg.submit(resize_rgb(read_rgb(d / f"{i:06d}" / "rgb.png"), (pw, ph)))
+            for i in order:
+                pose = seg.result()
+                if i == b + 1 or not pose.found:
+                    continue
+                rgb = read_rgb(d / f"{i:06d}" / "rgb.png")
+                h, w = rgb.shape[:2]
+                obj = read_mask(d / f"{i:06d}" / "object_mask.png")
+                human = (resize_prob(pose.prob, (w, h)) > 127) & ~obj
+                if not human.any():
+                    continue
+                refine = None
+                if cfg.person_occluders:
+                    refine = (resize_rgb(rgb, (pw, ph)), pose.prob.astype(np.float32) / 255.0, pose.landmarks,
+                              resize_mask(obj, (pw, ph)))  # fmt: skip
+                human = _person_mask(human, obj, refine)
+                write_png_atomic(d / f"{i:06d}" / "human_mask.png", np.where(human, 255, 0).astype(np.uint8))
+                arrays["image"][i], arrays["world"][i] = landmarks_to_pixels(pose, w, h), pose.world
+                arrays["found"][i] = True
+                got.append(i)
+    return sorted(got)
 
 
 def _refind_between_hands(rgb: np.ndarray, mask: np.ndarray, prob: np.ndarray, pose, prop: ObjectPropagator,
@@ -280,7 +345,7 @@ def prepare_video(
     state = _State(out, {"video": str(Path(video).resolve()), "size": [W, H], "processing": [pw, ph],
                          "propagation": dataclasses.asdict(cfg.propagation),
                          "person_confidence": cfg.person_confidence, "person_occluders": cfg.person_occluders,
-                         "person_masks": cfg.person_masks})  # fmt: skip
+                         "person_masks": cfg.person_masks, "track_back": cfg.track_back})  # fmt: skip
     start = state.start_frame(hints)
     prev_obj_full = None
     needs_prev = start not in hints or (hints[start].box is None and hints[start].mask is None)  # clicks alone
@@ -457,6 +522,16 @@ def prepare_video(
     if max(hints) >= n:
         raise UserError(f"{_hint_flag(hints[max(hints)])} {max(hints)}: the clip has {n} frames (0-{n - 1})")
     found = [i for i in range(n) if i not in set(missing)]
+    if missing and found and cfg.track_back:
+        t_back = time.perf_counter()
+        back = _track_back(segmenter, out, missing, n, (pw, ph), arrays, cfg)
+        times["track_back"] = time.perf_counter() - t_back
+        elapsed += times["track_back"]
+        if back:
+            log.info("the pose model, run backwards, found the person in %d of the %d frames it had missed",
+                     len(back), len(set(missing)))  # fmt: skip
+        missing = [m for m in missing if m not in set(back)]
+        found = [i for i in range(n) if i not in set(missing)]
     if not found:
         raise UserError(f"{video}: the pose model found no person in any of the {n} frames (too small, cropped, "
                         "or hidden?); the tracker needs the person visible")  # fmt: skip
