@@ -170,3 +170,52 @@ def test_a_body_fitted_facing_away_is_turned_and_kept_facing_the_cue(tracking):
         assert torch.allclose(res.vertices, tracking(res.params).vertices)
     with pytest.raises(ValueError, match="heading cue has 5 frames"):
         optimize_human(tracking, pts, fixed, HumanOptConfig(steps=1), heading_cue=cue[:5])
+
+
+def test_sequence_landmarks_runs_missed_frames_backwards(tmp_path, monkeypatch):
+    """A sequence without ``pose/mediapipe.npz``: frames the pose model misses on the way forward are
+    run again backwards from the next found frame, where a model that follows a found person finds
+    them (the pose model stands in: it detects only from frame 3 of its input on)."""
+    from intertrack.body import mediapipe_pose
+    from intertrack.body.mediapipe_pose import PoseFrame
+    from intertrack.data import read_sequence
+
+    from seq_fixture import write_seq
+
+    class Follower:
+        """Finds the person in its 4th frame and follows them from then on; a new one each time."""
+
+        def __init__(self, **kw):
+            self.n, self.queue = 0, []
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            pass
+
+        def submit(self, rgb):
+            self.n += 1
+            lm = np.full((33, 5), 0.5, np.float32)
+            lm[:, 0] = np.linspace(0.3, 0.7, 33)
+            world = np.ones((33, 4), np.float32)
+            world[:, :3] = np.random.default_rng(1).uniform(-0.5, 0.5, (33, 3))
+            found = self.n >= 1 if getattr(self, "back", False) else self.n >= 4
+            self.queue.append(PoseFrame(found, np.zeros(rgb.shape[:2], np.uint8), lm if found else lm * np.nan, world))
+
+        def result(self):
+            return self.queue.pop(0)
+
+    made = []
+
+    def factory(**kw):
+        f = Follower(**kw)
+        f.back = bool(made)  # the second worker is the backward pass: it finds the person at once
+        made.append(f)
+        return f
+
+    monkeypatch.setattr(mediapipe_pose, "PoseWorker", factory)
+    seq = read_sequence(write_seq(tmp_path / "s", t=6))
+    got = sequence_landmarks(seq, progress=False)
+    assert got["found"].all() and len(made) == 2
+    assert made[1].n == 4  # frames 3, 2, 1, 0: the found frame first, then the missed ones backwards

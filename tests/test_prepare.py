@@ -748,7 +748,7 @@ def test_person_found_later_is_followed_back(tmp_path, track_back):
 
 
 def test_missing_runs_followed_by_a_found_frame():
-    from intertrack.prepare.run import _missing_runs
+    from intertrack.body.mediapipe_pose import missing_runs
 
-    assert _missing_runs([0, 1, 2, 5, 7, 8, 9], 10) == [(0, 2), (5, 5)]  # 7-9 end the clip: nothing after
-    assert _missing_runs([], 4) == [] and _missing_runs([3, 1], 5) == [(1, 1), (3, 3)]
+    assert missing_runs([0, 1, 2, 5, 7, 8, 9], 10) == [(0, 2), (5, 5)]  # 7-9 end the clip: nothing after
+    assert missing_runs([], 4) == [] and missing_runs([3, 1], 5) == [(1, 1), (3, 3)]

@@ -420,7 +420,7 @@ def run_track(sequence: str | Path, out: str | Path, cfg: TrackConfig | None = N
         from intertrack.human.landmarks import sequence_landmarks
 
         src = seq.root / "pose" / "mediapipe.npz"
-        pose_fp = _fingerprint(str(Path(sequence).resolve()), file_id(src) if src.is_file() else "mediapipe")
+        pose_fp = _fingerprint(str(Path(sequence).resolve()), file_id(src) if src.is_file() else "mediapipe-backwards")
         landmarks, pose_fresh = _stage(out, "pose", pose_fp, "pose" in cfg.stages or "human" in cfg.stages,
                                        redo["pose"], lambda: sequence_landmarks(seq), file="landmarks.npz")  # fmt: skip
         fresh = fresh or pose_fresh

@@ -44,6 +44,7 @@ __all__ = [
     "has_heavy_model",
     "install_heavy_model",
     "landmarks_to_pixels",
+    "missing_runs",
     "pnp_hips",
     "setup_tool_env",
     "tool_env_dir",
@@ -327,6 +328,19 @@ class PoseWorker:
             raise self._fail("sent a short mask")
         return PoseFrame(True, np.frombuffer(buf, np.uint8).reshape(h, w).copy(),
                          np.asarray(msg["landmarks"], np.float32), np.asarray(msg["world"], np.float32))  # fmt: skip
+
+
+def missing_runs(missing: list[int], n: int) -> list[tuple[int, int]]:
+    """(first, last) of each run of consecutive ``missing`` frames of ``n`` that a found frame
+    follows: where running the pose model backwards from that frame can find the person again
+    (MediaPipe, in video mode, follows a person it has found into poses its detector misses)."""
+    runs: list[tuple[int, int]] = []
+    for i in sorted(set(missing)):
+        if runs and runs[-1][1] == i - 1:
+            runs[-1] = (runs[-1][0], i)
+        else:
+            runs.append((i, i))
+    return [(a, b) for a, b in runs if b + 1 < n]
 
 
 def landmarks_to_pixels(pose: PoseFrame, width: int, height: int) -> np.ndarray:

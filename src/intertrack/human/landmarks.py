@@ -310,10 +310,17 @@ def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
     prepare`` writes one) or MediaPipe Pose run on its frames now (the tool environment; ``intertrack
     prepare --setup`` makes it). Keys as in that file: ``image``, ``world`` (T, 33, 4), ``found``
     (T,), ``R_world_to_cam`` (T, 3, 3), ``t_hips_cam`` (T, 3). MediaPipe sees the whole frame
-    (person crops made its landmarks worse on two test sequences: 3.9 -> 4.5 and 15.9 -> 17.0 px)."""
+    (person crops made its landmarks worse on two test sequences: 3.9 -> 4.5 and 15.9 -> 17.0 px).
+    Runs of frames where it found no one are run again backwards from the frame after them
+    (:func:`~intertrack.body.mediapipe_pose.missing_runs`), as ``intertrack prepare`` does."""
     from tqdm import tqdm
 
-    from intertrack.body.mediapipe_pose import PoseWorker, landmarks_to_pixels, pnp_hips
+    from intertrack.body.mediapipe_pose import (
+        PoseWorker,
+        landmarks_to_pixels,
+        missing_runs,
+        pnp_hips,
+    )
 
     path = seq.root / "pose" / "mediapipe.npz"
     if path.is_file():
@@ -330,5 +337,20 @@ def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
             pose = worker.result()
             out["image"][i], out["world"][i], out["found"][i] = landmarks_to_pixels(pose, w, h), pose.world, pose.found
             out["R_world_to_cam"][i], out["t_hips_cam"][i] = pnp_hips(out["image"][i], out["world"][i], K)
-    log.info("MediaPipe found the person in %d of %d frames", int(out["found"].sum()), t)
+    forward = int(out["found"].sum())
+    runs = missing_runs(np.flatnonzero(~out["found"]).tolist(), t)
+    if runs and forward:  # backwards from the frame after each run of misses (prepare does the same)
+        with PoseWorker() as worker:
+            for a, b in reversed(runs):
+                order = list(range(b + 1, a - 1, -1))
+                for i in order:
+                    worker.submit(seq.frame(i).rgb)
+                for i in order:
+                    pose = worker.result()
+                    if i == b + 1 or not pose.found:
+                        continue
+                    out["image"][i], out["world"][i], out["found"][i] = landmarks_to_pixels(pose, w, h), pose.world, True
+                    out["R_world_to_cam"][i], out["t_hips_cam"][i] = pnp_hips(out["image"][i], out["world"][i], K)
+    log.info("MediaPipe found the person in %d of %d frames (%d more run backwards)", int(out["found"].sum()), t,
+             int(out["found"].sum()) - forward)  # fmt: skip
     return out

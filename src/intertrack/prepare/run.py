@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from intertrack.body.mediapipe_pose import landmarks_to_pixels, pnp_hips
+from intertrack.body.mediapipe_pose import landmarks_to_pixels, missing_runs, pnp_hips
 from intertrack.data.files import (
     read_mask,
     read_rgb,
@@ -163,17 +163,6 @@ def _person_mask(human: np.ndarray, obj: np.ndarray, refine: tuple | None) -> np
     return human & ~resize_mask(drop_background(rgb_p, prob, obj_p), size)
 
 
-def _missing_runs(missing: list[int], n: int) -> list[tuple[int, int]]:
-    """(first, last) of each run of consecutive ``missing`` frames of ``n`` that a found frame follows."""
-    miss, runs = sorted(set(missing)), []
-    for i in miss:
-        if runs and runs[-1][1] == i - 1:
-            runs[-1] = (runs[-1][0], i)
-        else:
-            runs.append((i, i))
-    return [(a, b) for a, b in runs if b + 1 < n]
-
-
 def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tuple[int, int], arrays: dict,
                 cfg: PrepareConfig) -> list[int]:  # fmt: skip
     """The pose model run again, backwards, over each run of frames where it found no one, starting
@@ -181,7 +170,7 @@ def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tup
     detector misses (a person bent over an object at the start of a clip, found only once upright).
     Each recovered frame gets its person mask (as the forward pass makes it, minus the object mask
     written) and its landmarks in ``arrays``. The segmenter is entered again. Returns the frames recovered."""
-    runs = _missing_runs(missing, n)
+    runs = missing_runs(missing, n)
     if not runs:
         return []
     d, (pw, ph), got = out / "frames", proc_size, []
