@@ -9,6 +9,7 @@ import hashlib
 import io
 import tarfile
 
+import numpy as np
 import pytest
 
 from intertrack.body import mediapipe_pose as mpp
@@ -82,3 +83,22 @@ def test_worker_options_checked_before_starting(tmp_path):
         mpp.PoseWorker(python=tmp_path / "python", mask_models=(2,))
     with pytest.raises(ValueError, match="complexities 0-2"):
         mpp.PoseWorker(python=tmp_path / "python", mask_models=(1, 3))
+
+
+def test_pose_frames_keeps_order_and_few_frames_pending():
+    class Echo:
+        def __init__(self):
+            self.queue, self.most = [], 0
+
+        def submit(self, rgb):
+            self.queue.append(int(rgb[0, 0, 0]))
+            self.most = max(self.most, len(self.queue))
+
+        def result(self):
+            return self.queue.pop(0)
+
+    w = Echo()
+    frames = (np.full((2, 2, 3), i, np.uint8) for i in range(20))
+    assert list(mpp.pose_frames(w, frames, ahead=3)) == list(range(20))
+    assert w.most == 4 and w.queue == []
+    assert list(mpp.pose_frames(w, iter([]))) == []

@@ -46,6 +46,7 @@ __all__ = [
     "landmarks_to_pixels",
     "missing_runs",
     "pnp_hips",
+    "pose_frames",
     "setup_tool_env",
     "tool_env_dir",
 ]
@@ -341,6 +342,21 @@ def missing_runs(missing: list[int], n: int) -> list[tuple[int, int]]:
         else:
             runs.append((i, i))
     return [(a, b) for a, b in runs if b + 1 < n]
+
+
+def pose_frames(worker: PoseWorker, frames, ahead: int = 4):
+    """The worker's :class:`PoseFrame` of each image of the iterable ``frames``, in order, with at most
+    ``ahead`` frames sent before their answer is read (the worker runs beside the caller, and a long
+    run does not pile up frames in its input queue)."""
+    pending = 0
+    for rgb in frames:
+        worker.submit(rgb)
+        pending += 1
+        if pending > ahead:
+            yield worker.result()
+            pending -= 1
+    for _ in range(pending):
+        yield worker.result()
 
 
 def landmarks_to_pixels(pose: PoseFrame, width: int, height: int) -> np.ndarray:

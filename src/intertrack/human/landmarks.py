@@ -320,6 +320,7 @@ def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
         landmarks_to_pixels,
         missing_runs,
         pnp_hips,
+        pose_frames,
     )
 
     path = seq.root / "pose" / "mediapipe.npz"
@@ -343,10 +344,7 @@ def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
         with PoseWorker() as worker:
             for a, b in reversed(runs):
                 order = list(range(b + 1, a - 1, -1))
-                for i in order:
-                    worker.submit(seq.frame(i).rgb)
-                for i in order:
-                    pose = worker.result()
+                for i, pose in zip(order, pose_frames(worker, (seq.frame(i).rgb for i in order)), strict=True):
                     if i == b + 1 or not pose.found:
                         continue
                     out["image"][i], out["world"][i], out["found"][i] = landmarks_to_pixels(pose, w, h), pose.world, True

@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from intertrack.body.mediapipe_pose import landmarks_to_pixels, missing_runs, pnp_hips
+from intertrack.body.mediapipe_pose import landmarks_to_pixels, missing_runs, pnp_hips, pose_frames
 from intertrack.data.files import (
     read_mask,
     read_rgb,
@@ -177,10 +177,8 @@ def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tup
     with segmenter as seg:
         for a, b in reversed(runs):
             order = list(range(b + 1, a - 1, -1))  # the found frame first: the model finds the person there
-            for i in order:
-                seg.submit(resize_rgb(read_rgb(d / f"{i:06d}" / "rgb.png"), (pw, ph)))
-            for i in order:
-                pose = seg.result()
+            imgs = (resize_rgb(read_rgb(d / f"{i:06d}" / "rgb.png"), (pw, ph)) for i in order)
+            for i, pose in zip(order, pose_frames(seg, imgs), strict=True):
                 if i == b + 1 or not pose.found:
                     continue
                 rgb = read_rgb(d / f"{i:06d}" / "rgb.png")
