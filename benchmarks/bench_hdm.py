@@ -47,6 +47,7 @@ SETTINGS = {
     "no silhouette guidance": HDMConfig(guide=False),
     "depthmaps (default)": DepthMapsConfig(),
     "depthmaps visible pixels only": DepthMapsConfig(amodal=False),
+    "depthmaps without the mirrored pass": DepthMapsConfig(mirror=False),
 }
 
 

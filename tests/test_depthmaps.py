@@ -238,3 +238,59 @@ def test_cache_keeps_two_datasets_whose_sequences_share_a_name(tmp_path, monkeyp
     built.clear()
     assert dd.build_cache([tmp_path / "a", tmp_path / "b"], "train", tmp_path / "cache", image_size=32, progress=False) == files
     assert built == []
+
+
+def test_mirrored_crops_pixel_by_pixel_and_the_mirrored_camera():
+    """``mirror_arrays`` against a per-pixel loop; a pixel's ray through the mirrored crop's camera
+    is the original ray with x negated (the mirrored scene), which is what training assumes."""
+    from intertrack.recon.depthmaps import mirror_arrays
+
+    rng = np.random.default_rng(0)
+    b, s = 2, 6
+    image = rng.integers(0, 255, (b, s, s, 3)).astype(np.uint8)
+    masks = rng.integers(0, 2, (b, 2, s, s)).astype(np.uint8)
+    dist = rng.integers(0, 255, (b, 2, s, s)).astype(np.uint8)
+    K = np.array([[[40.0, 0.0, 2.2], [0.0, 41.0, 3.1], [0.0, 0.0, 1.0]]] * b)
+    im2, m2, d2, K2 = mirror_arrays(image, masks, dist, K)
+    for i in range(b):
+        for y in range(s):
+            for x in range(s):
+                assert (im2[i, y, s - 1 - x] == image[i, y, x]).all()
+                assert (m2[i, :, y, s - 1 - x] == masks[i, :, y, x]).all()
+                assert (d2[i, :, y, s - 1 - x] == dist[i, :, y, x]).all()
+    assert K[0, 0, 2] == 2.2  # the input is left as it was
+    u, v, z = torch.tensor(1.0), torch.tensor(4.0), torch.tensor(2.5)
+    p = backproject(u, v, z, torch.as_tensor(K[0]))
+    q = backproject(s - 1 - u, v, z, torch.as_tensor(K2[0]))
+    torch.testing.assert_close(q, p * torch.tensor([-1.0, 1.0, 1.0], dtype=p.dtype))
+
+
+class _RampNet(torch.nn.Module):
+    """A stand-in network: front = the pixel's column, back = the image's red channel (pointwise),
+    amodal = the human mask, log scale = the column of the first masked pixel."""
+
+    def forward(self, view):
+        b, _, s, _ = view.masks.shape
+        col = torch.arange(s, dtype=torch.float32).expand(b, 2, s, s)
+        red = view.image[:, :1].expand(b, 2, s, s)
+        first = view.masks[:, 0].amax(1).argmax(-1).float()
+        return DepthMapOutput(col.clone(), red.clone(), view.masks[:, :1].expand(b, 2, s, s).clone(), first)
+
+
+def test_mirror_average_keeps_what_is_mirror_symmetric_and_evens_out_what_is_not():
+    from intertrack.recon.depthmaps import average_with_mirror
+    from intertrack.recon.hdm_data import views_to_torch
+
+    rng = np.random.default_rng(1)
+    b, s = 2, 8
+    arrays = (rng.integers(0, 255, (b, s, s, 3)).astype(np.uint8), rng.integers(0, 2, (b, 2, s, s)).astype(np.uint8),
+              rng.integers(0, 255, (b, 2, s, s)).astype(np.uint8), np.array([[[40.0, 0, 3.0], [0, 40.0, 3.5], [0, 0, 1]]] * b))  # fmt: skip
+    net = _RampNet()
+    out = net(views_to_torch(*arrays))
+    avg = average_with_mirror(net, out, *arrays)
+    torch.testing.assert_close(avg.back, out.back)  # pointwise in the image: the mirror agrees
+    torch.testing.assert_close(avg.amodal, out.amodal)
+    torch.testing.assert_close(avg.front, torch.full_like(out.front, (s - 1) / 2))  # x and S - 1 - x
+    masks = arrays[1][:, 0].max(1)
+    last = np.array([s - 1 - np.flatnonzero(m)[-1] for m in masks], np.float32)  # the mirror's first column
+    torch.testing.assert_close(avg.log_scale, (out.log_scale + torch.as_tensor(last)) / 2)

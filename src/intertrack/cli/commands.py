@@ -448,7 +448,7 @@ class TrackOptions:
     """comma-separated stages to run: recon, pose (the body landmarks; also runs with human), human, object, joint."""
     recon: Literal["hdm", "depthmaps", "noisy-gt"] = "depthmaps"
     """per-frame reconstruction source: depthmaps (the default: front and back depth maps from the
-    frames and masks, one network pass a frame), hdm (the paper's point diffusion from the frames and
+    frames and masks, two network passes a frame), hdm (the paper's point diffusion from the frames and
     masks, the packaged HDM weights; ``--preset paper``) or noisy-gt (a benchmark source made from the GT)."""
     object_template: Path | None = None
     """template mode: a known object mesh (metres, the category's canonical frame: Y up, +Z front);

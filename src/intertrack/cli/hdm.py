@@ -41,7 +41,7 @@ def recon(
         sequence: an intertrack-seq/1 folder.
         out: run folder.
         recon: hdm (HDM from the frames and masks, the packaged weights), depthmaps (front and back
-            depth maps from the frames and masks, one network pass a frame) or noisy-gt (a benchmark
+            depth maps from the frames and masks, two network passes a frame) or noisy-gt (a benchmark
             source made from the GT); as `intertrack track --recon`.
         steps: stage-1 DDIM steps (same as --hdm.steps).
         hdm: HDM settings (stage 2, point counts, depth source, weights, seed).

@@ -1,4 +1,5 @@
-"""``depthmaps``: per-frame reconstruction from front and back depth maps, one network pass a frame.
+"""``depthmaps``: per-frame reconstruction from front and back depth maps, two network passes a
+frame (the crop and its mirror image, averaged).
 
 From HDM's union crop of the frame (:mod:`intertrack.recon.hdm_data`: RGB with the background
 removed, both masks, the crop's intrinsics) :class:`intertrack.models.depthmaps.DepthMapNet` predicts,
@@ -55,6 +56,11 @@ class DepthMapsConfig:
     weights: Path | None = None
     """weights file (default: the packaged depthmaps weights)."""
     seed: int = 0
+    mirror: bool = True
+    """average each frame's maps and scale with those of its left-right mirrored crop (a second
+    pass; the network was trained with mirrored crops). Per-frame F@1cm combined, without -> with:
+    six val sequences (every 8th frame) 0.288 -> 0.294 learned depth, 0.422 -> 0.426 GT depth; the
+    test split's 40 frames 0.216 -> 0.238 and 0.387 -> 0.392."""
 
     def __post_init__(self) -> None:
         if self.num_points < 16:
@@ -127,6 +133,27 @@ def maps_to_points(out: DepthMapOutput, view: View, depth: torch.Tensor, n: int,
     return parts[0], parts[1]
 
 
+def mirror_arrays(image: np.ndarray, masks: np.ndarray, dist: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The crops of :func:`~intertrack.recon.hdm_data.views_to_torch`'s arrays mirrored left-right:
+    the mirrored scene (x -> -x) seen by the camera with the mirrored principal point, as training
+    mirrors them (:meth:`~intertrack.recon.depthmaps_data.DepthMapsCache.batch`)."""
+    s = image.shape[2]  # image (B, S, S, 3); masks and dist (B, 2, S, S)
+    Km = np.array(K, copy=True)
+    Km[:, 0, 2] = s - 1 - Km[:, 0, 2]
+    return (np.ascontiguousarray(image[:, :, ::-1]), np.ascontiguousarray(masks[..., ::-1]),
+            np.ascontiguousarray(dist[..., ::-1]), Km)  # fmt: skip
+
+
+@torch.no_grad()
+def average_with_mirror(net: DepthMapNet, out: DepthMapOutput, image: np.ndarray, masks: np.ndarray, dist: np.ndarray,
+                        K: np.ndarray) -> DepthMapOutput:  # fmt: skip
+    """``out`` (the network's output on these crops) averaged with its output on the mirrored crops,
+    mirrored back: front and back depths and amodal logits per pixel, the log scale per crop."""
+    m = net(views_to_torch(*mirror_arrays(image, masks, dist, K)))
+    return DepthMapOutput(*((a + b.flip(-1)) / 2 for a, b in ((out.front, m.front), (out.back, m.back), (out.amodal, m.amodal))),
+                          (out.log_scale + m.log_scale) / 2)  # fmt: skip
+
+
 def gt_depths(seq: IntertrackSequence, frames: list[int] | None = None) -> np.ndarray:
     """Per listed frame (all: None) the GT reference depth ``depth="gt"`` uses (:func:`~intertrack.recon.depthmaps_data.reference_depth` of the GT meshes)."""
     from intertrack.recon.depthmaps_data import reference_depth
@@ -164,8 +191,11 @@ def depthmap_points(seq: IntertrackSequence, cfg: DepthMapsConfig | None = None,
     for a in tqdm(range(0, len(valid), cfg.batch), desc="depthmaps", disable=not progress, unit="batch"):
         idx = valid[a : a + cfg.batch]
         fv = [views[i] for i in idx]
-        view = views_to_torch(*(np.stack([getattr(v, k)[0] for v in fv]) for k in ("image", "masks", "dist", "K")))
+        arrays = [np.stack([getattr(v, k)[0] for v in fv]) for k in ("image", "masks", "dist", "K")]
+        view = views_to_torch(*arrays)
         out = net(view)
+        if cfg.mirror:
+            out = average_with_mirror(net, out, *arrays)
         d = torch.as_tensor(gt[idx]) if gt is not None else out.log_scale.exp() / view.radius
         h, o = maps_to_points(out, view, d, n, amodal=cfg.amodal, threshold=cfg.amodal_threshold, generator=g)
         hum[idx], obj[idx], depths[idx] = h.numpy(), o.numpy(), d.numpy()
