@@ -41,7 +41,6 @@ __all__ = [
     "PoseWorker",
     "ToolEnvMissing",
     "find_tool_env",
-    "has_heavy_model",
     "install_heavy_model",
     "landmarks_to_pixels",
     "missing_runs",
@@ -114,12 +113,6 @@ def _model_dir(env: Path) -> Path:
     if not found:
         raise ToolEnvMissing(f"{env}: no mediapipe package in it; {_setup_hint(env)}")
     return found[0]
-
-
-def has_heavy_model(python: str | os.PathLike | None = None) -> bool:
-    """Whether the tool environment (of ``python``; default the one found) has the heavy pose model."""
-    env = Path(python or find_tool_env()).parent.parent
-    return (_model_dir(env) / HEAVY_FILE).is_file()
 
 
 def install_heavy_model(env: Path, *, tarball: str | os.PathLike | None = None) -> Path:
