@@ -102,3 +102,25 @@ def test_pose_frames_keeps_order_and_few_frames_pending():
     assert list(mpp.pose_frames(w, frames, ahead=3)) == list(range(20))
     assert w.most == 4 and w.queue == []
     assert list(mpp.pose_frames(w, iter([]))) == []
+
+
+def test_found_backwards_runs_each_gap_from_the_frame_after_it():
+    """Gaps 1-2 and 5 of 8 frames (7 ends the clip: nothing after it): each gap is sent backwards after
+    the found frame that follows it, that frame's answer is not yielded, and a frame the model still
+    misses is left out; the image yielded is the one sent for that frame."""
+
+    class Worker:
+        def __init__(self):
+            self.sent, self.queue = [], []
+
+        def submit(self, img):
+            self.sent.append(int(img))
+            self.queue.append(mpp.PoseFrame(int(img) != 1, None, None, None))  # frame 1 stays hidden
+
+        def result(self):
+            return self.queue.pop(0)
+
+    w = Worker()
+    got = [(i, img) for i, _, img in mpp.found_backwards(w, [1, 2, 5, 7], 8, lambda i: np.int64(i))]
+    assert w.sent == [6, 5, 3, 2, 1]
+    assert got == [(5, 5), (2, 2)]

@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +42,7 @@ __all__ = [
     "PoseWorker",
     "ToolEnvMissing",
     "find_tool_env",
+    "found_backwards",
     "install_heavy_model",
     "landmarks_to_pixels",
     "missing_runs",
@@ -350,6 +352,24 @@ def pose_frames(worker: PoseWorker, frames, ahead: int = 4):
             pending -= 1
     for _ in range(pending):
         yield worker.result()
+
+
+def found_backwards(worker: PoseWorker, missing: list[int], n: int, image):
+    """Per frame of ``missing`` (of ``n``) that the pose model finds when run backwards from the found
+    frame after its run (:func:`missing_runs`; that frame goes first, so the model has the person),
+    ``(i, pose, img)`` with ``img = image(i)``, the image sent. ``worker`` is entered already."""
+    sent: deque = deque()  # the images sent and not yet answered
+
+    def send(i: int):
+        sent.append(image(i))
+        return sent[-1]
+
+    for a, b in reversed(missing_runs(missing, n)):
+        order = list(range(b + 1, a - 1, -1))
+        for k, pose in enumerate(pose_frames(worker, map(send, order))):
+            img = sent.popleft()
+            if k > 0 and pose.found:
+                yield order[k], pose, img
 
 
 def landmarks_to_pixels(pose: PoseFrame, width: int, height: int) -> np.ndarray:

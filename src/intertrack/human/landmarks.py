@@ -317,10 +317,10 @@ def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
 
     from intertrack.body.mediapipe_pose import (
         PoseWorker,
+        found_backwards,
         landmarks_to_pixels,
         missing_runs,
         pnp_hips,
-        pose_frames,
     )
 
     path = seq.root / "pose" / "mediapipe.npz"
@@ -339,16 +339,12 @@ def sequence_landmarks(seq, *, progress: bool = True) -> dict[str, np.ndarray]:
             out["image"][i], out["world"][i], out["found"][i] = landmarks_to_pixels(pose, w, h), pose.world, pose.found
             out["R_world_to_cam"][i], out["t_hips_cam"][i] = pnp_hips(out["image"][i], out["world"][i], K)
     forward = int(out["found"].sum())
-    runs = missing_runs(np.flatnonzero(~out["found"]).tolist(), t)
-    if runs and forward:  # backwards from the frame after each run of misses (prepare does the same)
+    missed = np.flatnonzero(~out["found"]).tolist()
+    if missing_runs(missed, t) and forward:  # backwards from the frame after each run of misses, as prepare does
         with PoseWorker() as worker:
-            for a, b in reversed(runs):
-                order = list(range(b + 1, a - 1, -1))
-                for i, pose in zip(order, pose_frames(worker, (seq.frame(i).rgb for i in order)), strict=True):
-                    if i == b + 1 or not pose.found:
-                        continue
-                    out["image"][i], out["world"][i], out["found"][i] = landmarks_to_pixels(pose, w, h), pose.world, True
-                    out["R_world_to_cam"][i], out["t_hips_cam"][i] = pnp_hips(out["image"][i], out["world"][i], K)
+            for i, pose, _ in found_backwards(worker, missed, t, lambda i: seq.frame(i).rgb):
+                out["image"][i], out["world"][i], out["found"][i] = landmarks_to_pixels(pose, w, h), pose.world, True
+                out["R_world_to_cam"][i], out["t_hips_cam"][i] = pnp_hips(out["image"][i], out["world"][i], K)
     log.info("MediaPipe found the person in %d of %d frames (%d more run backwards)", int(out["found"].sum()), t,
              int(out["found"].sum()) - forward)  # fmt: skip
     return out

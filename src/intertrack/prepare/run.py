@@ -29,7 +29,12 @@ from typing import Literal
 
 import numpy as np
 
-from intertrack.body.mediapipe_pose import landmarks_to_pixels, missing_runs, pnp_hips, pose_frames
+from intertrack.body.mediapipe_pose import (
+    found_backwards,
+    landmarks_to_pixels,
+    missing_runs,
+    pnp_hips,
+)
 from intertrack.data.files import (
     read_mask,
     read_rgb,
@@ -170,32 +175,25 @@ def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tup
     detector misses (a person bent over an object at the start of a clip, found only once upright).
     Each recovered frame gets its person mask (as the forward pass makes it, minus the object mask
     written) and its landmarks in ``arrays``. The segmenter is entered again. Returns the frames recovered."""
-    runs = missing_runs(missing, n)
-    if not runs:
+    if not missing_runs(missing, n):
         return []
     d, (pw, ph), got = out / "frames", proc_size, []
     with segmenter as seg:
-        for a, b in reversed(runs):
-            order = list(range(b + 1, a - 1, -1))  # the found frame first: the model finds the person there
-            imgs = (resize_rgb(read_rgb(d / f"{i:06d}" / "rgb.png"), (pw, ph)) for i in order)
-            for i, pose in zip(order, pose_frames(seg, imgs), strict=True):
-                if i == b + 1 or not pose.found:
-                    continue
-                rgb = read_rgb(d / f"{i:06d}" / "rgb.png")
-                h, w = rgb.shape[:2]
-                obj = read_mask(d / f"{i:06d}" / "object_mask.png")
-                human = (resize_prob(pose.prob, (w, h)) > 127) & ~obj
-                if not human.any():
-                    continue
-                refine = None
-                if cfg.person_occluders:
-                    refine = (resize_rgb(rgb, (pw, ph)), pose.prob.astype(np.float32) / 255.0, pose.landmarks,
-                              resize_mask(obj, (pw, ph)))  # fmt: skip
-                human = _person_mask(human, obj, refine)
-                write_png_atomic(d / f"{i:06d}" / "human_mask.png", np.where(human, 255, 0).astype(np.uint8))
-                arrays["image"][i], arrays["world"][i] = landmarks_to_pixels(pose, w, h), pose.world
-                arrays["found"][i] = True
-                got.append(i)
+        frame = lambda i: resize_rgb(read_rgb(d / f"{i:06d}" / "rgb.png"), (pw, ph))  # noqa: E731  (as the forward pass sent it)
+        for i, pose, proc in found_backwards(seg, missing, n, frame):
+            obj = read_mask(d / f"{i:06d}" / "object_mask.png")
+            h, w = obj.shape
+            human = (resize_prob(pose.prob, (w, h)) > 127) & ~obj
+            if not human.any():
+                continue
+            refine = None
+            if cfg.person_occluders:
+                refine = (proc, pose.prob.astype(np.float32) / 255.0, pose.landmarks, resize_mask(obj, (pw, ph)))
+            human = _person_mask(human, obj, refine)
+            write_png_atomic(d / f"{i:06d}" / "human_mask.png", np.where(human, 255, 0).astype(np.uint8))
+            arrays["image"][i], arrays["world"][i] = landmarks_to_pixels(pose, w, h), pose.world
+            arrays["found"][i] = True
+            got.append(i)
     return sorted(got)
 
 
