@@ -1,7 +1,8 @@
 """The human stage with and without the image landmarks, on ProciGen-Video test sequences.
 
 Per sequence and per-frame point source (``noisy-gt``; ``hdm``: HDM's points with the learned depth,
-from ``--hdm-runs``; ``hdm-gt``: the same points scaled per frame to the GT depth, which is what
+from ``--hdm-runs``; ``depthmaps``: the depth-map model's points of those runs as they are, with the
+depth-map source's defaults; ``hdm-gt``: the same points scaled per frame to the GT depth, which is what
 ``--hdm.depth gt`` gives, HDM sampling at unit depth), the human stage alone with
 ``--human.landmarks off`` and ``mediapipe``:
 
@@ -97,7 +98,7 @@ def load_points(source: str, seq, hdm_runs: Path | None) -> PointsSeq:
     path = hdm_runs / seq.root.name / "recon" / "points.npz"
     with np.load(path) as z:
         pts = PointsSeq.from_arrays({k: z[k] for k in z.files}, str(path))
-    if source == "hdm":
+    if source in ("hdm", "depthmaps"):  # depthmaps: the runs' points as they are (learned or GT depth)
         return pts
     gh, go = seq.gt_human(), seq.gt_object()  # hdm-gt: each frame scaled about the camera to the GT depth
     gt_depth = np.concatenate([gh.vertices, go.vertices_cam()], axis=1)[..., 2].mean(1)
@@ -153,7 +154,7 @@ def main() -> None:
                 if (seq.root.name, source, name) in done:
                     continue
                 points = points if points is not None else load_points(source, seq, args.hdm_runs)
-                recon = "noisy-gt" if source == "noisy-gt" else "hdm"
+                recon = {"noisy-gt": "noisy-gt", "depthmaps": "depthmaps"}.get(source, "hdm")
                 cfg = TrackConfig(recon=recon, human=HumanStageConfig(landmarks=setting))
                 if args.steps is not None:
                     cfg = dataclasses.replace(cfg, human=dataclasses.replace(cfg.human, opt=dataclasses.replace(cfg.human.opt, steps=args.steps)))

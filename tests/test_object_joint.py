@@ -374,6 +374,24 @@ def test_carve_canonical_matches_a_naive_projection():
     assert np.array_equal(keep, np.array(want)) and 0 < keep.mean() < 1
 
 
+def test_silhouette_reach_grows_the_object_the_silhouette_draws():
+    """The silhouette term against the mask grown by the splat's reach (silhouette_reach_px) ends on
+    a larger object than against the bare mask, whose optimum is the object drawn small."""
+    can, _, R, tr, pts, human = _scene(t=8, noise=0.002)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    obj = _project_masks(np.einsum("tij,nj->tni", R, can) + tr[:, None], K)
+    masks = crop_masks(obj, np.zeros_like(obj), K, 112)
+    cfg = dataclasses.replace(FAST, silhouette_weight=1.0, chamfer_weight=0.1)
+    bare = optimize_object(pts, human, R, np.ones(len(R)), masks, dataclasses.replace(cfg, silhouette_reach_px=0.0))
+    grown = optimize_object(pts, human, R, np.ones(len(R)), masks, dataclasses.replace(cfg, silhouette_reach_px=1.0))
+
+    def size(track):  # the posed points' mean distance from their centroid
+        x = track.points_cam()
+        return float(np.linalg.norm(x - x.mean(1, keepdims=True), axis=-1).mean())
+
+    assert size(grown) > 1.005 * size(bare)
+
+
 def test_carving_drops_what_the_masks_rule_out_and_keeps_the_object():
     """Every frame's points of a box carry the same fin beside it (a consistent error of the per-frame
     model, which fusion keeps as all frames agree); the masks show the box alone, so carving removes the

@@ -12,6 +12,7 @@ from intertrack.ops import (
     silhouette_loss,
     soft_silhouette,
     soft_silhouette_naive,
+    splat_target,
     zbuffer_owners,
 )
 
@@ -162,6 +163,75 @@ def test_silhouette_loss_ignores_person_only_pixels():
     s.requires_grad_(True)
     silhouette_loss(s, obj.double() * 0.9, hum.double()).sum().backward()
     assert s.grad[0, 0, :2].abs().max() == 0 and s.grad[0, 0, 2:].min() > 0
+
+
+def test_splat_target_against_per_pixel_reference():
+    rng = np.random.default_rng(3)
+    m = np.zeros((2, 9, 11), bool)
+    m[0, 2:6, 3:8] = True
+    m[0, 7, 1] = True
+    m[1] = rng.random((9, 11)) > 0.85
+    reach = 0.6
+    out = splat_target(m, reach)
+    assert out.shape == m.shape and out.dtype == np.float32
+    for b in range(2):
+        on = np.argwhere(m[b])
+        for i in range(9):
+            for j in range(11):
+                if m[b, i, j]:
+                    want = 1.0
+                else:
+                    d = min(math.hypot(i - a, j - c) for a, c in on)
+                    want = min(max(reach + 1.0 - d, 0.0), 1.0)
+                assert out[b, i, j] == pytest.approx(want, abs=1e-6)
+    assert np.array_equal(splat_target(m, 0.0), m.astype(np.float32))
+    assert not splat_target(np.zeros((1, 4, 4), bool), 0.5).any()  # an empty mask stays empty
+    with pytest.raises(ValueError, match="reach_px"):
+        splat_target(m, -0.1)
+    with pytest.raises(ValueError, match="B, H, W"):
+        splat_target(m[0], 0.5)
+
+
+def test_silhouette_term_optimum_is_the_outlined_surface():
+    """A flat disc facing the camera, densely sampled and splatted as the human stage does: against
+    its bare mask the loss is lowest for a smaller disc; against splat_target of the mask at the
+    splat's overreach, for the disc itself."""
+    f, size, r_px = 100.0, 48, 15.0
+    K = torch.tensor([[f, 0.0, 23.5], [0.0, f, 23.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    g = torch.linspace(-1, 1, 241, dtype=torch.float64)
+    xy = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    xy = xy[(xy**2).sum(-1) <= 1]  # unit disc, 0.125 px apart at r_px
+    yy, xx = np.mgrid[:size, :size]
+    mask = ((xx - 23.5) ** 2 + (yy - 23.5) ** 2 <= r_px**2)[None]
+    none = torch.zeros(1, size, size, dtype=torch.bool)
+
+    def best(target):
+        scales = np.linspace(0.9, 1.06, 17)
+        losses = []
+        for k in scales:
+            p = torch.cat([xy * (k * r_px / f), torch.ones(len(xy), 1, dtype=torch.float64)], -1)[None]
+            S = soft_silhouette(p, K, (size, size), radius_px=0.7)
+            losses.append(silhouette_loss(S, torch.as_tensor(mask), none, target=target).item())
+        return scales[int(np.argmin(losses))]
+
+    assert best(None) <= 0.98
+    assert abs(best(torch.as_tensor(splat_target(mask, 0.5))) - 1.0) <= 0.011
+
+
+def test_silhouette_loss_with_target():
+    s = torch.rand(2, 5, 6, dtype=torch.float64, requires_grad=True)
+    obj = torch.zeros(2, 5, 6, dtype=torch.bool)
+    obj[:, 1:4, 2:5] = True
+    hum = torch.zeros(2, 5, 6, dtype=torch.bool)
+    hum[:, 0, :] = True  # person-only row: left out
+    goal = torch.as_tensor(splat_target(obj.numpy(), 0.5), dtype=torch.float64)
+    want = (((s * (~(hum & ~obj)).double()) - goal) ** 2).sum((-2, -1))
+    got = silhouette_loss(s, obj, hum, target=goal)
+    assert_close(got, want)
+    got.sum().backward()
+    assert s.grad[:, 0].abs().max() == 0 and s.grad[:, 1:].abs().sum() > 0
+    with pytest.raises(ValueError, match="target"):
+        silhouette_loss(s, obj, hum, target=goal[:, :4])
 
 
 def test_silhouette_loss_errors():

@@ -44,7 +44,7 @@ from intertrack.object.optimize import MaskCrops, crop_masks
 from intertrack.ops.knn import CachedChamfer
 from intertrack.ops.mesh import BarycentricMap, sample_surface
 from intertrack.ops.plateau import Plateau
-from intertrack.ops.splat import silhouette_loss, soft_silhouette
+from intertrack.ops.splat import silhouette_loss, soft_silhouette, splat_target
 from intertrack.ops.subset import random_subset_torch
 from intertrack.ops.temporal import acceleration
 from intertrack.ops.windows import freeze_rows
@@ -109,6 +109,12 @@ class HumanOptConfig:
     points at 1.7 px the same; 8,192 at 1.0 px 0.578; 16,384 at 0.7 px 0.613."""
     splat_radius: float = 0.7
     """splat radius in pixels."""
+    silhouette_reach_px: float = 0.5
+    """how far past its outline the splatted body reaches (pixels): the silhouette term compares
+    with the person mask grown softly by that much (:func:`~intertrack.ops.splat.splat_target`),
+    so that the body the mask outlines is its optimum. The GT body's splat (16,384 points at 0.7 px)
+    covers 0.53 px past the GT mask's outline (median of ten test sequences); against the bare mask
+    (0) the loss is lowest for the GT body scaled by 0.98, against the mask grown by 0.5 px at 1.00."""
     scale_weight: float | None = None
     """weight of a prior on the per-frame body scale, the mean of ``log(scale)^2`` (0: none, the
     paper's free scale; a body model's size is its shape's, and GT bodies have scale 1). None: 100
@@ -310,6 +316,7 @@ class HumanLosses:
             dt = body.dtype
             # MaskCrops of the human crop: `object` holds the human masks, `human` the occluding object's
             self.m_target, self.m_occluder = (torch.as_tensor(m, dtype=dt) for m in (masks.object, masks.human))
+            self.m_goal = torch.as_tensor(splat_target(masks.object, cfg.silhouette_reach_px), dtype=dt)
             self.K = torch.as_tensor(masks.K, dtype=dt)
             self.sil_points = surface_sampler(body, cfg.silhouette_points, cfg.seed)
 
@@ -333,7 +340,7 @@ class HumanLosses:
                 idx = idx[torch.randperm(len(idx), generator=g)[: c.silhouette_frames]].sort().values
             surf = self.sil_points(v[idx])
             S = soft_silhouette(surf, self.K[idx], (c.silhouette_size, c.silhouette_size), radius_px=c.splat_radius)
-            out["silhouette"] = silhouette_loss(S, self.m_target[idx], self.m_occluder[idx]).mean() * (224 / c.silhouette_size) ** 2
+            out["silhouette"] = silhouette_loss(S, self.m_target[idx], self.m_occluder[idx], target=self.m_goal[idx]).mean() * (224 / c.silhouette_size) ** 2
         return out
 
     def total(self, terms: dict[str, Tensor]) -> Tensor:

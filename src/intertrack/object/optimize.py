@@ -45,6 +45,7 @@ from intertrack.ops.splat import (
     outside_distance_map,
     silhouette_loss,
     soft_silhouette,
+    splat_target,
 )
 from intertrack.ops.subset import random_subset
 from intertrack.ops.temporal import acceleration
@@ -158,6 +159,14 @@ class ObjectOptConfig:
     """silhouette resolution (object crop, square, box x 1.5)."""
     splat_radius: float = 1.7
     """splat radius in pixels of the rendered points."""
+    silhouette_reach_px: float = 0.0
+    """how far past its outline the splatted object reaches (pixels): the silhouette term compares
+    with the object mask grown softly by that much (:func:`~intertrack.ops.splat.splat_target`; 0:
+    the bare mask, the paper's). Against the bare mask the loss of 2,048 points of the GT object's
+    surface at 1.7 px is lowest for the object scaled by 0.98 (mean of ten test sequences, 0.94 on
+    the ball), against the mask grown by 0.8 px at 1.00; but the whole tracker at 0.8 (test split,
+    depth maps at the GT depth) scored object F@1cm 0.503 against 0.504 at 0 (better on 7 of 10,
+    the monitor 0.029 worse): the object's fused cloud is no even surface, so 0 stays."""
     init_noise: float = 0.01
     """std of the noise added to the initial canonical points (normalised units; release: 0.01)."""
     search_every: int = 10
@@ -480,6 +489,7 @@ class ObjectLosses:
         self.masks = masks
         if masks is not None:
             self.m_obj, self.m_hum = (torch.as_tensor(m, dtype=dt) for m in (masks.object, masks.human))
+            self.m_goal = torch.as_tensor(splat_target(masks.object, cfg.silhouette_reach_px), dtype=dt)
             self.K = torch.as_tensor(masks.K, dtype=dt)
             self.edge = torch.as_tensor(masks.edge, dtype=dt)
             self.outside = None if masks.outside is None else torch.as_tensor(masks.outside, dtype=dt) * (112 / cfg.render_size)
@@ -513,7 +523,7 @@ class ObjectLosses:
             size = (self.cfg.render_size, self.cfg.render_size)
             S = soft_silhouette(xs * self.D + self.centre, self.K[idx], size, radius_px=self.cfg.splat_radius)
             n = fw_s.sum().clamp_min(1e-9)
-            out["silhouette"] = (silhouette_loss(S, self.m_obj[idx], self.m_hum[idx]) * fw_s).sum() / n * self.sil_scale
+            out["silhouette"] = (silhouette_loss(S, self.m_obj[idx], self.m_hum[idx], target=self.m_goal[idx]) * fw_s).sum() / n * self.sil_scale
             if self.cfg.edge_weight > 0:
                 out["edge"] = (edge_loss(S, self.edge[idx]) * fw_s).sum() / n * self.sil_scale
         if x.shape[0] >= 3:

@@ -36,6 +36,7 @@ from intertrack.ops.splat import (
     silhouette_loss,
     soft_silhouette,
     soft_silhouette_naive,
+    splat_target,
     zbuffer_owners,
 )
 from intertrack.ops.temporal import acceleration, velocity
@@ -72,6 +73,7 @@ __all__ = [
     "similarity_align",
     "soft_silhouette",
     "soft_silhouette_naive",
+    "splat_target",
     "velocity",
     "vertex_normals",
     "wrap_angle",

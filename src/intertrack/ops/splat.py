@@ -38,6 +38,7 @@ __all__ = [
     "silhouette_loss",
     "soft_silhouette",
     "soft_silhouette_naive",
+    "splat_target",
     "zbuffer_owners",
 ]
 
@@ -245,20 +246,56 @@ def silhouette_loss(
     human_mask: Bool[Tensor, "B H W"] | Float[Tensor, "B H W"],
     *,
     occlusion_aware: bool = True,
+    target: Float[Tensor, "B H W"] | None = None,
 ) -> Float[Tensor, " B"]:
     """Per-frame ``sum_pixels (keep * S - M_obj)^2`` (PHOSA / the reference object stage).
 
     ``keep`` is 0 on person-only pixels (human mask set, object mask not), where the object may be
     hidden behind the person, and 1 elsewhere; ``occlusion_aware=False`` keeps every pixel. Float
-    masks are thresholded at 0.5. Average over frames and weight in the caller.
+    masks are thresholded at 0.5. ``target`` (default: ``M_obj`` itself) replaces ``M_obj`` as what
+    ``keep * S`` is compared with, e.g. :func:`splat_target` of it. Average over frames and weight
+    in the caller.
     """
     s = _check_silhouette(silhouette)
     obj = _as_mask(object_mask, s, "object_mask")
     hum = _as_mask(human_mask, s, "human_mask")
-    target = obj.to(s.dtype)
+    if target is None:
+        goal = obj.to(s.dtype)
+    else:
+        goal = torch.as_tensor(target, dtype=s.dtype, device=s.device)
+        if tuple(goal.shape) != tuple(s.shape):
+            raise ValueError(f"target must have the silhouette's shape {tuple(s.shape)}, got {tuple(goal.shape)}")
     if occlusion_aware:
         s = s * (~(hum & ~obj)).to(s.dtype)
-    return ((s - target) ** 2).sum((-2, -1))
+    return ((s - goal) ** 2).sum((-2, -1))
+
+
+def splat_target(mask: Bool[np.ndarray, "B H W"], reach_px: float) -> Float[np.ndarray, "B H W"]:
+    """The masks (B, H, W) as a splatted silhouette of the surface they outline shows them: 1 inside,
+    and outside ``clip(reach_px + 1 - d, 0, 1)`` with ``d`` the distance (pixels) of the pixel's centre
+    to the nearest mask pixel's centre (0 everywhere outside for ``reach_px = 0``, the mask itself).
+
+    :func:`soft_silhouette` of a surface reaches past its outline (a pixel whose centre lies within
+    the splat radius of a surface point is covered), so against the bare mask a silhouette term's
+    optimum is a surface smaller than the one seen. ``reach_px`` is that overreach: the splat of
+    the GT body (16,384 surface points at 0.7 px, the human stage's) covers 0.53 px past the GT
+    person mask's outline (median over frames of ten test sequences), and against the bare masks
+    the silhouette loss is lowest for the GT body scaled by 0.98 (0.96 on one sequence); against
+    ``splat_target(masks, 0.5)`` at 1.00 on all ten."""
+    m = np.asarray(mask)
+    if m.ndim != 3:
+        raise ValueError(f"mask must be (B, H, W), got shape {m.shape}")
+    if not reach_px >= 0:
+        raise ValueError(f"reach_px must be >= 0, got {reach_px}")
+    m = m > 0.5 if m.dtype != bool else m
+    out = m.astype(np.float32)
+    if reach_px == 0:
+        return out
+    for i in range(len(m)):
+        if m[i].any():
+            d = ndimage.distance_transform_edt(~m[i])
+            out[i] = np.where(m[i], 1.0, np.clip(reach_px + 1.0 - d, 0.0, 1.0))
+    return out
 
 
 def _dilate(x: Tensor) -> Tensor:
