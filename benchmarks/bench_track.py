@@ -197,6 +197,7 @@ def main() -> None:
     source += "" if args.human_steps is None else f", {args.human_steps} human steps"
     source += "" if height is None else f", person height {height}"
     source += f", height prior weight {height_prior_weight(base):g}" if prior else ""
+    source += "".join(f", human {k} {v}" for k, v in human_opt.items()) + "".join(f", object {k} {v}" for k, v in object_opt.items())
     lines = [f"Tracking {len(rows)} ProciGen-Video {args.split} sequences from {source} points (F@1cm, normalized protocol)", "",
              "| sequence | object input | object track | combined input | combined track | human input | human track |"
              + (" object template | combined template |" if not args.no_template else ""),
