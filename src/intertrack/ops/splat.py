@@ -292,9 +292,8 @@ def splat_target(mask: Bool[np.ndarray, "B H W"], reach_px: float) -> Float[np.n
     if reach_px == 0:
         return out
     for i in range(len(m)):
-        if m[i].any():
-            d = ndimage.distance_transform_edt(~m[i])
-            out[i] = np.where(m[i], 1.0, np.clip(reach_px + 1.0 - d, 0.0, 1.0))
+        if m[i].any():  # d is 0 inside, so the clip keeps the mask at 1
+            out[i] = np.clip(reach_px + 1.0 - outside_distance_map(m[i]), 0.0, 1.0)
     return out
 
 
