@@ -58,6 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
+from intertrack.prepare.hints import box_around
+from intertrack.prepare.masks_human import RecordingSegmenter
 from intertrack.prepare.run import PERSON_MASK_MODELS, PrepareConfig, person_mask_models
 
 OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
@@ -70,8 +72,16 @@ PERSON_MASKS = PrepareConfig.person_masks
 """``--person-masks``: the pose models of the person masks (``PrepareConfig.person_masks``)."""
 
 
+LEARNED_MASKS = PrepareConfig.learned_masks
+"""``--learned-masks``: the mask network after the classical steps (``PrepareConfig.learned_masks``)."""
+
+
+MASKS_WEIGHTS: Path | None = None
+"""``--masks-weights``: the mask network's weights (``intertrack train masks``; with ``--learned-masks``)."""
+
+
 def _config(**kw) -> PrepareConfig:
-    return PrepareConfig(person_masks=PERSON_MASKS, **kw)
+    return PrepareConfig(person_masks=PERSON_MASKS, learned_masks=LEARNED_MASKS, masks_weights=MASKS_WEIGHTS, **kw)
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -79,38 +89,11 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / u) if u else 1.0
 
 
-class RecordingSegmenter:
+def _recording(confidence: float = 0.1, masks: str = PrepareConfig.person_masks):
     """The real pose worker, keeping each frame's :class:`~intertrack.body.mediapipe_pose.PoseFrame`."""
+    from intertrack.body.mediapipe_pose import PoseWorker
 
-    def __init__(self, confidence: float = 0.1, masks: str = PrepareConfig.person_masks):
-        from intertrack.body.mediapipe_pose import PoseWorker
-
-        self.worker = PoseWorker(min_detection_confidence=confidence, mask_models=person_mask_models(masks))
-        self.frames: list = []
-        self.info = self.worker.info if hasattr(self.worker, "info") else {}
-
-    def __enter__(self):
-        self.worker.__enter__()
-        self.info = self.worker.info
-        return self
-
-    def __exit__(self, *exc):
-        self.worker.__exit__(*exc)
-
-    def submit(self, rgb):
-        self.worker.submit(rgb)
-
-    def result(self):
-        f = self.worker.result()
-        self.frames.append(f)
-        return f
-
-
-def _box_of(mask: np.ndarray) -> tuple[int, int, int, int]:
-    ys, xs = np.nonzero(mask)
-    x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
-    mw, mh = int(0.05 * (x1 - x0)) + 3, int(0.05 * (y1 - y0)) + 3
-    return int(max(0, x0 - mw)), int(max(0, y0 - mh)), int(x1 - x0 + 1 + 2 * mw), int(y1 - y0 + 1 + 2 * mh)
+    return RecordingSegmenter(PoseWorker(min_detection_confidence=confidence, mask_models=person_mask_models(masks)))
 
 
 def _colour_overlap(rgb: np.ndarray, obj: np.ndarray, box: tuple[int, int, int, int]) -> float:
@@ -229,7 +212,7 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
 
     gt = read_sequence(d, validate=False)
     f0 = gt.frame(0)
-    box = _box_of(f0.object_mask)
+    box = box_around(f0.object_mask)
     boxs = ",".join(map(str, box))
     out = tmp / d.name
     stop = "-"
@@ -239,7 +222,7 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
                           config=_config(max_side=args.max_side))  # fmt: skip
         except PrepareQCError as e:
             stop = str(e.frame)
-    seg = RecordingSegmenter(masks=PERSON_MASKS)
+    seg = _recording(masks=PERSON_MASKS)
     t0 = time.perf_counter()
     r = prepare_video(f"{d}/frames/*/rgb.png", out / "warn", box=boxs, fps=gt.meta.fps, progress=False, K=gt.meta.K,
                       segmenter=seg, config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
@@ -318,7 +301,7 @@ def _real_footage(folder: Path, tmp: Path, args) -> list[dict]:
             t0 = time.perf_counter()
             try:
                 r = prepare_video(clip, tmp / f"bb{side}{len(click)}", box=box, click=click, fov=60.0, progress=False,
-                                  segmenter=RecordingSegmenter(masks=PERSON_MASKS), config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
+                                  segmenter=_recording(masks=PERSON_MASKS), config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
             except ValueError as e:
                 rows.append({"name": name, "error": str(e)})
                 continue
@@ -377,10 +360,14 @@ def main() -> None:
     ap.add_argument("--track", type=Path, default=None, help="also track each prepared clip and its source into this folder")
     ap.add_argument("--person-masks", default=PrepareConfig.person_masks, choices=sorted(PERSON_MASK_MODELS),
                     help="the pose models of the person masks (prepare --person-masks)")
+    ap.add_argument("--learned-masks", action="store_true", help="the mask network after the classical steps (prepare --learned-masks)")
+    ap.add_argument("--masks-weights", type=Path, default=None, help="the mask network's weights (prepare --masks-weights)")
     ap.add_argument("--clicks", type=int, default=0, help="a simulated user's clicks per clip, at most (each kept if it helps)")
     args = ap.parse_args()
-    global PERSON_MASKS
+    global PERSON_MASKS, LEARNED_MASKS, MASKS_WEIGHTS
     PERSON_MASKS = args.person_masks
+    LEARNED_MASKS = args.learned_masks
+    MASKS_WEIGHTS = args.masks_weights
     logging.basicConfig(level=logging.ERROR)
     from intertrack.data import read_sequence
 
@@ -468,7 +455,7 @@ def main() -> None:
         bb = " / ".join(f"{r['name'].split(', ', 1)[1]} {np.mean(r['obj_ious']):.2f}" for r in real if "obj_ious" in r)
         ms = 1000 * (time.perf_counter() - t_all) / max(n_frames, 1)
         record([("prepare (ms per frame, whole benchmark)",
-                 f"{len(rows)} seqs of {args.dataset.name}, one box: person {mean['person_iou']:.3f} / object "
+                 f"{len(rows)} seqs of {args.dataset.name}, one box{', learned masks' if args.learned_masks else ''}: person {mean['person_iou']:.3f} / object "
                  f"{mean['obj_iou']:.3f}, keyframe {mean['key_iou']:.3f} (grey {mean['key_grey_iou']:.3f}), "
                  f"{mean['fps']:.1f} frames/s"
                  + (f"; object with at most {args.clicks} clicks {np.mean([r['obj_iou_clicks'] for r in rows]):.3f}" if args.clicks else "")

@@ -65,6 +65,29 @@ def test_prepare_with_mediapipe(tmp_path):
     assert np.mean(inside) > 0.8
 
 
+def test_prepare_with_the_mask_network(tmp_path):
+    """--learned-masks end to end: the real pose model, the classical steps, then a mask network
+    on every frame (an untrained one, which returns its input: the masks stay right and disjoint)."""
+    from intertrack.models.masknet import MaskNet, MaskNetConfig
+    from intertrack.models.weights import save_state
+
+    cfg = MaskNetConfig(image_size=64, width=8, levels=3)
+    weights = save_state(tmp_path / "masknet.safetensors", MaskNet(cfg), {"net": cfg.to_dict()})
+    gt_obj = [_mask(CLIP / f"{i:03d}_object.png") for i in range(6)]
+    gt_hum = [_mask(CLIP / f"{i:03d}_human.png") for i in range(6)]
+    ys, xs = np.nonzero(gt_obj[0])
+    box = f"{xs.min() - 4},{ys.min() - 4},{xs.max() - xs.min() + 9},{ys.max() - ys.min() + 9}"
+    prepare_video(str(CLIP / "[0-9][0-9][0-9].jpg"), tmp_path / "seq", box=box, fps=15.0, progress=False,
+                  config=PrepareConfig(qc="warn", learned_masks=True, masks_weights=weights))  # fmt: skip
+    seq = read_sequence(tmp_path / "seq")
+    assert seq.meta.extra["prepare"]["mask_network"] == "masknet.safetensors"
+    for i in range(6):
+        f = seq.frame(i)
+        assert _iou(f.human_mask, gt_hum[i]) > 0.8, i
+        assert _iou(f.object_mask, gt_obj[i]) > 0.8, i
+        assert not (f.human_mask & f.object_mask).any()
+
+
 @pytest.mark.skipif(shutil.which("unshare") is None or os.geteuid() != 0, reason="needs unshare -n as root")
 def test_worker_runs_with_no_network(tmp_path):
     if subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode != 0:

@@ -14,7 +14,7 @@ import tyro
 
 from intertrack.cli.common import save_config, user_input
 from intertrack.cli.hdm import recon, train_depthmaps, train_hdm
-from intertrack.cli.prepare import prepare
+from intertrack.cli.prepare import prepare, train_masks
 from intertrack.cli.topnet import train_topnet
 from intertrack.human.corrae_train import CORRAE_LOOP, CorrAETrainConfig
 from intertrack.human.optimize import HumanOptConfig
@@ -765,5 +765,6 @@ COMMANDS = {
     "train-hdm": train_hdm,
     "train-depthmaps": train_depthmaps,
     "train-topnet": train_topnet,
+    "train-masks": train_masks,
     "prepare": prepare,
 }

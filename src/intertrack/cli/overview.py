@@ -33,6 +33,7 @@ GROUPS: dict[str, dict[str, str]] = {
         "train-hdm": "HDM stage 1 or 2 (per-frame points)",
         "train-corrae": "CorrAE (human correspondences)",
         "train-topnet": "TOPNet (object rotations)",
+        "train-masks": "the mask network of prepare (person and object masks)",
     },
     "set-up": {
         "info": "versions, caches and available body models",

@@ -9,8 +9,10 @@ import tyro
 
 from intertrack.cli.common import save_config
 from intertrack.errors import UserError
+from intertrack.models.training import LoopConfig
+from intertrack.prepare.masks_train import MaskTrainConfig
 
-__all__ = ["prepare"]
+__all__ = ["prepare", "train_masks"]
 
 
 def prepare(
@@ -35,6 +37,8 @@ def prepare(
     person_occluders: bool = True,
     person_masks: Literal["full", "full+heavy"] = "full+heavy",
     track_back: bool = True,
+    learned_masks: bool = False,
+    masks_weights: Path | None = None,
     interactive: bool = False,
     port: int = 0,
     setup: bool = False,
@@ -79,6 +83,10 @@ def prepare(
         track_back: where the pose model finds nobody, run it again backwards from the next frame
             where it found the person (it follows a person it has found into poses its detector
             misses); --no-track-back copies the nearest frame's mask instead.
+        learned_masks: decide every frame's person and object masks again with a mask network
+            (--masks-weights; `intertrack train masks` trains one on synthetic clips prepared by
+            the steps before it; none is packaged, docs/own-videos.md).
+        masks_weights: the mask network's weights (with --learned-masks).
         interactive: after preparing, serve a page on 127.0.0.1 (the URL is printed) that shows
             every frame with its masks and takes clicks (shift-click or the toggle: negative); the
             clicks of a frame rerun the preparation as --click does, from that frame on; "done"
@@ -108,10 +116,10 @@ def prepare(
     save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                 checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
                 max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence,
-                person_occluders=person_occluders, person_masks=person_masks, track_back=track_back)  # fmt: skip
+                person_occluders=person_occluders, person_masks=person_masks, track_back=track_back, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
     cfg = PrepareConfig(max_side=max_side, qc="warn" if interactive else qc, preview_frames=preview_frames,
                         person_confidence=person_confidence, person_occluders=person_occluders,
-                        person_masks=person_masks, track_back=track_back)  # fmt: skip
+                        person_masks=person_masks, track_back=track_back, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
     kwargs = dict(box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard, board=(cols, rows),
                   exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg)  # fmt: skip
     if interactive:
@@ -128,7 +136,7 @@ def prepare(
         save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
                     checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
                     max_side=max_side, qc="warn", preview_frames=preview_frames, person_confidence=person_confidence,
-                    person_occluders=person_occluders, person_masks=person_masks, track_back=track_back)  # fmt: skip
+                    person_occluders=person_occluders, person_masks=person_masks, track_back=track_back, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
         if click:
             print("the same masks headless: the command without --interactive, with --qc warn and " + server.click_flags)
     else:
@@ -137,3 +145,18 @@ def prepare(
     missing = f", no person in {len(r.person_missing)}" if r.person_missing else ""
     print(f"wrote {out} ({r.num_frames} frames, {r.fps:.1f} frames/s, K from {r.intrinsics.source}{flagged}{missing}); "
           f"check {out / 'preview.png'}, then `intertrack track {out} --out RUN`")  # fmt: skip
+
+
+def train_masks(cfg: Annotated["MaskTrainConfig", tyro.conf.arg(name="")],
+                loop: Annotated["LoopConfig", tyro.conf.arg(name="")]) -> None:  # fmt: skip
+    """Train the mask network of `intertrack prepare` (--learned-masks): every clip of the train split
+    of a ProciGen-Video dataset is first prepared as a user's video would be (one box around the
+    object in frame 0; its masks and the pose model's probabilities kept in <out>/train/prepared),
+    then the network learns to turn those masks into the GT ones; held-out curve on the val split of
+    --val-data. Resumable: rerun the same command (prepared clips, crops and <out>/checkpoint.pt are
+    kept; --minutes stops early and saves). Data-parallel with `torchrun --nproc_per_node N
+    --no-python intertrack train masks ...`. Writes <out>/masknet.safetensors (fp16 EMA weights)
+    and <out>/log.jsonl. Needs the mediapipe tool environment (`intertrack prepare --setup`)."""
+    from intertrack.prepare.masks_train import train_masks as run
+
+    print(f"wrote {run(cfg, loop)}")

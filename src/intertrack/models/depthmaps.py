@@ -22,7 +22,7 @@ from torch import nn
 
 from intertrack.models.hdm import View
 
-__all__ = ["DEPTH_SCALE", "DepthMapNet", "DepthMapNetConfig", "DepthMapOutput", "crop_rays"]
+__all__ = ["DEPTH_SCALE", "DepthMapNet", "DepthMapNetConfig", "DepthMapOutput", "crop_rays", "unet_forward", "unet_modules"]
 
 DEPTH_SCALE = 0.1
 """network output units of relative depth (one unit = 10% of the reference depth)."""
@@ -69,6 +69,31 @@ def _block(cin: int, cout: int) -> nn.Sequential:
                          nn.Conv2d(cout, cout, 3, padding=1), nn.GroupNorm(g, cout), nn.SiLU())  # fmt: skip
 
 
+def unet_modules(in_channels: int, width: int, levels: int) -> tuple[nn.Conv2d, nn.ModuleList, nn.ModuleList]:
+    """The stride-2 stem, the encoder's and the decoder's blocks of the project's U-Nets: ``levels``
+    resolutions below the stem, ``width`` channels at the first, doubled per level (at most 8 x
+    ``width``); the network works at half its input's resolution (:func:`unet_forward`)."""
+    ch = [min(width * (1 << i), 8 * width) for i in range(levels)]
+    stem = nn.Conv2d(in_channels, ch[0], 4, stride=2, padding=1)
+    enc = nn.ModuleList([_block(ch[0], ch[0])] + [_block(ch[i], ch[i + 1]) for i in range(levels - 1)])
+    dec = nn.ModuleList([_block(ch[i + 1] + ch[i], ch[i]) for i in reversed(range(levels - 1))])
+    return stem, enc, dec
+
+
+def unet_forward(stem: nn.Module, enc: nn.ModuleList, dec: nn.ModuleList, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The U-Net of :func:`unet_modules` on ``x`` (B, C, S, S): (features (B, width, S/2, S/2), the
+    bottom level's features)."""
+    skips = []
+    x = stem(x)
+    for i, blk in enumerate(enc):
+        x = blk(x if i == 0 else F.avg_pool2d(x, 2))
+        skips.append(x)
+    bottom = x
+    for blk, skip in zip(dec, reversed(skips[:-1]), strict=True):
+        x = blk(torch.cat([F.interpolate(x, scale_factor=2.0, mode="nearest"), skip], 1))
+    return x, bottom
+
+
 class DepthMapNet(nn.Module):
     IN_CHANNELS = 3 + 2 + 2 + 4  # RGB, masks, distance transforms, rays (absolute, and relative to the crop)
 
@@ -78,10 +103,7 @@ class DepthMapNet(nn.Module):
         if cfg.image_size % (1 << cfg.levels) or cfg.levels < 2:
             raise ValueError(f"image_size {cfg.image_size} must be divisible by 2^levels = {1 << cfg.levels} (levels >= 2)")
         ch = [min(cfg.width * (1 << i), 8 * cfg.width) for i in range(cfg.levels)]
-        # a stride-2 stem: the network works at half the crop's resolution and its maps are upsampled
-        self.stem = nn.Conv2d(self.IN_CHANNELS, ch[0], 4, stride=2, padding=1)
-        self.enc = nn.ModuleList([_block(ch[0], ch[0])] + [_block(ch[i], ch[i + 1]) for i in range(cfg.levels - 1)])
-        self.dec = nn.ModuleList([_block(ch[i + 1] + ch[i], ch[i]) for i in reversed(range(cfg.levels - 1))])
+        self.stem, self.enc, self.dec = unet_modules(self.IN_CHANNELS, cfg.width, cfg.levels)
         self.head = nn.Conv2d(ch[0], 6, 1)
         self.scale = nn.Sequential(nn.Linear(ch[-1] + 2, 128), nn.SiLU(), nn.Linear(128, 1))
         nn.init.zeros_(self.head.weight)
@@ -94,14 +116,7 @@ class DepthMapNet(nn.Module):
         rays = crop_rays(view.K, s)
         rel = (rays - view.centre[:, :2, None, None]) / view.radius[:, None, None, None]
         x = torch.cat([view.image, view.masks * 2 - 1, view.dist * 4 - 1, rays * 2, rel / 2], 1)
-        skips = []
-        x = self.stem(x)
-        for i, blk in enumerate(self.enc):
-            x = blk(x if i == 0 else F.avg_pool2d(x, 2))
-            skips.append(x)
-        bottom = x
-        for blk, skip in zip(self.dec, reversed(skips[:-1]), strict=True):
-            x = blk(torch.cat([F.interpolate(x, scale_factor=2.0, mode="nearest"), skip], 1))
+        x, bottom = unet_forward(self.stem, self.enc, self.dec, x)
         out = F.interpolate(self.head(x), size=(s, s), mode="bilinear", align_corners=False)
         front = DEPTH_SCALE * out[:, 0:2]
         back = front + DEPTH_SCALE * F.softplus(out[:, 2:4] - 1.0)

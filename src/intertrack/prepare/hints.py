@@ -16,7 +16,7 @@ import numpy as np
 from intertrack.data.files import FormatError
 from intertrack.errors import UserError
 
-__all__ = ["Hint", "parse_box", "parse_click", "parse_hints"]
+__all__ = ["Hint", "box_around", "parse_box", "parse_click", "parse_hints"]
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +36,17 @@ class Hint:
         if self.clicks:
             d["clicks"] = [[x, y, "+" if p else "-"] for x, y, p in self.clicks]
         return d
+
+
+def box_around(mask: np.ndarray, pad: float = 0.05) -> tuple[int, int, int, int]:
+    """(x, y, w, h) of a box around the mask's pixels, grown by ``pad`` of its size and 3 px on each
+    side (clipped at the frame's top-left): the box a user would draw around the object."""
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        raise ValueError("box_around: empty mask")
+    x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
+    mw, mh = int(pad * (x1 - x0)) + 3, int(pad * (y1 - y0)) + 3
+    return int(max(0, x0 - mw)), int(max(0, y0 - mh)), int(x1 - x0 + 1 + 2 * mw), int(y1 - y0 + 1 + 2 * mh)
 
 
 def parse_box(text: str, width: int, height: int, *, what: str = "--box") -> tuple[int, int, int, int]:

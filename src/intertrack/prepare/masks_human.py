@@ -28,7 +28,7 @@ import numpy as np
 from intertrack.body.landmarks import MEDIAPIPE_NAMES
 from intertrack.body.mediapipe_pose import PoseFrame
 
-__all__ = ["BONES", "LANDMARK_NAMES", "HumanSegmenter", "drop_background", "occluded_zone", "refine_person",
+__all__ = ["BONES", "LANDMARK_NAMES", "HumanSegmenter", "RecordingSegmenter", "drop_background", "occluded_zone", "refine_person",
            "visible_skeleton"]
 
 LANDMARK_NAMES = MEDIAPIPE_NAMES
@@ -196,3 +196,29 @@ class HumanSegmenter(Protocol):
     def __exit__(self, *exc) -> None: ...
     def submit(self, rgb: np.ndarray) -> None: ...
     def result(self) -> PoseFrame: ...
+
+
+class RecordingSegmenter:
+    """A :class:`HumanSegmenter` that keeps every :class:`~intertrack.body.mediapipe_pose.PoseFrame`
+    the wrapped one returns (``frames``, in order): the pose model's probabilities for later use."""
+
+    def __init__(self, inner: HumanSegmenter):
+        self.inner = inner
+        self.frames: list[PoseFrame] = []
+        self.info: dict = getattr(inner, "info", {})
+
+    def __enter__(self) -> RecordingSegmenter:
+        self.inner.__enter__()
+        self.info = self.inner.info
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.inner.__exit__(*exc)
+
+    def submit(self, rgb: np.ndarray) -> None:
+        self.inner.submit(rgb)
+
+    def result(self) -> PoseFrame:
+        f = self.inner.result()
+        self.frames.append(f)
+        return f

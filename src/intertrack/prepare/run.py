@@ -98,6 +98,14 @@ class PrepareConfig:
     """where the pose model found no one, run it again backwards from the next frame where it did
     (:func:`_track_back`): on the test split's backpack carry it recovers 20 of the first 24
     frames (a bent-over person), mask IoU 0.8-0.9 there."""
+    learned_masks: bool = False
+    """decide every frame's person and object masks again with a mask network
+    (:mod:`intertrack.prepare.masks_learned`) of weights ``masks_weights``, from the frame and the
+    masks the classical steps made. None is packaged: the one trained here (``intertrack train
+    masks``, 7,296 synthetic frames) scored person 0.815 and object 0.773 on ten ProciGen-Video test
+    clips against the classical 0.832 / 0.783 (docs/own-videos.md)."""
+    masks_weights: Path | None = None
+    """the mask network's weights (``intertrack train masks``; needed with ``learned_masks``)."""
     person_occluders: bool = True
     """re-decide the person mask by colour where the pose model calls a body part hidden away from
     the object (:func:`~intertrack.prepare.masks_human.refine_person`): its mask spreads over what
@@ -146,13 +154,29 @@ def _box_json(mask: np.ndarray) -> str:
 
 
 def _write_frame(writer: SequenceWriter, i: int, rgb: np.ndarray, human: np.ndarray, obj: np.ndarray,
-                 refine: tuple | None) -> None:  # fmt: skip
+                 refine: tuple | None, learned: tuple | None = None) -> None:  # fmt: skip
     """Write frame ``i``; with ``refine`` (the processing-size frame, person probability,
     landmarks and object mask) the person mask is first re-decided where the pose model calls the
     body hidden (:func:`~intertrack.prepare.masks_human.refine_person`) and loses what the frame's
-    background colours explain (:func:`~intertrack.prepare.masks_human.drop_background`). On the
-    writer thread: the refinement runs beside the next frame's object work."""
-    writer.write_frame(i, rgb, _person_mask(human, obj, refine), obj)
+    background colours explain (:func:`~intertrack.prepare.masks_human.drop_background`); with
+    ``learned`` (see :func:`_learned_masks`) the mask network then decides both masks again. On the
+    writer thread: this runs beside the next frame's object work."""
+    human = _person_mask(human, obj, refine)
+    writer.write_frame(i, rgb, *_learned_masks(rgb, human, obj, learned))
+
+
+def _learned_masks(rgb: np.ndarray, human: np.ndarray, obj: np.ndarray, learned: tuple | None) -> tuple[np.ndarray, np.ndarray]:
+    """The person and object masks of the full-size frame ``rgb`` from the mask network, with
+    ``learned`` = (:class:`~intertrack.prepare.masks_learned.MaskRefiner`, the pose model's
+    probability (H, W) uint8 at full size); as they are without. Where the network leaves no
+    object, the classical object mask stays (the later stages need one)."""
+    if learned is None:
+        return human, obj
+    refiner, prob = learned
+    new_h, new_o = refiner(rgb, prob.astype(np.float32) / 255.0, human, obj)
+    if obj.any() and not new_o.any():
+        return new_h & ~obj, obj
+    return new_h, new_o
 
 
 def _person_mask(human: np.ndarray, obj: np.ndarray, refine: tuple | None) -> np.ndarray:
@@ -169,7 +193,7 @@ def _person_mask(human: np.ndarray, obj: np.ndarray, refine: tuple | None) -> np
 
 
 def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tuple[int, int], arrays: dict,
-                cfg: PrepareConfig) -> list[int]:  # fmt: skip
+                cfg: PrepareConfig, refiner=None) -> list[int]:  # fmt: skip
     """The pose model run again, backwards, over each run of frames where it found no one, starting
     from the found frame after the run: MediaPipe follows a person it has found into poses its
     detector misses (a person bent over an object at the start of a clip, found only once upright).
@@ -190,6 +214,11 @@ def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tup
             if cfg.person_occluders:
                 refine = (proc, pose.prob.astype(np.float32) / 255.0, pose.landmarks, resize_mask(obj, (pw, ph)))
             human = _person_mask(human, obj, refine)
+            if refiner is not None:
+                rgb = read_rgb(d / f"{i:06d}" / "rgb.png")
+                human, new_obj = _learned_masks(rgb, human, obj, (refiner, resize_prob(pose.prob, (w, h))))
+                if not np.array_equal(new_obj, obj):
+                    write_png_atomic(d / f"{i:06d}" / "object_mask.png", np.where(new_obj, 255, 0).astype(np.uint8))
             write_png_atomic(d / f"{i:06d}" / "human_mask.png", np.where(human, 255, 0).astype(np.uint8))
             arrays["image"][i], arrays["world"][i] = landmarks_to_pixels(pose, w, h), pose.world
             arrays["found"][i] = True
@@ -322,6 +351,17 @@ def prepare_video(
 
         segmenter = PoseWorker(min_detection_confidence=cfg.person_confidence,  # finds the tool environment now, or says how to make it
                                mask_models=person_mask_models(cfg.person_masks))  # fmt: skip
+    refiner = None
+    if cfg.learned_masks:
+        from intertrack.prepare.masks_learned import MaskRefiner
+
+        if cfg.masks_weights is None:
+            raise UserError("--learned-masks needs --masks-weights FILE, a mask network trained by `intertrack train "
+                            "masks` (none is packaged; docs/training.md)")  # fmt: skip
+        try:
+            refiner = MaskRefiner(cfg.masks_weights)
+        except FileNotFoundError as e:
+            raise UserError(f"--masks-weights: {e}; train one with `intertrack train masks` (docs/training.md)") from None
     intr = resolve_intrinsics(W, H, K=K, calib=calib, checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov)
     if intr.assumed:
         log.warning(assumed_warning(intr, W, H))
@@ -330,7 +370,8 @@ def prepare_video(
     state = _State(out, {"video": str(Path(video).resolve()), "size": [W, H], "processing": [pw, ph],
                          "propagation": dataclasses.asdict(cfg.propagation),
                          "person_confidence": cfg.person_confidence, "person_occluders": cfg.person_occluders,
-                         "person_masks": cfg.person_masks, "track_back": cfg.track_back})  # fmt: skip
+                         "person_masks": cfg.person_masks, "track_back": cfg.track_back,
+                         "learned_masks": refiner.id if refiner is not None else None})  # fmt: skip
     start = state.start_frame(hints)
     prev_obj_full = None
     needs_prev = start not in hints or (hints[start].box is None and hints[start].mask is None)  # clicks alone
@@ -456,7 +497,8 @@ def prepare_video(
                     obj_full = resize_mask(m, (W, H))
                     qc_all[i] = qc.to_json() | ({"refound_between_hands": list(refound[1])} if refound is not None else {})
                 t2 = time.perf_counter()
-                human_full = (resize_prob(pose.prob, (W, H)) > 127) & ~obj_full
+                prob_full = resize_prob(pose.prob, (W, H))
+                human_full = (prob_full > 127) & ~obj_full
                 if not pose.found or not human_full.any():
                     missing.append(i)
                 grow(i)
@@ -485,7 +527,8 @@ def prepare_video(
                 while len(pending) >= 4:
                     pending.popleft().result()
                 refine = (proc, prob, pose.landmarks, m) if cfg.person_occluders and pose.found else None
-                pending.append(pool.submit(_write_frame, writer, i, rgb, human_full, obj_full, refine))
+                learned = (refiner, prob_full) if refiner is not None else None
+                pending.append(pool.submit(_write_frame, writer, i, rgb, human_full, obj_full, refine, learned))
                 t4 = time.perf_counter()
                 times["pose_wait"] += t1 - t0
                 times["object"] += t2 - t1
@@ -509,7 +552,7 @@ def prepare_video(
     found = [i for i in range(n) if i not in set(missing)]
     if missing and found and cfg.track_back:
         t_back = time.perf_counter()
-        back = _track_back(segmenter, out, missing, n, (pw, ph), arrays, cfg)
+        back = _track_back(segmenter, out, missing, n, (pw, ph), arrays, cfg, refiner)
         times["track_back"] = time.perf_counter() - t_back
         elapsed += times["track_back"]
         if back:
@@ -551,6 +594,7 @@ def prepare_video(
             "keyframes": {str(k): qc_all[k]["keyframe"] for k in sorted(hints) if "keyframe" in qc_all.get(k, {})},
             "person_missing": sorted(set(missing)),
             "human_model": _model_name(segmenter),
+            "mask_network": refiner.path.name if refiner is not None else None,
             "landmarks": "pose/mediapipe.npz",
         },
     }
