@@ -206,3 +206,53 @@ def test_training_teaches_it_to_give_the_hand_back(tmp_path, monkeypatch):
     assert val["input_iou_object"] < 0.8 and val["iou_object"] > val["input_iou_object"] + 0.1, val
     ref = MaskRefiner(path)
     assert ref.net.cfg.image_size == 32
+
+
+def _drawn_dataset(root, names, empty_first=()):
+    """A dataset folder (``root/train/NAME``) of drawn clips as ``intertrack synth`` lays them out:
+    test_prepare's person rectangle and moving square, their GT masks (the square off the person)."""
+    from PIL import Image
+
+    from intertrack.data import SequenceMeta, SequenceWriter
+    from test_prepare import _clip
+
+    for name in names:
+        frames = root / "frames_src" / name
+        gts = _clip(frames, n=3, vanish_at=0 if name in empty_first else None)
+        meta = SequenceMeta(fps=15, width=160, height=120, K=[[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]], num_frames=3,
+                            category="box", object_id="x", body_model="none", source="test")  # fmt: skip
+        w = SequenceWriter(root / "train" / name, meta)
+        for i, gt in enumerate(gts):
+            rgb = np.asarray(Image.open(frames / f"{i:04d}.png"))
+            person = np.zeros_like(gt)
+            person[20:110, 10:40] = True
+            w.write_frame(i, rgb, person & ~gt, gt)
+        w.finish()
+
+
+def test_cache_prepares_each_clip_once_and_skips_what_prepare_cannot_run(tmp_path, monkeypatch):
+    """build_mask_cache end to end on drawn clips (the pose model a stand-in): each clip prepared
+    once (a rerun, and a rerun with a second dataset, prepare only what is new), its crops and
+    targets cached, a clip with no object in frame 0 marked skipped, prepare's warnings kept quiet."""
+    import logging
+
+    import intertrack.body.mediapipe_pose as mp
+    from intertrack.prepare import masks_train
+    from test_prepare import FakeSegmenter
+
+    calls = []
+    monkeypatch.setattr(mp, "PoseWorker", lambda **kw: calls.append(kw) or FakeSegmenter())
+    _drawn_dataset(tmp_path / "A", ["a0", "a1", "empty"], empty_first=("empty",))
+    _drawn_dataset(tmp_path / "B", ["a0"])
+    level = logging.getLogger("intertrack.prepare").level
+    files = masks_train.build_mask_cache(tmp_path / "A", "train", tmp_path / "run", image_size=32, progress=False)
+    assert len(files) == 2 and len(calls) == 2
+    assert len(list((tmp_path / "run" / "prepared").glob("empty-*.skip"))) == 1
+    assert logging.getLogger("intertrack.prepare").level == level
+    z = np.load(files[0])
+    assert z["rgb"].shape == (3, 32, 32, 3) and z["masks"].shape == (3, 3, 32, 32) and z["target"].shape == (3, 32, 32)
+    assert set(np.unique(z["target"])) == {0, 1, 2}
+    assert (z["masks"][:, 2] > 127).mean() > 0.05  # the prepared object mask is in the crop
+    again = masks_train.build_mask_cache([tmp_path / "A", tmp_path / "B"], "train", tmp_path / "run", image_size=32,
+                                         progress=False)  # fmt: skip
+    assert len(again) == 3 and len(calls) == 3 and again[:2] == files  # only B's clip is new
