@@ -101,9 +101,9 @@ class PrepareConfig:
     learned_masks: bool = False
     """decide every frame's person and object masks again with a mask network
     (:mod:`intertrack.prepare.masks_learned`) of weights ``masks_weights``, from the frame and the
-    masks the classical steps made. None is packaged: the one trained here (``intertrack train
-    masks``, 7,296 synthetic frames) scored person 0.815 and object 0.773 on ten ProciGen-Video test
-    clips against the classical 0.832 / 0.783 (docs/own-videos.md)."""
+    masks the classical steps made. None is packaged: the best trained here (``intertrack train
+    masks``, 14,576 synthetic frames) scored person 0.831 and object 0.778 on ten ProciGen-Video
+    test clips against the classical 0.832 / 0.783 (docs/own-videos.md)."""
     masks_weights: Path | None = None
     """the mask network's weights (``intertrack train masks``; needed with ``learned_masks``)."""
     person_occluders: bool = True
