@@ -198,14 +198,15 @@ def test_training_teaches_it_to_give_the_hand_back(tmp_path, monkeypatch):
         np.savez(f, key=np.array("k"), name=np.array(split), **_toy_crops(n, 32, seed))
         files[split] = [f]
     monkeypatch.setattr(masks_train, "build_mask_cache", lambda data, split, out, **kw: files[split])
-    cfg = masks_train.MaskTrainConfig(data=(tmp_path,), out=tmp_path / "run", image_size=32, width=8, levels=3, grey_aug=0.0)
+    cfg = masks_train.MaskTrainConfig(data=(tmp_path,), out=tmp_path / "run", image_size=32, width=8, levels=3, grey_aug=0.0,
+                                      margin=0.2)  # fmt: skip
     torch.manual_seed(0)
     path = masks_train.train_masks(cfg, LoopConfig(steps=150, batch=16, lr=3e-3, warmup=10, ema=0.0, val_every=150),
                                    progress=False)  # fmt: skip
     val = json.loads((tmp_path / "run" / "log.jsonl").read_text().strip().splitlines()[-1])["val"]
     assert val["input_iou_object"] < 0.8 and val["iou_object"] > val["input_iou_object"] + 0.1, val
     ref = MaskRefiner(path)
-    assert ref.net.cfg.image_size == 32
+    assert ref.net.cfg.image_size == 32 and ref.cfg.margin == cfg.margin  # the training crop, from the header
 
 
 def _drawn_dataset(root, names, empty_first=()):

@@ -101,7 +101,8 @@ class MaskRefiner:
         self.id = file_id(self.path)
         self.net = MaskNet(MaskNetConfig.from_dict(meta.get("net", {}))).eval()
         self.net.load_state_dict(state)
-        self.cfg = config or MaskRefineConfig()
+        # the crop the network was trained on (its training settings are in the header)
+        self.cfg = config or MaskRefineConfig(margin=float(meta.get("data", {}).get("margin", MaskRefineConfig.margin)))
         self.size = self.net.cfg.image_size
         self._torch = torch
 
