@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MaskRefineConfig", "MaskRefiner", "crop", "crop_box", "paste"]
+__all__ = ["MaskRefineConfig", "MaskRefiner", "crop", "crop_box", "crop_inputs", "paste"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,14 @@ def crop(image: np.ndarray, box: tuple[float, float, float], size: int) -> np.nd
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
 
 
+def crop_inputs(rgb: np.ndarray, prob: np.ndarray, human: np.ndarray, obj: np.ndarray, box: tuple[float, float, float],
+                size: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The network's inputs from the crop ``box`` of a frame: RGB (S, S, 3) in [0, 255] and the
+    probability, person and object masks (3, S, S) in [0, 1], float32 (training stores them as
+    uint8, :func:`intertrack.prepare.masks_train.crop_frame`)."""
+    return crop(rgb, box, size), np.stack([crop(np.asarray(a, np.float32), box, size) for a in (prob, human, obj)])
+
+
 def paste(logits: np.ndarray, box: tuple[float, float, float], shape: tuple[int, int]) -> tuple[np.ndarray, tuple[slice, slice]]:
     """The crop's (C, S, S) ``logits`` on the frame's pixels inside the crop: ((C, h, w) float32, the
     (rows, cols) slices of the frame they cover)."""
@@ -110,11 +118,10 @@ class MaskRefiner:
                box: tuple[float, float, float]) -> np.ndarray:  # fmt: skip
         """(3, S, S) logits of the crop ``box`` of a frame (``rgb`` uint8, ``prob`` in [0, 1])."""
         torch, s = self._torch, self.size
-        x = crop(rgb, box, s) / 255.0
-        p, hm, om = (crop(np.asarray(a, np.float32), box, s) for a in (prob, human, obj))
+        x, (p, hm, om) = crop_inputs(rgb, prob, human, obj, box, s)
         with torch.no_grad():
             t = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32))[None]  # noqa: E731
-            out = self.net(t(x.transpose(2, 0, 1)), t(p), t(hm), t(om))
+            out = self.net(t(x.transpose(2, 0, 1) / 255.0), t(p), t(hm), t(om))
         return out[0].numpy()
 
     def __call__(self, rgb: np.ndarray, prob: np.ndarray, human: np.ndarray, obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -35,7 +35,7 @@ from intertrack.data.files import atomic_path
 from intertrack.data.sequence import datasets, find_sequences
 from intertrack.models.masknet import MaskNet, MaskNetConfig
 from intertrack.models.training import LoopConfig, main_process_first, run_training
-from intertrack.prepare.masks_learned import crop, crop_box
+from intertrack.prepare.masks_learned import crop, crop_box, crop_inputs
 
 __all__ = ["MaskTask", "MaskTrainConfig", "build_mask_cache", "prepare_clip", "train_masks"]
 
@@ -128,9 +128,9 @@ def crop_frame(rgb: np.ndarray, prob: np.ndarray, human: np.ndarray, obj: np.nda
     box = crop_box(human, obj, prob, margin)
     if box is None:
         return None
-    q = lambda a: np.clip(np.round(a * 255), 0, 255).astype(np.uint8)  # noqa: E731
-    out = {"rgb": np.clip(np.round(crop(rgb, box, size)), 0, 255).astype(np.uint8),
-           "masks": np.stack([q(crop(a.astype(np.float32), box, size)) for a in (prob, human, obj)])}  # fmt: skip
+    x, masks = crop_inputs(rgb, prob, human, obj, box, size)
+    q = lambda a: np.clip(np.round(a), 0, 255).astype(np.uint8)  # noqa: E731
+    out = {"rgb": q(x), "masks": q(masks * 255)}
     if gt is not None:
         gh, go = (crop(a.astype(np.float32), box, size) for a in gt)
         out["target"] = np.stack([np.clip(1 - gh - go, 0, 1), gh, go]).argmax(0).astype(np.uint8)
