@@ -3,15 +3,18 @@
 VENV ?= .venv
 export VENV
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup setup-test demo test lint bench clean
 
 setup:
 	bash scripts/setup.sh
 
+setup-test:
+	APT_EXTRA=chromium bash scripts/setup.sh
+
 demo: setup
 	$(VENV)/bin/python scripts/demo.py
 
-test: setup lint
+test: setup-test lint
 	$(VENV)/bin/python -m pytest -q
 
 lint:

@@ -48,6 +48,9 @@ SETTINGS = {
     "depthmaps (default)": DepthMapsConfig(),
     "depthmaps visible pixels only": DepthMapsConfig(amodal=False),
     "depthmaps without the mirrored pass": DepthMapsConfig(mirror=False),
+    "depthmaps the same number per pixel": DepthMapsConfig(area_weighted=False),
+    "depthmaps area clip 2": DepthMapsConfig(area_clip=2.0),
+    "depthmaps area clip 8": DepthMapsConfig(area_clip=8.0),
 }
 
 

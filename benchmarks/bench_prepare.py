@@ -80,8 +80,13 @@ MASKS_WEIGHTS: Path | None = None
 """``--masks-weights``: the mask network's weights (``intertrack train masks``; with ``--learned-masks``)."""
 
 
+BACK_FROM_KEYFRAMES = PrepareConfig.back_from_keyframes
+"""``--no-back-from-keyframes``: clicks on a later frame correct only from there on."""
+
+
 def _config(**kw) -> PrepareConfig:
-    return PrepareConfig(person_masks=PERSON_MASKS, learned_masks=LEARNED_MASKS, masks_weights=MASKS_WEIGHTS, **kw)
+    return PrepareConfig(person_masks=PERSON_MASKS, learned_masks=LEARNED_MASKS, masks_weights=MASKS_WEIGHTS,
+                         back_from_keyframes=BACK_FROM_KEYFRAMES, **kw)  # fmt: skip
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -363,8 +368,11 @@ def main() -> None:
     ap.add_argument("--learned-masks", action="store_true", help="the mask network after the classical steps (prepare --learned-masks)")
     ap.add_argument("--masks-weights", type=Path, default=None, help="the mask network's weights (prepare --masks-weights)")
     ap.add_argument("--clicks", type=int, default=0, help="a simulated user's clicks per clip, at most (each kept if it helps)")
+    ap.add_argument("--no-back-from-keyframes", action="store_true",
+                    help="a click on a later frame corrects only from there on (prepare --no-back-from-keyframes)")
     args = ap.parse_args()
-    global PERSON_MASKS, LEARNED_MASKS, MASKS_WEIGHTS
+    global PERSON_MASKS, LEARNED_MASKS, MASKS_WEIGHTS, BACK_FROM_KEYFRAMES
+    BACK_FROM_KEYFRAMES = not args.no_back_from_keyframes
     PERSON_MASKS = args.person_masks
     LEARNED_MASKS = args.learned_masks
     MASKS_WEIGHTS = args.masks_weights
@@ -458,7 +466,8 @@ def main() -> None:
                  f"{len(rows)} seqs of {args.dataset.name}, one box{', learned masks' if args.learned_masks else ''}: person {mean['person_iou']:.3f} / object "
                  f"{mean['obj_iou']:.3f}, keyframe {mean['key_iou']:.3f} (grey {mean['key_grey_iou']:.3f}), "
                  f"{mean['fps']:.1f} frames/s"
-                 + (f"; object with at most {args.clicks} clicks {np.mean([r['obj_iou_clicks'] for r in rows]):.3f}" if args.clicks else "")
+                 + (f"; object with at most {args.clicks} clicks{'' if BACK_FROM_KEYFRAMES else ' (no back pass)'} "
+                    f"{np.mean([r['obj_iou_clicks'] for r in rows]):.3f}" if args.clicks else "")
                  + (f"; basketball photos {bb}" if bb else ""), ms, None)])  # fmt: skip
 
 

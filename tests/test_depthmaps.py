@@ -13,7 +13,7 @@ import trimesh
 from intertrack.models.depthmaps import DepthMapNet, DepthMapNetConfig, DepthMapOutput, crop_rays
 from intertrack.models.hdm import View
 from intertrack.ops.raster import depth_layers
-from intertrack.recon.depthmaps import backproject, maps_to_points
+from intertrack.recon.depthmaps import backproject, maps_to_points, pixel_areas
 
 
 def _slab(lo, hi, K, size):
@@ -140,6 +140,81 @@ def test_points_come_from_the_right_pixels_and_depths():
     _, o_vis = maps_to_points(out, view, d, 2000, amodal=False, generator=g)
     rows = (o_vis[0] @ view.K[0].T)[:, 1] / (o_vis[0] @ view.K[0].T)[:, 2]
     assert (rows > s // 2 - 0.51).all(), "without amodal pixels only the object's own mask"
+
+
+def _quad_area_ratio(n, d, K, x, y):
+    """Naive reference: the area of the pixel (x, y)'s square on the plane n . p = d (its four corner
+    rays intersected with the plane), over that of the same square on the plane z = its centre's depth."""
+    Kinv = np.linalg.inv(K)
+
+    def on_plane(u, v, normal, off):
+        r = Kinv @ np.array([u, v, 1.0])
+        return r * off / (normal @ r)
+
+    def quad(normal, off):
+        a, b, c, e = (on_plane(x + dx, y + dy, normal, off) for dx, dy in ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)))
+        return 0.5 * np.linalg.norm(np.cross(c - a, e - b))
+
+    z = on_plane(x, y, n, d)[2]
+    return quad(n, d) / quad(np.array([0.0, 0.0, 1.0]), z)
+
+
+def test_pixel_areas_of_a_tilted_plane_against_a_per_pixel_reference():
+    s = 24
+    K = np.array([[40.0, 0.0, 11.0], [0.0, 44.0, 12.5], [0.0, 0.0, 1.0]])
+    n = np.array([0.6, -0.3, 1.0])
+    n = n / np.linalg.norm(n)
+    d = 2.0 * n[2]
+    Kinv = np.linalg.inv(K)
+    z = np.array([[d / (n @ (Kinv @ np.array([x, y, 1.0]))) for x in range(s)] for y in range(s)])
+    sel = np.zeros((s, s), bool)
+    sel[3:20, 2:22] = True
+    a = pixel_areas(torch.tensor(z), torch.tensor(sel), torch.tensor(K), clip=10.0).numpy()
+    ref = np.array([_quad_area_ratio(n, d, K, x, y) for y, x in zip(*np.nonzero(sel), strict=True)])
+    np.testing.assert_allclose(a[sel], ref, rtol=0.01)  # the border rows and columns: one-sided differences
+    assert ref.min() < 1.1 < 1.25 < ref.max()  # the ratio varies over the plane (the rays' angle to it does)
+    # clipped, and a lone pixel (no selected neighbour) counts as facing the camera
+    lone = np.zeros((s, s), bool)
+    lone[8, 8] = True
+    assert pixel_areas(torch.tensor(z), torch.tensor(lone), torch.tensor(K), clip=10.0)[8, 8].item() == pytest.approx(1.0)
+    assert pixel_areas(torch.tensor(z), torch.tensor(sel), torch.tensor(K), clip=1.1).max() <= 1.1 + 1e-6
+
+
+def test_area_weighted_points_cover_a_sphere_uniformly():
+    """A sphere's front and back depth maps (out to 0.97 of its outline): drawn per pixel, about a
+    fifth of the points lie where the surface is within 60 degrees of grazing (|cos| < 0.5); drawn by
+    area, as on the sphere itself, a third. On a sphere seen from far, a pixel ring at |cos| = c holds
+    2c dc of the disc's area and 1 / c times as much surface (clipped at ``clip``)."""
+    s, radius, dist = 96, 0.2, 20.0
+    f = s * dist / (2.2 * radius)  # the sphere fills most of the crop, almost orthographic
+    K = torch.tensor([[f, 0.0, (s - 1) / 2], [0.0, f, (s - 1) / 2], [0.0, 0.0, 1.0]])
+    v, u = np.mgrid[0:s, 0:s].astype(np.float64)
+    rx, ry = (u - (s - 1) / 2) / f, (v - (s - 1) / 2) / f
+    r2 = (rx**2 + ry**2) * dist**2
+    inside = r2 < (0.97 * radius) ** 2
+    half = np.sqrt(np.clip(radius**2 - r2, 0, None))
+    front = torch.tensor(np.where(inside, (dist - half) / dist - 1, 0.0), dtype=torch.float32)
+    back = torch.tensor(np.where(inside, (dist + half) / dist - 1, 0.0), dtype=torch.float32)
+    masks = torch.zeros(1, 2, s, s)
+    masks[0, 0] = torch.tensor(inside, dtype=torch.float32)
+    masks[0, 1, :2, :2] = 1
+    view = View(torch.zeros(1, 3, s, s), masks, torch.zeros(1, 2, s, s), K[None], torch.tensor([[0.0, 0.0, 1.0]]), torch.ones(1))
+    out = DepthMapOutput(front[None, None].repeat(1, 2, 1, 1), back[None, None].repeat(1, 2, 1, 1), torch.full((1, 2, s, s), -10.0), torch.zeros(1))
+    d = torch.tensor([dist])
+
+    def grazing(clip):
+        h, _ = maps_to_points(out, view, d, 20000, area_clip=clip, generator=torch.Generator().manual_seed(1))
+        cos = ((h[0] - torch.tensor([0.0, 0.0, dist])) / radius)[:, 2].abs()
+        return (cos < 0.5).float().mean().item()
+
+    def expected(clip):
+        c = np.linspace(np.sqrt(1 - 0.97**2), 1, 200001)
+        dens = 2 * c * (1.0 if clip is None else np.minimum(1 / c, clip))
+        return dens[c < 0.5].sum() / dens.sum()
+
+    for clip in (None, 4.0):
+        assert abs(grazing(clip) - expected(clip)) < 0.02, clip
+    assert grazing(4.0) > grazing(None) + 0.1
 
 
 # ----------------------------------------------------------------------------- packaged weights

@@ -124,7 +124,7 @@ def test_refiner_with_untrained_weights_keeps_the_masks(tmp_path):
 
 
 def test_learned_step_keeps_the_classical_object_where_the_network_drops_it():
-    from intertrack.prepare.run import _learned_masks
+    from intertrack.prepare.revisit import learned_masks as _learned_masks
 
     h, o = _disc((40, 40), 15, 20, 8), _disc((40, 40), 30, 20, 5)
     o &= ~h

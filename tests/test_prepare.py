@@ -574,6 +574,59 @@ def test_click_on_a_later_frame_restarts_propagation_there(tmp_path):
     assert info["hints"]["4"] == {"clicks": [[143, 55, "+"], [85, 55, "-"]]} and info["keyframes"]["4"]["method"] == "clicks"
 
 
+def test_a_later_keyframe_is_carried_backwards_until_the_forward_mask_agrees(tmp_path):
+    """propagate_back from a right mask at frame 9: where the forward masks went wrong (from frame 3)
+    it replaces them and stops where they agree again; where they are wrong all along, it replaces
+    only the frames nearer to the later keyframe; a failed check stops it."""
+    from intertrack.prepare.revisit import propagate_back
+
+    gts = _clip(tmp_path / "c", n=10)
+    frames = [np.asarray(Image.open(p)) for p in sorted((tmp_path / "c").glob("*.png"))]
+    frame = lambda i: (frames[i], None, None)  # noqa: E731
+    wrong = lambda i: np.roll(gts[i], 25, axis=0) | gts[i]  # noqa: E731  (drifted onto what is below the object)
+    drifted = propagate_back(frame, lambda i: wrong(i) if i >= 3 else gts[i], 9, gts[9], 0)
+    assert sorted(drifted) == [3, 4, 5, 6, 7, 8]
+    for i, (m, qc) in drifted.items():
+        assert qc.ok and _iou(m, gts[i]) > 0.9, i
+    assert sorted(propagate_back(frame, wrong, 9, gts[9], 0)) == [5, 6, 7, 8]  # never agree: the nearer half
+    assert propagate_back(frame, lambda i: gts[i], 9, gts[9], 0) == {}  # the forward masks were right
+    assert propagate_back(frame, wrong, 9, gts[9], 8) == {}  # no frame between the keyframes
+    # the object jumps between frames 6 and 7: going backwards, the step onto frame 6 fails its
+    # checks and stops the pass there (not at the middle, 4.5)
+    jump = _clip(tmp_path / "j", n=10, jump_at=7)
+    frames_j = [np.asarray(Image.open(p)) for p in sorted((tmp_path / "j").glob("*.png"))]
+    got = propagate_back(lambda i: (frames_j[i], None, None), lambda i: np.roll(jump[i], 25, axis=0), 9, jump[9], 0)
+    assert sorted(got) == [7, 8]
+
+
+def test_a_click_on_a_later_frame_also_fixes_the_frames_before_it(tmp_path):
+    """The object jumps at frame 4 and the propagation loses it; one click on frame 6 (on the object)
+    fixes frame 6, and, carried backwards, frames 4 and 5 too; frames 0-3 (the jump stops it) stay."""
+    gts = _clip(tmp_path / "c", n=8, jump_at=4)
+    cfg = PrepareConfig(qc="warn")
+    prepare_video(tmp_path / "c", tmp_path / "s", box="66,36,38,38", segmenter=FakeSegmenter(), progress=False, config=cfg)
+    seq = read_sequence(tmp_path / "s")
+    before = [seq.frame(i).object_mask.copy() for i in range(8)]
+    assert max(_iou(before[i], gts[i]) for i in (4, 5, 6)) < 0.5
+    assert (tmp_path / "s" / ".prepare" / "prob" / "000005.png").is_file()
+    r = prepare_video(tmp_path / "c", tmp_path / "s", box="66,36,38,38", click=("6:157,55", "6:95,55,-"),
+                      segmenter=FakeSegmenter(), progress=False, config=cfg)  # fmt: skip
+    assert r.resumed_from == 6
+    seq = read_sequence(tmp_path / "s")
+    for i in range(4):
+        assert (seq.frame(i).object_mask == before[i]).all(), i
+    for i in range(4, 8):
+        assert _iou(seq.frame(i).object_mask, gts[i]) > 0.8, i
+        assert not (seq.frame(i).human_mask & seq.frame(i).object_mask).any()
+    qc = json.loads((tmp_path / "s" / ".prepare" / "state.json").read_text())["qc"]
+    assert qc["4"]["propagated_back_from"] == 6 and qc["5"]["propagated_back_from"] == 6 and "propagated_back_from" not in qc["3"]
+    assert "4" not in seq.meta.extra["prepare"]["qc_failed"]
+    # off: the frames before the click keep the forward masks
+    r = prepare_video(tmp_path / "c", tmp_path / "s2", box="66,36,38,38", click=("6:157,55", "6:95,55,-"),
+                      segmenter=FakeSegmenter(), progress=False, config=PrepareConfig(qc="warn", back_from_keyframes=False))  # fmt: skip
+    assert _iou(read_sequence(tmp_path / "s2").frame(5).object_mask, gts[5]) < 0.5
+
+
 def test_grey_clip_end_to_end(tmp_path):
     """A grey video: no dead end at the box, and propagation (on the feature image) follows."""
     gts = _clip(tmp_path / "c", n=6)

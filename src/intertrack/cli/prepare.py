@@ -37,6 +37,7 @@ def prepare(
     person_occluders: bool = True,
     person_masks: Literal["full", "full+heavy"] = "full+heavy",
     track_back: bool = True,
+    back_from_keyframes: bool = True,
     learned_masks: bool = False,
     masks_weights: Path | None = None,
     interactive: bool = False,
@@ -83,6 +84,10 @@ def prepare(
         track_back: where the pose model finds nobody, run it again backwards from the next frame
             where it found the person (it follows a person it has found into poses its detector
             misses); --no-track-back copies the nearest frame's mask instead.
+        back_from_keyframes: carry the object mask of every later keyframe (--box-at, --click on a
+            later frame) backwards too, over the frames before it, until it agrees with the mask
+            carried forwards: a correction also fixes the frames where the error began;
+            --no-back-from-keyframes corrects only from the keyframe on.
         learned_masks: decide every frame's person and object masks again with a mask network
             (--masks-weights; `intertrack train masks` trains one on synthetic clips prepared by
             the steps before it; none is packaged, docs/own-videos.md).
@@ -113,13 +118,13 @@ def prepare(
         raise UserError(f"--board {board!r}: expected COLUMNSxROWS of inner corners, e.g. 9x6") from None
     from intertrack.prepare.run import PrepareConfig, prepare_video
 
-    save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
-                checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
-                max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence,
-                person_occluders=person_occluders, person_masks=person_masks, track_back=track_back, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
-    cfg = PrepareConfig(max_side=max_side, qc="warn" if interactive else qc, preview_frames=preview_frames,
-                        person_confidence=person_confidence, person_occluders=person_occluders,
-                        person_masks=person_masks, track_back=track_back, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
+    inputs = dict(video=video, out=out, box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard,
+                  board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category)  # fmt: skip
+    settings = dict(max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence,
+                    person_occluders=person_occluders, person_masks=person_masks, track_back=track_back,
+                    back_from_keyframes=back_from_keyframes, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
+    save_config(out, "prepare", **inputs, click=click, **settings)
+    cfg = PrepareConfig(**(settings | {"qc": "warn" if interactive else qc}))
     kwargs = dict(box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard, board=(cols, rows),
                   exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg)  # fmt: skip
     if interactive:
@@ -133,10 +138,7 @@ def prepare(
         print(f"open {server.url} to check the masks and click corrections ('done' there ends this command)", flush=True)
         server.serve()
         r, click = server.result, server.click_strings()
-        save_config(out, "prepare", video=video, out=out, box=box, box_at=box_at, mask=mask, click=click, K=K, calib=calib,
-                    checkerboard=checkerboard, board=board, exif_photo=exif_photo, fov=fov, fps=fps, category=category,
-                    max_side=max_side, qc="warn", preview_frames=preview_frames, person_confidence=person_confidence,
-                    person_occluders=person_occluders, person_masks=person_masks, track_back=track_back, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
+        save_config(out, "prepare", **inputs, click=click, **(settings | {"qc": "warn"}))
         if click:
             print("the same masks headless: the command without --interactive, with --qc warn and " + server.click_flags)
     else:

@@ -88,16 +88,21 @@ def read_rgb(path: Path) -> np.ndarray:
         raise FormatError(f"{path}: unreadable image ({e})") from None
 
 
+def read_gray(path: Path, what: str = "image") -> np.ndarray:
+    """A one-channel uint8 image (H, W) (colour images converted to luminance)."""
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("L"))
+    except FileNotFoundError:
+        raise FormatError(f"{path}: missing {what}") from None
+    except OSError as e:
+        raise FormatError(f"{path}: unreadable {what} ({e})") from None
+
+
 def read_mask(path: Path, *, strict: bool = True) -> np.ndarray:
     """A binary mask as bool (H, W). ``strict``: values must be exactly 0 or 255 (lossless PNG);
     otherwise (JPEG masks, as BEHAVE ships) values are thresholded at 127."""
-    try:
-        with Image.open(path) as im:
-            a = np.asarray(im.convert("L"))
-    except FileNotFoundError:
-        raise FormatError(f"{path}: missing mask") from None
-    except OSError as e:
-        raise FormatError(f"{path}: unreadable mask ({e})") from None
+    a = read_gray(path, "mask")
     if strict:
         bad = ~np.isin(a, (0, 255))
         if bad.any():

@@ -29,15 +29,9 @@ from typing import Literal
 
 import numpy as np
 
-from intertrack.body.mediapipe_pose import (
-    found_backwards,
-    landmarks_to_pixels,
-    missing_runs,
-    pnp_hips,
-)
+from intertrack.body.mediapipe_pose import landmarks_to_pixels, pnp_hips
 from intertrack.data.files import (
     read_mask,
-    read_rgb,
     write_json_atomic,
     write_npz_atomic,
     write_png_atomic,
@@ -53,12 +47,7 @@ from intertrack.prepare.frames import (
 )
 from intertrack.prepare.hints import Hint, load_mask_hint, parse_hints
 from intertrack.prepare.intrinsics import Intrinsics, assumed_warning, resolve_intrinsics
-from intertrack.prepare.masks_human import (
-    LANDMARK_NAMES,
-    HumanSegmenter,
-    drop_background,
-    refine_person,
-)
+from intertrack.prepare.masks_human import LANDMARK_NAMES, HumanSegmenter
 from intertrack.prepare.masks_object import (
     ObjectPropagator,
     PropagationConfig,
@@ -67,6 +56,7 @@ from intertrack.prepare.masks_object import (
     segment_box,
 )
 from intertrack.prepare.preview import contact_sheet, grid_picture, keyframe_picture, qc_picture
+from intertrack.prepare.revisit import back_from_keyframes, prob_path, track_back, write_frame
 
 __all__ = ["PrepareConfig", "PrepareQCError", "PrepareResult", "prepare_video"]
 
@@ -96,8 +86,13 @@ class PrepareConfig:
     person IoU 0.807 alone, 0.818 averaged (better on 9 of 10; docs/own-videos.md)."""
     track_back: bool = True
     """where the pose model found no one, run it again backwards from the next frame where it did
-    (:func:`_track_back`): on the test split's backpack carry it recovers 20 of the first 24
+    (:func:`~intertrack.prepare.revisit.track_back`): on the test split's backpack carry it recovers 20 of the first 24
     frames (a bent-over person), mask IoU 0.8-0.9 there."""
+    back_from_keyframes: bool = True
+    """carry the object mask of every keyframe after the first (``--box-at``, ``--mask``, ``--click``
+    on a later frame) backwards too, over the frames before it, until it agrees with the forward
+    mask (:func:`~intertrack.prepare.revisit.propagate_back`): a correction fixes the frames where
+    the error began, not only those after it."""
     learned_masks: bool = False
     """decide every frame's person and object masks again with a mask network
     (:mod:`intertrack.prepare.masks_learned`) of weights ``masks_weights``, from the frame and the
@@ -151,79 +146,6 @@ def _box_json(mask: np.ndarray) -> str:
     if not len(xs):
         return "?"
     return f"{xs.min()},{ys.min()},{xs.max() - xs.min() + 1},{ys.max() - ys.min() + 1}"
-
-
-def _write_frame(writer: SequenceWriter, i: int, rgb: np.ndarray, human: np.ndarray, obj: np.ndarray,
-                 refine: tuple | None, learned: tuple | None = None) -> None:  # fmt: skip
-    """Write frame ``i``; with ``refine`` (the processing-size frame, person probability,
-    landmarks and object mask) the person mask is first re-decided where the pose model calls the
-    body hidden (:func:`~intertrack.prepare.masks_human.refine_person`) and loses what the frame's
-    background colours explain (:func:`~intertrack.prepare.masks_human.drop_background`); with
-    ``learned`` (see :func:`_learned_masks`) the mask network then decides both masks again. On the
-    writer thread: this runs beside the next frame's object work."""
-    human = _person_mask(human, obj, refine)
-    writer.write_frame(i, rgb, *_learned_masks(rgb, human, obj, learned))
-
-
-def _learned_masks(rgb: np.ndarray, human: np.ndarray, obj: np.ndarray, learned: tuple | None) -> tuple[np.ndarray, np.ndarray]:
-    """The person and object masks of the full-size frame ``rgb`` from the mask network, with
-    ``learned`` = (:class:`~intertrack.prepare.masks_learned.MaskRefiner`, the pose model's
-    probability (H, W) uint8 at full size); as they are without. Where the network leaves no
-    object, the classical object mask stays (the later stages need one)."""
-    if learned is None:
-        return human, obj
-    refiner, prob = learned
-    new_h, new_o = refiner(rgb, prob.astype(np.float32) / 255.0, human, obj)
-    if obj.any() and not new_o.any():
-        return new_h & ~obj, obj
-    return new_h, new_o
-
-
-def _person_mask(human: np.ndarray, obj: np.ndarray, refine: tuple | None) -> np.ndarray:
-    """The full-size person mask ``human`` (the pose model's, minus the object mask ``obj``) after the
-    occluder and background steps, with ``refine`` (see :func:`_write_frame`); as it is without."""
-    if refine is None:
-        return human
-    size = (human.shape[1], human.shape[0])
-    refined, zone = refine_person(*refine)
-    if zone.any():
-        human = np.where(resize_mask(zone, size), resize_mask(refined, size), human) & ~obj
-    rgb_p, prob, _, obj_p = refine
-    return human & ~resize_mask(drop_background(rgb_p, prob, obj_p), size)
-
-
-def _track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tuple[int, int], arrays: dict,
-                cfg: PrepareConfig, refiner=None) -> list[int]:  # fmt: skip
-    """The pose model run again, backwards, over each run of frames where it found no one, starting
-    from the found frame after the run: MediaPipe follows a person it has found into poses its
-    detector misses (a person bent over an object at the start of a clip, found only once upright).
-    Each recovered frame gets its person mask (as the forward pass makes it, minus the object mask
-    written) and its landmarks in ``arrays``. The segmenter is entered again. Returns the frames recovered."""
-    if not missing_runs(missing, n):
-        return []
-    d, (pw, ph), got = out / "frames", proc_size, []
-    with segmenter as seg:
-        frame = lambda i: resize_rgb(read_rgb(d / f"{i:06d}" / "rgb.png"), (pw, ph))  # noqa: E731  (as the forward pass sent it)
-        for i, pose, proc in found_backwards(seg, missing, n, frame):
-            obj = read_mask(d / f"{i:06d}" / "object_mask.png")
-            h, w = obj.shape
-            human = (resize_prob(pose.prob, (w, h)) > 127) & ~obj
-            if not human.any():
-                continue
-            refine = None
-            if cfg.person_occluders:
-                refine = (proc, pose.prob.astype(np.float32) / 255.0, pose.landmarks, resize_mask(obj, (pw, ph)))
-            human = _person_mask(human, obj, refine)
-            if refiner is not None:
-                rgb = read_rgb(d / f"{i:06d}" / "rgb.png")
-                human, new_obj = _learned_masks(rgb, human, obj, (refiner, resize_prob(pose.prob, (w, h))))
-                if not np.array_equal(new_obj, obj):
-                    write_png_atomic(d / f"{i:06d}" / "object_mask.png", np.where(new_obj, 255, 0).astype(np.uint8))
-            write_png_atomic(d / f"{i:06d}" / "human_mask.png", np.where(human, 255, 0).astype(np.uint8))
-            arrays["image"][i], arrays["world"][i] = landmarks_to_pixels(pose, w, h), pose.world
-            arrays["found"][i] = True
-            got.append(i)
-    return sorted(got)
 
 
 def _refind_between_hands(rgb: np.ndarray, mask: np.ndarray, prob: np.ndarray, pose, prop: ObjectPropagator,
@@ -371,6 +293,7 @@ def prepare_video(
                          "propagation": dataclasses.asdict(cfg.propagation),
                          "person_confidence": cfg.person_confidence, "person_occluders": cfg.person_occluders,
                          "person_masks": cfg.person_masks, "track_back": cfg.track_back,
+                         "back_from_keyframes": cfg.back_from_keyframes,
                          "learned_masks": refiner.id if refiner is not None else None})  # fmt: skip
     start = state.start_frame(hints)
     prev_obj_full = None
@@ -528,7 +451,8 @@ def prepare_video(
                     pending.popleft().result()
                 refine = (proc, prob, pose.landmarks, m) if cfg.person_occluders and pose.found else None
                 learned = (refiner, prob_full) if refiner is not None else None
-                pending.append(pool.submit(_write_frame, writer, i, rgb, human_full, obj_full, refine, learned))
+                pending.append(pool.submit(write_frame, writer, i, rgb, human_full, obj_full, refine, learned,
+                                           (prob_path(out, i), pose.prob)))  # fmt: skip
                 t4 = time.perf_counter()
                 times["pose_wait"] += t1 - t0
                 times["object"] += t2 - t1
@@ -552,7 +476,7 @@ def prepare_video(
     found = [i for i in range(n) if i not in set(missing)]
     if missing and found and cfg.track_back:
         t_back = time.perf_counter()
-        back = _track_back(segmenter, out, missing, n, (pw, ph), arrays, cfg, refiner)
+        back = track_back(segmenter, out, missing, n, (pw, ph), arrays, cfg.person_occluders, refiner)
         times["track_back"] = time.perf_counter() - t_back
         elapsed += times["track_back"]
         if back:
@@ -560,6 +484,18 @@ def prepare_video(
                      len(back), len(set(missing)))  # fmt: skip
         missing = [m for m in missing if m not in set(back)]
         found = [i for i in range(n) if i not in set(missing)]
+    if cfg.back_from_keyframes and len(hints) > 1:
+        t_back = time.perf_counter()
+        changed = back_from_keyframes(out, list(hints), start, n, (pw, ph), arrays, cfg.propagation,
+                                      cfg.person_occluders, refiner)  # fmt: skip
+        times["back_from_keyframes"] = time.perf_counter() - t_back
+        elapsed += times["back_from_keyframes"]
+        for i, q in changed.items():
+            qc_all[i] = q
+            qc_failed.pop(i, None)
+        if changed:
+            log.info("the object mask, carried backwards from the later keyframes, replaced %d earlier frames' (%s)",
+                     len(changed), ", ".join(map(str, sorted(changed)[:10])) + (" ..." if len(changed) > 10 else ""))  # fmt: skip
     if not found:
         raise UserError(f"{video}: the pose model found no person in any of the {n} frames (too small, cropped, "
                         "or hidden?); the tracker needs the person visible")  # fmt: skip

@@ -36,7 +36,7 @@ from intertrack.recon.points import PointsSeq, copy_nearest_valid, frame_indices
 __all__ = ["DepthMapsConfig", "backproject", "depthmap_points", "depthmaps_weights_ids", "gt_depths", "load_depthmaps", "maps_to_points"]
 
 WEIGHTS = "depthmaps"
-INFERENCE_VERSION = 1
+INFERENCE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,16 @@ class DepthMapsConfig:
     weights: Path | None = None
     """weights file (default: the packaged depthmaps weights)."""
     seed: int = 0
+    area_weighted: bool = True
+    """draw each part's points in proportion to the surface area each pixel's front and back depths
+    cover, as the GT surface samples are drawn, instead of the same number per pixel (which leaves
+    the sides a ray grazes, where one pixel spans much of the surface, thin). Per-frame F@1cm
+    combined, equal -> by area: six val sequences 0.417 -> 0.425 (GT depth), 0.292 -> 0.299
+    (learned depth); the test split's 40 frames 0.392 -> 0.401, 0.238 -> 0.245."""
+    area_clip: float = 4.0
+    """a pixel's area weight is at most this many times that of a surface facing the camera at its
+    depth (where a ray grazes the surface, or across a depth edge, the finite-difference area grows
+    without bound). Chosen on the val sequences: 2, 4, 8 gave 0.423, 0.425, 0.424 combined (GT depth)."""
     mirror: bool = True
     """average each frame's maps and scale with those of its left-right mirrored crop (a second
     pass; the network was trained with mirrored crops). Per-frame F@1cm combined, without -> with:
@@ -67,6 +77,8 @@ class DepthMapsConfig:
             raise ValueError(f"depthmaps.num_points must be >= 16, got {self.num_points}")
         if self.batch < 1:
             raise ValueError(f"depthmaps.batch must be >= 1, got {self.batch}")
+        if self.area_clip < 1:
+            raise ValueError(f"depthmaps.area_clip must be >= 1, got {self.area_clip}")
         if not 0 < self.amodal_threshold < 1:
             raise ValueError(f"depthmaps.amodal_threshold must be in (0, 1), got {self.amodal_threshold}")
 
@@ -94,6 +106,38 @@ def backproject(u: torch.Tensor, v: torch.Tensor, z: torch.Tensor, K: torch.Tens
     return torch.stack([x * z, y * z, z], -1)
 
 
+def pixel_areas(z: torch.Tensor, sel: torch.Tensor, K: torch.Tensor, clip: float) -> torch.Tensor:
+    """(S, S) surface area, relative to that of a plane facing the camera at the same depth, that each
+    pixel of a depth map ``z`` (S, S) covers, from the depth's finite differences along the rows and
+    columns inside the selection ``sel`` (S, S) bool (central where both neighbours are selected,
+    one-sided where one is, none where neither is), clipped to [1, ``clip``]. The pixel's tangents
+    are dP/du = z_u r + z r_u and dP/dv = z_v r + z r_v for its ray r = K^-1 (u, v, 1); the area is
+    |dP/du x dP/dv|, and z^2 |r_u x r_v| for the plane facing the camera."""
+    s = z.shape[-1]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    v, u = torch.meshgrid(torch.arange(s, dtype=z.dtype), torch.arange(s, dtype=z.dtype), indexing="ij")
+    ray = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], -1)
+
+    def diff(dim: int) -> torch.Tensor:
+        zp, zm = torch.roll(z, -1, dim), torch.roll(z, 1, dim)
+        sp, sm = torch.roll(sel, -1, dim), torch.roll(sel, 1, dim)
+        idx = torch.arange(s)
+        edge_p = (idx == s - 1).view((-1, 1) if dim == 0 else (1, -1))  # no neighbour past the border
+        edge_m = (idx == 0).view((-1, 1) if dim == 0 else (1, -1))
+        sp, sm = sp & ~edge_p, sm & ~edge_m
+        both = (zp - zm) / 2
+        return torch.where(sp & sm, both, torch.where(sp, zp - z, torch.where(sm, z - zm, torch.zeros_like(z))))
+
+    zu, zv = diff(1), diff(0)
+    ru = torch.stack([1 / fx, torch.zeros(()), torch.zeros(())]).to(z.dtype)
+    rv = torch.stack([torch.zeros(()), 1 / fy, torch.zeros(())]).to(z.dtype)
+    tu = zu[..., None] * ray + z[..., None] * ru
+    tv = zv[..., None] * ray + z[..., None] * rv
+    area = torch.linalg.vector_norm(torch.linalg.cross(tu, tv), dim=-1)
+    flat = z**2 / (fx * fy)
+    return (area / flat.clamp_min(1e-12)).clamp(1.0, clip)
+
+
 def _part_pixels(own: torch.Tensor, other: torch.Tensor, amodal_prob: torch.Tensor | None, threshold: float) -> torch.Tensor:
     """(S, S) bool: the pixels whose depths make a part's points (see the module docstring)."""
     sel = own > 0.5
@@ -109,9 +153,12 @@ def _part_pixels(own: torch.Tensor, other: torch.Tensor, amodal_prob: torch.Tens
 
 
 def maps_to_points(out: DepthMapOutput, view: View, depth: torch.Tensor, n: int, *, amodal: bool = True,
-                   threshold: float = 0.5, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+                   threshold: float = 0.5, area_clip: float | None = None,
+                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """(human, object) points (B, n, 3), camera space, from the network's maps of ``view`` scaled by
-    the reference depths ``depth`` (B,)."""
+    the reference depths ``depth`` (B,): ``n`` draws of a selected pixel and one of its two depths,
+    each pixel and depth equally likely, or (``area_clip`` given) in proportion to the surface area it
+    covers (:func:`pixel_areas`)."""
     b, _, s, _ = out.front.shape
     prob = torch.sigmoid(out.amodal) if amodal else None
     parts = []
@@ -123,11 +170,18 @@ def maps_to_points(out: DepthMapOutput, view: View, depth: torch.Tensor, n: int,
                 sel = torch.zeros(s, s, dtype=torch.bool)
                 sel[s // 2, s // 2] = True
             ys, xs = torch.nonzero(sel, as_tuple=True)
-            pick = torch.randint(len(ys), (n,), generator=generator)
-            layer = torch.randint(2, (n,), generator=generator)
+            zf, zb = depth[i] * (1 + out.front[i, p]), depth[i] * (1 + out.back[i, p])
+            if area_clip is None:
+                pick = torch.randint(len(ys), (n,), generator=generator)
+                layer = torch.randint(2, (n,), generator=generator)
+            else:
+                # at unit depth (the areas are relative, so the reference depth does not change them)
+                w = torch.cat([pixel_areas(1 + out.front[i, p], sel, view.K[i], area_clip)[ys, xs],
+                               pixel_areas(1 + out.back[i, p], sel, view.K[i], area_clip)[ys, xs]])  # fmt: skip
+                draw = torch.multinomial(w, n, replacement=True, generator=generator)
+                pick, layer = draw % len(ys), draw // len(ys)
             jitter = torch.rand(n, 2, generator=generator) - 0.5
-            rel = torch.where(layer == 0, out.front[i, p, ys[pick], xs[pick]], out.back[i, p, ys[pick], xs[pick]])
-            z = depth[i] * (1 + rel)
+            z = torch.where(layer == 0, zf[ys[pick], xs[pick]], zb[ys[pick], xs[pick]])
             pts[i] = backproject(xs[pick].float() + jitter[:, 0], ys[pick].float() + jitter[:, 1], z, view.K[i])
         parts.append(pts)
     return parts[0], parts[1]
@@ -197,7 +251,8 @@ def depthmap_points(seq: IntertrackSequence, cfg: DepthMapsConfig | None = None,
         if cfg.mirror:
             out = average_with_mirror(net, out, *arrays)
         d = torch.as_tensor(gt[idx]) if gt is not None else out.log_scale.exp() / view.radius
-        h, o = maps_to_points(out, view, d, n, amodal=cfg.amodal, threshold=cfg.amodal_threshold, generator=g)
+        h, o = maps_to_points(out, view, d, n, amodal=cfg.amodal, threshold=cfg.amodal_threshold,
+                              area_clip=cfg.area_clip if cfg.area_weighted else None, generator=g)  # fmt: skip
         hum[idx], obj[idx], depths[idx] = h.numpy(), o.numpy(), d.numpy()
     empty = [i for i, v in enumerate(views) if v is None]
     copy_nearest_valid(valid, empty, hum, obj, depths)
