@@ -152,8 +152,8 @@ and the stage has landmarks: HDM's clouds have points in the wrong place; noisy-
 DEFAULT_HEIGHT_PRIOR_WEIGHT = {"hdm": 0.5, "depthmaps": 0.0}
 """The population height prior's weight (``--height-prior-weight``) per learned-depth source when left
 at None. Six val sequences, the whole tracker at the learned depth, human / object / combined F@1cm
-(normalized): with the depth maps' current weights 0 scores 0.283 / 0.411 / 0.359 against 0.5's
-0.264 / 0.397 / 0.343 (the human stage draws the body about 5% shorter than the person, so the prior
+(normalized): with the depth maps' current weights 0 scores 0.285 / 0.429 / 0.372 against 0.5's
+0.254 / 0.433 / 0.359 (the human stage draws the body about 5% shorter than the person, so the prior
 moves the scene too far; docs/tracking.md); with their weights before the last fine-tuning, and on
 HDM's points, 0.5 was the best of 0 / 0.5 / 1."""
 
