@@ -60,6 +60,7 @@ import numpy as np
 
 from intertrack.prepare.hints import box_around
 from intertrack.prepare.masks_human import RecordingSegmenter
+from intertrack.prepare.revisit import mask_iou
 from intertrack.prepare.run import PERSON_MASK_MODELS, PrepareConfig, person_mask_models
 
 OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
@@ -87,11 +88,6 @@ BACK_FROM_KEYFRAMES = PrepareConfig.back_from_keyframes
 def _config(**kw) -> PrepareConfig:
     return PrepareConfig(person_masks=PERSON_MASKS, learned_masks=LEARNED_MASKS, masks_weights=MASKS_WEIGHTS,
                          back_from_keyframes=BACK_FROM_KEYFRAMES, **kw)  # fmt: skip
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    u = (a | b).sum()
-    return float((a & b).sum() / u) if u else 1.0
 
 
 def _recording(confidence: float = 0.1, masks: str = PrepareConfig.person_masks):
@@ -163,7 +159,7 @@ def _with_clicks(d: Path, gt, out: Path, boxs: str, args, ious: list[float]) -> 
         prepare_video(f"{d}/frames/*/rgb.png", dest, box=boxs, click=tuple(trial), fps=gt.meta.fps, progress=False,
                       K=gt.meta.K, config=_config(qc="warn", max_side=args.max_side))  # fmt: skip
         q = read_sequence(dest, validate=False)
-        new = [_iou(q.frame(i).object_mask, gt.frame(i).object_mask) for i in range(len(gt))]
+        new = [mask_iou(q.frame(i).object_mask, gt.frame(i).object_mask) for i in range(len(gt))]
         if np.mean(new) <= np.mean(ious):
             break
         clicks, ious, out = trial, new, dest
@@ -237,10 +233,10 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
     hi, oi, raw, extra, missed, on_obj = [], [], [], [], [], []
     for i in range(len(gt)):
         g, q = gt.frame(i), p.frame(i)
-        hi.append(_iou(q.human_mask, g.human_mask))
-        oi.append(_iou(q.object_mask, g.object_mask))
+        hi.append(mask_iou(q.human_mask, g.human_mask))
+        oi.append(mask_iou(q.object_mask, g.object_mask))
         pose = resize_prob(seg.frames[i].prob, (W, H)) > 127
-        raw.append(_iou(pose, g.human_mask))
+        raw.append(mask_iou(pose, g.human_mask))
         extra.append((pose & ~g.human_mask & ~g.object_mask).sum() / max(pose.sum(), 1))
         missed.append((g.human_mask & ~pose).sum() / max(g.human_mask.sum(), 1))
         on_obj.append((pose & g.object_mask).sum() / max(g.object_mask.sum(), 1))
@@ -251,7 +247,7 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
     key_grey = _keyframe(_grey(f0.rgb), box, seg.frames[0])
     lost = next((i for i, v in enumerate(oi) if v < 0.5), None)
     row = {"name": d.name, "category": gt.meta.category, "box": box, "key_method": info["method"], "key_flag": info["flag"],
-           "key_iou": oi[0], "key_grey_iou": _iou(resize_mask(key_grey.mask, (W, H)), f0.object_mask),
+           "key_iou": oi[0], "key_grey_iou": mask_iou(resize_mask(key_grey.mask, (W, H)), f0.object_mask),
            "key_grey_method": key_grey.method, "gt_fill": float(f0.object_mask.sum() / (box[2] * box[3])),
            "colour_overlap": _colour_overlap(f0.rgb, f0.object_mask, box), "obj_iou": float(np.mean(oi)),
            "obj_last": oi[-1], "lost_at": lost, "qc_failed": len(r.qc_failed), "stop": stop,
@@ -268,7 +264,7 @@ def _run_sequence(d: Path, args, tmp: Path) -> dict:
         for kind, rgb in (("colour", f0.rgb), ("grey", _grey(f0.rgb))):
             for m in (*BOX_METHODS, "chain"):
                 k = _keyframe(rgb, box, seg.frames[0], None if m == "chain" else (m,))
-                alt[(kind, m)] = (_iou(k.mask, f0.object_mask), bool(k.flag), k.method)
+                alt[(kind, m)] = (mask_iou(k.mask, f0.object_mask), bool(k.flag), k.method)
         row["alternatives"] = alt
     if args.track:
         row["tracked"] = _track_both(d, out / "warn", args.track / d.name)
@@ -314,7 +310,7 @@ def _real_footage(folder: Path, tmp: Path, args) -> list[dict]:
 
             s = read_sequence(tmp / f"bb{side}{len(click)}")
             info = s.meta.extra["prepare"]
-            ious = [_iou(s.frame(i).object_mask, discs[i]) for i in range(2)]
+            ious = [mask_iou(s.frame(i).object_mask, discs[i]) for i in range(2)]
             rows.append({"name": name, "box": box, "key_method": info["keyframes"]["0"]["method"],
                          "key_flag": info["keyframes"]["0"]["flag"], "obj_ious": ious,
                          "qc_failed": len(r.qc_failed), "person_found": 2 - len(r.person_missing),

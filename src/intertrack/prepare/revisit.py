@@ -29,7 +29,7 @@ from intertrack.prepare.frames import resize_mask, resize_prob, resize_rgb
 from intertrack.prepare.masks_human import drop_background, refine_person
 from intertrack.prepare.masks_object import ObjectPropagator, PropagationConfig, QCResult
 
-__all__ = ["back_from_keyframes", "learned_masks", "person_mask", "propagate_back", "track_back", "write_frame"]
+__all__ = ["back_from_keyframes", "learned_masks", "mask_iou", "person_mask", "prob_path", "propagate_back", "track_back", "write_frame"]
 
 BACK_AGREE = 0.8
 """IoU of the backward and the forward object masks at which the backward pass stops."""
@@ -130,7 +130,8 @@ def track_back(segmenter, out: Path, missing: list[int], n: int, proc_size: tupl
     return sorted(got)
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two masks (1 where both are empty)."""
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
@@ -154,7 +155,7 @@ def propagate_back(frame: Callable[[int], tuple[np.ndarray, np.ndarray | None, n
     for i in range(key - 1, before, -1):
         rgb, prob, landmarks = frame(i)
         m, qc = prop.step(rgb, prob, landmarks)
-        if not qc.ok or _iou(m, forward(i)) >= agree:
+        if not qc.ok or mask_iou(m, forward(i)) >= agree:
             return got
         got[i] = (m, qc)
     middle = (before + key) / 2
@@ -168,19 +169,22 @@ def back_from_keyframes(out: Path, keys: list[int], start: int, n: int, proc_siz
     masks, :func:`_remake_frame`). Returns {frame: its checks, with the keyframe it came from}."""
     keys = sorted(k for k in keys if k < n)
     d, (pw, ph) = out / "frames", proc_size
-    W, H = None, None
     changed: dict[int, dict] = {}
 
-    def frame(i: int):
-        nonlocal W, H
+    def inputs(i: int):
+        """Frame ``i`` at the processing size, its kept probability (uint8) or None, its normalised
+        landmarks or None, and the full size (W, H)."""
         rgb = read_rgb(d / f"{i:06d}" / "rgb.png")
-        H, W = rgb.shape[:2]
+        h, w = rgb.shape[:2]
         p = prob_path(out, i)
-        prob = read_gray(p) if p.is_file() else None
         lm = None
         if arrays["found"][i]:  # back to MediaPipe's normalised landmarks [x, y, z, visibility]
-            lm = arrays["image"][i] / np.array([W, H, W, 1], np.float32)
-        return resize_rgb(rgb, (pw, ph)), None if prob is None else prob.astype(np.float32) / 255.0, lm
+            lm = arrays["image"][i] / np.array([w, h, w, 1], np.float32)
+        return resize_rgb(rgb, (pw, ph)), read_gray(p) if p.is_file() else None, lm, (w, h)
+
+    def frame(i: int):
+        proc, prob, lm, _ = inputs(i)
+        return proc, None if prob is None else prob.astype(np.float32) / 255.0, lm
 
     def forward(i: int) -> np.ndarray:
         return resize_mask(read_mask(d / f"{i:06d}" / "object_mask.png"), (pw, ph))
@@ -190,8 +194,7 @@ def back_from_keyframes(out: Path, keys: list[int], start: int, n: int, proc_siz
             continue
         got = propagate_back(frame, forward, key, forward(key), before, cfg)
         for i, (m, qc) in sorted(got.items()):
-            rgb, _, lm = frame(i)
-            p = prob_path(out, i)
-            _remake_frame(out, i, rgb, read_gray(p) if p.is_file() else None, lm, resize_mask(m, (W, H)), occluders, refiner)
+            proc, prob, lm, size = inputs(i)
+            _remake_frame(out, i, proc, prob, lm, resize_mask(m, size), occluders, refiner)
             changed[i] = qc.to_json() | {"propagated_back_from": key}
     return changed
