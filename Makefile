@@ -9,7 +9,7 @@ setup:
 	bash scripts/setup.sh
 
 setup-test:
-	APT_EXTRA=chromium bash scripts/setup.sh
+	APT_EXTRA="chromium opencv-doc" bash scripts/setup.sh
 
 demo: setup
 	$(VENV)/bin/python scripts/demo.py

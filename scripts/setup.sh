@@ -10,7 +10,8 @@ PYTHON=${PYTHON:-python3}
 # assimp's test models (the CMU motion-capture BVH files behind the packaged mocap, for rebuilding it);
 # Blender's data files (its CC0 HDRI panoramas light the synthetic scenes)
 APT_PACKAGES=${APT_PACKAGES:-libosmesa6 sweethome3d-furniture assimp-testmodels blender-data}
-# `make test` adds Chromium (APT_EXTRA): the interactive prepare page is tested in a real headless browser
+# `make test` adds Chromium and opencv-doc (APT_EXTRA): the interactive prepare page is tested in a real
+# headless browser, and the box segmentation on OpenCV's real sample photos
 APT_PACKAGES="$APT_PACKAGES ${APT_EXTRA:-}"
 
 missing=()

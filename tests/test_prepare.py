@@ -805,3 +805,114 @@ def test_missing_runs_followed_by_a_found_frame():
 
     assert missing_runs([0, 1, 2, 5, 7, 8, 9], 10) == [(0, 2), (5, 5)]  # 7-9 end the clip: nothing after
     assert missing_runs([], 4) == [] and missing_runs([3, 1], 5) == [(1, 1), (3, 3)]
+
+
+SKIN = (205, 150, 120)
+
+
+def _held_box_frame(object_colour=(40, 70, 200), nose_visibility=1.0):
+    """A person's face (skin, at (30, 30)) and a box held with one hand in front of it: the frame,
+    the box's mask with the hand, the hand's mask, the pose model's probability (sure on the face
+    and the body, 0.8 on the hand, 0.6 over the box: it spreads onto held objects) and normalised
+    landmarks (nose and mouth on the face, every hand landmark on the hand)."""
+    rng = np.random.default_rng(3)
+    im = np.full((H, W, 3), (150, 160, 150), np.float64)
+    yy, xx = np.mgrid[:H, :W]
+    face = (xx - 30) ** 2 + (yy - 30) ** 2 <= 8**2
+    im[face] = SKIN
+    im[40:100, 18:42] = (60, 60, 60)  # the body
+    box = np.zeros((H, W), bool)
+    box[40:80, 70:110] = True
+    im[box] = object_colour
+    hand = np.zeros((H, W), bool)
+    hand[50:62, 80:92] = True
+    im[hand] = SKIN
+    im = np.clip(im + rng.normal(0, 4, im.shape), 0, 255).astype(np.uint8)
+    prob = np.zeros((H, W), np.float32)
+    prob[box] = 0.6
+    prob[40:100, 18:42] = 1.0
+    prob[face] = 1.0
+    prob[hand] = 0.8
+    lm = np.full((33, 4), np.nan)
+    lm[:, 2:] = (0.0, 1.0)  # depth, visibility
+    lm[0, :2] = (30 / W, 28 / H)
+    lm[9, :2], lm[10, :2] = (27 / W, 33 / H), (33 / W, 33 / H)
+    lm[0, 3] = nose_visibility
+    lm[[15, 16, 17, 18, 19, 20, 21, 22], :2] = (86 / W, 56 / H)
+    return im, box, hand, prob, lm
+
+
+def test_face_skin_model_reads_the_skin_between_nose_and_mouth():
+    from intertrack.prepare.masks_object import face_skin_model
+
+    im, box, _, prob, lm = _held_box_frame()
+    model = face_skin_model(im, lm, prob, box)
+    assert model is not None
+    assert np.allclose(model[0, 5:8], SKIN[::-1], atol=4)  # OpenCV's BGR
+    assert model[0, 0] == 1 and not model[0, 1:5].any()  # one component
+    # a face turned away (the nose not visible), no landmarks, or a disc of hair (not one colour): none
+    assert face_skin_model(im, _held_box_frame(nose_visibility=0.2)[4], prob, box) is None
+    assert face_skin_model(im, None, prob, box) is None
+    hair = im.copy()
+    hair[20:40, 20:40] = np.where((np.indices((20, 20)).sum(0) % 2 == 0)[..., None], 10, 240)
+    assert face_skin_model(hair, lm, prob, box) is None
+
+
+def test_the_hand_in_front_of_a_held_object_goes_to_the_person():
+    """The box's cut that takes the hand in front of it loses it on the keyframe; a propagated mask
+    carried onto the hand loses it in the mask returned, while the one carried on keeps it; a
+    skin-coloured box or a face turned away changes nothing."""
+    im, box, hand, prob, lm = _held_box_frame()
+    prop = ObjectPropagator()
+    key = prop.key_without_hands(im, box, prob, lm)
+    assert (key & hand).sum() < 0.1 * hand.sum() and _iou(key, box & ~hand) > 0.95
+    assert prop.skin is not None and "object" in prop.colours
+    prop.prev_gray, prop.prev_mask = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), box.copy()
+    m, qc = prop.step(im, prob, lm)
+    assert qc.ok and (m & hand).sum() < 0.1 * hand.sum() and _iou(m, box & ~hand) > 0.95
+    assert (prop.prev_mask & hand).sum() > 0.9 * hand.sum()  # carried on with the hand
+    # a box in the skin's colour: the skin model explains the box too, nothing goes
+    im_s, box_s, _, prob_s, lm_s = _held_box_frame(object_colour=SKIN)
+    assert (ObjectPropagator().key_without_hands(im_s, box_s, prob_s, lm_s) == box_s).all()
+    # the face turned away: no skin model, nothing goes
+    im_a, _, _, _, lm_a = _held_box_frame(nose_visibility=0.2)
+    assert (ObjectPropagator().key_without_hands(im_a, box, prob, lm_a) == box).all()
+    # off: PropagationConfig(skin_margin=None)
+    from intertrack.prepare.masks_object import PropagationConfig
+
+    assert (ObjectPropagator(PropagationConfig(skin_margin=None)).key_without_hands(im, box, prob, lm) == box).all()
+
+
+def _flood(mask, x, y):
+    """The 4-connected component of ``mask`` at (x, y), by a plain stack walk (reference)."""
+    h, w = mask.shape
+    out = np.zeros_like(mask)
+    stack = [(y, x)]
+    while stack:
+        r, c = stack.pop()
+        if 0 <= r < h and 0 <= c < w and mask[r, c] and not out[r, c]:
+            out[r, c] = True
+            stack += [(r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)]
+    return out
+
+
+def test_a_click_changes_only_the_part_it_asks_for():
+    """local_click_edit against a flood-fill reference: a positive click adds the proposal's new part
+    it touches (not another one elsewhere), a negative one removes the part it is on; a negative
+    click whose cut would empty the mask removes only what lies within reach of it."""
+    from intertrack.prepare.masks_object import local_click_edit
+
+    prior = np.zeros((H, W), bool)
+    prior[40:80, 40:80] = True
+    proposal = prior.copy()
+    proposal[40:80, 80:100] = True  # a missed part beside the object
+    proposal[5:15, 5:15] = True  # something else the cut took
+    proposal[40:50, 40:60] = False  # a part the cut dropped
+    added = local_click_edit(prior, proposal, [(90, 60, True)], reach=10)
+    assert (added == (prior | _flood(proposal & ~prior, 90, 60))).all() and not added[5:15, 5:15].any()
+    removed = local_click_edit(prior, proposal, [(50, 45, False)], reach=10)
+    assert (removed == (prior & ~_flood(prior & ~proposal, 50, 45))).all()
+    # the cut emptied the mask: a negative click on a corner takes only what lies within reach
+    yy, xx = np.ogrid[:H, :W]
+    kept = local_click_edit(prior, np.zeros_like(prior), [(42, 42, False)], reach=10)
+    assert (kept == (prior & ((xx - 42) ** 2 + (yy - 42) ** 2 > 100))).all()

@@ -79,6 +79,12 @@ def test_track_writes_every_stage_and_output_and_resumes(tmp_path, weights, monk
     calls.clear()
     run_track(seq, run, _cfg(weights, object=obj, overlay=False, recording=False))
     assert calls == []
+    # the sequence prepared again (a frame's mask rewritten): every stage is recomputed
+    mask = sorted((seq / "frames").glob("*/object_mask.png"))[1]
+    st = mask.stat()
+    os.utime(mask, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    run_track(seq, run, _cfg(weights, object=obj, overlay=False, recording=False))
+    assert calls == ["recon", "human", "object", "joint"]
     monkeypatch.undo()
 
 

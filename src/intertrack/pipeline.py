@@ -359,10 +359,22 @@ def _recon_chunked(cfg: TrackConfig, num_frames: int) -> bool:
     return cfg.window.applies(num_frames) and cfg.recon != "noisy-gt"
 
 
+def sequence_files_id(sequence: str | Path) -> str:
+    """A fingerprint of the input files of a sequence folder (``sequence.json``, ``frames/``, ``gt/``,
+    ``pose/``: name, size and mtime of each): every stage reads the frames or masks, so a sequence
+    prepared again (new masks) into the same run folder is tracked again, not read from the cache."""
+    root = Path(sequence).resolve()
+    files = [root / "sequence.json"] if (root / "sequence.json").is_file() else []
+    for sub in ("frames", "gt", "pose"):
+        files += [p for p in (root / sub).rglob("*") if p.is_file()] if (root / sub).is_dir() else []
+    files.sort()
+    return _fingerprint([(str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns) for p in files])
+
+
 def recon_fingerprint(sequence: str | Path, cfg: TrackConfig) -> str:
-    """The fingerprint of the recon stage of ``sequence`` under ``cfg`` (source, its settings, its
-    weights; the chunks of a long sequence)."""
-    asd, where = dataclasses.asdict, str(Path(sequence).resolve())
+    """The fingerprint of the recon stage of ``sequence`` under ``cfg`` (the sequence's files, the
+    source, its settings, its weights; the chunks of a long sequence)."""
+    asd, where = dataclasses.asdict, (str(Path(sequence).resolve()), sequence_files_id(sequence))
     chunks = (asd(cfg.window),) if _recon_chunked(cfg, read_sequence(sequence, validate=False).meta.num_frames) else ()
     if cfg.recon == "hdm":
         return _fingerprint(where, cfg.recon, asd(cfg.hdm), hdm_weights_ids(cfg.hdm), *chunks)

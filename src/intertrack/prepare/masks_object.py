@@ -27,10 +27,13 @@ __all__ = [
     "better_explained",
     "check_fill",
     "click_discs",
+    "click_reach",
     "click_regions",
+    "face_skin_model",
     "feature_image",
     "hands_box",
     "is_grayscale",
+    "local_click_edit",
     "outline_contrast",
     "refine_with_clicks",
     "segment_box",
@@ -73,6 +76,21 @@ class PropagationConfig:
     background_colour_margin: float | None = 2.0
     """the same for the keyframe's background colour model (the object's surround off the person)
     and the pixels off the pose model's mask: the propagation's drift onto the background."""
+    skin_margin: float | None = 2.0
+    """log-likelihood margin by which the person's skin colour (a model of the face's pixels,
+    :func:`face_skin_model`) must explain a pixel of the object mask near the hands better than the
+    keyframe's object model for the pixel to go to the person: the hand in front of a held object
+    (None: never). The mask written loses those pixels; the one carried to the next frame keeps them,
+    so that a skin model that also fits the object cannot eat it frame after frame. 2 of 1 / 2 / 3,
+    tried on the propagation of ten ProciGen-Video test clips (what it buys: docs/own-videos.md)."""
+    skin_person_threshold: float = 0.3
+    """only pixels with at least this person probability go to the person by their skin colour."""
+    skin_max_share: float = 0.3
+    """a frame where the skin test would take more than this share of the object mask keeps it all."""
+    skin_confusion: float = 0.3
+    """a frame where the skin model explains more than this share of the object mask away from the
+    hands better than the object model keeps it all: the skin and the object's colours do not
+    separate there (a cardboard box, a wooden stool)."""
 
 
 @dataclass
@@ -267,6 +285,50 @@ def _hand_pixels(landmarks: np.ndarray | None, shape: tuple[int, int]) -> np.nda
     if not np.isfinite(uv).all():
         return None
     return uv * (shape[1], shape[0])
+
+
+FACE_LANDMARKS = (0, 9, 10)
+"""MediaPipe Pose's nose and mouth corners: the face's skin lies between them."""
+
+
+def face_skin_model(rgb: np.ndarray, landmarks: np.ndarray | None, person_prob: np.ndarray, obj: np.ndarray | None = None, *,
+                    visibility: float = 0.8, sure: float = 0.9, max_sd: float = 25.0, floor: float = 30.0) -> np.ndarray | None:  # fmt: skip
+    """The person's skin colour in ``rgb`` as one Gaussian in the layout of GrabCut's colour models
+    (OpenCV's, of BGR; for :func:`better_explained`): the pixels of a disc between the nose and
+    the mouth (radius 0.8 x their distance) where the pose model is sure of the person
+    (``person_prob > sure``), off ``obj``; ``floor`` is added to the covariance's diagonal.
+    None when the nose or a mouth corner is not visible (MediaPipe's visibility under
+    ``visibility``: the person faces away), the disc has under 8 such pixels, or their colour
+    varies by more than ``max_sd`` (hair, the background: not skin)."""
+    if landmarks is None:
+        return None
+    lm = np.asarray(landmarks, np.float64)
+    if lm.shape[1] < 4 or not np.isfinite(lm[list(FACE_LANDMARKS), :4]).all() or lm[list(FACE_LANDMARKS), 3].min() < visibility:
+        return None
+    h, w = rgb.shape[:2]
+    p = lm[:, :2] * (w, h)
+    mouth = 0.5 * (p[9] + p[10])
+    cx, cy = 0.5 * (p[0] + mouth)
+    r = max(2.0, 0.8 * float(np.linalg.norm(p[0] - mouth)))
+    y0, y1 = max(0, int(cy - r)), min(h, int(cy + r) + 1)
+    x0, x1 = max(0, int(cx - r)), min(w, int(cx + r) + 1)
+    if y1 <= y0 or x1 <= x0:
+        return None
+    yy, xx = np.ogrid[y0:y1, x0:x1]
+    disc = ((xx - cx) ** 2 + (yy - cy) ** 2 <= r * r) & (person_prob[y0:y1, x0:x1] > sure)
+    if obj is not None:
+        disc &= ~obj[y0:y1, x0:x1]
+    if disc.sum() < 8:
+        return None
+    px = rgb[y0:y1, x0:x1][disc][:, ::-1].astype(np.float64)
+    cov = np.cov(px.T)
+    if np.sqrt(np.mean(np.diag(cov))) > max_sd:
+        return None
+    model = np.zeros((1, 65), np.float64)
+    model[0, 0] = 1.0  # one component: the other four weigh 0
+    model[0, 5:8] = px.mean(0)
+    model[0, 20:29] = (cov + floor * np.eye(3)).ravel()
+    return model
 
 
 def check_fill(mask: np.ndarray, box: tuple[int, int, int, int], *, min_fill: float = 0.08, max_fill: float = 0.95,
@@ -497,7 +559,8 @@ def refine_with_clicks(rgb: np.ndarray, prior: np.ndarray, clicks, *, iterations
     (x, y, positive) in ``rgb``'s pixels: GrabCut on the box around the prior and the positive
     clicks (grown by a third), the prior probably object, the rest of the box probably background;
     each click's disc and its similar-coloured region (:func:`click_regions`) sure object / sure
-    background, so that one click moves a whole wrongly decided part."""
+    background, so that one click moves a whole wrongly decided part; of the cut, only what each
+    click asks for near it changes a non-empty prior (:func:`local_click_edit`)."""
     import cv2
 
     h, w = rgb.shape[:2]
@@ -520,8 +583,49 @@ def refine_with_clicks(rgb: np.ndarray, prior: np.ndarray, clicks, *, iterations
     img = feature_image(rgb[by0:by1, bx0:bx1]) if is_grayscale(rgb) else rgb[by0:by1, bx0:bx1]
     out = np.zeros((h, w), bool)
     out[by0:by1, bx0:bx1] = _grabcut(img, tri[by0:by1, bx0:bx1], iterations)
-    out = _clean(out, min_fragment) | pos
-    return out & ~neg
+    out = (_clean(out, min_fragment) | pos) & ~neg
+    if not prior.any():
+        return out
+    return local_click_edit(prior, out, clicks, click_reach(box))
+
+
+CLICK_REACH = 0.25
+"""How far a negative click's correction reaches when it would remove most of the mask
+(:func:`local_click_edit`), as a share of the object box's longer side (at least 8 px)."""
+
+
+def click_reach(box: tuple[int, int, int, int]) -> float:
+    """The reach in pixels of a negative click's too-large correction (:func:`local_click_edit`) for an object in ``box``."""
+    return max(8.0, CLICK_REACH * max(box[2], box[3]))
+
+
+def local_click_edit(prior: np.ndarray, proposal: np.ndarray, clicks, reach: float, *,
+                     max_removed: float = 0.75) -> np.ndarray:  # fmt: skip
+    """``prior`` (H, W) bool changed only where ``clicks`` (x, y, positive) ask: for each click, the
+    part of ``proposal``'s change that it asks for (what the proposal adds for a positive click, what
+    it removes for a negative one) connected to the clicked pixel, and that pixel. What a negative
+    click would remove beyond ``max_removed`` of the mask so far is cut to the pixels within ``reach``
+    px of it: a cut re-decided with a click's constraints can empty the whole mask (a negative click
+    on the hand in front of a ball), and the user asked for one part to go."""
+    from scipy import ndimage
+
+    h, w = prior.shape
+    out = prior.astype(bool).copy()
+    yy, xx = np.ogrid[:h, :w]
+    for cx, cy, positive in clicks:
+        cx, cy = int(np.clip(cx, 0, w - 1)), int(np.clip(cy, 0, h - 1))
+        change = proposal & ~out if positive else out & ~proposal
+        for limit in (None, reach):
+            if limit is not None:
+                change &= (xx - cx) ** 2 + (yy - cy) ** 2 <= limit * limit
+            c = change.copy()
+            c[cy, cx] = True
+            lab, _ = ndimage.label(c)
+            region = lab == lab[cy, cx]
+            if positive or region.sum() <= max_removed * max(int(out.sum()), 1):
+                break
+        out = out | region if positive else out & ~region
+    return out
 
 
 class ObjectPropagator:
@@ -537,18 +641,24 @@ class ObjectPropagator:
         self.grayscale = False
         self.colours: dict[str, np.ndarray] = {}  # the keyframe's object, person and background colour models
         self.key_area, self.key_size = 0, (0, 0)  # the keyframe mask's area and box size
+        self.skin: np.ndarray | None = None  # the person's skin colour (face_skin_model), the latest frame's
 
-    def reset(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None = None) -> None:
+    def reset(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None = None,
+              landmarks: np.ndarray | None = None) -> None:  # fmt: skip
         """Start again from ``mask`` on frame ``rgb``. The colours of the object, of the
         background around it and, with ``person_prob`` (H, W) in [0, 1] on that frame, of the
         person around it (the pose model's mask off the object) are kept as colour models, which
         :meth:`step` uses against drift: what the propagation took of the person or of the
-        background goes back to them."""
+        background goes back to them; with ``landmarks`` too, the colour of the face's skin
+        (:func:`face_skin_model`), which takes the hands in front of the object back to the person."""
         import cv2
 
         self.prev_gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         self.prev_mask = mask.astype(bool)
         self.grayscale = is_grayscale(rgb)  # colour does not separate anything: GrabCut on the feature image
+        self.skin = None
+        if person_prob is not None and self.cfg.skin_margin is not None and not self.grayscale:
+            self.skin = face_skin_model(rgb, landmarks, person_prob, self.prev_mask)
         ys_, xs_ = np.nonzero(self.prev_mask)
         self.key_area = len(ys_)
         self.key_size = (int(np.ptp(xs_)) + 1, int(np.ptp(ys_)) + 1) if len(ys_) else (0, 0)
@@ -562,9 +672,51 @@ class ObjectPropagator:
             person = (person_prob[ys, xs] > self.cfg.person_threshold) & ~obj
         ring = ~obj & ~person
         px = rgb[ys, xs]
+        # the object's colours away from the hands where enough are left: a hand on it is not its colour
+        hands = hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(self.key_area)))[ys, xs]
+        own = obj & ~hands if (obj & ~hands).sum() >= 0.5 * obj.sum() else obj
         for name, other in (("person", person), ("background", ring)):
             if other.sum() >= 100:
-                self.colours["object"], self.colours[name] = _colour_models(px[obj], px[other])
+                self.colours["object"], self.colours[name] = _colour_models(px[own], px[other])
+
+    def hand_skin(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None,
+                  landmarks: np.ndarray | None) -> np.ndarray:  # fmt: skip
+        """(H, W) bool: the pixels of ``mask`` near the hands, on the pose model's mask, whose colour
+        the person's skin model explains better than the keyframe's object model by
+        :attr:`PropagationConfig.skin_margin` (all False without a skin model, landmarks or an
+        object model, when they would be over :attr:`PropagationConfig.skin_max_share` of the mask, or
+        when the skin model takes over :attr:`PropagationConfig.skin_confusion` of the mask away from
+        the hands); opened by a 3x3 square, so that a hand, not the speckles of a skin-like texture, goes."""
+        import cv2
+
+        cfg, out = self.cfg, np.zeros(mask.shape, bool)
+        n = int(mask.sum())
+        if self.skin is None or cfg.skin_margin is None or person_prob is None or "object" not in self.colours or not n:
+            return out
+        ys, xs = _roi(mask, 0.0, 2)
+        sub = mask[ys, xs]
+        hands = hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(n)))[ys, xs]
+        near = sub & hands & (person_prob[ys, xs] > cfg.skin_person_threshold)
+        px, obj_model = rgb[ys, xs], self.colours["object"]
+        away = sub & ~hands
+        if away.sum() >= 30 and better_explained(px, away, self.skin, obj_model, cfg.skin_margin).sum() > cfg.skin_confusion * away.sum():
+            return out  # the skin model takes the object's own colours too (a skin-coloured object)
+        skin = better_explained(px, near, self.skin, obj_model, cfg.skin_margin)
+        skin = cv2.morphologyEx(skin.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).astype(bool)
+        if skin.sum() <= cfg.skin_max_share * n:
+            out[ys, xs] = skin
+        return out
+
+    def key_without_hands(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None,
+                          landmarks: np.ndarray | None) -> np.ndarray:  # fmt: skip
+        """A keyframe's ``mask`` without the hands in front of the object (:meth:`hand_skin`, with
+        the colour models of ``mask``), and the propagator reset on that mask."""
+        self.reset(rgb, mask, person_prob, landmarks)
+        skin = self.hand_skin(rgb, mask, person_prob, landmarks)
+        if skin.any():
+            mask = mask & ~skin
+            self.reset(rgb, mask, person_prob, landmarks)
+        return mask
 
     def _taken_back(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None, hands: np.ndarray) -> np.ndarray:
         """The pixels of ``mask`` (away from ``hands``) that the keyframe's person model (under the
@@ -582,7 +734,9 @@ class ObjectPropagator:
              landmarks: np.ndarray | None = None) -> tuple[np.ndarray, QCResult]:  # fmt: skip
         """The object mask of the next frame ``rgb`` (processing size) and its checks;
         ``person_prob`` (H, W) float in [0, 1]; ``landmarks`` (33, >=2) normalised MediaPipe
-        landmarks. Pixels of the new mask away from the hands whose colour the keyframe's person
+        landmarks. The mask returned leaves out the hands in front of the object (:meth:`hand_skin`,
+        with the skin model of the latest frame whose face shows); the one carried on keeps them.
+        Pixels of the new mask away from the hands whose colour the keyframe's person
         model (under the pose model's mask) or background model (elsewhere) explains better than
         its object model (:attr:`PropagationConfig.person_colour_margin`,
         :attr:`PropagationConfig.background_colour_margin`) go back to them: a leg or an arm that
@@ -649,4 +803,8 @@ class ObjectPropagator:
         self.prev_gray = gray
         if a1 > 0:
             self.prev_mask = full
+        if person_prob is not None and self.cfg.skin_margin is not None and not self.grayscale:
+            skin = face_skin_model(rgb, landmarks, person_prob, full)
+            self.skin = skin if skin is not None else self.skin
+            full = full & ~self.hand_skin(rgb, full, person_prob, landmarks)
         return full, qc

@@ -17,6 +17,7 @@ and records the frames instead.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -51,7 +52,9 @@ from intertrack.prepare.masks_human import LANDMARK_NAMES, HumanSegmenter
 from intertrack.prepare.masks_object import (
     ObjectPropagator,
     PropagationConfig,
+    click_reach,
     hands_box,
+    local_click_edit,
     refine_with_clicks,
     segment_box,
 )
@@ -369,11 +372,15 @@ def prepare_video(
                     if h.box is not None:
                         x, y, bw, bh = h.box
                         b = (int(x * s), int(y * s), max(4, round(bw * s)), max(4, round(bh * s)))
-                        seg_r = segment_box(proc, b, prob, pose.landmarks if pose.found else None,
-                                            iterations=cfg.propagation.init_iterations,
-                                            person_threshold=cfg.propagation.person_threshold,
-                                            min_fragment=cfg.propagation.min_fragment, clicks=clicks)  # fmt: skip
+                        cut = functools.partial(segment_box, proc, b, prob, pose.landmarks if pose.found else None,
+                                                iterations=cfg.propagation.init_iterations,
+                                                person_threshold=cfg.propagation.person_threshold,
+                                                min_fragment=cfg.propagation.min_fragment)  # fmt: skip
+                        seg_r = cut(clicks=clicks)
                         m = seg_r.mask
+                        if clicks:  # the clicks correct the box's own cut only where they ask
+                            prior = cut().mask
+                            m = local_click_edit(prior, m, clicks, click_reach(b)) if prior.any() else m
                         key_info = {"keyframe": seg_r.to_json(), "ok": not seg_r.flag, "reason": seg_r.flag}
                         where = f"{what} {x},{y},{bw},{bh}"
                     else:
@@ -405,7 +412,12 @@ def prepare_video(
                                     "missed part of the object or --click %d:X,Y,- on a wrongly included part "
                                     "(repeatable; the run restarts at frame %d)", i, where, key_info["reason"], pic, i, i, i)  # fmt: skip
                     qc_all[i] = key_info
-                    prop.reset(proc, m, prob)
+                    lm = pose.landmarks if pose.found else None
+                    if h.box is not None and not clicks:  # a box's cut takes the hands on the object too
+                        m = prop.key_without_hands(proc, m, prob, lm)
+                        obj_full = resize_mask(m, (W, H))
+                    else:
+                        prop.reset(proc, m, prob, lm)
                 else:
                     m, qc = prop.step(proc, prob, pose.landmarks if pose.found else None)
                     refound = _refind_between_hands(proc, m, prob, pose, prop, cfg) if pose.found else None
@@ -414,7 +426,7 @@ def prepare_video(
                         log.warning("frame %d: the object mask shrank under %.0f%% of the keyframe's (%s); the "
                                     "object was found again in a box between the hands (%s at the processing size)",
                                     i, 100 * cfg.propagation.lost_area, qc.reason or "no check failed", b)  # fmt: skip
-                        prop.reset(proc, m, prob)
+                        prop.reset(proc, m, prob, pose.landmarks)
                     if not m.any():
                         m = prop.prev_mask
                     obj_full = resize_mask(m, (W, H))
