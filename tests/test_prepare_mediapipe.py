@@ -149,3 +149,21 @@ def test_missing_heavy_model_refused_before_mediapipe_would_fetch_it(tmp_path):
     with pytest.raises(ToolEnvMissing, match=r"pose_landmark_heavy.tflite not in .*prepare --setup.*--person-masks full"):
         with PoseWorker(python=wrapper, mask_models=(1, 2)):
             pass
+
+
+def test_the_hands_step_can_be_turned_off_from_the_command_line(tmp_path):
+    """`intertrack prepare ... --no-hands-to-person` reaches the propagation's settings (recorded in
+    the run's state) and the config it saves; the default keeps the step on."""
+    import json
+
+    from intertrack.cli.main import main
+
+    ys, xs = np.nonzero(_mask(CLIP / "000_object.png"))
+    box = f"{xs.min() - 4},{ys.min() - 4},{xs.max() - xs.min() + 9},{ys.max() - ys.min() + 9}"
+    for flag, margin in (([], 2.0), (["--no-hands-to-person"], None)):
+        out = tmp_path / f"seq{len(flag)}"
+        assert main(["prepare", str(CLIP / "[0-9][0-9][0-9].jpg"), "--out", str(out), "--box", box, "--fps", "15",
+                     "--qc", "warn", "--person-masks", "full", *flag]) == 0  # fmt: skip
+        state = json.loads((out / ".prepare" / "state.json").read_text())
+        assert state["settings"]["propagation"]["skin_margin"] == margin
+        assert read_sequence(out).meta.num_frames == 6

@@ -38,6 +38,7 @@ def prepare(
     person_masks: Literal["full", "full+heavy"] = "full+heavy",
     track_back: bool = True,
     back_from_keyframes: bool = True,
+    hands_to_person: bool = True,
     learned_masks: bool = False,
     masks_weights: Path | None = None,
     interactive: bool = False,
@@ -88,6 +89,9 @@ def prepare(
             later frame) backwards too, over the frames before it, until it agrees with the mask
             carried forwards: a correction also fixes the frames where the error began;
             --no-back-from-keyframes corrects only from the keyframe on.
+        hands_to_person: the hands in front of a held object go to the person by their skin colour
+            (the face's, where it shows; docs/own-videos.md); --no-hands-to-person leaves them to
+            the object's colour steps.
         learned_masks: decide every frame's person and object masks again with a mask network
             (--masks-weights; `intertrack train masks` trains one on synthetic clips prepared by
             the steps before it; none is packaged, docs/own-videos.md).
@@ -116,6 +120,7 @@ def prepare(
         cols, rows = (int(v) for v in board.lower().split("x"))
     except ValueError:
         raise UserError(f"--board {board!r}: expected COLUMNSxROWS of inner corners, e.g. 9x6") from None
+    from intertrack.prepare.masks_object import PropagationConfig
     from intertrack.prepare.run import PrepareConfig, prepare_video
 
     inputs = dict(video=video, out=out, box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard,
@@ -123,8 +128,9 @@ def prepare(
     settings = dict(max_side=max_side, qc=qc, preview_frames=preview_frames, person_confidence=person_confidence,
                     person_occluders=person_occluders, person_masks=person_masks, track_back=track_back,
                     back_from_keyframes=back_from_keyframes, learned_masks=learned_masks, masks_weights=masks_weights)  # fmt: skip
-    save_config(out, "prepare", **inputs, click=click, **settings)
-    cfg = PrepareConfig(**(settings | {"qc": "warn" if interactive else qc}))
+    save_config(out, "prepare", **inputs, click=click, **settings, hands_to_person=hands_to_person)
+    prop = PropagationConfig() if hands_to_person else PropagationConfig(skin_margin=None)
+    cfg = PrepareConfig(**(settings | {"qc": "warn" if interactive else qc}), propagation=prop)
     kwargs = dict(box=box, box_at=box_at, mask=mask, K=K, calib=calib, checkerboard=checkerboard, board=(cols, rows),
                   exif_photo=exif_photo, fov=fov, fps=fps, category=category, config=cfg)  # fmt: skip
     if interactive:
