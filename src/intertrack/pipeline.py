@@ -361,14 +361,14 @@ def _recon_chunked(cfg: TrackConfig, num_frames: int) -> bool:
 
 def sequence_files_id(sequence: str | Path) -> str:
     """A fingerprint of the input files of a sequence folder (``sequence.json``, ``frames/``, ``gt/``,
-    ``pose/``: name, size and mtime of each): every stage reads the frames or masks, so a sequence
+    ``pose/``: :func:`~intertrack.models.weights.file_id` of each): every stage reads the frames or masks, so a sequence
     prepared again (new masks) into the same run folder is tracked again, not read from the cache."""
     root = Path(sequence).resolve()
     files = [root / "sequence.json"] if (root / "sequence.json").is_file() else []
     for sub in ("frames", "gt", "pose"):
         files += [p for p in (root / sub).rglob("*") if p.is_file()] if (root / sub).is_dir() else []
     files.sort()
-    return _fingerprint([(str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns) for p in files])
+    return _fingerprint([file_id(p) for p in files])
 
 
 def recon_fingerprint(sequence: str | Path, cfg: TrackConfig) -> str:

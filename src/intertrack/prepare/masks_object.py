@@ -34,6 +34,7 @@ __all__ = [
     "hands_box",
     "is_grayscale",
     "local_click_edit",
+    "object_hands",
     "outline_contrast",
     "refine_with_clicks",
     "segment_box",
@@ -274,6 +275,12 @@ def hands_region(landmarks: np.ndarray | None, shape: tuple[int, int], radius: f
     for u, v in uv:
         out |= (xx - u) ** 2 + (yy - v) ** 2 <= radius * radius
     return out
+
+
+def object_hands(landmarks: np.ndarray | None, shape: tuple[int, int], area: float) -> np.ndarray:
+    """:func:`hands_region` around an object mask of ``area`` pixels: discs of a quarter of its
+    size (the square root of its area), at least 8 px."""
+    return hands_region(landmarks, shape, max(8.0, 0.25 * np.sqrt(area)))
 
 
 def _hand_pixels(landmarks: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
@@ -656,9 +663,7 @@ class ObjectPropagator:
         self.prev_gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         self.prev_mask = mask.astype(bool)
         self.grayscale = is_grayscale(rgb)  # colour does not separate anything: GrabCut on the feature image
-        self.skin = None
-        if person_prob is not None and self.cfg.skin_margin is not None and not self.grayscale:
-            self.skin = face_skin_model(rgb, landmarks, person_prob, self.prev_mask)
+        self.skin = face_skin_model(rgb, landmarks, person_prob, self.prev_mask) if self._skin_on(person_prob) else None
         ys_, xs_ = np.nonzero(self.prev_mask)
         self.key_area = len(ys_)
         self.key_size = (int(np.ptp(xs_)) + 1, int(np.ptp(ys_)) + 1) if len(ys_) else (0, 0)
@@ -673,11 +678,15 @@ class ObjectPropagator:
         ring = ~obj & ~person
         px = rgb[ys, xs]
         # the object's colours away from the hands where enough are left: a hand on it is not its colour
-        hands = hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(self.key_area)))[ys, xs]
+        hands = object_hands(landmarks, rgb.shape[:2], self.key_area)[ys, xs]
         own = obj & ~hands if (obj & ~hands).sum() >= 0.5 * obj.sum() else obj
         for name, other in (("person", person), ("background", ring)):
             if other.sum() >= 100:
                 self.colours["object"], self.colours[name] = _colour_models(px[own], px[other])
+
+    def _skin_on(self, person_prob: np.ndarray | None) -> bool:
+        """Whether the hands step runs: it is on, the frame has the pose model's probability and colour."""
+        return person_prob is not None and self.cfg.skin_margin is not None and not self.grayscale
 
     def hand_skin(self, rgb: np.ndarray, mask: np.ndarray, person_prob: np.ndarray | None,
                   landmarks: np.ndarray | None) -> np.ndarray:  # fmt: skip
@@ -695,7 +704,7 @@ class ObjectPropagator:
             return out
         ys, xs = _roi(mask, 0.0, 2)
         sub = mask[ys, xs]
-        hands = hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(n)))[ys, xs]
+        hands = object_hands(landmarks, rgb.shape[:2], n)[ys, xs]
         near = sub & hands & (person_prob[ys, xs] > cfg.skin_person_threshold)
         px, obj_model = rgb[ys, xs], self.colours["object"]
         away = sub & ~hands
@@ -783,7 +792,7 @@ class ObjectPropagator:
             img = feature_image(rgb[ys, xs]) if self.grayscale else rgb[ys, xs]
             new = _grabcut(img, tri, cfg.iterations)
             if self.colours:
-                hands = hands_region(landmarks, rgb.shape[:2], max(8.0, 0.25 * np.sqrt(n_warp)))[ys, xs]
+                hands = object_hands(landmarks, rgb.shape[:2], n_warp)[ys, xs]
                 new &= ~self._taken_back(rgb[ys, xs], new, None if person_prob is None else person_prob[ys, xs], hands)
             new = _clean(new, cfg.min_fragment)
         full = np.zeros_like(self.prev_mask)
@@ -803,7 +812,7 @@ class ObjectPropagator:
         self.prev_gray = gray
         if a1 > 0:
             self.prev_mask = full
-        if person_prob is not None and self.cfg.skin_margin is not None and not self.grayscale:
+        if self._skin_on(person_prob):
             skin = face_skin_model(rgb, landmarks, person_prob, full)
             self.skin = skin if skin is not None else self.skin
             full = full & ~self.hand_skin(rgb, full, person_prob, landmarks)
